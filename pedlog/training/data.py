@@ -1,0 +1,315 @@
+"""Training and evaluation windows from ../shared/data: positives with part targets, clean negatives, splits.
+
+Splits are made so that no validation or test score is inflated: Market-1501 by person id (its own train/test folders
+hold disjoint ids; 10% of the train ids are kept for validation), INRIA by source image (mirrors and the other people of
+one photo stay together), CamVid by sequence, the negative frames by index.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import re
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from pedlog.training.window import ANKLE_Y, CENTER_X, HEAD_TO_ANKLE, HEAD_Y, PERSON_HEIGHT, PERSON_TOP, WIN_H, WIN_W
+
+SPLITS = ("train", "val", "test")
+# OpenPose COCO-18 indices.
+HEAD_POINTS = (0, 14, 15, 16, 17)  # nose, eyes, ears
+RIGHT_ANKLE = 10
+LEFT_ANKLE = 13
+
+
+def default_data_root() -> Path:
+    """Return the shared data folder (PEDLOG_DATA overrides)."""
+    env = os.environ.get("PEDLOG_DATA")
+    if env:
+        return Path(env)
+    return Path(__file__).resolve().parents[3] / "shared" / "data"
+
+
+def _bucket(key: str, val: float = 0.1, test: float = 0.1) -> str:
+    """Assign a stable split from a hash of the grouping key."""
+    h = int(hashlib.sha1(key.encode()).hexdigest()[:8], 16) / 0xFFFFFFFF
+    if h < test:
+        return "test"
+    if h < test + val:
+        return "val"
+    return "train"
+
+
+@dataclass
+class PartCrop:
+    """One Market-1501 crop (128x64 pixels, RGB) with head and ankle points in crop coordinates."""
+
+    image: np.ndarray  # (128, 64, 3) uint8 RGB
+    head: np.ndarray  # (2,) x, y
+    left_foot: np.ndarray  # (2,)
+    right_foot: np.ndarray  # (2,)
+
+
+def _parse_keypoints(path: Path) -> dict[str, tuple[list[int], list[int]]]:
+    out: dict[str, tuple[list[int], list[int]]] = {}
+    with path.open() as fh:
+        next(fh)
+        for line in fh:
+            name, ys, xs = line.strip().split(": ")
+            out[name] = (
+                [int(v) for v in ys.strip("[]").split(",")],
+                [int(v) for v in xs.strip("[]").split(",")],
+            )
+    return out
+
+
+def load_market(root: Path, split: str) -> list[PartCrop]:
+    """Load Market-1501 crops that have a head point and both ankles, for one split."""
+    folder = "test" if split == "test" else "train"
+    kp = _parse_keypoints(root / "market1501" / f"keypoints-{folder}.csv")
+    crops: list[PartCrop] = []
+    for name, (ys, xs) in sorted(kp.items()):
+        pid = name.split("_")[0]
+        if pid in ("0000", "-1"):
+            continue  # distractors and junk
+        if folder == "train" and _bucket("market" + pid, val=0.1, test=0.0) != split:
+            continue
+        head = [(xs[i], ys[i]) for i in HEAD_POINTS if xs[i] >= 0 and ys[i] >= 0]
+        if not head or min(xs[LEFT_ANKLE], ys[LEFT_ANKLE], xs[RIGHT_ANKLE], ys[RIGHT_ANKLE]) < 0:
+            continue
+        hp = np.mean(np.array(head, dtype=np.float32), axis=0)
+        lf = np.array([xs[LEFT_ANKLE], ys[LEFT_ANKLE]], dtype=np.float32)
+        rf = np.array([xs[RIGHT_ANKLE], ys[RIGHT_ANKLE]], dtype=np.float32)
+        span = (lf[1] + rf[1]) / 2 - hp[1]
+        if span < 60:  # sitting, bent or mis-detected: not a standing pedestrian's geometry
+            continue
+        path = root / "market1501" / "images" / folder / name
+        if not path.exists():  # the keypoint files list more crops than the image folders hold
+            continue
+        img = cv2.imread(str(path))
+        if img is None:
+            continue
+        # Columns 32..95 are the real 128x64 crop; the rest is edge replication (see the data README).
+        crop = cv2.cvtColor(img[:, 32:96], cv2.COLOR_BGR2RGB)
+        crops.append(PartCrop(crop, hp, lf, rf))
+    return crops
+
+
+def load_inria(root: Path, split: str) -> list[np.ndarray]:
+    """Load INRIA 96x160 positives (RGB) of one split, grouped by source image."""
+    out: list[np.ndarray] = []
+    for p in sorted((root / "inria_pos").glob("*.jpg")):
+        group = re.sub(r"[a-z]+$", "", p.stem)
+        if _bucket("inria" + group) != split:
+            continue
+        img = cv2.imread(str(p))
+        if img is not None:
+            out.append(cv2.cvtColor(img, cv2.COLOR_BGR2RGB))
+    return out
+
+
+@dataclass
+class NegativeFrame:
+    """A frame with no pedestrian pixels, or with a mask of where windows may not go."""
+
+    image: np.ndarray  # (H, W, 3) uint8 RGB (grey frames replicated lazily)
+    forbidden: np.ndarray | None  # integral image of a dilated person mask, (H+1, W+1) int32, or None
+
+
+def load_negatives(root: Path, split: str) -> list[NegativeFrame]:
+    """Load street, INRIA and CamVid frames for negative windows of one split."""
+    frames: list[NegativeFrame] = []
+    street = sorted((root / "negatives" / "street_gray").glob("*.jpg"))
+    for i, p in enumerate(street):
+        s = "test" if i % 10 == 0 else "val" if i % 10 == 1 else "train"
+        if s != split:
+            continue
+        g = cv2.imread(str(p), cv2.IMREAD_GRAYSCALE)
+        if g is not None:
+            frames.append(NegativeFrame(cv2.cvtColor(g, cv2.COLOR_GRAY2RGB), None))
+    for i, p in enumerate(sorted((root / "negatives" / "inria").glob("*.jpg"))):
+        s = "test" if i in (0, 5) else "val" if i == 3 else "train"
+        if s == split:
+            img = cv2.imread(str(p))
+            frames.append(NegativeFrame(cv2.cvtColor(img, cv2.COLOR_BGR2RGB), None))
+    camvid_split = {"Seq05VD": "test", "0006R0": "val"}
+    kernel = np.ones((25, 25), np.uint8)
+    for p in sorted((root / "camvid" / "images").glob("*.jpg")):
+        if camvid_split.get(p.stem.split("_")[0], "train") != split:
+            continue
+        img = cv2.imread(str(p))
+        lab = cv2.imread(str(root / "camvid" / "labels" / (p.stem + ".png")), cv2.IMREAD_GRAYSCALE)
+        if img is None or lab is None:
+            continue
+        # Pedestrians (9), cyclists (10) and unlabelled pixels (11), grown by a margin, are off limits.
+        mask = cv2.dilate(((lab >= 9) & (lab <= 11)).astype(np.uint8), kernel)
+        frames.append(NegativeFrame(cv2.cvtColor(img, cv2.COLOR_BGR2RGB), cv2.integral(mask)))
+    return frames
+
+
+def random_background(frames: list[NegativeFrame], rng: np.random.Generator, tries: int = 20) -> np.ndarray:
+    """Cut one clean 72x40 window from a random negative frame at a random scale."""
+    for _ in range(tries):
+        f = frames[rng.integers(len(frames))]
+        h, w = f.image.shape[:2]
+        max_h = min(h, int(w * WIN_H / WIN_W), 420)
+        if max_h < WIN_H * 0.75:
+            continue
+        wh = int(np.exp(rng.uniform(np.log(WIN_H * 0.75), np.log(max_h))))
+        ww = max(int(round(wh * WIN_W / WIN_H)), 2)
+        y = int(rng.integers(0, h - wh + 1))
+        x = int(rng.integers(0, w - ww + 1))
+        if f.forbidden is not None:
+            ii = f.forbidden
+            if ii[y + wh, x + ww] - ii[y, x + ww] - ii[y + wh, x] + ii[y, x] > 0:
+                continue
+        patch = f.image[y : y + wh, x : x + ww]
+        interp = cv2.INTER_AREA if wh > WIN_H else cv2.INTER_LINEAR
+        return cv2.resize(patch, (WIN_W, WIN_H), interpolation=interp)
+    return np.full((WIN_H, WIN_W, 3), 127, np.uint8)
+
+
+def _similarity(scale: float, angle_deg: float, src: np.ndarray, dst: np.ndarray) -> np.ndarray:
+    """Return the 2x3 matrix that scales and rotates about src and moves src to dst."""
+    a = np.deg2rad(angle_deg)
+    c, s = scale * np.cos(a), scale * np.sin(a)
+    m = np.array([[c, -s, 0.0], [s, c, 0.0]], dtype=np.float64)
+    m[:, 2] = dst - m[:, :2] @ src
+    return m
+
+
+def _feather(h: int, w: int, edge: int) -> np.ndarray:
+    """Return an alpha mask of ones that ramps to zero over `edge` px at the border: (h, w) float32."""
+    ys = np.minimum(np.arange(h), np.arange(h)[::-1]) + 1
+    xs = np.minimum(np.arange(w), np.arange(w)[::-1]) + 1
+    return np.clip(np.minimum(ys[:, None], xs[None, :]) / edge, 0, 1).astype(np.float32)
+
+
+@dataclass
+class Jitter:
+    """Geometric augmentation ranges, matched to the detector's grid (stride 8) and pyramid step (1.25)."""
+
+    shift: float = 4.5
+    log_scale: float = 0.12
+    angle: float = 5.0
+
+
+def market_positive(
+    crop: PartCrop, bg: np.ndarray, rng: np.random.Generator, jit: Jitter
+) -> tuple[np.ndarray, np.ndarray]:
+    """Warp one Market crop into a window over a real background; return the window and 6 part targets (px)."""
+    feet = (crop.left_foot + crop.right_foot) / 2
+    span = feet[1] - crop.head[1]
+    scale = HEAD_TO_ANKLE / span * np.exp(rng.uniform(-jit.log_scale, jit.log_scale))
+    mid = (crop.head + feet) / 2
+    dst = np.array([CENTER_X, (HEAD_Y + ANKLE_Y) / 2]) + rng.uniform(-jit.shift, jit.shift, 2)
+    m = _similarity(scale, rng.uniform(-jit.angle, jit.angle), mid, dst)
+    fg = cv2.warpAffine(crop.image, m, (WIN_W, WIN_H), flags=cv2.INTER_AREA, borderMode=cv2.BORDER_REPLICATE)
+    alpha = cv2.warpAffine(_feather(128, 64, 6), m, (WIN_W, WIN_H), flags=cv2.INTER_LINEAR)[..., None]
+    win = (fg * alpha + bg * (1 - alpha)).astype(np.uint8)
+    pts = np.stack([crop.head, crop.left_foot, crop.right_foot]).astype(np.float64)
+    pts = pts @ m[:, :2].T + m[:, 2]
+    return win, pts.reshape(-1).astype(np.float32)
+
+
+def inria_positive(img: np.ndarray, rng: np.random.Generator, jit: Jitter) -> np.ndarray:
+    """Warp one INRIA 96x160 positive (person 96 px tall from row 32, centred at column 48) into a window."""
+    scale = PERSON_HEIGHT / 96.0 * np.exp(rng.uniform(-jit.log_scale, jit.log_scale))
+    src = np.array([48.0, 80.0])
+    dst = np.array([CENTER_X, PERSON_TOP + PERSON_HEIGHT / 2]) + rng.uniform(-jit.shift, jit.shift, 2)
+    m = _similarity(scale, rng.uniform(-jit.angle, jit.angle), src, dst)
+    return cv2.warpAffine(img, m, (WIN_W, WIN_H), flags=cv2.INTER_AREA, borderMode=cv2.BORDER_REFLECT101)
+
+
+def pasted_negative(frames: list[NegativeFrame], rng: np.random.Generator) -> np.ndarray:
+    """Paste a feathered background patch over another, as Market positives are pasted.
+
+    Without these the network could learn 'a feathered rectangle means pedestrian'.
+    """
+    bg = random_background(frames, rng)
+    patch = random_background(frames, rng)
+    scale = rng.uniform(0.6, 1.0)
+    h, w = int(WIN_H * scale), min(int(WIN_W * scale * rng.uniform(0.8, 1.2)), WIN_W)
+    patch = cv2.resize(patch, (max(w, 4), max(h, 4)))
+    alpha = _feather(patch.shape[0], patch.shape[1], 3)[..., None]
+    y = int(rng.integers(0, WIN_H - patch.shape[0] + 1))
+    x = int(rng.integers(0, max(WIN_W - patch.shape[1], 0) + 1))
+    out = bg.astype(np.float32)
+    ph, pw = min(patch.shape[0], WIN_H - y), min(patch.shape[1], WIN_W - x)
+    region = out[y : y + ph, x : x + pw]
+    out[y : y + ph, x : x + pw] = patch[:ph, :pw] * alpha[:ph, :pw] + region * (1 - alpha[:ph, :pw])
+    return out.astype(np.uint8)
+
+
+@dataclass
+class WindowSet:
+    """Windows with labels: x (n, 72, 40, 3) uint8 RGB, y (n,) 1 = pedestrian, parts (n, 6) px, has_parts (n,)."""
+
+    x: np.ndarray
+    y: np.ndarray
+    parts: np.ndarray
+    has_parts: np.ndarray
+
+    @staticmethod
+    def concat(sets: list[WindowSet]) -> WindowSet:
+        """Join several sets."""
+        return WindowSet(
+            np.concatenate([s.x for s in sets]),
+            np.concatenate([s.y for s in sets]),
+            np.concatenate([s.parts for s in sets]),
+            np.concatenate([s.has_parts for s in sets]),
+        )
+
+
+def flip(ws: WindowSet, which: np.ndarray) -> None:
+    """Mirror the chosen windows in place, swapping the left and right foot."""
+    ws.x[which] = ws.x[which][:, :, ::-1]
+    p = ws.parts[which].reshape(-1, 3, 2).copy()
+    p[:, :, 0] = (WIN_W - 1) - p[:, :, 0]
+    p = p[:, [0, 2, 1]]
+    ws.parts[which] = p.reshape(-1, 6)
+
+
+def make_windows(
+    market: list[PartCrop],
+    inria: list[np.ndarray],
+    negatives: list[NegativeFrame],
+    n_market: int,
+    n_inria: int,
+    n_neg: int,
+    rng: np.random.Generator,
+    jit: Jitter | None = None,
+    hard: np.ndarray | None = None,
+) -> WindowSet:
+    """Draw a fresh augmented set of windows (the paper grew its positives the same way)."""
+    jit = jit or Jitter()
+    xs: list[np.ndarray] = []
+    parts: list[np.ndarray] = []
+    for i in rng.integers(len(market), size=n_market):
+        w, p = market_positive(market[i], random_background(negatives, rng), rng, jit)
+        xs.append(w)
+        parts.append(p)
+    for i in rng.integers(len(inria), size=n_inria):
+        xs.append(inria_positive(inria[i], rng, jit))
+        parts.append(np.zeros(6, np.float32))
+    n_paste = n_neg // 4
+    for _ in range(n_neg - n_paste):
+        xs.append(random_background(negatives, rng))
+        parts.append(np.zeros(6, np.float32))
+    for _ in range(n_paste):
+        xs.append(pasted_negative(negatives, rng))
+        parts.append(np.zeros(6, np.float32))
+    n_pos = n_market + n_inria
+    y = np.r_[np.ones(n_pos, np.int64), np.zeros(n_neg, np.int64)]
+    has = np.r_[np.ones(n_market, bool), np.zeros(n_inria + n_neg, bool)]
+    ws = WindowSet(np.stack(xs), y, np.stack(parts), has)
+    if hard is not None and len(hard):
+        k = len(hard)
+        ws = WindowSet.concat(
+            [ws, WindowSet(hard, np.zeros(k, np.int64), np.zeros((k, 6), np.float32), np.zeros(k, bool))]
+        )
+    flip(ws, rng.random(len(ws.y)) < 0.5)
+    return ws

@@ -1,0 +1,224 @@
+"""Train the multi-task pedestrian network and export it as ONNX.
+
+    pip install -e '.[train]'          # torch==2.13.0, CPU build
+    python -m pedlog.training.train --out pedlog/models/pedlog-mtnet.onnx
+
+Positives: Market-1501 crops with OpenPose head and ankle targets pasted over real street background, and INRIA
+positives (classification only). Negatives: grey in-car street frames, INRIA negatives and person-free CamVid windows,
+plus hard negatives mined with the network itself on those frames. The regression loss is applied on positives with
+part labels only; `--no-parts` trains the detection-only network of the paper's ablation the same way.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from pedlog.training import data
+from pedlog.training.export import export_onnx
+from pedlog.training.model import PedNet
+from pedlog.training.window import STRIDE, WIN_H, WIN_W
+
+
+def photometric(x: torch.Tensor, g: torch.Generator) -> torch.Tensor:
+    """Jitter contrast, brightness, colour balance, greyness and noise: (N,3,H,W) float 0..255 in and out."""
+    n = x.shape[0]
+    a = torch.empty(n, 1, 1, 1).uniform_(0.6, 1.4, generator=g)
+    b = torch.empty(n, 1, 1, 1).uniform_(-35, 35, generator=g)
+    gain = torch.empty(n, 3, 1, 1).uniform_(0.88, 1.12, generator=g)
+    mean = x.mean(dim=(1, 2, 3), keepdim=True)
+    x = (x - mean) * a * gain + mean + b
+    # Grey in-car cameras exist, and the street negatives are grey: grey positives keep colour from being a cue.
+    grey = torch.rand(n, generator=g) < 0.25
+    x[grey] = x[grey].mean(dim=1, keepdim=True).expand(-1, 3, -1, -1)
+    x = x + torch.randn(x.shape, generator=g) * torch.empty(n, 1, 1, 1).uniform_(0, 6, generator=g)
+    return x.clamp_(0, 255)
+
+
+def blur_some(ws: data.WindowSet, rng: np.random.Generator, frac: float = 0.2) -> None:
+    """Blur a fraction of windows in place (defocus and motion blur of real cameras)."""
+    for i in np.flatnonzero(rng.random(len(ws.y)) < frac):
+        k = int(rng.choice([3, 5]))
+        ws.x[i] = cv2.GaussianBlur(ws.x[i], (k, k), 0) if rng.random() < 0.5 else cv2.blur(ws.x[i], (k, 1))
+
+
+def to_tensor(x: np.ndarray) -> torch.Tensor:
+    """(n, H, W, 3) uint8 -> (n, 3, H, W) float32."""
+    return torch.from_numpy(np.ascontiguousarray(x)).permute(0, 3, 1, 2).float()
+
+
+def norm_parts(p: np.ndarray) -> torch.Tensor:
+    """Parts in px (n, 6) -> fractions of the window."""
+    scale = np.array([WIN_W, WIN_H] * 3, np.float32)
+    return torch.from_numpy(p / scale)
+
+
+def predict(net: PedNet, x: np.ndarray, batch: int = 2048) -> tuple[np.ndarray, np.ndarray]:
+    """Score windows: (n,) pedestrian probability and (n, 6) parts in px."""
+    net.eval()
+    probs, parts = [], []
+    with torch.no_grad():
+        for i in range(0, len(x), batch):
+            logits, reg = net(to_tensor(x[i : i + batch]))
+            probs.append(torch.softmax(logits, 1)[:, 1, 0, 0].numpy())
+            parts.append(reg[:, :, 0, 0].numpy())
+    scale = np.array([WIN_W, WIN_H] * 3, np.float32)
+    return np.concatenate(probs), np.concatenate(parts) * scale
+
+
+def miss_rate_at_fppw(scores: np.ndarray, y: np.ndarray, fppw: float) -> float:
+    """Miss rate at the threshold that lets through `fppw` of the negative windows."""
+    neg = np.sort(scores[y == 0])[::-1]
+    k = int(np.floor(fppw * len(neg)))
+    thr = neg[k] if k < len(neg) else -np.inf
+    return float(np.mean(scores[y == 1] <= thr))
+
+
+def mine_hard(
+    net: PedNet, frames: list[data.NegativeFrame], rng: np.random.Generator, limit: int, thr: float = 0.3
+) -> np.ndarray:
+    """Scan negative frames densely over a pyramid and return the windows the network calls pedestrian."""
+    net.eval()
+    found: list[np.ndarray] = []
+    order = rng.permutation(len(frames))
+    with torch.no_grad():
+        for fi in order:
+            f = frames[fi]
+            h, w = f.image.shape[:2]
+            for wh in (72, 96, 128, 170, 230, 300):
+                s = WIN_H / wh
+                if h * s < WIN_H or w * s < WIN_W:
+                    continue
+                img = cv2.resize(f.image, (int(w * s), int(h * s)), interpolation=cv2.INTER_AREA)
+                logits, _ = net(to_tensor(img[None]))
+                p = torch.softmax(logits, 1)[0, 1].numpy()
+                ys, xs = np.nonzero(p > thr)
+                if len(ys) > 12:
+                    keep = np.argsort(-p[ys, xs])[:12]
+                    ys, xs = ys[keep], xs[keep]
+                for yy, xx in zip(ys, xs, strict=True):
+                    y0, x0 = yy * STRIDE, xx * STRIDE
+                    if f.forbidden is not None:
+                        ii = f.forbidden
+                        a, b = int(y0 / s), int(x0 / s)
+                        c, d = min(int((y0 + WIN_H) / s), h), min(int((x0 + WIN_W) / s), w)
+                        if ii[c, d] - ii[a, d] - ii[c, b] + ii[a, b] > 0:
+                            continue
+                    win = img[y0 : y0 + WIN_H, x0 : x0 + WIN_W]
+                    if win.shape[:2] == (WIN_H, WIN_W):  # the receptive field is 71x39: the last row may be missing
+                        found.append(win.copy())
+            if len(found) >= limit:
+                break
+    net.train()
+    return np.stack(found[:limit]) if found else np.zeros((0, WIN_H, WIN_W, 3), np.uint8)
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Train, validate, export."""
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--data", type=Path, default=data.default_data_root())
+    ap.add_argument("--out", type=Path, default=Path("pedlog/models/pedlog-mtnet.onnx"))
+    ap.add_argument("--epochs", type=int, default=24)
+    ap.add_argument("--market", type=int, default=40000, help="Market positives drawn per epoch")
+    ap.add_argument("--inria", type=int, default=12000, help="INRIA positives drawn per epoch")
+    ap.add_argument("--neg", type=int, default=110000, help="random negatives drawn per epoch")
+    ap.add_argument("--hard-every", type=int, default=5, help="mine hard negatives every N epochs")
+    ap.add_argument("--hard-max", type=int, default=40000)
+    ap.add_argument("--width", type=float, default=1.0)
+    ap.add_argument("--reg-weight", type=float, default=10.0)
+    ap.add_argument("--no-parts", action="store_true", help="detection-only ablation (no regression loss)")
+    ap.add_argument("--lr", type=float, default=3e-3)
+    ap.add_argument("--batch", type=int, default=256)
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--seed", type=int, default=1501)
+    args = ap.parse_args(argv)
+
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(args.seed)
+    rng = np.random.default_rng(args.seed)
+    g = torch.Generator().manual_seed(args.seed)
+    t0 = time.time()
+    market = data.load_market(args.data, "train")
+    inria = data.load_inria(args.data, "train")
+    negs = data.load_negatives(args.data, "train")
+    vm, vi, vn = data.load_market(args.data, "val"), data.load_inria(args.data, "val"), data.load_negatives(args.data, "val")
+    print(f"train: {len(market)} market, {len(inria)} inria, {len(negs)} negative frames; "
+          f"val: {len(vm)}, {len(vi)}, {len(vn)} ({time.time() - t0:.0f}s)", flush=True)
+    val = data.make_windows(vm, vi, vn, 3000, 1000, 30000, np.random.default_rng(7))
+
+    net = PedNet(width=args.width)
+    opt = torch.optim.AdamW(net.parameters(), lr=args.lr, weight_decay=1e-4)
+    steps_per_epoch = (args.market + args.inria + args.neg + args.hard_max) // args.batch
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=args.lr, total_steps=args.epochs * steps_per_epoch + 10)
+    reg_w = 0.0 if args.no_parts else args.reg_weight
+    hard = np.zeros((0, WIN_H, WIN_W, 3), np.uint8)
+    history = []
+    step = 0
+    for epoch in range(args.epochs):
+        te = time.time()
+        if epoch > 0 and epoch % args.hard_every == 0:
+            new = mine_hard(net, negs, rng, limit=args.hard_max // 2)
+            hard = np.concatenate([hard, new])[-args.hard_max :]
+            print(f"  mined {len(new)} hard negatives, pool {len(hard)}", flush=True)
+        ws = data.make_windows(market, inria, negs, args.market, args.inria, args.neg, rng, hard=hard)
+        blur_some(ws, rng)
+        tgen = time.time() - te
+        net.train()
+        perm = rng.permutation(len(ws.y))
+        tot = {"cls": 0.0, "reg": 0.0, "n": 0}
+        for i in range(0, len(perm) - args.batch + 1, args.batch):
+            if step >= sched.total_steps - 1:
+                break
+            idx = perm[i : i + args.batch]
+            x = photometric(to_tensor(ws.x[idx]), g)
+            y = torch.from_numpy(ws.y[idx])
+            logits, reg = net(x)
+            loss_cls = F.cross_entropy(logits[:, :, 0, 0], y)
+            has = torch.from_numpy(ws.has_parts[idx])
+            if has.any():
+                loss_reg = F.mse_loss(reg[has, :, 0, 0], norm_parts(ws.parts[idx][has.numpy()]))
+            else:
+                loss_reg = torch.zeros(())
+            loss = loss_cls + reg_w * loss_reg
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            sched.step()
+            step += 1
+            tot["cls"] += float(loss_cls)
+            tot["reg"] += float(loss_reg)
+            tot["n"] += 1
+        sv, pv = predict(net, val.x)
+        mr3 = miss_rate_at_fppw(sv, val.y, 1e-3)
+        mr2 = miss_rate_at_fppw(sv, val.y, 1e-2)
+        perr = np.abs(pv[val.has_parts] - val.parts[val.has_parts]).reshape(-1, 3, 2)
+        perr_px = float(np.mean(np.hypot(perr[..., 0], perr[..., 1])))
+        rec = {
+            "epoch": epoch,
+            "loss_cls": tot["cls"] / max(tot["n"], 1),
+            "loss_reg": tot["reg"] / max(tot["n"], 1),
+            "val_miss_at_1e-3": mr3,
+            "val_miss_at_1e-2": mr2,
+            "val_part_err_px": perr_px,
+            "gen_s": tgen,
+            "epoch_s": time.time() - te,
+        }
+        history.append(rec)
+        print(json.dumps(rec), flush=True)
+        ckpt = args.out.with_suffix(".pt")
+        ckpt.parent.mkdir(parents=True, exist_ok=True)
+        torch.save({"state": net.state_dict(), "width": args.width, "history": history, "args": vars(args)}, ckpt)
+    net.eval()
+    export_onnx(net, args.out, parts=not args.no_parts, history=history, args=vars(args))
+    print(f"exported {args.out} after {time.time() - t0:.0f}s", flush=True)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,20 @@
+"""The canonical detection window shared by training, export and the runtime detector.
+
+The network sees a 72x40 (rows x cols) RGB window. A standing pedestrian in it is 52 px tall from the top of the head
+(row 10) to the soles (row 62), centred on column 20. The part targets are the head point (mean of the visible nose,
+eye and ear keypoints), and the left and right ankles; for the nominal pedestrian the head point sits at row 13 and the
+ankles at row 59, so the head-to-ankle span is 46 px.
+"""
+
+from __future__ import annotations
+
+WIN_H = 72
+WIN_W = 40
+STRIDE = 8
+PERSON_TOP = 10.0
+PERSON_BOTTOM = 62.0
+PERSON_HEIGHT = PERSON_BOTTOM - PERSON_TOP
+CENTER_X = 20.0
+HEAD_Y = 13.0
+ANKLE_Y = 59.0
+HEAD_TO_ANKLE = ANKLE_Y - HEAD_Y
