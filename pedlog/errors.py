@@ -29,3 +29,10 @@ class UsageError(PedlogError):
     """The command line itself is wrong."""
 
     exit_code = 2
+
+
+class DecodeError(InputError):
+    """One message could not be turned into a frame (corrupt JPEG, wrong data length, unknown encoding).
+
+    The pipeline skips that frame, counts it with this message as the reason, and goes on.
+    """

@@ -1,0 +1,5 @@
+"""`python -m pedlog` is the `pedlog` command."""
+
+from pedlog.cli import main
+
+raise SystemExit(main())

@@ -1,0 +1,345 @@
+"""Tracks -> output messages: pedlog's JSON messages and foxglove.ImageAnnotations. Pure; no I/O besides reading schemas."""
+
+from __future__ import annotations
+
+import colorsys
+import json
+import math
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from foxglove_schemas_protobuf.Color_pb2 import Color
+from foxglove_schemas_protobuf.ImageAnnotations_pb2 import ImageAnnotations
+from foxglove_schemas_protobuf.Point2_pb2 import Point2
+from foxglove_schemas_protobuf.PointsAnnotation_pb2 import PointsAnnotation
+from google.protobuf.descriptor import FileDescriptor
+from google.protobuf.descriptor_pb2 import FileDescriptorSet
+from google.protobuf.timestamp_pb2 import Timestamp
+
+from pedlog.types import Detections, Frame
+
+# Version of the JSON contract written into every message; readers check the major number.
+SCHEMA_VERSION = "1.0"
+
+PEDESTRIAN_ARRAY = "pedlog.PedestrianArray"
+TRACK_RANGES = "pedlog.TrackRanges"
+EVENT = "pedlog.Event"
+SCHEMA_NAMES = (PEDESTRIAN_ARRAY, TRACK_RANGES, EVENT)
+SCHEMA_ENCODING = "jsonschema"  # MCAP schema encoding of the JSON channels
+MESSAGE_ENCODING = "json"
+
+# Where the outputs of one camera go, appended to its image topic; events of all cameras share one topic.
+TOPIC_SUFFIXES = {
+    "pedestrians": "/pedlog/pedestrians",
+    "annotations": "/pedlog/annotations",
+    "ranges": "/pedlog/ranges",
+}
+EVENTS_TOPIC = "/pedlog/events"
+
+EVENT_KINDS = ("range_below", "ttc_below")
+
+# Untracked and unconfirmed detections are drawn grey so that colour always means "a track you can follow".
+GREY = (0.6, 0.6, 0.6)
+_GOLDEN = 0.618033988749895
+
+
+def output_topic(image_topic: str, kind: str) -> str:
+    """Return the output topic of one kind ('pedestrians', 'annotations', 'ranges') for an image topic."""
+    if kind not in TOPIC_SUFFIXES:
+        msg = f"unknown output kind {kind!r} (expected one of {', '.join(TOPIC_SUFFIXES)})"
+        raise ValueError(msg)
+    return image_topic.rstrip("/") + TOPIC_SUFFIXES[kind]
+
+
+def load_schema(name: str) -> bytes:
+    """Return the JSON Schema bytes of one of pedlog's message schemas (e.g. 'pedlog.PedestrianArray')."""
+    if name not in SCHEMA_NAMES:
+        msg = f"unknown pedlog schema {name!r} (expected one of {', '.join(SCHEMA_NAMES)})"
+        raise ValueError(msg)
+    filename = f"{name}.json"
+    try:
+        return resources.files("pedlog.schemas").joinpath(filename).read_bytes()
+    except (ModuleNotFoundError, FileNotFoundError):
+        # A plain checkout (tests, editable install without the package-dir mapping): schemas/ sits beside pedlog/.
+        return (Path(__file__).resolve().parent.parent / "schemas" / filename).read_bytes()
+
+
+def encode_json(obj: Any) -> bytes:
+    """Serialize a message compactly as UTF-8 JSON; NaN or infinity raise ValueError (they must be None by now)."""
+    return json.dumps(obj, separators=(",", ":"), allow_nan=False, ensure_ascii=False).encode()
+
+
+def timestamp(time_ns: int) -> dict[str, int]:
+    """Return a foxglove-style {sec, nsec} time from integer nanoseconds."""
+    sec, nsec = divmod(int(time_ns), 1_000_000_000)
+    return {"sec": sec, "nsec": nsec}
+
+
+def track_color(track_id: int | None, confirmed: bool = True) -> tuple[float, float, float]:
+    """Return a stable RGB colour (0..1) for a track id; grey for untracked or unconfirmed detections."""
+    if track_id is None or track_id < 0 or not confirmed:
+        return GREY
+    # Golden-ratio hue steps keep consecutive ids far apart on the colour wheel, and the same id always gets one hue.
+    hue = (int(track_id) * _GOLDEN) % 1.0
+    return colorsys.hsv_to_rgb(hue, 0.75, 0.95)
+
+
+def label(track_id: int | None, range_m: float | None) -> str:
+    """Return the text drawn beside a pedestrian, e.g. 'id 7  12.3 m'."""
+    ident = f"id {track_id}" if track_id is not None else "id -"
+    return ident if range_m is None else f"{ident}  {range_m:.1f} m"
+
+
+def _num(value: Any) -> float | None:
+    """Return a finite float, or None for NaN, infinity or a missing value."""
+    if value is None:
+        return None
+    v = float(value)
+    return v if math.isfinite(v) else None
+
+
+def _point(xy: np.ndarray) -> dict[str, float] | None:
+    x, y = _num(xy[0]), _num(xy[1])
+    return None if x is None or y is None else {"x": x, "y": y}
+
+
+@dataclass(frozen=True)
+class _Row:
+    """One detection's values as plain Python, NaN already None."""
+
+    track_id: int | None
+    confirmed: bool
+    range_m: float | None
+    range_sigma_m: float | None
+    position_m: dict[str, float] | None
+    track_range_m: float | None
+    track_range_sigma_m: float | None
+    range_rate_mps: float | None
+    ttc_s: float | None
+
+    @property
+    def shown_range(self) -> float | None:
+        """The smoothed range where there is one, else this frame's measurement."""
+        return self.track_range_m if self.track_range_m is not None else self.range_m
+
+
+def _rows(dets: Detections) -> list[_Row]:
+    def opt(arr: np.ndarray | None, i: int) -> float | None:
+        return None if arr is None else _num(arr[i])
+
+    rows = []
+    for i in range(len(dets)):
+        tid = None if dets.track_id is None or int(dets.track_id[i]) < 0 else int(dets.track_id[i])
+        position = None
+        if dets.position_m is not None:
+            px, pz = _num(dets.position_m[i, 0]), _num(dets.position_m[i, 1])
+            if px is not None and pz is not None:
+                position = {"x": px, "z": pz}
+        rows.append(
+            _Row(
+                track_id=tid,
+                confirmed=bool(dets.confirmed[i]) if dets.confirmed is not None else False,
+                range_m=opt(dets.range_m, i),
+                range_sigma_m=opt(dets.range_sigma_m, i),
+                position_m=position,
+                track_range_m=opt(dets.track_range_m, i),
+                track_range_sigma_m=opt(dets.track_range_sigma_m, i),
+                range_rate_mps=opt(dets.range_rate_mps, i),
+                ttc_s=opt(dets.ttc_s, i),
+            )
+        )
+    return rows
+
+
+def pedestrian_array(frame: Frame, dets: Detections, time_ns: int) -> dict[str, Any]:
+    """Return the pedlog.PedestrianArray message (a JSON-ready dict) for one processed frame."""
+    pedestrians = []
+    for i, row in enumerate(_rows(dets)):
+        x1, y1, x2, y2 = (float(v) for v in dets.xyxy[i])
+        pedestrians.append(
+            {
+                "track_id": row.track_id,
+                "confirmed": row.confirmed,
+                "score": float(dets.score[i]),
+                "box": {"x1": x1, "y1": y1, "x2": x2, "y2": y2},
+                "head": _point(dets.parts[i, 0]),
+                "left_foot": _point(dets.parts[i, 1]),
+                "right_foot": _point(dets.parts[i, 2]),
+                "range_m": row.range_m,
+                "range_sigma_m": row.range_sigma_m,
+                "position_m": row.position_m,
+                "track_range_m": row.track_range_m,
+                "track_range_sigma_m": row.track_range_sigma_m,
+                "range_rate_mps": row.range_rate_mps,
+                "ttc_s": row.ttc_s,
+            }
+        )
+    return {
+        "schema_version": SCHEMA_VERSION,
+        "image_topic": frame.topic,
+        "frame_id": frame.frame_id,
+        "frame_index": int(frame.index),
+        "timestamp": timestamp(time_ns),
+        "pedestrians": pedestrians,
+    }
+
+
+def track_ranges(frame: Frame, dets: Detections, time_ns: int) -> dict[str, Any]:
+    """Return the pedlog.TrackRanges message (a JSON-ready dict): one entry per tracked pedestrian."""
+    tracks = [
+        {
+            "track_id": row.track_id,
+            "confirmed": row.confirmed,
+            "range_m": row.range_m,
+            "track_range_m": row.track_range_m,
+            "track_range_sigma_m": row.track_range_sigma_m,
+            "range_rate_mps": row.range_rate_mps,
+            "ttc_s": row.ttc_s,
+        }
+        for row in _rows(dets)
+        if row.track_id is not None
+    ]
+    tracks.sort(key=lambda t: t["track_id"])
+    return {
+        "schema_version": SCHEMA_VERSION,
+        "image_topic": frame.topic,
+        "timestamp": timestamp(time_ns),
+        "tracks": tracks,
+    }
+
+
+def range_series(frame: Frame, dets: Detections, time_ns: int) -> bytes:
+    """Return the encoded pedlog.TrackRanges message for the per-camera ranges channel."""
+    return encode_json(track_ranges(frame, dets, time_ns))
+
+
+def _color(rgb: tuple[float, float, float], alpha: float = 1.0) -> Color:
+    return Color(r=rgb[0], g=rgb[1], b=rgb[2], a=alpha)
+
+
+def image_annotations(frame: Frame, dets: Detections, time_ns: int) -> bytes:
+    """Return a serialized foxglove.ImageAnnotations: box, part points, head-to-feet line and a label per pedestrian."""
+    stamp = Timestamp(seconds=timestamp(time_ns)["sec"], nanos=timestamp(time_ns)["nsec"])
+    msg = ImageAnnotations(timestamp=stamp)
+    for i, row in enumerate(_rows(dets)):
+        rgb = track_color(row.track_id, row.confirmed)
+        x1, y1, x2, y2 = (float(v) for v in dets.xyxy[i])
+        msg.points.add(
+            timestamp=stamp,
+            type=PointsAnnotation.LINE_LOOP,
+            points=[Point2(x=x1, y=y1), Point2(x=x2, y=y1), Point2(x=x2, y=y2), Point2(x=x1, y=y2)],
+            outline_color=_color(rgb),
+            thickness=2.0,
+        )
+        parts = [(float(x), float(y)) for x, y in dets.parts[i] if math.isfinite(x) and math.isfinite(y)]
+        if len(parts) == 3:
+            head, left, right = (Point2(x=x, y=y) for x, y in parts)
+            msg.points.add(
+                timestamp=stamp,
+                type=PointsAnnotation.POINTS,
+                points=[head, left, right],
+                outline_color=_color(rgb),
+                outline_colors=[_color(rgb)] * 3,
+                fill_color=_color(rgb),
+                thickness=6.0,  # point diameter in px
+            )
+            # One strip left foot -> head -> right foot draws both head-to-foot lines.
+            msg.points.add(
+                timestamp=stamp,
+                type=PointsAnnotation.LINE_STRIP,
+                points=[left, head, right],
+                outline_color=_color(rgb, 0.8),
+                thickness=1.5,
+            )
+        msg.texts.add(
+            timestamp=stamp,
+            position=Point2(x=x1, y=max(y1 - 4.0, 12.0)),  # bottom-left of the text, just above the box
+            text=label(row.track_id, row.shown_range),
+            font_size=14.0,
+            text_color=_color((1.0, 1.0, 1.0)),
+            background_color=_color(rgb, 0.7),
+        )
+    return msg.SerializeToString()
+
+
+def image_annotations_schema() -> tuple[str, bytes]:
+    """Return the schema name and FileDescriptorSet bytes to register for foxglove.ImageAnnotations channels."""
+    # Built as mcap_protobuf.schema.build_file_descriptor_set does: dependencies first, each file once.
+    fds = FileDescriptorSet()
+    seen: set[str] = set()
+
+    def add(fd: FileDescriptor) -> None:
+        for dep in fd.dependencies:
+            if dep.name not in seen:
+                seen.add(dep.name)
+                add(dep)
+        fd.CopyToProto(fds.file.add())
+
+    add(ImageAnnotations.DESCRIPTOR.file)
+    return ImageAnnotations.DESCRIPTOR.full_name, fds.SerializeToString()
+
+
+def event_message(kind: str, track_id: int, value: float, threshold: float, image_topic: str, time_ns: int) -> dict:
+    """Return a pedlog.Event message (a JSON-ready dict)."""
+    if kind not in EVENT_KINDS:
+        msg = f"unknown event kind {kind!r} (expected one of {', '.join(EVENT_KINDS)})"
+        raise ValueError(msg)
+    return {
+        "schema_version": SCHEMA_VERSION,
+        "kind": kind,
+        "track_id": int(track_id),
+        "value": float(value),
+        "threshold": float(threshold),
+        "image_topic": image_topic,
+        "timestamp": timestamp(time_ns),
+    }
+
+
+class EventDetector:
+    """Emit a pedlog.Event when a track first comes closer than a range or below a time to collision.
+
+    Each (image topic, track, kind) fires once per crossing: it re-arms only after the value has gone back beyond the
+    threshold by `rearm_margin` (relative), so noise around the threshold does not fire every frame.
+    """
+
+    def __init__(
+        self,
+        range_threshold_m: float = 10.0,
+        ttc_threshold_s: float = 2.0,
+        *,
+        rearm_margin: float = 0.1,
+        confirmed_only: bool = True,
+    ) -> None:
+        self.range_threshold_m = float(range_threshold_m)
+        self.ttc_threshold_s = float(ttc_threshold_s)
+        self.rearm_margin = float(rearm_margin)
+        self.confirmed_only = confirmed_only
+        self.summary: list[dict] = []  # every event emitted so far, in order
+        self._fired: set[tuple[str, int, str]] = set()  # crossings currently "below", waiting to re-arm
+
+    def update(self, frame: Frame, dets: Detections, time_ns: int) -> list[dict]:
+        """Feed one frame's tracked detections; return the events that fired in it (usually none)."""
+        events = []
+        for row in _rows(dets):
+            if row.track_id is None or (self.confirmed_only and dets.confirmed is not None and not row.confirmed):
+                continue
+            # The smoothed range, when there is one, keeps single noisy measurements from firing.
+            checks = (
+                ("range_below", row.shown_range, self.range_threshold_m),
+                ("ttc_below", row.ttc_s, self.ttc_threshold_s),
+            )
+            for kind, value, threshold in checks:
+                if value is None:
+                    continue
+                key = (frame.topic, row.track_id, kind)
+                if key in self._fired:
+                    if value > threshold * (1.0 + self.rearm_margin):
+                        self._fired.discard(key)
+                elif 0.0 <= value < threshold:
+                    self._fired.add(key)
+                    events.append(event_message(kind, row.track_id, value, threshold, frame.topic, time_ns))
+        self.summary.extend(events)
+        return events

@@ -1,0 +1,425 @@
+"""Find pedestrians and their head and feet in one RGB frame with pedlog's ONNX network; the only onnxruntime import.
+
+The model contract (for users who bring their own model)
+--------------------------------------------------------
+A pedlog model is an ONNX file with
+
+- one input ``image``: float32 (N, 3, H, W), RGB, values 0..255, any H >= window_h and W >= window_w;
+- two outputs, for the window whose top-left corner is at (x, y) = (stride * j, stride * i) of the input:
+  ``score`` (N, 1, h, w), the probability that the window holds a pedestrian, and
+  ``parts`` (N, 6, h, w), the head, left foot and right foot (x, y) as fractions of the window's width and height;
+  pedlog's own network uses valid convolutions with a 71x39 receptive field, so h = floor((H - 71) / 8) + 1;
+- ``metadata_props``: ``pedlog.window_h`` (72), ``pedlog.window_w`` (40), ``pedlog.stride`` (8), ``pedlog.person_top``
+  (10) and ``pedlog.person_bottom`` (62), the rows of the top of the head and of the soles of the nominal pedestrian in
+  the window, ``pedlog.center_x`` (20), the column of the pedestrian's axis, ``pedlog.parts`` ("1": the parts output is
+  trained; "0": a detection-only model whose parts output is ignored and the nominal part positions are used) and
+  ``pedlog.name``, shown in output metadata (the file's stem when absent).
+
+A 72x40 window gives a 1x1 output, so the same model scores single windows (``Detector.score_windows``).
+
+How a frame is searched
+-----------------------
+An image pyramid with one level per ``scale_step`` of pedestrian height, from ``min_height_px`` up to the image height
+(or ``max_height_px``): at each level the image is resized so that the pedestrians of that level's height are
+person_bottom - person_top (52) px tall, edge-replicated so that people at the border (and as tall as the image) still
+fit a window, and the whole level is scored in one fully convolutional pass. With ``feet_rows`` (the ground-plane
+constraint: person height in px -> the image rows where that person's feet can be) only the band of rows that windows
+with their feet in that range can occupy is scored. Windows above ``threshold`` are decoded: the parts to image
+pixels, the box from the parts (or, for detection-only models, the window's nominal box), then greedy NMS.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+from collections.abc import Callable
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+
+import cv2
+import numpy as np
+import onnxruntime as ort
+
+from pedlog.errors import ModelError
+from pedlog.types import Detections
+
+DEFAULT_MODEL_NAME = "pedlog-mtnet.onnx"
+BOX_ASPECT = 0.41  # width / height of a pedestrian box, as in the Caltech protocol (Dollar et al.)
+# The nominal pedestrian's head point and ankles sit 3/52 of its height inside the box (rows 13 and 59 of 10..62).
+PART_INSET = 3.0 / 52.0
+_REQUIRED_META = ("window_h", "window_w", "stride", "person_top", "person_bottom", "center_x")
+
+FeetRows = Callable[[float], tuple[float, float]]
+
+
+def default_model_path() -> Path:
+    """Return the path of the model shipped with pedlog (it may not exist in a source checkout without the model)."""
+    try:
+        return Path(str(resources.files("pedlog") / "models" / DEFAULT_MODEL_NAME))
+    except (ModuleNotFoundError, TypeError):  # unusual loaders: fall back to the source tree
+        return Path(__file__).parent / "models" / DEFAULT_MODEL_NAME
+
+
+@dataclass(frozen=True)
+class ModelContract:
+    """The window geometry a model was trained with, read from its metadata."""
+
+    window_h: int
+    window_w: int
+    stride: int
+    person_top: float
+    person_bottom: float
+    center_x: float
+    parts: bool
+    name: str
+
+    @property
+    def person_height(self) -> float:
+        """Height of the nominal pedestrian in the window (px)."""
+        return self.person_bottom - self.person_top
+
+
+@dataclass
+class Level:
+    """One pyramid level: scale factors image -> level (sx, sy), padding, and the rows of windows to score."""
+
+    person_px: float  # pedestrian height (image px) this level is tuned to
+    octave: int  # resampled from the image halved this many times
+    sx: float
+    sy: float
+    width: int  # resized image size, before padding
+    height: int
+    pad: tuple[int, int, int, int]  # top, bottom, left, right (level px)
+    rows: tuple[int, int]  # first and last output row (window index) to score, inclusive
+
+
+@dataclass
+class Candidates:
+    """Every window above threshold before NMS: score (n,), parts (n, 3, 2) image px, box (n, 4), level and cell."""
+
+    score: np.ndarray
+    parts: np.ndarray
+    xyxy: np.ndarray
+    level: np.ndarray  # (n,) int
+    cell: np.ndarray  # (n, 2) int: output row, column in the full (uncropped) level
+
+
+def _read_contract(path: Path, meta: dict[str, str]) -> ModelContract:
+    vals: dict[str, float] = {}
+    for key in _REQUIRED_META:
+        raw = meta.get(f"pedlog.{key}")
+        if raw is None:
+            msg = f"{path}: metadata key pedlog.{key} is missing; pedlog models carry the window geometry (see pedlog.detector)"
+            raise ModelError(msg)
+        try:
+            vals[key] = float(raw)
+        except ValueError as err:
+            msg = f"{path}: metadata pedlog.{key}={raw!r} is not a number"
+            raise ModelError(msg) from err
+    c = ModelContract(
+        window_h=int(vals["window_h"]),
+        window_w=int(vals["window_w"]),
+        stride=int(vals["stride"]),
+        person_top=vals["person_top"],
+        person_bottom=vals["person_bottom"],
+        center_x=vals["center_x"],
+        parts=meta.get("pedlog.parts", "1").strip() != "0",
+        name=meta.get("pedlog.name", path.stem),
+    )
+    if not (c.window_h > 0 and c.window_w > 0 and c.stride > 0 and 0 <= c.person_top < c.person_bottom <= c.window_h):
+        msg = f"{path}: inconsistent window geometry in metadata ({c})"
+        raise ModelError(msg)
+    return c
+
+
+def nms(xyxy: np.ndarray, score: np.ndarray, iou: float) -> np.ndarray:
+    """Return the indices kept by greedy non-maximum suppression, best score first: (n, 4), (n,) -> (k,)."""
+    if len(score) == 0:
+        return np.zeros(0, np.int64)
+    b = np.asarray(xyxy, np.float64)
+    rects = np.stack([b[:, 0], b[:, 1], b[:, 2] - b[:, 0], b[:, 3] - b[:, 1]], axis=1)
+    s = np.asarray(score, np.float32)
+    # cv2's greedy NMS in C++ (a Python loop costs ~20 ms on a few hundred candidates); suppress when IoU > iou.
+    # It drops scores <= its (non-negative) score threshold: shift the scores, which keeps their order, above it.
+    keep = cv2.dnn.NMSBoxes(rects.tolist(), (s - s.min() + 1.0).tolist(), 0.5, float(iou))
+    keep = np.asarray(keep, np.int64).reshape(-1)
+    return keep[np.argsort(-s[keep], kind="stable")]
+
+
+def boxes_from_parts(parts: np.ndarray) -> np.ndarray:
+    """Return pedestrian boxes (n, 4) from head and feet (n, 3, 2): the head and ankles sit 3/46 of their span inside."""
+    head = parts[:, 0]
+    ankle = parts[:, 1:].mean(axis=1)
+    span = ankle[:, 1] - head[:, 1]
+    top = head[:, 1] - 3.0 / 46.0 * span
+    bottom = ankle[:, 1] + 3.0 / 46.0 * span
+    cx = (head[:, 0] + ankle[:, 0]) / 2
+    half = BOX_ASPECT * (bottom - top) / 2
+    return np.stack([cx - half, top, cx + half, bottom], axis=1)
+
+
+class Detector:
+    """A pedestrian detector over pedlog's ONNX network (see the module docstring for the model contract)."""
+
+    def __init__(
+        self,
+        model_path: Path | None = None,
+        threshold: float = 0.5,
+        min_height_px: float = 50.0,
+        max_height_px: float | None = None,
+        scale_step: float = 1.25,
+        threads: int | None = None,
+        nms_iou: float = 0.4,
+    ) -> None:
+        if scale_step <= 1.0:
+            msg = f"scale_step must be > 1 (got {scale_step:g})"
+            raise ValueError(msg)
+        if min_height_px <= 0:
+            msg = f"min_height_px must be positive (got {min_height_px:g})"
+            raise ValueError(msg)
+        self.path = Path(model_path) if model_path is not None else default_model_path()
+        self.threshold = float(threshold)
+        self.min_height_px = float(min_height_px)
+        self.max_height_px = None if max_height_px is None else float(max_height_px)
+        self.scale_step = float(scale_step)
+        self.nms_iou = float(nms_iou)
+        self._session = self._open(self.path, threads)
+        self._contract = _read_contract(self.path, self._session.get_modelmeta().custom_metadata_map)
+        self._check_shapes()
+        self._sha256: str | None = None
+
+    # -- loading -------------------------------------------------------------------------------------------------
+
+    @staticmethod
+    def _open(path: Path, threads: int | None) -> ort.InferenceSession:
+        if not path.is_file():
+            hint = " (the shipped model is missing: reinstall pedlog or pass --model)" if path.name == DEFAULT_MODEL_NAME else ""
+            msg = f"model file {path} does not exist{hint}"
+            raise ModelError(msg)
+        opts = ort.SessionOptions()
+        opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+        opts.intra_op_num_threads = threads or os.cpu_count() or 1
+        opts.inter_op_num_threads = 1
+        opts.log_severity_level = 3  # onnxruntime's warnings would reach the user's terminal
+        try:
+            # Bytes, not a path: onnxruntime then never looks for external data next to an untrusted file.
+            sess = ort.InferenceSession(path.read_bytes(), sess_options=opts, providers=["CPUExecutionProvider"])
+        except Exception as err:  # onnxruntime raises its own hierarchy (InvalidProtobuf, Fail, ...)
+            first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+            msg = f"{path} is not a loadable ONNX model: {first[:200]}"
+            raise ModelError(msg) from err
+        inputs = [(i.name, i.type, len(i.shape)) for i in sess.get_inputs()]
+        if len(inputs) != 1 or inputs[0][0] != "image" or inputs[0][1] != "tensor(float)" or inputs[0][2] != 4:
+            msg = f"{path}: expected one float32 input 'image' of shape (N,3,H,W), found {inputs}"
+            raise ModelError(msg)
+        outputs = {o.name for o in sess.get_outputs()}
+        if not {"score", "parts"} <= outputs:
+            msg = f"{path}: expected outputs 'score' and 'parts', found {sorted(outputs)}"
+            raise ModelError(msg)
+        return sess
+
+    def _check_shapes(self) -> None:
+        c = self._contract
+        try:
+            s, p = self._run(np.zeros((1, 3, c.window_h, c.window_w), np.float32))
+        except Exception as err:
+            msg = f"{self.path}: the model fails on one {c.window_h}x{c.window_w} window: {str(err).splitlines()[0][:200]}"
+            raise ModelError(msg) from err
+        if s.shape != (1, 1, 1, 1) or p.shape != (1, 6, 1, 1):
+            msg = (
+                f"{self.path}: one {c.window_h}x{c.window_w} window must give score (1,1,1,1) and parts (1,6,1,1), "
+                f"got {s.shape} and {p.shape}"
+            )
+            raise ModelError(msg)
+
+    def _run(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        s, p = self._session.run(["score", "parts"], {"image": x})
+        return s, p
+
+    # -- properties ----------------------------------------------------------------------------------------------
+
+    @property
+    def name(self) -> str:
+        """The model's name (metadata pedlog.name, else the file's stem)."""
+        return self._contract.name
+
+    @property
+    def sha256(self) -> str:
+        """The SHA-256 of the model file, hex."""
+        if self._sha256 is None:
+            self._sha256 = hashlib.sha256(self.path.read_bytes()).hexdigest()
+        return self._sha256
+
+    @property
+    def contract(self) -> ModelContract:
+        """The model's window geometry and whether its parts output is trained."""
+        return self._contract
+
+    # -- windows -------------------------------------------------------------------------------------------------
+
+    def score_windows(self, windows: np.ndarray, batch: int = 1024) -> tuple[np.ndarray, np.ndarray]:
+        """Score window crops (n, window_h, window_w, 3) uint8 RGB: probability (n,) and parts (n, 3, 2) window px."""
+        c = self._contract
+        windows = np.asarray(windows)
+        if windows.ndim != 4 or windows.shape[1:] != (c.window_h, c.window_w, 3):
+            msg = f"windows must have shape (n, {c.window_h}, {c.window_w}, 3), got {windows.shape}"
+            raise ValueError(msg)
+        scores, parts = [], []
+        for i in range(0, len(windows), batch):
+            x = np.ascontiguousarray(windows[i : i + batch].transpose(0, 3, 1, 2), dtype=np.float32)
+            s, p = self._run(x)
+            scores.append(s[:, 0, 0, 0])
+            parts.append(p[:, :, 0, 0])
+        if not scores:
+            return np.zeros(0, np.float32), np.zeros((0, 3, 2), np.float32)
+        p = np.concatenate(parts).reshape(-1, 3, 2) * np.array([c.window_w, c.window_h], np.float32)
+        return np.concatenate(scores), p
+
+    # -- frames --------------------------------------------------------------------------------------------------
+
+    def levels(self, height: int, width: int, feet_rows: FeetRows | None = None) -> list[Level]:
+        """Plan the pyramid for an image of this size: one Level per scale (the band of rows when feet_rows is given)."""
+        c = self._contract
+        top_h = float(height) if self.max_height_px is None else min(self.max_height_px, float(height))
+        top_h = max(top_h, self.min_height_px)
+        # The last level's range (its height times sqrt(step)) reaches the tallest person.
+        n = max(1, int(np.ceil(np.log(top_h / self.min_height_px) / np.log(self.scale_step) - 0.5 - 1e-9)) + 1)
+        # Room for people whose head touches the top, whose feet touch the bottom or who stand at the side.
+        pt = int(np.ceil(c.person_top))
+        pb = int(np.ceil(c.window_h - c.person_bottom))
+        pl = int(np.ceil(c.window_w / 2))
+        out: list[Level] = []
+        half_step = np.sqrt(self.scale_step)
+        for k in range(n):
+            person = self.min_height_px * self.scale_step**k
+            s = c.person_height / person
+            w, h = max(1, int(round(width * s))), max(1, int(round(height * s)))
+            # cv2's INTER_AREA is slow for non-integer factors: halve the image by exact 2x2 box filtering (cheap,
+            # anti-aliased) as often as the level allows, then resample bilinearly by a factor in (0.5, 1].
+            octave = 0
+            while (width >> (octave + 1)) >= w and (height >> (octave + 1)) >= h:
+                octave += 1
+            # Each step maps pixel centres as (x + 0.5) * f - 0.5, so the steps compose to the same form.
+            sx = w / (width >> octave) / 2**octave
+            sy = h / (height >> octave) / 2**octave
+            extra_b = max(0, c.window_h - (h + pt + pb))
+            extra_r = max(0, c.window_w - (w + 2 * pl))
+            pad = (pt, pb + extra_b, pl, pl + extra_r)
+            hp = h + pad[0] + pad[1]
+            last = (hp - c.window_h) // c.stride  # windows that lie wholly inside the padded level
+            rows = (0, int(last))
+            if feet_rows is not None:
+                band = self._band(feet_rows, person, half_step, sy, pad[0], int(last))
+                if band is None:
+                    continue
+                rows = band
+            out.append(Level(person, octave, sx, sy, w, h, pad, rows))
+        return out
+
+    def _band(
+        self, feet_rows: FeetRows, person: float, half_step: float, sy: float, pad_top: int, last: int
+    ) -> tuple[int, int] | None:
+        """Return the output rows whose windows put the feet inside feet_rows over this level's heights, or None."""
+        c = self._contract
+        lo, hi = np.inf, -np.inf
+        for p in np.geomspace(person / half_step, person * half_step, 5):
+            a, b = feet_rows(float(p))
+            lo, hi = min(lo, a, b), max(hi, a, b)
+        if not (np.isfinite(lo) and np.isfinite(hi)):
+            return None
+        # Window row i has its nominal feet at level row stride*i - pad_top + person_bottom.
+        to_i = lambda y_img: ((y_img + 0.5) * sy - 0.5 + pad_top - c.person_bottom) / c.stride  # noqa: E731
+        i0 = max(0, int(np.floor(to_i(lo))))
+        i1 = min(last, int(np.ceil(to_i(hi))))
+        if i1 < i0:
+            return None
+        return i0, i1
+
+    def candidates(self, image: np.ndarray, feet_rows: FeetRows | None = None) -> Candidates:
+        """Score every pyramid window of an (H, W, 3) uint8 RGB image and return those above threshold, before NMS."""
+        image = self._check_image(image)
+        c = self._contract
+        h0, w0 = image.shape[:2]
+        res: dict[str, list[np.ndarray]] = {"score": [], "parts": [], "nominal": [], "level": [], "cell": []}
+        octaves = [image]  # image, then halved by 2x2 box filtering: cheap, anti-aliased sources for every level
+        for li, lv in enumerate(self.levels(h0, w0, feet_rows)):
+            img = self._resample(octaves, lv)
+            img = cv2.copyMakeBorder(img, *lv.pad, cv2.BORDER_REPLICATE)
+            i0, i1 = lv.rows
+            band = img[i0 * c.stride : i1 * c.stride + c.window_h]
+            x = np.ascontiguousarray(band.transpose(2, 0, 1)[None], dtype=np.float32)
+            s, p = self._run(x)
+            s = s[0, 0, : i1 - i0 + 1]
+            p = p[0, :, : i1 - i0 + 1]
+            ii, jj = np.nonzero(s >= self.threshold)
+            if ii.size == 0:
+                continue
+            nominal = self._nominal_parts(len(ii))
+            part = p[:, ii, jj].T.reshape(-1, 3, 2) if c.parts else nominal  # fractions of the window
+            res["parts"].append(self._to_image(part, lv, ii + i0, jj))
+            res["nominal"].append(self._to_image(nominal, lv, ii + i0, jj))
+            res["score"].append(s[ii, jj])
+            res["level"].append(np.full(ii.size, li))
+            res["cell"].append(np.stack([ii + i0, jj], axis=1))
+        if not res["score"]:
+            z = np.zeros(0, np.float32)
+            e = np.zeros(0, np.int64)
+            return Candidates(z, np.zeros((0, 3, 2), np.float32), np.zeros((0, 4), np.float32), e, np.zeros((0, 2), np.int64))
+        parts = np.concatenate(res["parts"]).astype(np.float32)
+        boxes = boxes_from_parts(parts)
+        # A trained model can still put the head below the feet on an odd window: use the window's box there.
+        bad = ~(boxes[:, 3] > boxes[:, 1])
+        if bad.any():
+            boxes[bad] = boxes_from_parts(np.concatenate(res["nominal"])[bad])
+        return Candidates(
+            np.concatenate(res["score"]).astype(np.float32),
+            parts,
+            boxes.astype(np.float32),
+            np.concatenate(res["level"]),
+            np.concatenate(res["cell"]),
+        )
+
+    @staticmethod
+    def _resample(octaves: list[np.ndarray], lv: Level) -> np.ndarray:
+        """Return the image resized to the level's size from its octave (octaves[k] = image halved k times)."""
+        while len(octaves) <= lv.octave:
+            src = octaves[-1]
+            h2, w2 = src.shape[0] // 2, src.shape[1] // 2
+            octaves.append(cv2.resize(src[: 2 * h2, : 2 * w2], (w2, h2), interpolation=cv2.INTER_AREA))
+        src = octaves[lv.octave]
+        if src.shape[:2] == (lv.height, lv.width):
+            return src
+        return cv2.resize(src, (lv.width, lv.height), interpolation=cv2.INTER_LINEAR)
+
+    def _nominal_parts(self, n: int) -> np.ndarray:
+        """Return the nominal head and feet (n, 3, 2) as fractions of the window."""
+        c = self._contract
+        inset = PART_INSET * c.person_height
+        head = (c.center_x / c.window_w, (c.person_top + inset) / c.window_h)
+        foot = (c.center_x / c.window_w, (c.person_bottom - inset) / c.window_h)
+        return np.tile(np.array([head, foot, foot], np.float32), (n, 1, 1))
+
+    def _to_image(self, frac: np.ndarray, lv: Level, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+        """Map parts (n, 3, 2) in window fractions of windows at (rows, cols) of a level to image px."""
+        c = self._contract
+        # Window px -> padded level px -> level px -> image px (pixel centres, as cv2.resize maps them).
+        lx = frac[..., 0] * c.window_w + (cols * c.stride - lv.pad[2])[:, None]
+        ly = frac[..., 1] * c.window_h + (rows * c.stride - lv.pad[0])[:, None]
+        return np.stack([(lx + 0.5) / lv.sx - 0.5, (ly + 0.5) / lv.sy - 0.5], axis=-1)
+
+    def detect(self, image: np.ndarray, feet_rows: FeetRows | None = None) -> Detections:
+        """Find pedestrians in an (H, W, 3) uint8 RGB image; feet_rows(height_px) -> (y_lo, y_hi) limits the search."""
+        cand = self.candidates(image, feet_rows)
+        if len(cand.score) == 0:
+            return Detections.empty()
+        keep = nms(cand.xyxy, cand.score, self.nms_iou)
+        return Detections(cand.xyxy[keep], cand.score[keep], cand.parts[keep])
+
+    def _check_image(self, image: np.ndarray) -> np.ndarray:
+        image = np.asarray(image)
+        if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
+            msg = f"image must be (H, W, 3) uint8 RGB, got shape {image.shape} dtype {image.dtype}"
+            raise ValueError(msg)
+        return image

@@ -1,0 +1,312 @@
+"""Label readers (KITTI, Penn-Fudan), detection-to-truth matching and miss-rate / FPPI curves (Dollar et al. 2012).
+
+The protocol, as in the Caltech pedestrian benchmark: a ground-truth pedestrian counts when it is tall enough and
+visible enough; every other person-like label (cyclists, sitting people, small or occluded pedestrians, KITTI's DontCare
+regions) is an ignore region. Detections are matched greedily, best score first, to the unmatched counted truth box of
+highest IoU (>= 0.5); a detection that matches nothing but covers an ignore region (intersection over the detection's
+area >= 0.5; one region may absorb many detections) is neither a true nor a false positive. Box widths are
+standardised to 0.41 x height about their centres before matching, for truth and detections alike, so that the
+annotators' arm and stride widths do not decide a match.
+"""
+
+from __future__ import annotations
+
+import re
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from pedlog.errors import InputError
+
+ASPECT = 0.41
+FPPI_REFS = np.logspace(-2.0, 0.0, 9)
+
+
+@dataclass
+class FrameTruth:
+    """The labels of one image: counted boxes (n, 4) and ignore regions (m, 4), xyxy px."""
+
+    image: Path
+    boxes: np.ndarray
+    ignore: np.ndarray
+    calib: np.ndarray | None = None  # 3x4 projection matrix P2 (KITTI), when known
+    meta: dict[str, object] = field(default_factory=dict)
+
+
+# -- readers -----------------------------------------------------------------------------------------------------
+
+
+def read_kitti_labels(
+    path: Path, min_height: float = 50.0, max_occlusion: int = 1, max_truncation: float = 0.3
+) -> tuple[np.ndarray, np.ndarray]:
+    """Read a KITTI label_2 file: counted pedestrian boxes (n, 4) and ignore regions (m, 4)."""
+    boxes: list[list[float]] = []
+    ignore: list[list[float]] = []
+    try:
+        lines = path.read_text().splitlines()
+    except OSError as err:
+        msg = f"cannot read KITTI label file {path}: {err.strerror}"
+        raise InputError(msg) from err
+    for n, line in enumerate(lines, 1):
+        f = line.split()
+        if not f:
+            continue
+        if len(f) < 8:
+            msg = f"{path}:{n}: a KITTI label line needs at least 8 fields (type trunc occ alpha x1 y1 x2 y2), got {len(f)}"
+            raise InputError(msg)
+        kind = f[0]
+        try:
+            trunc, occ = float(f[1]), int(float(f[2]))
+            box = [float(v) for v in f[4:8]]
+        except ValueError as err:
+            msg = f"{path}:{n}: truncation, occlusion or box is not a number: {line.strip()!r}"
+            raise InputError(msg) from err
+        if kind == "Pedestrian":
+            tall = box[3] - box[1] >= min_height
+            if tall and occ <= max_occlusion and trunc <= max_truncation:
+                boxes.append(box)
+            else:
+                ignore.append(box)
+        elif kind in ("Person_sitting", "Cyclist", "DontCare"):
+            ignore.append(box)
+    return _arr(boxes), _arr(ignore)
+
+
+def read_kitti_calib(path: Path) -> np.ndarray:
+    """Read the colour camera's 3x4 projection matrix P2 from a KITTI calib file."""
+    try:
+        text = path.read_text()
+    except OSError as err:
+        msg = f"cannot read KITTI calibration {path}: {err.strerror}"
+        raise InputError(msg) from err
+    for line in text.splitlines():
+        if line.startswith("P2:"):
+            vals = line.split()[1:]
+            if len(vals) == 12:
+                try:
+                    return np.array([float(v) for v in vals]).reshape(3, 4)
+                except ValueError:
+                    break
+    msg = f"{path}: no valid 'P2:' line with 12 numbers (KITTI object calibration format)"
+    raise InputError(msg)
+
+
+_PF_BOX = re.compile(r"Bounding box for object \d+ .*?:\s*\((\d+),\s*(\d+)\)\s*-\s*\((\d+),\s*(\d+)\)")
+
+
+def read_pennfudan_boxes(path: Path) -> np.ndarray:
+    """Read the boxes (n, 4) of a Penn-Fudan annotation file (1-based inclusive corners -> 0-based xyxy)."""
+    try:
+        text = path.read_text(errors="replace")
+    except OSError as err:
+        msg = f"cannot read Penn-Fudan annotation {path}: {err.strerror}"
+        raise InputError(msg) from err
+    boxes = [[float(a) - 1, float(b) - 1, float(c), float(d)] for a, b, c, d in _PF_BOX.findall(text)]
+    return _arr(boxes)
+
+
+def _image_for(folder: Path, stem: str) -> Path | None:
+    for ext in (".png", ".jpg", ".jpeg", ".PNG", ".JPG"):
+        p = folder / (stem + ext)
+        if p.exists():
+            return p
+    return None
+
+
+def load_kitti(root: Path, min_height: float = 50.0) -> list[FrameTruth]:
+    """Load a KITTI-format folder (image_2/, label_2/, optional calib/): one FrameTruth per labelled image."""
+    labels = sorted((root / "label_2").glob("*.txt"))
+    if not labels:
+        msg = f"{root}: no label_2/*.txt files; expected a KITTI object folder with image_2/, label_2/ and calib/"
+        raise InputError(msg)
+    out = []
+    for lab in labels:
+        img = _image_for(root / "image_2", lab.stem)
+        if img is None:
+            msg = f"{root / 'image_2'}: no image for label {lab.name} (looked for .png and .jpg)"
+            raise InputError(msg)
+        boxes, ignore = read_kitti_labels(lab, min_height=min_height)
+        cal = root / "calib" / lab.name
+        out.append(FrameTruth(img, boxes, ignore, read_kitti_calib(cal) if cal.exists() else None))
+    return out
+
+
+def load_pennfudan(root: Path, min_height: float = 50.0) -> list[FrameTruth]:
+    """Load Penn-Fudan (images/, annotations/*.txt): boxes >= min_height count, smaller ones are ignored."""
+    anns = sorted((root / "annotations").glob("*.txt"))
+    if not anns:
+        msg = f"{root}: no annotations/*.txt files; expected the Penn-Fudan layout images/ + annotations/"
+        raise InputError(msg)
+    out = []
+    for a in anns:
+        img = _image_for(root / "images", a.stem)
+        if img is None:
+            msg = f"{root / 'images'}: no image for annotation {a.name}"
+            raise InputError(msg)
+        b = read_pennfudan_boxes(a)
+        tall = (b[:, 3] - b[:, 1]) >= min_height
+        out.append(FrameTruth(img, b[tall], b[~tall]))
+    return out
+
+
+def _arr(rows: list[list[float]]) -> np.ndarray:
+    return np.asarray(rows, np.float64).reshape(-1, 4)
+
+
+# -- geometry for the ground-plane constraint --------------------------------------------------------------------
+
+
+def level_camera_feet_rows(
+    fy: float,
+    cy: float,
+    camera_height_m: float = 1.65,
+    min_person_m: float = 1.0,
+    max_person_m: float = 2.1,
+    margin_frac: float = 0.15,
+    margin_px: float = 8.0,
+) -> Callable[[float], tuple[float, float]]:
+    """Return feet_rows(P) for a level camera on flat ground: people of P px have their feet at cy + h*P/H_person.
+
+    A person of height H (m) at depth Z is P = fy*H/Z px tall with the feet at cy + fy*h/Z = cy + h*P/H; the margin
+    (a fraction of P plus a few px) covers kerbs, slopes, pitch and the network's part noise.
+    """
+    del fy  # the feet row depends on the ratio h/H only; fy is kept in the signature for clarity of the model
+
+    def feet_rows(p: float) -> tuple[float, float]:
+        m = margin_frac * p + margin_px
+        return cy + camera_height_m * p / max_person_m - m, cy + camera_height_m * p / min_person_m + m
+
+    return feet_rows
+
+
+# -- matching and curves -----------------------------------------------------------------------------------------
+
+
+def standardise(xyxy: np.ndarray, aspect: float = ASPECT) -> np.ndarray:
+    """Set every box's width to aspect x height about its centre: (n, 4) -> (n, 4)."""
+    b = np.asarray(xyxy, np.float64).reshape(-1, 4).copy()
+    cx = (b[:, 0] + b[:, 2]) / 2
+    half = aspect * (b[:, 3] - b[:, 1]) / 2
+    b[:, 0], b[:, 2] = cx - half, cx + half
+    return b
+
+
+def iou_matrix(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Intersection over union of every pair: (n, 4), (m, 4) -> (n, m)."""
+    inter = _intersection(a, b)
+    area_a = _area(a)[:, None]
+    area_b = _area(b)[None, :]
+    union = area_a + area_b - inter
+    return np.where(union > 0, inter / np.where(union > 0, union, 1), 0.0)
+
+
+def ioa_matrix(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Intersection over the area of the first box of every pair: (n, 4), (m, 4) -> (n, m)."""
+    inter = _intersection(a, b)
+    area_a = _area(a)[:, None]
+    return np.where(area_a > 0, inter / np.where(area_a > 0, area_a, 1), 0.0)
+
+
+def _area(b: np.ndarray) -> np.ndarray:
+    b = np.asarray(b, np.float64).reshape(-1, 4)
+    return np.clip(b[:, 2] - b[:, 0], 0, None) * np.clip(b[:, 3] - b[:, 1], 0, None)
+
+
+def _intersection(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    a = np.asarray(a, np.float64).reshape(-1, 4)
+    b = np.asarray(b, np.float64).reshape(-1, 4)
+    w = np.minimum(a[:, None, 2], b[None, :, 2]) - np.maximum(a[:, None, 0], b[None, :, 0])
+    h = np.minimum(a[:, None, 3], b[None, :, 3]) - np.maximum(a[:, None, 1], b[None, :, 1])
+    return np.clip(w, 0, None) * np.clip(h, 0, None)
+
+
+@dataclass
+class FrameMatch:
+    """Per-detection outcome in one frame: score (n,), label (n,) 1 = true positive, 0 = false positive, -1 = ignored."""
+
+    score: np.ndarray
+    label: np.ndarray
+    n_truth: int
+
+
+def match_frame(
+    det_xyxy: np.ndarray,
+    det_score: np.ndarray,
+    truth: np.ndarray,
+    ignore: np.ndarray,
+    iou: float = 0.5,
+    min_height: float = 50.0,
+    height_margin: float = 1.25,
+    aspect: float | None = ASPECT,
+) -> FrameMatch:
+    """Match one frame's detections to its truth: best score first, each truth box at most once, IoU >= iou.
+
+    Detections shorter than min_height / height_margin are dropped first (Dollar's protocol: a detector is not
+    penalised for finding people just below the evaluated range).
+    """
+    d = np.asarray(det_xyxy, np.float64).reshape(-1, 4)
+    s = np.asarray(det_score, np.float64).reshape(-1)
+    keep = (d[:, 3] - d[:, 1]) >= min_height / height_margin
+    d, s = d[keep], s[keep]
+    order = np.argsort(-s, kind="stable")
+    d, s = d[order], s[order]
+    t = np.asarray(truth, np.float64).reshape(-1, 4)
+    g = np.asarray(ignore, np.float64).reshape(-1, 4)
+    if aspect is not None:
+        d, t = standardise(d, aspect), standardise(t, aspect)
+    ov = iou_matrix(d, t)
+    ig = ioa_matrix(d, g).max(axis=1) if len(g) else np.zeros(len(d))
+    used = np.zeros(len(t), bool)
+    label = np.zeros(len(d), np.int8)
+    for i in range(len(d)):
+        cand = np.where(used, -1.0, ov[i]) if len(t) else np.zeros(0)
+        j = int(np.argmax(cand)) if len(cand) else -1
+        if j >= 0 and cand[j] >= iou:
+            used[j] = True
+            label[i] = 1
+        elif ig[i] >= iou:
+            label[i] = -1
+    return FrameMatch(s, label, len(t))
+
+
+@dataclass
+class Curve:
+    """Miss rate against false positives per image, one point per score threshold (descending)."""
+
+    threshold: np.ndarray
+    fppi: np.ndarray
+    miss_rate: np.ndarray
+    n_images: int
+    n_truth: int
+
+    def miss_at(self, fppi: float) -> float:
+        """Return the lowest miss rate reached with at most `fppi` false positives per image (1.0 if none)."""
+        ok = self.fppi <= fppi
+        return float(self.miss_rate[ok].min()) if ok.any() else 1.0
+
+    def log_average_miss_rate(self, refs: np.ndarray = FPPI_REFS) -> float:
+        """Return the geometric mean of the miss rate at the reference FPPIs (9 points, 1e-2..1 by default)."""
+        mr = np.array([self.miss_at(float(r)) for r in refs])
+        return float(np.exp(np.mean(np.log(np.maximum(mr, 1e-10)))))
+
+
+def curve(matches: list[FrameMatch]) -> Curve:
+    """Accumulate frame matches into a miss-rate / FPPI curve."""
+    n_img = len(matches)
+    n_truth = int(sum(m.n_truth for m in matches))
+    s = np.concatenate([m.score for m in matches]) if matches else np.zeros(0)
+    lab = np.concatenate([m.label for m in matches]) if matches else np.zeros(0, np.int8)
+    s, lab = s[lab >= 0], lab[lab >= 0]
+    order = np.argsort(-s, kind="stable")
+    s, lab = s[order], lab[order]
+    tp = np.cumsum(lab == 1)
+    fp = np.cumsum(lab == 0)
+    # One point per distinct threshold: the last detection of each run of equal scores.
+    last = np.r_[s[1:] != s[:-1], True] if len(s) else np.zeros(0, bool)
+    thr = np.r_[np.inf, s[last]]
+    tp = np.r_[0, tp[last]]
+    fp = np.r_[0, fp[last]]
+    mr = 1.0 - tp / n_truth if n_truth else np.zeros(len(tp))
+    return Curve(thr, fp / max(n_img, 1), mr, n_img, n_truth)

@@ -1,0 +1,216 @@
+"""Full-frame evaluation: miss rate against false positives per image and the log-average miss rate (Dollar et al.).
+
+    python -m pedlog.evaluation.frames --kitti DIR [--pennfudan DIR] [--model PATH] [--hog] [--json]
+
+KITTI-format folders (image_2/, label_2/, calib/) count pedestrians >= 50 px tall, occluded <= 1 and truncated <= 0.3;
+cyclists, sitting people, the other pedestrians and DontCare regions are ignore regions. With calib/ the detector also
+runs with the ground-plane constraint of a level camera 1.65 m above flat ground (--camera-height). Penn-Fudan folders
+(images/, annotations/) count every box >= 50 px tall. --hog adds OpenCV's HOG people detector as a classical baseline.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from pedlog.detector import Detector, nms
+from pedlog.errors import PedlogError
+from pedlog.evaluation.common import FrameMatch, FrameTruth, curve, level_camera_feet_rows, load_kitti, load_pennfudan, match_frame
+
+FeetRows = Callable[[float], tuple[float, float]]
+
+
+@dataclass
+class Result:
+    """One detector on one dataset."""
+
+    dataset: str
+    detector: str
+    images: int
+    pedestrians: int
+    lamr: float
+    mr_at_0_1: float
+    mr_at_1: float
+    ms_per_frame: float
+
+    def row(self) -> str:
+        """Format as a table row."""
+        return (
+            f"{self.dataset:<10} {self.detector:<28} {self.images:>6} {self.pedestrians:>6} "
+            f"{self.lamr:>7.3f} {self.mr_at_0_1:>9.3f} {self.mr_at_1:>7.3f} {self.ms_per_frame:>9.1f}"
+        )
+
+
+HEADER = f"{'dataset':<10} {'detector':<28} {'images':>6} {'peds':>6} {'LAMR':>7} {'MR@0.1fp':>9} {'MR@1fp':>7} {'ms/frame':>9}"
+
+
+def read_rgb(path: Path) -> np.ndarray:
+    """Read an image file as (H, W, 3) uint8 RGB."""
+    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if img is None:
+        msg = f"cannot decode image {path}"
+        raise PedlogError(msg)
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
+def feet_rows_for(truth: FrameTruth, camera_height_m: float) -> FeetRows | None:
+    """Return the level-camera ground-plane constraint from a frame's P2, or None without calibration."""
+    if truth.calib is None:
+        return None
+    return level_camera_feet_rows(truth.calib[1, 1], truth.calib[1, 2], camera_height_m)
+
+
+class HogBaseline:
+    """OpenCV's HOG + linear SVM people detector (Dalal & Triggs), upsampled so 50 px people fill its window."""
+
+    # The default detector's 64x128 window holds a person about 96 px tall (INRIA's 16 px margins).
+    WIN_PERSON = 96.0
+
+    def __init__(self, min_height_px: float = 50.0, hit_threshold: float = -0.5, scale: float = 1.05) -> None:
+        self.hog = cv2.HOGDescriptor()
+        self.hog.setSVMDetector(cv2.HOGDescriptor_getDefaultPeopleDetector())
+        self.up = max(1.0, self.WIN_PERSON / min_height_px)
+        self.hit_threshold = hit_threshold
+        self.scale = scale
+
+    def detect(self, image: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Return person boxes (n, 4) in image px and SVM scores (n,)."""
+        big = cv2.resize(image, None, fx=self.up, fy=self.up, interpolation=cv2.INTER_LINEAR)
+        bgr = cv2.cvtColor(big, cv2.COLOR_RGB2BGR)
+        rects, weights = self.hog.detectMultiScale(
+            bgr, hitThreshold=self.hit_threshold, winStride=(8, 8), padding=(16, 16), scale=self.scale, groupThreshold=0
+        )
+        if len(rects) == 0:
+            return np.zeros((0, 4)), np.zeros(0)
+        r = np.asarray(rects, np.float64).reshape(-1, 4)
+        w = np.asarray(weights, np.float64).reshape(-1)
+        # Window -> the person inside it (16 of 128 rows above the head and below the feet), back to image px.
+        m = r[:, 3] * 16.0 / 128.0
+        boxes = np.stack([r[:, 0], r[:, 1] + m, r[:, 0] + r[:, 2], r[:, 1] + r[:, 3] - m], axis=1) / self.up
+        keep = nms(boxes, w, 0.4)
+        return boxes[keep], w[keep]
+
+
+def ground_filter(boxes: np.ndarray, feet_rows: FeetRows | None) -> np.ndarray:
+    """Return a mask (n,) of boxes whose bottom row is where feet of their height can be (all True without one)."""
+    if feet_rows is None or len(boxes) == 0:
+        return np.ones(len(boxes), bool)
+    ok = np.zeros(len(boxes), bool)
+    for i, b in enumerate(boxes):
+        lo, hi = feet_rows(float(b[3] - b[1]))
+        ok[i] = lo <= b[3] <= hi
+    return ok
+
+
+def evaluate(
+    name: str,
+    frames: list[FrameTruth],
+    detect: Callable[[np.ndarray, FrameTruth], tuple[np.ndarray, np.ndarray]],
+    dataset: str,
+    min_height: float = 50.0,
+) -> Result:
+    """Run `detect` on every frame and summarise its miss rate against FPPI."""
+    matches: list[FrameMatch] = []
+    spent = 0.0
+    for fr in frames:
+        img = read_rgb(fr.image)
+        t0 = time.perf_counter()
+        boxes, scores = detect(img, fr)
+        spent += time.perf_counter() - t0
+        matches.append(match_frame(boxes, scores, fr.boxes, fr.ignore, min_height=min_height))
+    c = curve(matches)
+    return Result(
+        dataset, name, c.n_images, c.n_truth, c.log_average_miss_rate(), c.miss_at(0.1), c.miss_at(1.0),
+        1000 * spent / max(len(frames), 1),
+    )
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Evaluate pedlog's detector (and optionally HOG) on KITTI-format and Penn-Fudan folders; print a table."""
+    ap = argparse.ArgumentParser(prog="python -m pedlog.evaluation.frames", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--kitti", type=Path, help="KITTI object folder with image_2/, label_2/ and optional calib/")
+    ap.add_argument("--pennfudan", type=Path, help="Penn-Fudan folder with images/ and annotations/")
+    ap.add_argument("--model", type=Path, default=None, help="ONNX model (default: the shipped pedlog model)")
+    ap.add_argument("--hog", action="store_true", help="also evaluate OpenCV's HOG people detector")
+    ap.add_argument("--threshold", type=float, default=0.05, help="lowest detector score kept (traces the curve)")
+    ap.add_argument("--min-height", type=float, default=50.0, help="smallest counted pedestrian (px)")
+    ap.add_argument("--camera-height", type=float, default=1.65, help="camera height above the road for KITTI (m)")
+    ap.add_argument("--threads", type=int, default=None)
+    ap.add_argument("--limit", type=int, default=None, help="evaluate only the first N images of each set")
+    ap.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    args = ap.parse_args(argv)
+    if args.kitti is None and args.pennfudan is None:
+        ap.error("give --kitti DIR and/or --pennfudan DIR")
+    try:
+        results = run(args)
+    except PedlogError as err:
+        print(f"pedlog.evaluation.frames: {err}", file=sys.stderr)
+        return err.exit_code
+    if args.json:
+        print(json.dumps([r.__dict__ for r in results], indent=2))
+    else:
+        print(HEADER)
+        for r in results:
+            print(r.row())
+        print("LAMR: log-average miss rate over 9 FPPI points in 1e-2..1; MR@x: miss rate at x false positives/image")
+    return 0
+
+
+def run(args: argparse.Namespace) -> list[Result]:
+    """Run every requested evaluation."""
+    det = Detector(args.model, threshold=args.threshold, min_height_px=args.min_height, threads=args.threads)
+    hog = HogBaseline(args.min_height) if args.hog else None
+    sets: list[tuple[str, list[FrameTruth]]] = []
+    if args.kitti is not None:
+        sets.append(("kitti", load_kitti(args.kitti, args.min_height)))
+    if args.pennfudan is not None:
+        sets.append(("pennfudan", load_pennfudan(args.pennfudan, args.min_height)))
+    out: list[Result] = []
+    for dataset, frames in sets:
+        frames = frames[: args.limit] if args.limit else frames
+
+        def plain(img: np.ndarray, fr: FrameTruth) -> tuple[np.ndarray, np.ndarray]:
+            d = det.detect(img)
+            return d.xyxy, d.score
+
+        out.append(evaluate(det.name, frames, plain, dataset, args.min_height))
+        has_geometry = any(fr.calib is not None for fr in frames)
+        if has_geometry:
+
+            def ground(img: np.ndarray, fr: FrameTruth) -> tuple[np.ndarray, np.ndarray]:
+                d = det.detect(img, feet_rows_for(fr, args.camera_height))
+                return d.xyxy, d.score
+
+            out.append(evaluate(det.name + " +ground", frames, ground, dataset, args.min_height))
+        if hog is not None:
+
+            cache: dict[Path, tuple[np.ndarray, np.ndarray]] = {}
+
+            def hog_plain(img: np.ndarray, fr: FrameTruth) -> tuple[np.ndarray, np.ndarray]:
+                cache[fr.image] = hog.detect(img)
+                return cache[fr.image]
+
+            out.append(evaluate("opencv-hog", frames, hog_plain, dataset, args.min_height))
+            if has_geometry:
+                # Same HOG detections, kept only where their feet fit the ground plane: a fair view of the constraint.
+                def hog_ground(img: np.ndarray, fr: FrameTruth) -> tuple[np.ndarray, np.ndarray]:
+                    b, s = cache.pop(fr.image) if fr.image in cache else hog.detect(img)
+                    ok = ground_filter(b, feet_rows_for(fr, args.camera_height))
+                    return b[ok], s[ok]
+
+                # (its ms/frame is the filter's only: HOG ran once per frame, above)
+                out.append(evaluate("opencv-hog +ground filter", frames, hog_ground, dataset, args.min_height))
+    return out
+
+
+if __name__ == "__main__":
+    sys.exit(main())

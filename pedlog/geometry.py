@@ -1,0 +1,555 @@
+"""Camera geometry: undistortion, mounting from /tf_static or a file, range per detection; pure functions (cv2 only).
+
+Frames used here
+- camera (ROS optical): x right, y down, z forward along the optical axis.
+- level: the camera's origin, y down along gravity, z forward along the horizontal projection of the optical axis,
+  x right. The ground is the plane y = height_m. A camera with pitch theta (positive = looking down) and roll phi has
+  v_level = R_x(-theta) @ R_z(phi) @ v_camera; roll is about the optical axis, positive = the image's right side down.
+- ground (REP-103, e.g. base_footprint): x forward, y left, z up, origin on the ground.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections import deque
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from pedlog.errors import CalibrationError
+from pedlog.types import CameraModel, Detections, Mounting, Transform
+
+# Human-body priors for the height estimate (metres).
+PERSON_HEIGHT_M = 1.70
+PERSON_HEIGHT_SIGMA_M = 0.10
+HEAD_POINT_BELOW_TOP_M = 0.10  # the head point (nose/eyes/ears) sits about this far below the top of the head
+ANKLE_HEIGHT_M = 0.08  # the foot points are ankles, about this far above the ground
+MAX_RANGE_M = 150.0  # beyond this a flat-ground range is not believable
+PIXEL_SIGMA_PX = 2.0  # part-point error: this many pixels ...
+PIXEL_SIGMA_BOX_FRACTION = 0.03  # ... plus this fraction of the box height
+EDGE_MARGIN_PX = 3.0  # feet this close to the bottom edge are taken as cut off
+
+# Where the CLI takes each mounting value from; named in CalibrationError messages.
+HEIGHT_FLAG = "--camera-height"
+PITCH_FLAG = "--camera-pitch"
+ROLL_FLAG = "--camera-roll"
+CAMERA_FILE_FLAG = "--camera-file"
+GROUND_FRAME_FLAG = "--ground-frame"
+DEFAULT_GROUND_FRAME = "base_footprint"
+
+# range_source values in Detections.extra["range_source"].
+SOURCE_NONE, SOURCE_GROUND, SOURCE_HEIGHT, SOURCE_FUSED = 0, 1, 2, 3
+
+CAMERA_FILE_KEYS = ("fx", "fy", "cx", "cy", "width", "height")
+_CAMERA_FILE_OPTIONAL = ("distortion_model", "distortion", "frame_id")
+_MOUNTING_FILE_KEYS = ("height_m", "pitch_deg", "roll_deg", "pitch_sigma_deg", "height_sigma_m")
+_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-10)
+_CV_DIST_LENGTHS = (4, 5, 8, 12, 14)  # coefficient counts cv2.undistortPoints accepts
+
+
+# --------------------------------------------------------------------------------------------------------------------
+# Rotations
+
+
+def level_from_camera(mounting: Mounting, pitch_rad: float | None = None) -> np.ndarray:
+    """Return the 3x3 rotation R with v_level = R @ v_camera for this mounting (pitch optionally overridden)."""
+    th = mounting.pitch_rad if pitch_rad is None else pitch_rad
+    ph = mounting.roll_rad
+    c, s = math.cos(th), math.sin(th)
+    rx = np.array([[1.0, 0.0, 0.0], [0.0, c, s], [0.0, -s, c]])  # R_x(-theta): turns the optical axis downwards
+    cr, sr = math.cos(ph), math.sin(ph)
+    rz = np.array([[cr, -sr, 0.0], [sr, cr, 0.0], [0.0, 0.0, 1.0]])  # R_z(phi): roll about the optical axis
+    return rx @ rz
+
+
+def _dlevel_dpitch(mounting: Mounting) -> np.ndarray:
+    """Return dR/dtheta (3x3) of level_from_camera, for the pitch term of the range uncertainty."""
+    th, ph = mounting.pitch_rad, mounting.roll_rad
+    c, s = math.cos(th), math.sin(th)
+    drx = np.array([[0.0, 0.0, 0.0], [0.0, -s, c], [0.0, -c, -s]])
+    cr, sr = math.cos(ph), math.sin(ph)
+    rz = np.array([[cr, -sr, 0.0], [sr, cr, 0.0], [0.0, 0.0, 1.0]])
+    return drx @ rz
+
+
+def quaternion_matrix(q: tuple[float, float, float, float]) -> np.ndarray:
+    """Return the 3x3 rotation of a quaternion (x, y, z, w); it is normalised first."""
+    x, y, z, w = (float(v) for v in q)
+    n = math.sqrt(x * x + y * y + z * z + w * w)
+    if not np.isfinite(n) or n < 1e-12:
+        msg = f"quaternion {q} has zero or non-finite length"
+        raise ValueError(msg)
+    x, y, z, w = x / n, y / n, z / n, w / n
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+# --------------------------------------------------------------------------------------------------------------------
+# Mounting: /tf_static, a camera file, flags
+
+
+def _norm_frame(name: str) -> str:
+    return name.lstrip("/")  # ROS 1 logs often write "/base_link"; tf2 forbids the slash
+
+
+def mounting_from_transforms(
+    transforms: list[Transform], ground_frame: str, camera_frame: str, *, optical: bool | None = None
+) -> Mounting | None:
+    """Return the camera's height, pitch and roll above ground_frame from a chain of transforms, or None if none links them.
+
+    The chain is composed through any mix of parent->child and child->parent steps. `optical` says whether
+    camera_frame follows the ROS optical convention (z forward, x right, y down) or the body one (x forward, y left,
+    z up, as camera_link); None decides from the name ("optical" in it) and else from which axis is closest to vertical.
+    """
+    ground, camera = _norm_frame(ground_frame), _norm_frame(camera_frame)
+    if not ground or not camera:
+        return None
+    # 1. One transform per edge: static ones win (they are what /tf_static means), then the latest stamp.
+    edges: dict[tuple[str, str], Transform] = {}
+    for tf in transforms:
+        key = (_norm_frame(tf.parent), _norm_frame(tf.child))
+        old = edges.get(key)
+        if old is None or (tf.static, tf.stamp_ns) >= (old.static, old.stamp_ns):
+            edges[key] = tf
+    # 2. Breadth-first search from the ground frame; each step carries the 4x4 pose of the reached frame in ground.
+    adj: dict[str, list[tuple[str, np.ndarray]]] = {}
+    for (parent, child), tf in edges.items():
+        t_pc = np.eye(4)  # pose of child in parent: p_parent = R p_child + t
+        t_pc[:3, :3] = quaternion_matrix(tf.rotation)
+        t_pc[:3, 3] = np.asarray(tf.translation, dtype=float)
+        adj.setdefault(parent, []).append((child, t_pc))
+        adj.setdefault(child, []).append((parent, np.linalg.inv(t_pc)))
+    poses = {ground: np.eye(4)}
+    queue = deque([ground])
+    while queue and camera not in poses:
+        frame = queue.popleft()
+        for nxt, t_step in adj.get(frame, []):
+            if nxt not in poses:
+                poses[nxt] = poses[frame] @ t_step
+                queue.append(nxt)
+    if camera not in poses:
+        return None
+    pose = poses[camera]
+    rot, height = pose[:3, :3], float(pose[2, 3])
+    source = f"/tf_static {ground} -> {camera}"
+    if not np.isfinite(height) or height <= 0:
+        msg = (
+            f"{source} puts the camera {height:g} m above the ground: a height above {ground} must be positive; "
+            f"give {HEIGHT_FLAG} METRES or {GROUND_FRAME_FLAG} with a frame on the ground"
+        )
+        raise CalibrationError(msg)
+    # 3. The optical axes (x right, y down, z forward) expressed in the ground frame.
+    if optical is None:
+        optical = "optical" in camera.lower() or abs(rot[2, 1]) > abs(rot[2, 2])
+    if optical:
+        x_opt, y_opt, z_opt = rot[:, 0], rot[:, 1], rot[:, 2]
+    else:  # camera_link: x forward, y left, z up
+        x_opt, y_opt, z_opt = -rot[:, 1], -rot[:, 2], rot[:, 0]
+    # 4. Row "down" of level_from_camera is (sin(phi) cos(theta), cos(phi) cos(theta), sin(theta)).
+    down = np.array([0.0, 0.0, -1.0])
+    pitch = math.asin(float(np.clip(down @ z_opt, -1.0, 1.0)))
+    roll = math.atan2(float(down @ x_opt), float(down @ y_opt))
+    return Mounting(height_m=height, pitch_rad=pitch, roll_rad=roll, source=source)
+
+
+def load_camera_file(path: str | Path) -> tuple[CameraModel | None, Mounting | None]:
+    """Read a per-camera JSON file; return its intrinsics and its mounting (either None when the file has none).
+
+    Keys: fx fy cx cy width height (all or none), distortion_model, distortion (list), frame_id; height_m, pitch_deg,
+    roll_deg, pitch_sigma_deg, height_sigma_m (height_m makes a mounting; angles default to 0). Keys starting with "_"
+    are comments.
+    """
+    p = Path(path)
+    try:
+        data = json.loads(p.read_text(encoding="utf-8"))
+    except FileNotFoundError as err:
+        msg = f"camera file {p}: not found; give {CAMERA_FILE_FLAG} an existing JSON file"
+        raise CalibrationError(msg) from err
+    except (OSError, UnicodeDecodeError) as err:
+        msg = f"camera file {p}: cannot be read ({err})"
+        raise CalibrationError(msg) from err
+    except json.JSONDecodeError as err:
+        msg = f"camera file {p}: not valid JSON (line {err.lineno}: {err.msg}); only JSON camera files are supported"
+        raise CalibrationError(msg) from err
+    if not isinstance(data, dict):
+        msg = f"camera file {p}: expected a JSON object with keys {', '.join(CAMERA_FILE_KEYS)}, height_m, ..."
+        raise CalibrationError(msg)
+    known = set(CAMERA_FILE_KEYS) | set(_CAMERA_FILE_OPTIONAL) | set(_MOUNTING_FILE_KEYS)
+    unknown = sorted(k for k in data if k not in known and not str(k).startswith("_"))
+    if unknown:
+        msg = f"camera file {p}: unknown key(s) {', '.join(unknown)}; known keys: {', '.join(sorted(known))}"
+        raise CalibrationError(msg)
+
+    def number(key: str) -> float:
+        val = data[key]
+        if isinstance(val, bool) or not isinstance(val, (int, float)) or not math.isfinite(val):
+            msg = f"camera file {p}: {key} must be a finite number, got {val!r}"
+            raise CalibrationError(msg)
+        return float(val)
+
+    camera = None
+    present = [k for k in CAMERA_FILE_KEYS if k in data]
+    if present:
+        missing = [k for k in CAMERA_FILE_KEYS if k not in data]
+        if missing:
+            msg = f"camera file {p}: has {', '.join(present)} but lacks {', '.join(missing)}; intrinsics need all six"
+            raise CalibrationError(msg)
+        dist = data.get("distortion", [])
+        if not isinstance(dist, list) or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in dist):
+            msg = f"camera file {p}: distortion must be a list of numbers, got {dist!r}"
+            raise CalibrationError(msg)
+        model = data.get("distortion_model", "plumb_bob" if dist else "")
+        camera = CameraModel(
+            width=int(number("width")),
+            height=int(number("height")),
+            fx=number("fx"),
+            fy=number("fy"),
+            cx=number("cx"),
+            cy=number("cy"),
+            distortion_model=str(model),
+            distortion=tuple(float(v) for v in dist),
+            frame_id=str(data.get("frame_id", "")),
+            source=str(p),
+        )
+        problem = camera.problem()
+        if problem is None and (camera.width <= 0 or camera.height <= 0):
+            problem = f"image size must be positive (width={camera.width}, height={camera.height})"
+        if problem:
+            msg = f"camera file {p}: {problem}"
+            raise CalibrationError(msg)
+    mounting = None
+    if "height_m" in data:
+        height = number("height_m")
+        if height <= 0:
+            msg = f"camera file {p}: height_m must be positive (metres above the ground), got {height:g}"
+            raise CalibrationError(msg)
+        kw = {}
+        if "pitch_sigma_deg" in data:
+            kw["pitch_sigma_rad"] = math.radians(number("pitch_sigma_deg"))
+        if "height_sigma_m" in data:
+            kw["height_sigma_m"] = number("height_sigma_m")
+        mounting = Mounting(
+            height_m=height,
+            pitch_rad=math.radians(number("pitch_deg")) if "pitch_deg" in data else 0.0,
+            roll_rad=math.radians(number("roll_deg")) if "roll_deg" in data else 0.0,
+            source=str(p),
+            **kw,
+        )
+    elif any(k in data for k in _MOUNTING_FILE_KEYS):
+        msg = f"camera file {p}: has a pitch or roll but no height_m; add height_m (metres above the ground)"
+        raise CalibrationError(msg)
+    if camera is None and mounting is None:
+        msg = f"camera file {p}: has neither intrinsics ({', '.join(CAMERA_FILE_KEYS)}) nor height_m"
+        raise CalibrationError(msg)
+    return camera, mounting
+
+
+def resolve_mounting(
+    *,
+    height_m: float | None = None,
+    pitch_deg: float | None = None,
+    roll_deg: float | None = None,
+    file_mounting: Mounting | None = None,
+    tf_mounting: Mounting | None = None,
+    what: str = "the camera",
+) -> Mounting:
+    """Combine the mounting sources, flags first, then the camera file, then /tf_static; raise if no height."""
+    base = file_mounting or tf_mounting
+    if height_m is None and base is None:
+        msg = (
+            f"no mounting height for {what}: give {HEIGHT_FLAG} METRES, a {CAMERA_FILE_FLAG} JSON with height_m, "
+            f"or record a /tf_static chain from {DEFAULT_GROUND_FRAME} (or {GROUND_FRAME_FLAG}) to its frame_id"
+        )
+        raise CalibrationError(msg)
+    if height_m is not None and (not math.isfinite(height_m) or height_m <= 0):
+        msg = f"{HEIGHT_FLAG} must be a positive number of metres, got {height_m:g}"
+        raise CalibrationError(msg)
+    for flag, val in ((PITCH_FLAG, pitch_deg), (ROLL_FLAG, roll_deg)):
+        if val is not None and (not math.isfinite(val) or abs(val) >= 90):
+            msg = f"{flag} must be an angle in degrees between -90 and 90, got {val:g}"
+            raise CalibrationError(msg)
+    sources = []
+    if height_m is not None or pitch_deg is not None or roll_deg is not None:
+        sources.append("flags")
+    if base is not None:
+        sources.append(base.source)
+    kw = {}
+    if base is not None:
+        kw = {"pitch_sigma_rad": base.pitch_sigma_rad, "height_sigma_m": base.height_sigma_m}
+    return Mounting(
+        height_m=float(height_m) if height_m is not None else base.height_m,
+        pitch_rad=math.radians(pitch_deg) if pitch_deg is not None else (base.pitch_rad if base else 0.0),
+        roll_rad=math.radians(roll_deg) if roll_deg is not None else (base.roll_rad if base else 0.0),
+        source=" + ".join(sources),
+        **kw,
+    )
+
+
+# --------------------------------------------------------------------------------------------------------------------
+# Undistortion and rays
+
+
+def _cv_distortion(camera: CameraModel) -> np.ndarray:
+    dist = np.asarray(camera.distortion, dtype=np.float64)
+    size = next((n for n in _CV_DIST_LENGTHS if n >= dist.size), None)
+    if size is None:
+        msg = f"camera {camera.source or camera.frame_id}: {dist.size} distortion coefficients, at most 14 are supported"
+        raise CalibrationError(msg)
+    return np.concatenate([dist, np.zeros(size - dist.size)])
+
+
+def undistort_points(points: np.ndarray, camera: CameraModel) -> np.ndarray:
+    """Map pixels (n, 2) of the recorded image to normalised pinhole coordinates (n, 2); NaN in, NaN out."""
+    pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+    out = np.full(pts.shape, np.nan)
+    ok = np.all(np.isfinite(pts), axis=1)
+    if not ok.any():
+        return out
+    model = camera.distortion_model
+    dist = np.asarray(camera.distortion, dtype=np.float64)
+    src = pts[ok].reshape(-1, 1, 2)
+    if model in ("", "none") or not np.any(dist):
+        out[ok] = (pts[ok] - [camera.cx, camera.cy]) / [camera.fx, camera.fy]
+    elif model in ("equidistant", "kannala_brandt"):
+        if dist.size < 4:
+            msg = f"camera {camera.source or camera.frame_id}: {model} distortion needs 4 coefficients, got {dist.size}"
+            raise CalibrationError(msg)
+        out[ok] = cv2.fisheye.undistortPoints(src, camera.K, dist[:4], criteria=_CRITERIA).reshape(-1, 2)
+    else:  # plumb_bob, rational_polynomial: OpenCV's own model, more iterations than the default 5 for wide lenses
+        out[ok] = cv2.undistortPointsIter(src, camera.K, _cv_distortion(camera), None, None, _CRITERIA).reshape(-1, 2)
+    return out
+
+
+def distort_points(normalised: np.ndarray, camera: CameraModel) -> np.ndarray:
+    """Map normalised pinhole coordinates (n, 2) to pixels (n, 2) of the recorded image (inverse of undistort_points)."""
+    uv = np.asarray(normalised, dtype=np.float64).reshape(-1, 2)
+    out = np.full(uv.shape, np.nan)
+    ok = np.all(np.isfinite(uv), axis=1)
+    if not ok.any():
+        return out
+    model = camera.distortion_model
+    dist = np.asarray(camera.distortion, dtype=np.float64)
+    if model in ("", "none") or not np.any(dist):
+        out[ok] = uv[ok] * [camera.fx, camera.fy] + [camera.cx, camera.cy]
+        return out
+    obj = np.column_stack([uv[ok], np.ones(int(ok.sum()))]).reshape(-1, 1, 3)
+    rvec = tvec = np.zeros(3)
+    if model in ("equidistant", "kannala_brandt"):
+        img, _ = cv2.fisheye.projectPoints(obj, rvec, tvec, camera.K, dist[:4])
+    else:
+        img, _ = cv2.projectPoints(obj, rvec, tvec, camera.K, _cv_distortion(camera))
+    out[ok] = img.reshape(-1, 2)
+    return out
+
+
+def level_rays(normalised: np.ndarray, mounting: Mounting) -> np.ndarray:
+    """Turn normalised image points (n, 2) into ray directions (n, 3) in the level frame (x right, y down, z forward)."""
+    uv = np.asarray(normalised, dtype=np.float64).reshape(-1, 2)
+    rays = np.column_stack([uv, np.ones(len(uv))])
+    return rays @ level_from_camera(mounting).T
+
+
+def ground_points(normalised: np.ndarray, mounting: Mounting, point_height_m: float = 0.0) -> np.ndarray:
+    """Intersect rays through normalised points (n, 2) with the plane point_height_m above the ground: (n, 2) x, z m.
+
+    NaN where the ray does not point below the horizon. Level camera: z = (h - point_height) / v = f h / (y - c_y).
+    """
+    d = level_rays(normalised, mounting)
+    drop = mounting.height_m - point_height_m  # the plane is this far below the camera
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = np.where(d[:, 1] > 1e-9, drop / d[:, 1], np.nan)
+    return np.column_stack([t * d[:, 0], t * d[:, 2]])
+
+
+# --------------------------------------------------------------------------------------------------------------------
+# Range per detection
+
+
+def _range_derivative(d: np.ndarray, e: np.ndarray, drop: float) -> np.ndarray:
+    """Return dr/ds (n,) of the ground range r = drop * rho / d_y, for ray d (n, 3) changing as dd/ds = e (n, 3)."""
+    # rho = hypot(d_x, d_z);  dr = drop * (drho * d_y - rho * de_y) / d_y^2,  drho = (d_x e_x + d_z e_z) / rho
+    rho = np.hypot(d[:, 0], d[:, 2])
+    drho = (d[:, 0] * e[:, 0] + d[:, 2] * e[:, 2]) / rho
+    return drop * (drho * d[:, 1] - rho * e[:, 1]) / d[:, 1] ** 2
+
+
+def estimate_range(
+    dets: Detections,
+    camera: CameraModel,
+    mounting: Mounting,
+    image_size: tuple[int, int] | None = None,
+    *,
+    foot_height_m: float = ANKLE_HEIGHT_M,
+    head_offset_m: float = HEAD_POINT_BELOW_TOP_M,
+    person_height_m: float = PERSON_HEIGHT_M,
+    person_height_sigma_m: float = PERSON_HEIGHT_SIGMA_M,
+    max_range_m: float = MAX_RANGE_M,
+    edge_margin_px: float = EDGE_MARGIN_PX,
+) -> Detections:
+    """Fill range_m, range_sigma_m (n,) and position_m (n, 2) (lateral x right, forward z) for n detections.
+
+    Two estimates: the ground ray through the foot point (parts 1, 2 mid, foot_height_m above the ground), and the
+    head-to-foot pixel span against a person_height_m prior (head point head_offset_m below the top of the head).
+    The height estimate alone is used where the feet are within edge_margin_px of the image's bottom edge or the
+    ground ray misses (at/above the horizon, beyond max_range_m); elsewhere the two are fused by inverse variance.
+    image_size is (width, height) of the image the parts are in (default: the camera's). Extra arrays (n,):
+    range_ground_m, range_height_m, range_source (0 none, 1 ground, 2 height, 3 fused), lateral_sigma_m.
+    """
+    n = len(dets)
+    problem = camera.problem()
+    if problem:
+        msg = f"camera {camera.source or camera.frame_id or '?'}: {problem}"
+        raise CalibrationError(msg)
+    if not math.isfinite(mounting.height_m) or mounting.height_m <= 0:
+        msg = f"mounting {mounting.source or '?'}: height {mounting.height_m:g} m must be positive; give {HEIGHT_FLAG}"
+        raise CalibrationError(msg)
+    if n == 0:
+        z = np.zeros(0)
+        extra = {**dets.extra, "range_ground_m": z, "range_height_m": z, "range_source": np.zeros(0, np.int8)}
+        extra["lateral_sigma_m"] = z
+        return dets.with_fields(range_m=z, range_sigma_m=z, position_m=np.zeros((0, 2)), extra=extra)
+    img_h = float(image_size[1] if image_size is not None else camera.height)
+
+    # 1. Undistort the foot mid-point and the head point; rays in the level frame.
+    feet_px = dets.feet.astype(np.float64)
+    head_px = dets.head.astype(np.float64)
+    uv = undistort_points(np.concatenate([feet_px, head_px]), camera)
+    uv_f, uv_h = uv[:n], uv[n:]
+    rot = level_from_camera(mounting)
+    d_f = np.column_stack([uv_f, np.ones(n)]) @ rot.T  # (n, 3) foot rays
+    d_h = np.column_stack([uv_h, np.ones(n)]) @ rot.T  # (n, 3) head rays
+    rho_f = np.hypot(d_f[:, 0], d_f[:, 2])
+    rho_h = np.hypot(d_h[:, 0], d_h[:, 2])
+
+    # 2. Pixel error of a part point: a floor plus a share of the box height; in normalised units.
+    box_h = np.abs(dets.xyxy[:, 3] - dets.xyxy[:, 1]).astype(np.float64)
+    sigma_px = PIXEL_SIGMA_PX + PIXEL_SIGMA_BOX_FRACTION * box_h
+    sigma_v = sigma_px / camera.fy
+    sigma_u = sigma_px / camera.fx
+
+    # 3. Ground estimate: r = drop * rho / d_y; variance from the row, column, pitch and height errors.
+    drop = mounting.height_m - foot_height_m
+    with np.errstate(divide="ignore", invalid="ignore"):
+        below = d_f[:, 1] > 1e-9
+        r_g = np.where(below, drop * rho_f / d_f[:, 1], np.nan)
+        dr_dv = _range_derivative(d_f, np.broadcast_to(rot[:, 1], (n, 3)), drop)
+        dr_du = _range_derivative(d_f, np.broadcast_to(rot[:, 0], (n, 3)), drop)
+        e_pitch = np.column_stack([uv_f, np.ones(n)]) @ _dlevel_dpitch(mounting).T
+        dr_dth = _range_derivative(d_f, e_pitch, drop)  # ~ -(r^2 + h^2) / h for a level camera
+        dr_dh = r_g / drop
+        var_g = (
+            (dr_dv * sigma_v) ** 2
+            + (dr_du * sigma_u) ** 2
+            + (dr_dth * mounting.pitch_sigma_rad) ** 2
+            + (dr_dh * mounting.height_sigma_m) ** 2
+        )
+    ground_ok = below & np.isfinite(r_g) & (r_g > 0) & (r_g <= max_range_m) & np.isfinite(var_g)
+    feet_cut = (np.nanmax(dets.parts[:, 1:, 1], axis=1) >= img_h - edge_margin_px) | (
+        dets.xyxy[:, 3] >= img_h - edge_margin_px
+    )
+
+    # 4. Height estimate: a vertical segment of span S at horizontal distance D subtends tan(a_f) - tan(a_h) = S / D,
+    #    a = depression angle of each ray (tan a = d_y / rho); for a level camera D = f S / (y_foot - y_head).
+    span = person_height_m - head_offset_m - foot_height_m
+    with np.errstate(divide="ignore", invalid="ignore"):
+        dtan = d_f[:, 1] / rho_f - d_h[:, 1] / rho_h
+        r_hgt = span / dtan
+        # dD/D = dS/S (the person's height) and dD = D^2/S * d(dtan), d(dtan) ~ sqrt(2) sigma_v (two points)
+        var_hgt = (r_hgt * person_height_sigma_m / span) ** 2 + (r_hgt**2 / span) ** 2 * 2 * sigma_v**2
+    height_ok = np.isfinite(r_hgt) & (dtan > 0) & (r_hgt > 0) & (r_hgt <= max_range_m) & np.isfinite(var_hgt)
+
+    # 5. Choose or fuse: inverse variance, r = (r_g / s_g^2 + r_h / s_h^2) / (1 / s_g^2 + 1 / s_h^2).
+    use_g = ground_ok & ~(feet_cut & height_ok)
+    use_h = height_ok & (feet_cut | ~ground_ok)
+    fuse = ground_ok & height_ok & ~feet_cut
+    rng = np.full(n, np.nan)
+    var = np.full(n, np.nan)
+    src = np.zeros(n, np.int8)
+    only_g = use_g & ~fuse
+    rng[only_g], var[only_g], src[only_g] = r_g[only_g], var_g[only_g], SOURCE_GROUND
+    only_h = use_h & ~fuse
+    rng[only_h], var[only_h], src[only_h] = r_hgt[only_h], var_hgt[only_h], SOURCE_HEIGHT
+    w_g, w_h = 1.0 / var_g[fuse], 1.0 / var_hgt[fuse]
+    rng[fuse] = (r_g[fuse] * w_g + r_hgt[fuse] * w_h) / (w_g + w_h)
+    var[fuse] = 1.0 / (w_g + w_h)
+    src[fuse] = SOURCE_FUSED
+
+    # 6. Position along the horizontal bearing of the foot ray (the head's where the feet are cut off).
+    bearing = np.where(feet_cut[:, None], d_h[:, [0, 2]] / rho_h[:, None], d_f[:, [0, 2]] / rho_f[:, None])
+    position = bearing * rng[:, None]
+    extra = {
+        **dets.extra,
+        "range_ground_m": np.where(ground_ok, r_g, np.nan),
+        "range_height_m": np.where(height_ok, r_hgt, np.nan),
+        "range_source": src,
+        "lateral_sigma_m": rng * sigma_u,  # bearing error times range
+    }
+    return dets.with_fields(range_m=rng, range_sigma_m=np.sqrt(var), position_m=position, extra=extra)
+
+
+def feet_rows(
+    camera: CameraModel,
+    mounting: Mounting,
+    person_px_height: float | np.ndarray,
+    h_min: float = 1.0,
+    h_max: float = 2.1,
+    *,
+    n_sigma: float = 3.0,
+    margin_px: float = 4.0,
+) -> tuple[float | np.ndarray, float | np.ndarray]:
+    """Return the rows (y_lo, y_hi) where a standing person person_px_height px tall (top of head to soles) has feet.
+
+    For people h_min..h_max m tall, pitch within n_sigma of its sigma, height within n_sigma of its sigma, anywhere
+    across the image (roll tilts the ground line), plus margin_px. Scalar in, floats out; array (k,) in, (k,) out.
+    Where no standing person fits (the horizon is in the way), the interval is (-inf, inf): nothing is skipped.
+    """
+    px = np.asarray(person_px_height, dtype=np.float64)
+    scalar = px.ndim == 0
+    px = px.reshape(-1)
+    lo = np.full(px.shape, np.inf)
+    hi = np.full(px.shape, -np.inf)
+    bad = np.zeros(px.shape, bool)
+    pitches = mounting.pitch_rad + np.array([-n_sigma, n_sigma]) * mounting.pitch_sigma_rad
+    heights = mounting.height_m + np.array([-n_sigma, n_sigma]) * mounting.height_sigma_m
+    for pitch in pitches:
+        r_cl = level_from_camera(mounting, pitch_rad=float(pitch)).T  # camera from level
+        for cam_h in heights:
+            cam_h = max(float(cam_h), 0.05)
+            for person_h in (h_min, h_max):
+                # A person straight ahead at horizontal distance D: soles at (0, cam_h, D), top at (0, cam_h - H, D).
+                def project(dist: np.ndarray, y_level: float, r_cl: np.ndarray = r_cl) -> np.ndarray:
+                    p = np.stack([np.zeros_like(dist), np.full_like(dist, y_level), dist], axis=1) @ r_cl.T
+                    with np.errstate(divide="ignore", invalid="ignore"):
+                        return np.where(p[:, 2] > 1e-6, p[:, 1] / p[:, 2], np.nan)
+
+                # Solve fy * (v_soles(D) - v_top(D)) = px by bisection on log D (the span falls with distance).
+                a = np.full(px.shape, math.log(0.3))
+                b = np.full(px.shape, math.log(1000.0))
+                for _ in range(50):
+                    m = 0.5 * (a + b)
+                    dist = np.exp(m)
+                    span = camera.fy * (project(dist, cam_h) - project(dist, cam_h - person_h))
+                    far = ~(span > px)  # NaN (behind the camera) counts as too far
+                    a = np.where(far, a, m)
+                    b = np.where(far, m, b)
+                dist = np.exp(0.5 * (a + b))
+                v = project(dist, cam_h)
+                span = camera.fy * (v - project(dist, cam_h - person_h))
+                fits = np.isfinite(v) & (np.abs(span - px) <= 0.05 * px + 0.5)
+                row = distort_points(np.column_stack([np.zeros_like(v), v]), camera)[:, 1]
+                bad |= ~fits | ~np.isfinite(row)
+                lo = np.fmin(lo, row)
+                hi = np.fmax(hi, row)
+    tilt = abs(math.sin(mounting.roll_rad)) * camera.width / 2  # roll lifts one side of the ground line
+    lo = np.where(bad, -np.inf, lo - tilt - margin_px)
+    hi = np.where(bad, np.inf, hi + tilt + margin_px)
+    if scalar:
+        return float(lo[0]), float(hi[0])
+    return lo, hi

@@ -1,0 +1,969 @@
+"""Write real camera MCAP logs in every flavour pedlog reads: ROS 2, ROS 1, foxglove protobuf, foxglove JSON.
+
+Used by the tests, the benchmark and to build the bundled sample log. Each writer takes RGB uint8 (H, W, 3) frames (a
+list or any iterator, so long logs need no memory), a CameraModel and the pixel encoding to record, and writes the
+image channel, the camera's calibration with every frame, an optional /tf_static (e.g. base_footprint -> camera frame),
+an optional non-camera log channel, attachments and metadata, with the real writer library of that flavour.
+
+Times: frame i is captured at start_ns + i/fps (its header stamp), published publish_delay_ns later and logged
+log_delay_ns after capture, so tests can tell the three apart.
+"""
+
+from __future__ import annotations
+
+import base64
+import functools
+import json
+from collections.abc import Iterable, Iterator, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+from mcap.writer import CompressionType
+from mcap.writer import Writer as McapWriter
+
+from pedlog.types import CameraModel, Transform
+
+START_NS = 1_700_000_000_000_000_000  # 2023-11-14, a plausible drive date
+PUBLISH_DELAY_NS = 2_000_000
+LOG_DELAY_NS = 3_000_000
+
+RAW_ENCODINGS = (
+    "rgb8",
+    "bgr8",
+    "rgba8",
+    "bgra8",
+    "mono8",
+    "mono16",
+    "32FC1",
+    "bayer_rggb8",
+    "bayer_bggr8",
+    "bayer_gbrg8",
+    "bayer_grbg8",
+    "yuv422",
+    "uyvy",
+    "yuv422_yuy2",
+    "yuyv",
+)
+COMPRESSED_ENCODINGS = ("jpeg", "png")
+
+# ---------------------------------------------------------------------------------------------------------------------
+# Message definitions in the concatenated form rosbag2 / rosbag record store as the MCAP schema (main type first, then
+# each dependency after a line of 80 '=' and "MSG: pkg/Type"). Field lines are the real ones from the common_interfaces
+# / rcl_interfaces / ros_comm .msg files; their long comment blocks are left out.
+
+_SEP = "=" * 80 + "\n"
+
+
+def _concat(main: str, *deps: tuple[str, str]) -> str:
+    return main + "".join(f"{_SEP}MSG: {name}\n{text}" for name, text in deps)
+
+
+_ROS2_TIME = ("builtin_interfaces/Time", "int32 sec\nuint32 nanosec\n")
+_ROS2_HEADER = (
+    "std_msgs/Header",
+    (
+        "# Standard metadata for higher-level stamped data types.\n"
+        "builtin_interfaces/Time stamp\n"
+        "# Transform frame with which this data is associated.\n"
+        "string frame_id\n"
+    ),
+)
+_ROI = (
+    "sensor_msgs/RegionOfInterest",
+    (
+        "uint32 x_offset  # Leftmost pixel of the ROI\n"
+        "uint32 y_offset  # Topmost pixel of the ROI\n"
+        "uint32 height    # Height of ROI\n"
+        "uint32 width     # Width of ROI\n"
+        "bool do_rectify\n"
+    ),
+)
+_GEOM_DEPS_ROS2 = (
+    ("geometry_msgs/TransformStamped", "std_msgs/Header header\nstring child_frame_id\nTransform transform\n"),
+    _ROS2_HEADER,
+    _ROS2_TIME,
+    ("geometry_msgs/Transform", "Vector3 translation\nQuaternion rotation\n"),
+    ("geometry_msgs/Vector3", "float64 x\nfloat64 y\nfloat64 z\n"),
+    ("geometry_msgs/Quaternion", "float64 x 0\nfloat64 y 0\nfloat64 z 0\nfloat64 w 1\n"),
+)
+_IMAGE_FIELDS = (
+    "std_msgs/Header header # Header timestamp should be acquisition time of image\n"
+    "uint32 height                # image height, that is, number of rows\n"
+    "uint32 width                 # image width, that is, number of columns\n"
+    "string encoding       # Encoding of pixels -- channel meaning, ordering, size\n"
+    "uint8 is_bigendian    # is this data bigendian?\n"
+    "uint32 step           # Full row length in bytes\n"
+    "uint8[] data          # actual matrix data, size is (step * rows)\n"
+)
+_COMPRESSED_FIELDS = "std_msgs/Header header\nstring format\nuint8[] data\n"
+
+ROS2_IMAGE = _concat(_IMAGE_FIELDS, _ROS2_HEADER, _ROS2_TIME)
+ROS2_COMPRESSED_IMAGE = _concat(_COMPRESSED_FIELDS, _ROS2_HEADER, _ROS2_TIME)
+ROS2_CAMERA_INFO = _concat(
+    "std_msgs/Header header\n"
+    "uint32 height\n"
+    "uint32 width\n"
+    "string distortion_model\n"
+    "float64[] d\n"
+    "float64[9]  k # 3x3 row-major matrix\n"
+    "float64[9]  r # 3x3 row-major matrix\n"
+    "float64[12] p # 3x4 row-major matrix\n"
+    "uint32 binning_x\n"
+    "uint32 binning_y\n"
+    "RegionOfInterest roi\n",
+    _ROS2_HEADER,
+    _ROS2_TIME,
+    _ROI,
+)
+ROS2_TF_MESSAGE = _concat("geometry_msgs/TransformStamped[] transforms\n", *_GEOM_DEPS_ROS2)
+ROS2_LOG = _concat(
+    "byte DEBUG=10\nbyte INFO=20\nbyte WARN=30\nbyte ERROR=40\nbyte FATAL=50\n"
+    "builtin_interfaces/Time stamp\n"
+    "uint8 level\n"
+    "string name # name of the node\n"
+    "string msg # message\n"
+    "string file # file the message came from\n"
+    "string function # function the message came from\n"
+    "uint32 line # line the message came from\n",
+    _ROS2_TIME,
+)
+
+_ROS1_HEADER = ("std_msgs/Header", "uint32 seq\ntime stamp\nstring frame_id\n")
+ROS1_IMAGE = _concat(_IMAGE_FIELDS.replace("std_msgs/Header", "Header"), _ROS1_HEADER)
+ROS1_COMPRESSED_IMAGE = _concat(_COMPRESSED_FIELDS.replace("std_msgs/Header", "Header"), _ROS1_HEADER)
+ROS1_CAMERA_INFO = _concat(
+    "Header header\n"
+    "uint32 height\n"
+    "uint32 width\n"
+    "string distortion_model\n"
+    "float64[] D\n"
+    "float64[9]  K # 3x3 row-major matrix\n"
+    "float64[9]  R # 3x3 row-major matrix\n"
+    "float64[12] P # 3x4 row-major matrix\n"
+    "uint32 binning_x\n"
+    "uint32 binning_y\n"
+    "RegionOfInterest roi\n",
+    _ROS1_HEADER,
+    _ROI,
+)
+ROS1_TF_MESSAGE = _concat(
+    "geometry_msgs/TransformStamped[] transforms\n",
+    ("geometry_msgs/TransformStamped", "Header header\nstring child_frame_id\nTransform transform\n"),
+    _ROS1_HEADER,
+    ("geometry_msgs/Transform", "Vector3 translation\nQuaternion rotation\n"),
+    ("geometry_msgs/Vector3", "float64 x\nfloat64 y\nfloat64 z\n"),
+    ("geometry_msgs/Quaternion", "float64 x\nfloat64 y\nfloat64 z\nfloat64 w\n"),
+)
+ROS1_LOG = _concat(
+    "byte DEBUG=1 #debug level\nbyte INFO=2  #general level\nbyte WARN=4  #warning level\n"
+    "byte ERROR=8 #error level\nbyte FATAL=16 #fatal/critical level\n"
+    "Header header\n"
+    "byte level\n"
+    "string name # name of the node\n"
+    "string msg # message\n"
+    "string file # file the message came from\n"
+    "string function # function the message came from\n"
+    "uint32 line # line the message came from\n"
+    "string[] topics # topic names that the node publishes\n",
+    _ROS1_HEADER,
+)
+
+# ---------------------------------------------------------------------------------------------------------------------
+# Foxglove's published JSON Schemas (github.com/foxglove/foxglove-sdk, schemas/jsonschema/*.json; RawImage.json at
+# 41cc9108, the others at 40ea5ebe). Structure, titles, types, bounds and required lists are as published; the longest
+# descriptions are cut to their first sentence.
+
+
+def _time(description: str) -> dict[str, Any]:
+    return {
+        "type": "object",
+        "title": "time",
+        "properties": {
+            "sec": {"type": "integer", "minimum": 0},
+            "nsec": {"type": "integer", "minimum": 0, "maximum": 999999999},
+        },
+        "description": description,
+    }
+
+
+def _ref(title: str, description: str) -> dict[str, Any]:
+    return {
+        "title": title,
+        "description": description,
+        "type": "object",
+        "properties": {
+            "topic": {"type": "string", "description": f"Topic name of the {description.split()[-1]} message"},
+            "message_id": {
+                "type": "string",
+                "description": f"Unique identifier of the {description.split()[-1]} message (e.g., UUID7, ULID, or custom format)",
+            },
+        },
+        "required": ["topic", "message_id"],
+    }
+
+
+_MESSAGE_ID = {
+    "type": "string",
+    "description": "Unique identifier for this message (e.g., UUID7, ULID, or custom format)",
+}
+_INPUT_REF = _ref("foxglove.InputReference", "Reference to an input message used in lineage tracking")
+_INPUT_REF["properties"]["topic"]["description"] = "Topic name of the input message"
+_INPUT_REF["properties"]["message_id"]["description"] = (
+    "Unique identifier of the input message (e.g., UUID7, ULID, or custom format)"
+)
+_STATE_REF = _ref("foxglove.StateReference", "Optional reference to the state of the processing node")
+_STATE_REF["properties"]["topic"]["description"] = "Topic name of the state message"
+_STATE_REF["properties"]["message_id"]["description"] = (
+    "Unique identifier of the state message (e.g., UUID7, ULID, or custom format)"
+)
+_LINEAGE = {
+    "title": "foxglove.LineageInfo",
+    "description": "Lineage information for tracking data provenance",
+    "type": "object",
+    "properties": {
+        "inputs": {
+            "type": "array",
+            "items": _INPUT_REF,
+            "description": "References to input messages that contributed to this message",
+        },
+        "processing_node": {"type": "string", "description": "Name of the processing node that produced this message"},
+        "state": _STATE_REF,
+    },
+    "required": ["inputs", "processing_node"],
+}
+_GENERATED = "Generated by https://github.com/foxglove/foxglove-sdk"
+_FRAME_DESC = (
+    "Frame of reference for the {}. The origin of the frame is the optical center of the camera. +x points to the "
+    "right in the image, +y points down, and +z points into the plane of the image."
+)
+
+FOXGLOVE_RAW_IMAGE_SCHEMA: dict[str, Any] = {
+    "title": "foxglove.RawImage",
+    "description": "A raw image",
+    "$comment": _GENERATED,
+    "type": "object",
+    "properties": {
+        "timestamp": _time("Timestamp of image"),
+        "frame_id": {"type": "string", "description": _FRAME_DESC.format("image")},
+        "width": {"type": "integer", "minimum": 0, "description": "Image width in pixels"},
+        "height": {"type": "integer", "minimum": 0, "description": "Image height in pixels"},
+        "encoding": {
+            "type": "string",
+            "description": "Encoding of the raw image data. See the `data` field description for supported values.",
+        },
+        "step": {
+            "type": "integer",
+            "minimum": 0,
+            "description": "Byte length of a single row. This is usually some multiple of `width` depending on the "
+            "encoding, but can be greater to incorporate padding.",
+        },
+        "data": {"type": "string", "contentEncoding": "base64", "description": "Raw image data."},
+    },
+}
+FOXGLOVE_COMPRESSED_IMAGE_SCHEMA: dict[str, Any] = {
+    "title": "foxglove.CompressedImage",
+    "description": "A compressed image",
+    "$comment": _GENERATED,
+    "type": "object",
+    "properties": {
+        "timestamp": _time("Timestamp of image"),
+        "frame_id": {"type": "string", "description": _FRAME_DESC.format("image")},
+        "data": {"type": "string", "contentEncoding": "base64", "description": "Compressed image data"},
+        "format": {"type": "string", "description": "Image format\n\nSupported values: `jpeg`, `png`, `webp`, `avif`"},
+        "message_id": _MESSAGE_ID,
+        "lineage": _LINEAGE,
+    },
+    "required": ["timestamp", "frame_id", "data", "format"],
+}
+_NUMBERS = {"type": "array", "items": {"type": "number"}}
+FOXGLOVE_CAMERA_CALIBRATION_SCHEMA: dict[str, Any] = {
+    "title": "foxglove.CameraCalibration",
+    "description": "Camera calibration parameters",
+    "$comment": _GENERATED,
+    "type": "object",
+    "properties": {
+        "timestamp": _time("Timestamp of calibration data"),
+        "frame_id": {"type": "string", "description": _FRAME_DESC.format("camera")},
+        "width": {"type": "integer", "minimum": 0, "description": "Image width"},
+        "height": {"type": "integer", "minimum": 0, "description": "Image height"},
+        "distortion_model": {"type": "string", "description": "Name of distortion model"},
+        "D": {**_NUMBERS, "description": "Distortion parameters"},
+        "K": {
+            **_NUMBERS,
+            "minItems": 9,
+            "maxItems": 9,
+            "description": "Intrinsic camera matrix (3x3 row-major matrix)",
+        },
+        "R": {
+            **_NUMBERS,
+            "minItems": 9,
+            "maxItems": 9,
+            "description": "Rectification matrix (stereo cameras only, 3x3 row-major matrix)",
+        },
+        "P": {
+            **_NUMBERS,
+            "minItems": 12,
+            "maxItems": 12,
+            "description": "Projection/camera matrix (3x4 row-major matrix)",
+        },
+        "message_id": _MESSAGE_ID,
+        "lineage": _LINEAGE,
+    },
+    "required": ["timestamp", "frame_id", "width", "height", "distortion_model", "D", "K", "R", "P"],
+}
+
+
+def _xyz(title: str, description: str, comps: dict[str, str]) -> dict[str, Any]:
+    return {
+        "title": title,
+        "description": description,
+        "type": "object",
+        "properties": {k: {"type": "number", "description": v} for k, v in comps.items()},
+        "required": list(comps),
+    }
+
+
+FOXGLOVE_FRAME_TRANSFORM_SCHEMA: dict[str, Any] = {
+    "title": "foxglove.FrameTransform",
+    "description": "A transform between two reference frames in 3D space. The transform defines the position and "
+    "orientation of a child frame within a parent frame.",
+    "$comment": _GENERATED,
+    "type": "object",
+    "properties": {
+        "timestamp": _time("Timestamp of transform"),
+        "parent_frame_id": {"type": "string", "description": "Name of the parent frame"},
+        "child_frame_id": {"type": "string", "description": "Name of the child frame"},
+        "translation": _xyz(
+            "foxglove.Vector3",
+            "Translation component of the transform, representing the position of the child frame's origin in the "
+            "parent frame.",
+            {"x": "x coordinate length", "y": "y coordinate length", "z": "z coordinate length"},
+        ),
+        "rotation": _xyz(
+            "foxglove.Quaternion",
+            "Rotation component of the transform, representing the orientation of the child frame in the parent frame",
+            {"x": "x value", "y": "y value", "z": "z value", "w": "w value"},
+        ),
+        "message_id": _MESSAGE_ID,
+        "lineage": _LINEAGE,
+    },
+    "required": ["timestamp", "parent_frame_id", "child_frame_id", "translation", "rotation"],
+}
+_LEVELS = ("UNKNOWN", "DEBUG", "INFO", "WARNING", "ERROR", "FATAL")
+FOXGLOVE_LOG_SCHEMA: dict[str, Any] = {
+    "title": "foxglove.Log",
+    "description": "A log message",
+    "$comment": _GENERATED,
+    "type": "object",
+    "properties": {
+        "timestamp": _time("Timestamp of log message"),
+        "level": {
+            "title": "foxglove.LogLevel",
+            "description": "Log level",
+            "oneOf": [
+                {"title": name, "const": i, "description": f"{name.capitalize()} log level"}
+                for i, name in enumerate(_LEVELS)
+            ],
+        },
+        "message": {"type": "string", "description": "Log message"},
+        "name": {"type": "string", "description": "Process or node name"},
+        "file": {"type": "string", "description": "Filename"},
+        "line": {"type": "integer", "minimum": 0, "description": "Line number in the file"},
+        "message_id": _MESSAGE_ID,
+        "lineage": _LINEAGE,
+    },
+    "required": ["timestamp", "level", "message", "name", "file", "line"],
+}
+FOXGLOVE_JSON_SCHEMAS = {
+    s["title"]: s
+    for s in (
+        FOXGLOVE_RAW_IMAGE_SCHEMA,
+        FOXGLOVE_COMPRESSED_IMAGE_SCHEMA,
+        FOXGLOVE_CAMERA_CALIBRATION_SCHEMA,
+        FOXGLOVE_FRAME_TRANSFORM_SCHEMA,
+        FOXGLOVE_LOG_SCHEMA,
+    )
+}
+
+# ---------------------------------------------------------------------------------------------------------------------
+# Pixel encoding
+
+
+def encode_raw(rgb: np.ndarray, encoding: str, *, bigendian: bool = False, row_padding: int = 0) -> tuple[bytes, int]:
+    """Return (data, step) of an RGB uint8 (H, W, 3) image in a raw ROS / foxglove encoding, rows padded by row_padding."""
+    rgb = np.ascontiguousarray(rgb, dtype=np.uint8)
+    h, w = rgb.shape[:2]
+    enc = {"uyvy": "yuv422", "yuyv": "yuv422_yuy2"}.get(encoding, encoding)
+    if enc == "rgb8":
+        px = rgb
+    elif enc == "bgr8":
+        px = cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)
+    elif enc == "rgba8":
+        px = cv2.cvtColor(rgb, cv2.COLOR_RGB2RGBA)
+    elif enc == "bgra8":
+        px = cv2.cvtColor(rgb, cv2.COLOR_RGB2BGRA)
+    elif enc == "mono8":
+        px = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
+    elif enc == "mono16":
+        # v * 257 spreads 8-bit gray over the full 16-bit range, so a >> 8 on reading gives v back exactly.
+        px = (cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY).astype(np.uint16) * 257).astype(">u2" if bigendian else "<u2")
+    elif enc == "32FC1":
+        px = (cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY).astype(np.float32) / 255.0).astype(">f4" if bigendian else "<f4")
+    elif enc.startswith("bayer_"):
+        pattern = enc[len("bayer_") : len("bayer_") + 4]
+        px = np.empty((h, w), np.uint8)
+        for k, letter in enumerate(pattern):
+            dy, dx = divmod(k, 2)
+            px[dy::2, dx::2] = rgb[dy::2, dx::2, "rgb".index(letter)]
+    elif enc == "yuv422":
+        px = cv2.cvtColor(rgb, cv2.COLOR_RGB2YUV_UYVY)
+    elif enc == "yuv422_yuy2":
+        px = cv2.cvtColor(rgb, cv2.COLOR_RGB2YUV_YUY2)
+    else:
+        msg = f"cannot write raw encoding {encoding!r} (supported: {', '.join(RAW_ENCODINGS)})"
+        raise ValueError(msg)
+    rows = np.ascontiguousarray(px).view(np.uint8).reshape(h, -1)
+    if row_padding:
+        rows = np.concatenate([rows, np.zeros((h, row_padding), np.uint8)], axis=1)
+    return rows.tobytes(), int(rows.shape[1])
+
+
+def encode_compressed(rgb: np.ndarray, encoding: str, *, mono: bool = False, jpeg_quality: int = 95) -> bytes:
+    """Return JPEG or PNG bytes of an RGB uint8 image, stored as BGR (or gray) the way image_transport stores it."""
+    rgb = np.ascontiguousarray(rgb, dtype=np.uint8)
+    px = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY if mono else cv2.COLOR_RGB2BGR)
+    if encoding == "jpeg":
+        ok, buf = cv2.imencode(".jpg", px, [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)])
+    elif encoding == "png":
+        ok, buf = cv2.imencode(".png", px)
+    else:
+        msg = f"cannot write compressed encoding {encoding!r} (supported: jpeg, png)"
+        raise ValueError(msg)
+    if not ok:
+        msg = f"OpenCV could not encode a {encoding} image of shape {rgb.shape}"
+        raise ValueError(msg)
+    return buf.tobytes()
+
+
+def ros_compressed_format(encoding: str, mono: bool = False) -> str:
+    """Return the CompressedImage.format string image_transport writes: "rgb8; jpeg compressed bgr8"."""
+    return f"mono8; {encoding} compressed mono8" if mono else f"rgb8; {encoding} compressed bgr8"
+
+
+@dataclass(frozen=True)
+class WriteOptions:
+    """Knobs every writer takes as keywords beyond the common ones (see the module docstring for the time line)."""
+
+    start_ns: int = START_NS
+    publish_delay_ns: int = PUBLISH_DELAY_NS
+    log_delay_ns: int = LOG_DELAY_NS
+    frame_id: str | None = None  # the image's frame; default camera.frame_id or "camera_optical_frame"
+    bigendian: bool = False  # ROS mono16 / 32FC1 only; foxglove RawImage is little-endian by definition
+    row_padding: int = 0  # bytes added to each row, so step > width * bytes_per_pixel
+    jpeg_quality: int = 95
+    compressed_format: str | None = None  # the format string to write instead of the flavour's usual one
+    compression: str = "zstd"  # MCAP chunk compression: "zstd", "lz4" or "none"
+
+
+@dataclass
+class _Frame:
+    """One frame to write: its pixels in the wire encoding, its size and its three times."""
+
+    data: bytes
+    step: int
+    fmt: str
+    width: int
+    height: int
+    stamp: int
+    publish: int
+    log: int
+    index: int
+
+
+def _frames(frames: Iterable[np.ndarray], encoding: str, fps: float, opt: WriteOptions, ros: bool) -> Iterator[_Frame]:
+    """Encode frames lazily, one at a time, with their capture / publish / log times."""
+    if fps <= 0:
+        msg = f"fps must be positive, got {fps}"
+        raise ValueError(msg)
+    if encoding not in RAW_ENCODINGS + COMPRESSED_ENCODINGS:
+        msg = f"cannot write encoding {encoding!r} (supported: {', '.join(RAW_ENCODINGS + COMPRESSED_ENCODINGS)})"
+        raise ValueError(msg)
+    compressed = encoding in COMPRESSED_ENCODINGS
+    mono = bool(opt.compressed_format and "mono" in opt.compressed_format)
+    fmt = opt.compressed_format or (ros_compressed_format(encoding, mono) if ros else encoding)
+    for i, rgb in enumerate(frames):
+        stamp = opt.start_ns + round(i * 1e9 / fps)
+        if compressed:
+            data, step = encode_compressed(rgb, encoding, mono=mono, jpeg_quality=opt.jpeg_quality), 0
+        else:
+            data, step = encode_raw(rgb, encoding, bigendian=opt.bigendian, row_padding=opt.row_padding)
+        yield _Frame(
+            data=data,
+            step=step,
+            fmt=fmt,
+            width=int(rgb.shape[1]),  # raw images carry the size of their pixels, whatever the calibration says
+            height=int(rgb.shape[0]),
+            stamp=stamp,
+            publish=stamp + opt.publish_delay_ns,
+            log=stamp + opt.log_delay_ns,
+            index=i,
+        )
+
+
+def _default_topic(topic: str | None, encoding: str) -> str:
+    if topic is not None:
+        return topic
+    return "/camera/image_raw/compressed" if encoding in COMPRESSED_ENCODINGS else "/camera/image_raw"
+
+
+def _compression(name: str) -> CompressionType:
+    return {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}[name]
+
+
+def _sec_nsec(ns: int) -> tuple[int, int]:
+    return divmod(int(ns), 1_000_000_000)
+
+
+def _p_matrix(camera: CameraModel) -> list[float]:
+    return [camera.fx, 0.0, camera.cx, 0.0, 0.0, camera.fy, camera.cy, 0.0, 0.0, 0.0, 1.0, 0.0]
+
+
+_IDENTITY9 = [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]
+
+
+def _attach(
+    writer: Any, start_ns: int, attachments: Sequence[tuple[str, str, bytes]], metadata: Mapping[str, Mapping[str, str]]
+) -> None:
+    for name, media_type, data in attachments:
+        writer.add_attachment(create_time=start_ns, log_time=start_ns, name=name, media_type=media_type, data=data)
+    for name, data in metadata.items():
+        writer.add_metadata(name, dict(data))
+
+
+def _frame_id(opt: WriteOptions, camera: CameraModel) -> str:
+    return opt.frame_id if opt.frame_id is not None else (camera.frame_id or "camera_optical_frame")
+
+
+# Every writer: write_X(path, frames, camera, *, topic, camera_info_topic, encoding, fps, tf_static, extra_channels,
+# attachments, metadata, **WriteOptions fields) -> number of frames written.
+#   topic: image topic (default /camera/image_raw, or /camera/image_raw/compressed for jpeg / png)
+#   camera_info_topic: where the calibration goes, with every frame as drivers do; None writes no calibration
+#   encoding: raw (RAW_ENCODINGS) or "jpeg" / "png"
+#   tf_static: one static transform written at the start on /tf_static (e.g. base_footprint -> camera frame)
+#   extra_channels: also write a non-camera log channel (/rosout for ROS, /log for foxglove), one line per frame
+#   attachments: (name, media_type, data) triples; metadata: {name: {key: value}}
+
+
+def write_ros2(
+    path: str | Path,
+    frames: Iterable[np.ndarray],
+    camera: CameraModel,
+    *,
+    topic: str | None = None,
+    camera_info_topic: str | None = "/camera/camera_info",
+    encoding: str = "rgb8",
+    fps: float = 10.0,
+    tf_static: Transform | None = None,
+    extra_channels: bool = False,
+    attachments: Sequence[tuple[str, str, bytes]] = (),
+    metadata: Mapping[str, Mapping[str, str]] | None = None,
+    **options: Any,
+) -> int:
+    """Write a ROS 2 (CDR) camera log with mcap_ros2's writer; return the number of frames written."""
+    from mcap_ros2.writer import Writer
+
+    opt = WriteOptions(**options)
+    topic = _default_topic(topic, encoding)
+    fid = _frame_id(opt, camera)
+    compressed = encoding in COMPRESSED_ENCODINGS
+    n = 0
+    with open(path, "wb") as f:
+        w = Writer(f, compression=_compression(opt.compression))
+        if compressed:
+            image_schema = w.register_msgdef("sensor_msgs/msg/CompressedImage", ROS2_COMPRESSED_IMAGE)
+        else:
+            image_schema = w.register_msgdef("sensor_msgs/msg/Image", ROS2_IMAGE)
+        info_schema = w.register_msgdef("sensor_msgs/msg/CameraInfo", ROS2_CAMERA_INFO) if camera_info_topic else None
+        log_schema = w.register_msgdef("rcl_interfaces/msg/Log", ROS2_LOG) if extra_channels else None
+        if tf_static is not None:
+            tf_schema = w.register_msgdef("tf2_msgs/msg/TFMessage", ROS2_TF_MESSAGE)
+            t0 = opt.start_ns
+            w.write_message("/tf_static", tf_schema, _ros2_tf(tf_static, t0), log_time=t0, publish_time=t0)
+        for fr in _frames(frames, encoding, fps, opt, ros=True):
+            sec, nsec = _sec_nsec(fr.stamp)
+            header = {"stamp": {"sec": sec, "nanosec": nsec}, "frame_id": fid}
+            if compressed:
+                msg: dict[str, Any] = {"header": header, "format": fr.fmt, "data": fr.data}
+            else:
+                msg = {
+                    "header": header,
+                    "height": fr.height,
+                    "width": fr.width,
+                    "encoding": encoding,
+                    "is_bigendian": int(opt.bigendian),
+                    "step": fr.step,
+                    "data": fr.data,
+                }
+            w.write_message(topic, image_schema, msg, log_time=fr.log, publish_time=fr.publish, sequence=fr.index)
+            if info_schema is not None and camera_info_topic:
+                info = {
+                    "header": header,
+                    "height": camera.height,
+                    "width": camera.width,
+                    "distortion_model": camera.distortion_model,
+                    "d": list(camera.distortion),
+                    "k": camera.K.ravel().tolist(),
+                    "r": _IDENTITY9,
+                    "p": _p_matrix(camera),
+                    "binning_x": 0,
+                    "binning_y": 0,
+                    "roi": {"x_offset": 0, "y_offset": 0, "height": 0, "width": 0, "do_rectify": False},
+                }
+                w.write_message(camera_info_topic, info_schema, info, log_time=fr.log, publish_time=fr.publish)
+            if log_schema is not None:
+                line = {
+                    "stamp": {"sec": sec, "nanosec": nsec},
+                    "level": 20,
+                    "name": "camera_driver",
+                    "msg": f"frame {fr.index} captured",
+                    "file": "driver.cpp",
+                    "function": "capture",
+                    "line": 42,
+                }
+                w.write_message("/rosout", log_schema, line, log_time=fr.log, publish_time=fr.publish)
+            n += 1
+        _attach(w, opt.start_ns, attachments, metadata or {})
+        w.finish()
+    return n
+
+
+def _ros2_tf(t: Transform, stamp_ns: int) -> dict[str, Any]:
+    sec, nsec = _sec_nsec(t.stamp_ns or stamp_ns)
+    tx, ty, tz = t.translation
+    qx, qy, qz, qw = t.rotation
+    return {
+        "transforms": [
+            {
+                "header": {"stamp": {"sec": sec, "nanosec": nsec}, "frame_id": t.parent},
+                "child_frame_id": t.child,
+                "transform": {
+                    "translation": {"x": tx, "y": ty, "z": tz},
+                    "rotation": {"x": qx, "y": qy, "z": qz, "w": qw},
+                },
+            }
+        ]
+    }
+
+
+@functools.lru_cache(maxsize=1)
+def _ros1_types() -> dict[str, Any]:
+    """Generate genpy classes for the ROS 1 messages written, the way mcap_ros1's own decoder does."""
+    try:  # a ROS 1 install's genpy when there is one, so the classes are real genpy.Message subclasses
+        from genpy import dynamic  # type: ignore[import-not-found]
+    except ImportError:
+        from mcap_ros1._vendor.genpy import dynamic  # type: ignore[import-untyped]
+
+    types: dict[str, Any] = {}
+    for name, text in (
+        ("sensor_msgs/Image", ROS1_IMAGE),
+        ("sensor_msgs/CompressedImage", ROS1_COMPRESSED_IMAGE),
+        ("sensor_msgs/CameraInfo", ROS1_CAMERA_INFO),
+        ("tf2_msgs/TFMessage", ROS1_TF_MESSAGE),
+        ("rosgraph_msgs/Log", ROS1_LOG),
+    ):
+        generated = dynamic.generate_dynamic(name, text)
+        types[name] = generated[name]
+        for dep in (
+            "std_msgs/Header",
+            "sensor_msgs/RegionOfInterest",
+            "geometry_msgs/TransformStamped",
+            "geometry_msgs/Transform",
+            "geometry_msgs/Vector3",
+            "geometry_msgs/Quaternion",
+        ):
+            if dep in generated and dep not in types:
+                types[dep] = generated[dep]
+    return types
+
+
+def _ros1_time(ns: int) -> Any:
+    try:
+        from genpy import Time  # type: ignore[import-not-found]
+    except ImportError:
+        from mcap_ros1._vendor.genpy import Time  # type: ignore[import-untyped]
+    sec, nsec = _sec_nsec(ns)
+    return Time(sec, nsec)
+
+
+def write_ros1(
+    path: str | Path,
+    frames: Iterable[np.ndarray],
+    camera: CameraModel,
+    *,
+    topic: str | None = None,
+    camera_info_topic: str | None = "/camera/camera_info",
+    encoding: str = "rgb8",
+    fps: float = 10.0,
+    tf_static: Transform | None = None,
+    extra_channels: bool = False,
+    attachments: Sequence[tuple[str, str, bytes]] = (),
+    metadata: Mapping[str, Mapping[str, str]] | None = None,
+    **options: Any,
+) -> int:
+    """Write a ROS 1 camera log with mcap_ros1's writer; return the number of frames written."""
+    from mcap_ros1.writer import Writer
+
+    opt = WriteOptions(**options)
+    topic = _default_topic(topic, encoding)
+    fid = _frame_id(opt, camera)
+    compressed = encoding in COMPRESSED_ENCODINGS
+    T = _ros1_types()
+    Header = T["std_msgs/Header"]
+    n = 0
+    with open(path, "wb") as f:
+        w = Writer(f, compression=_compression(opt.compression))
+        if tf_static is not None:
+            t = tf_static
+            stamped = T["geometry_msgs/TransformStamped"](
+                header=Header(seq=0, stamp=_ros1_time(t.stamp_ns or opt.start_ns), frame_id=t.parent),
+                child_frame_id=t.child,
+                transform=T["geometry_msgs/Transform"](
+                    translation=T["geometry_msgs/Vector3"](*t.translation),
+                    rotation=T["geometry_msgs/Quaternion"](*t.rotation),
+                ),
+            )
+            w.write_message(
+                "/tf_static",
+                T["tf2_msgs/TFMessage"](transforms=[stamped]),
+                log_time=opt.start_ns,
+                publish_time=opt.start_ns,
+            )
+        for fr in _frames(frames, encoding, fps, opt, ros=True):
+            header = Header(seq=fr.index, stamp=_ros1_time(fr.stamp), frame_id=fid)
+            if compressed:
+                msg = T["sensor_msgs/CompressedImage"](header=header, format=fr.fmt, data=fr.data)
+            else:
+                msg = T["sensor_msgs/Image"](
+                    header=header,
+                    height=fr.height,
+                    width=fr.width,
+                    encoding=encoding,
+                    is_bigendian=int(opt.bigendian),
+                    step=fr.step,
+                    data=fr.data,
+                )
+            w.write_message(topic, msg, log_time=fr.log, publish_time=fr.publish, sequence=fr.index)
+            if camera_info_topic:
+                info = T["sensor_msgs/CameraInfo"](
+                    header=header,
+                    height=camera.height,
+                    width=camera.width,
+                    distortion_model=camera.distortion_model,
+                    D=list(camera.distortion),
+                    K=camera.K.ravel().tolist(),
+                    R=_IDENTITY9,
+                    P=_p_matrix(camera),
+                    binning_x=0,
+                    binning_y=0,
+                    roi=T["sensor_msgs/RegionOfInterest"](),
+                )
+                w.write_message(camera_info_topic, info, log_time=fr.log, publish_time=fr.publish)
+            if extra_channels:
+                line = T["rosgraph_msgs/Log"](
+                    header=header,
+                    level=2,
+                    name="/camera_driver",
+                    msg=f"frame {fr.index} captured",
+                    file="driver.cpp",
+                    function="capture",
+                    line=42,
+                    topics=[topic],
+                )
+                w.write_message("/rosout", line, log_time=fr.log, publish_time=fr.publish)
+            n += 1
+        _attach(w, opt.start_ns, attachments, metadata or {})
+        w.finish()
+    return n
+
+
+def write_foxglove_protobuf(
+    path: str | Path,
+    frames: Iterable[np.ndarray],
+    camera: CameraModel,
+    *,
+    topic: str | None = None,
+    camera_info_topic: str | None = "/camera/camera_info",
+    encoding: str = "rgb8",
+    fps: float = 10.0,
+    tf_static: Transform | None = None,
+    extra_channels: bool = False,
+    attachments: Sequence[tuple[str, str, bytes]] = (),
+    metadata: Mapping[str, Mapping[str, str]] | None = None,
+    **options: Any,
+) -> int:
+    """Write a foxglove-schema protobuf camera log with mcap_protobuf's writer; return the number of frames written."""
+    from foxglove_schemas_protobuf.CameraCalibration_pb2 import CameraCalibration
+    from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
+    from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
+    from foxglove_schemas_protobuf.Log_pb2 import Log
+    from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
+    from mcap_protobuf.writer import Writer
+
+    opt = WriteOptions(**options)
+    topic = _default_topic(topic, encoding)
+    fid = _frame_id(opt, camera)
+    compressed = encoding in COMPRESSED_ENCODINGS
+    n = 0
+    with open(path, "wb") as f:
+        w = Writer(f, compression=_compression(opt.compression))
+        if tf_static is not None:
+            t = tf_static
+            ft = FrameTransform(parent_frame_id=t.parent, child_frame_id=t.child)
+            ft.timestamp.FromNanoseconds(t.stamp_ns or opt.start_ns)
+            ft.translation.x, ft.translation.y, ft.translation.z = t.translation
+            ft.rotation.x, ft.rotation.y, ft.rotation.z, ft.rotation.w = t.rotation
+            w.write_message("/tf_static", ft, log_time=opt.start_ns, publish_time=opt.start_ns)
+        for fr in _frames(frames, encoding, fps, opt, ros=False):
+            if compressed:
+                msg: Any = CompressedImage(frame_id=fid, format=fr.fmt, data=fr.data)
+            else:
+                msg = RawImage(
+                    frame_id=fid, width=fr.width, height=fr.height, encoding=encoding, step=fr.step, data=fr.data
+                )
+            msg.timestamp.FromNanoseconds(fr.stamp)
+            w.write_message(topic, msg, log_time=fr.log, publish_time=fr.publish, sequence=fr.index)
+            if camera_info_topic:
+                cal = CameraCalibration(
+                    frame_id=fid,
+                    width=camera.width,
+                    height=camera.height,
+                    distortion_model=camera.distortion_model,
+                    D=list(camera.distortion),
+                    K=camera.K.ravel().tolist(),
+                    R=_IDENTITY9,
+                    P=_p_matrix(camera),
+                )
+                cal.timestamp.FromNanoseconds(fr.stamp)
+                w.write_message(camera_info_topic, cal, log_time=fr.log, publish_time=fr.publish)
+            if extra_channels:
+                line = Log(
+                    level=Log.Level.INFO,
+                    message=f"frame {fr.index} captured",
+                    name="camera_driver",
+                    file="driver.cpp",
+                    line=42,
+                )
+                line.timestamp.FromNanoseconds(fr.stamp)
+                w.write_message("/log", line, log_time=fr.log, publish_time=fr.publish)
+            n += 1
+        _attach(w, opt.start_ns, attachments, metadata or {})
+        w.finish()
+    return n
+
+
+def _json_time(ns: int) -> dict[str, int]:
+    sec, nsec = _sec_nsec(ns)
+    return {"sec": sec, "nsec": nsec}
+
+
+def write_foxglove_json(
+    path: str | Path,
+    frames: Iterable[np.ndarray],
+    camera: CameraModel,
+    *,
+    topic: str | None = None,
+    camera_info_topic: str | None = "/camera/camera_info",
+    encoding: str = "rgb8",
+    fps: float = 10.0,
+    tf_static: Transform | None = None,
+    extra_channels: bool = False,
+    attachments: Sequence[tuple[str, str, bytes]] = (),
+    metadata: Mapping[str, Mapping[str, str]] | None = None,
+    **options: Any,
+) -> int:
+    """Write a foxglove-schema JSON camera log with mcap's writer and Foxglove's JSON Schemas; return frames written."""
+    opt = WriteOptions(**options)
+    topic = _default_topic(topic, encoding)
+    fid = _frame_id(opt, camera)
+    compressed = encoding in COMPRESSED_ENCODINGS
+    n = 0
+
+    def dumps(obj: dict[str, Any]) -> bytes:
+        return json.dumps(obj, separators=(",", ":")).encode()
+
+    with open(path, "wb") as f:
+        w = McapWriter(f, compression=_compression(opt.compression))
+        w.start(profile="", library="pedlog.logwriters")
+
+        def channel(topic_: str, schema: dict[str, Any]) -> int:
+            sid = w.register_schema(name=schema["title"], encoding="jsonschema", data=dumps(schema))
+            return w.register_channel(topic=topic_, message_encoding="json", schema_id=sid)
+
+        image_ch = channel(topic, FOXGLOVE_COMPRESSED_IMAGE_SCHEMA if compressed else FOXGLOVE_RAW_IMAGE_SCHEMA)
+        info_ch = channel(camera_info_topic, FOXGLOVE_CAMERA_CALIBRATION_SCHEMA) if camera_info_topic else None
+        log_ch = channel("/log", FOXGLOVE_LOG_SCHEMA) if extra_channels else None
+        if tf_static is not None:
+            t = tf_static
+            ft = {
+                "timestamp": _json_time(t.stamp_ns or opt.start_ns),
+                "parent_frame_id": t.parent,
+                "child_frame_id": t.child,
+                "translation": dict(zip("xyz", t.translation, strict=True)),
+                "rotation": dict(zip("xyzw", t.rotation, strict=True)),
+            }
+            tf_ch = channel("/tf_static", FOXGLOVE_FRAME_TRANSFORM_SCHEMA)
+            w.add_message(tf_ch, log_time=opt.start_ns, data=dumps(ft), publish_time=opt.start_ns)
+        for fr in _frames(frames, encoding, fps, opt, ros=False):
+            ts = _json_time(fr.stamp)
+            data64 = base64.b64encode(fr.data).decode("ascii")  # the schemas' contentEncoding: base64
+            if compressed:
+                msg: dict[str, Any] = {"timestamp": ts, "frame_id": fid, "data": data64, "format": fr.fmt}
+            else:
+                msg = {
+                    "timestamp": ts,
+                    "frame_id": fid,
+                    "width": fr.width,
+                    "height": fr.height,
+                    "encoding": encoding,
+                    "step": fr.step,
+                    "data": data64,
+                }
+            w.add_message(image_ch, log_time=fr.log, data=dumps(msg), publish_time=fr.publish, sequence=fr.index)
+            if info_ch is not None:
+                cal = {
+                    "timestamp": ts,
+                    "frame_id": fid,
+                    "width": camera.width,
+                    "height": camera.height,
+                    "distortion_model": camera.distortion_model,
+                    "D": list(camera.distortion),
+                    "K": camera.K.ravel().tolist(),
+                    "R": _IDENTITY9,
+                    "P": _p_matrix(camera),
+                }
+                w.add_message(info_ch, log_time=fr.log, data=dumps(cal), publish_time=fr.publish)
+            if log_ch is not None:
+                line = {
+                    "timestamp": ts,
+                    "level": 2,
+                    "message": f"frame {fr.index} captured",
+                    "name": "camera_driver",
+                    "file": "driver.cpp",
+                    "line": 42,
+                }
+                w.add_message(log_ch, log_time=fr.log, data=dumps(line), publish_time=fr.publish)
+            n += 1
+        _attach(w, opt.start_ns, attachments, metadata or {})
+        w.finish()
+    return n
+
+
+WRITERS = {
+    "ros2": write_ros2,
+    "ros1": write_ros1,
+    "foxglove_protobuf": write_foxglove_protobuf,
+    "foxglove_json": write_foxglove_json,
+}

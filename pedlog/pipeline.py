@@ -1,0 +1,323 @@
+"""Wire the stages: log in -> frames -> detections -> ranges -> tracks -> smoothed ranges -> annotated log and rerun.
+
+The only module that imports every stage. Everything here is orchestration: which calibration and mounting apply to
+which camera, what to count when a frame is skipped, and the order in which records reach the output.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import shlex
+import sys
+import time
+from collections import Counter
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from pedlog import __version__, annotate, decode, geometry
+from pedlog.detector import Detector
+from pedlog.errors import CalibrationError, DecodeError, InputError, UsageError
+from pedlog.sink import OutputLog
+from pedlog.smoothing import RangeSmoother
+from pedlog.source import CameraChannel, LogSource
+from pedlog.tracker import Tracker
+from pedlog.types import CameraModel, Detections, Frame, Mounting, Transform
+
+TIME_SOURCES = ("log", "publish", "header")
+
+
+@dataclass
+class RunConfig:
+    """Everything `pedlog run` needs, as plain values."""
+
+    input: Path
+    output: Path
+    force: bool = False
+    topics: list[str] | None = None
+    camera_height: float | None = None
+    camera_pitch_deg: float | None = None
+    camera_roll_deg: float | None = None
+    camera_file: Path | None = None
+    fx: float | None = None
+    fy: float | None = None
+    cx: float | None = None
+    cy: float | None = None
+    ground_frame: str = "base_footprint"
+    detector_threshold: float = 0.5
+    model: Path | None = None
+    min_height_px: float = 50.0
+    max_frames: int | None = None
+    time_source: str = "log"
+    chunk_size: int = 4 * 1024 * 1024
+    compression: str = "auto"
+    range_event_m: float = 10.0
+    ttc_event_s: float = 2.0
+    rerun_save: Path | None = None
+    rerun_spawn: bool = False
+    rerun_connect: str | None = None
+    rerun_web: bool = False
+    rerun_web_host: str = "127.0.0.1"
+    rerun_thin: int = 1
+    command_line: str = ""
+    progress: Callable[[str], None] | None = None
+
+
+@dataclass
+class CameraRun:
+    """Per-camera state of one run: its geometry, its tracker and filter, its output channels and counters."""
+
+    channel: CameraChannel
+    camera: CameraModel | None
+    mounting: Mounting | None
+    tracker: Tracker
+    smoother: RangeSmoother
+    events: annotate.EventDetector
+    out_ids: dict[str, int] = field(default_factory=dict)
+    frames: int = 0
+    detections: int = 0
+    skipped: Counter[str] = field(default_factory=Counter)
+    last_time: int | None = None
+
+
+@dataclass
+class RunSummary:
+    """What a run did, printed at its end and stored in the output's metadata."""
+
+    input: str
+    output: str
+    frames: dict[str, int]
+    detections: dict[str, int]
+    skipped: dict[str, dict[str, int]]
+    messages_copied: int
+    events: list[dict]
+    damage: str | None
+    seconds: float
+
+    def to_json(self) -> str:
+        """Return the summary as JSON."""
+        return json.dumps(asdict(self), indent=2)
+
+
+def _camera_for(cfg: RunConfig, src: LogSource, cam: CameraChannel, decoder: decode.MessageDecoder) -> CameraModel | None:
+    """Pick the intrinsics: flags, then the camera file, then the log's calibration channel."""
+    flags = (cfg.fx, cfg.fy, cfg.cx, cfg.cy)
+    if any(v is not None for v in flags):
+        if any(v is None for v in flags):
+            msg = "--fx, --fy, --cx and --cy must be given together"
+            raise UsageError(msg)
+        return CameraModel(0, 0, cfg.fx, cfg.fy, cfg.cx, cfg.cy, frame_id=cam.frame_id, source="--fx/--fy/--cx/--cy")
+    if cfg.camera_file is not None:
+        model, _ = geometry.load_camera_file(cfg.camera_file)
+        if model is not None:
+            return model
+    if cam.calibration_topic is None:
+        return None
+    first = src.first_message(cam.calibration_topic)
+    if first is None:
+        return None
+    schema, channel, message = first
+    obj = decoder.decode(schema, channel, message.data)
+    model = decode.camera_from(obj, schema.name if schema else "", cam.calibration_topic)
+    problem = model.problem()
+    if problem:
+        msg = (
+            f"{cfg.input}: calibration on {cam.calibration_topic} is unusable: {problem}; "
+            "give the intrinsics with --fx --fy --cx --cy or --camera-file"
+        )
+        raise CalibrationError(msg)
+    return model
+
+
+def _static_transforms(src: LogSource, decoder: decode.MessageDecoder) -> list[Transform]:
+    """Collect every transform on /tf_static (they are few, and latched at the start of a recording)."""
+    out: list[Transform] = []
+    for ch in src.channels():
+        if ch.kind == "tf" and ch.topic.endswith("tf_static"):
+            for schema, channel, message in src.topic_messages(ch.topic):
+                obj = decoder.decode(schema, channel, message.data)
+                out.extend(decode.transforms_from(obj, schema.name if schema else "", static=True))
+    return out
+
+
+def _mounting_for(cfg: RunConfig, cam: CameraModel | None, frame_id: str, tfs: list[Transform]) -> Mounting | None:
+    """Pick the mounting: flags, then the camera file, then /tf_static from the ground frame to the camera."""
+    file_mount = None
+    if cfg.camera_file is not None:
+        _, file_mount = geometry.load_camera_file(cfg.camera_file)
+    base = file_mount
+    if base is None and tfs and frame_id:
+        base = geometry.mounting_from_transforms(tfs, cfg.ground_frame, frame_id)
+    if cfg.camera_height is None and base is None:
+        return None
+    height = cfg.camera_height if cfg.camera_height is not None else base.height_m
+    pitch = np.deg2rad(cfg.camera_pitch_deg) if cfg.camera_pitch_deg is not None else (base.pitch_rad if base else 0.0)
+    roll = np.deg2rad(cfg.camera_roll_deg) if cfg.camera_roll_deg is not None else (base.roll_rad if base else 0.0)
+    if not (np.isfinite(height) and 0.0 < height < 100.0):
+        msg = f"camera height {height} m is not plausible; pass --camera-height in metres"
+        raise UsageError(msg)
+    source = "flags" if cfg.camera_height is not None else (base.source if base else "")
+    return Mounting(height_m=float(height), pitch_rad=float(pitch), roll_rad=float(roll), source=source)
+
+
+def _register_outputs(out: OutputLog, cr: CameraRun) -> None:
+    """Add pedlog's channels for one camera (schemas are registered once by the sink)."""
+    base = cr.channel.topic.rstrip("/")
+    ped_name, ped_schema = "pedlog.PedestrianArray", annotate.load_schema("pedlog.PedestrianArray")
+    ann_name, ann_schema = annotate.image_annotations_schema()
+    rng_name, rng_schema = "pedlog.TrackRanges", annotate.load_schema("pedlog.TrackRanges")
+    meta = {"image_topic": cr.channel.topic}
+    cr.out_ids["pedestrians"] = out.add_channel(f"{base}/pedlog/pedestrians", "json", ped_name, "jsonschema", ped_schema, meta)
+    cr.out_ids["annotations"] = out.add_channel(f"{base}/pedlog/annotations", "protobuf", ann_name, "protobuf", ann_schema, meta)
+    cr.out_ids["ranges"] = out.add_channel(f"{base}/pedlog/ranges", "json", rng_name, "jsonschema", rng_schema, meta)
+
+
+def _process(
+    frame: Frame, cr: CameraRun, detector: Detector, feet_rows: Callable[[float], tuple[float, float]] | None, t: int
+) -> Detections:
+    """Run detection, range, tracking and smoothing on one frame."""
+    dets = detector.detect(frame.image, feet_rows)
+    if cr.camera is not None and cr.mounting is not None:
+        dets = geometry.estimate_range(dets, cr.camera, cr.mounting, (frame.image.shape[1], frame.image.shape[0]))
+    dets = cr.tracker.update(dets, t)
+    return cr.smoother.update(dets, t)
+
+
+def run(cfg: RunConfig) -> RunSummary:
+    """Process one log end to end and return what happened; raises PedlogError for a user's mistake."""
+    if cfg.time_source not in TIME_SOURCES:
+        msg = f"--time-source must be one of {', '.join(TIME_SOURCES)}, not {cfg.time_source!r}"
+        raise UsageError(msg)
+    t_start = time.perf_counter()
+    say = cfg.progress or (lambda _s: None)
+    decoder = decode.MessageDecoder()
+    with LogSource(cfg.input) as src:
+        cams = src.cameras(cfg.topics)
+        if not cams:
+            msg = f"{cfg.input}: no camera channels (sensor_msgs Image/CompressedImage or foxglove RawImage/CompressedImage) found; see `pedlog info {cfg.input}`"
+            raise InputError(msg)
+        tfs = _static_transforms(src, decoder)
+        runs: dict[int, CameraRun] = {}
+        for cam in cams:
+            model = _camera_for(cfg, src, cam, decoder)
+            if model is None:
+                msg = (
+                    f"{cfg.input}: camera channel {cam.topic} has no calibration (no camera_info / calibration channel "
+                    "found); give --fx --fy --cx --cy or --camera-file"
+                )
+                raise CalibrationError(msg)
+            mounting = _mounting_for(cfg, model, cam.frame_id or model.frame_id, tfs)
+            if mounting is None:
+                msg = (
+                    f"{cfg.input}: no mounting for camera {cam.topic} (frame {cam.frame_id or '?'}): no /tf_static "
+                    f"from {cfg.ground_frame}; give --camera-height (m) and --camera-pitch (deg) or --camera-file"
+                )
+                raise CalibrationError(msg)
+            runs[cam.channel_id] = CameraRun(
+                cam, model, mounting, Tracker(), RangeSmoother(),
+                annotate.EventDetector(range_threshold_m=cfg.range_event_m, ttc_threshold_s=cfg.ttc_event_s),
+            )
+        detector = Detector(cfg.model, threshold=cfg.detector_threshold, min_height_px=cfg.min_height_px)
+        viz = _open_viz(cfg)
+        copied = 0
+        try:
+            with OutputLog(
+                cfg.output, force=cfg.force, input_path=cfg.input, chunk_size=cfg.chunk_size,
+                compression=cfg.compression, image_payload=_payload_kind(cams),
+            ) as out:
+                for cr in runs.values():
+                    _register_outputs(out, cr)
+                events_id = out.add_channel(
+                    "/pedlog/events", "json", "pedlog.Event", "jsonschema", annotate.load_schema("pedlog.Event")
+                )
+                for schema, channel, message in src.messages():
+                    out.copy_message(channel, message, schema)
+                    copied += 1
+                    cr = runs.get(channel.id)
+                    if cr is None or (cfg.max_frames is not None and cr.frames >= cfg.max_frames):
+                        continue
+                    try:
+                        obj = decoder.decode(schema, channel, message.data)
+                        frame = decode.frame_from(
+                            cr.channel.kind, obj, channel.topic, message.log_time, message.publish_time, cr.frames
+                        )
+                    except DecodeError as err:
+                        cr.skipped[str(err)] += 1
+                        continue
+                    t = frame.time(cfg.time_source)
+                    if cr.last_time is not None and t <= cr.last_time:
+                        cr.skipped[f"{channel.topic}: {cfg.time_source} time did not advance (went backwards or repeated)"] += 1
+                        continue
+                    cr.last_time = t
+                    rows = None
+                    if cr.mounting is not None:
+                        rows = functools.partial(geometry.feet_rows, cr.camera, cr.mounting)
+                    dets = _process(frame, cr, detector, rows, t)
+                    cr.frames += 1
+                    cr.detections += len(dets)
+                    lt, pt = message.log_time, message.publish_time
+                    out.write(cr.out_ids["pedestrians"], lt, pt, annotate.encode_json(annotate.pedestrian_array(frame, dets, t)))
+                    out.write(cr.out_ids["annotations"], lt, pt, annotate.image_annotations(frame, dets, t))
+                    out.write(cr.out_ids["ranges"], lt, pt, annotate.range_series(frame, dets, t))
+                    for ev in cr.events.update(frame, dets, t):
+                        out.write(events_id, lt, pt, annotate.encode_json(ev))
+                    if viz is not None:
+                        viz.log_frame(frame, dets, t)
+                    if cr.frames % 50 == 0:
+                        say(f"{channel.topic}: {cr.frames} frames")
+                summary = RunSummary(
+                    input=str(cfg.input),
+                    output=str(cfg.output),
+                    frames={cr.channel.topic: cr.frames for cr in runs.values()},
+                    detections={cr.channel.topic: cr.detections for cr in runs.values()},
+                    skipped={cr.channel.topic: dict(cr.skipped) for cr in runs.values() if cr.skipped},
+                    messages_copied=copied,
+                    events=[e for cr in runs.values() for e in cr.events.summary],
+                    damage=src.damage,
+                    seconds=time.perf_counter() - t_start,
+                )
+                out.add_metadata("pedlog", _metadata(cfg, detector, runs, summary))
+        finally:
+            if viz is not None:
+                viz.close()
+    return summary
+
+
+def _payload_kind(cams: list[CameraChannel]) -> str:
+    """Tell the sink whether the bulk of the log is already-compressed images (then chunks are not compressed)."""
+    return "compressed" if all(c.kind == "compressed_image" for c in cams) else "raw"
+
+
+def _metadata(cfg: RunConfig, detector: Detector, runs: dict[int, CameraRun], summary: RunSummary) -> dict[str, str]:
+    """Build the metadata record: version, model, camera parameters used, command line, events, skips."""
+    cams = {
+        cr.channel.topic: {"camera": asdict(cr.camera) if cr.camera else None, "mounting": asdict(cr.mounting) if cr.mounting else None}
+        for cr in runs.values()
+    }
+    return {
+        "pedlog_version": __version__,
+        "model_name": detector.name,
+        "model_sha256": detector.sha256,
+        "detector_threshold": str(cfg.detector_threshold),
+        "time_source": cfg.time_source,
+        "cameras": json.dumps(cams, default=float),
+        "command_line": cfg.command_line or shlex.join(sys.argv),
+        "events": json.dumps(summary.events),
+        "skipped": json.dumps(summary.skipped),
+        "damage": summary.damage or "",
+    }
+
+
+def _open_viz(cfg: RunConfig):  # noqa: ANN202 - viz is imported lazily so rerun loads only when asked for
+    """Open the rerun sinks the run asked for, or return None."""
+    if not (cfg.rerun_save or cfg.rerun_spawn or cfg.rerun_connect or cfg.rerun_web):
+        return None
+    from pedlog.viz import RerunSink
+
+    return RerunSink(
+        save=cfg.rerun_save, spawn=cfg.rerun_spawn, connect=cfg.rerun_connect, serve_web=cfg.rerun_web,
+        web_host=cfg.rerun_web_host, thin=cfg.rerun_thin,
+    )

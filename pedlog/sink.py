@@ -1,0 +1,290 @@
+"""The output MCAP: every input record copied unchanged, plus pedlog's own channels.
+
+The log is written to a hidden temporary file beside the output and renamed onto the output name only when it was
+finished without error, so a crash, Ctrl-C or full disk never leaves a half-written log under the name asked for.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from types import TracebackType
+from typing import IO
+
+from mcap.records import Attachment, Channel, Message, Schema
+from mcap.writer import CompressionType, IndexType, Writer
+
+from pedlog.errors import OutputError
+
+COMPRESSIONS = ("auto", "none", "lz4", "zstd")
+_COMPRESSION_TYPES = {"none": CompressionType.NONE, "lz4": CompressionType.LZ4, "zstd": CompressionType.ZSTD}
+TEMP_SUFFIX = ".pedlog-tmp"
+
+
+def temp_path_for(path: str | os.PathLike[str]) -> Path:
+    """Return the temporary file an output is written to before it is renamed: `.NAME.pedlog-tmp` beside it."""
+    p = Path(path)
+    return p.with_name(f".{p.name}{TEMP_SUFFIX}")
+
+
+def resolve_compression(compression: str, image_payload: str | None) -> str:
+    """Return the chunk compression to use: "auto" means none for JPEG/PNG payloads (they do not shrink), else lz4."""
+    if compression not in COMPRESSIONS:
+        msg = f"compression must be one of {', '.join(COMPRESSIONS)}, not {compression!r}"
+        raise OutputError(msg)
+    if compression != "auto":
+        return compression
+    return "none" if image_payload == "compressed" else "lz4"
+
+
+class OutputLog:
+    """An output MCAP being written; use as a context manager, the file appears under its name on a clean exit."""
+
+    def __init__(
+        self,
+        path: str | os.PathLike[str],
+        *,
+        force: bool = False,
+        input_path: str | os.PathLike[str] | None = None,
+        chunk_size: int = 4 * 1024 * 1024,
+        compression: str = "auto",
+        image_payload: str | None = None,
+        profile: str = "",
+    ) -> None:
+        self.path = Path(path)
+        self.temp_path = temp_path_for(self.path)
+        self.compression = resolve_compression(compression, image_payload)
+        self.chunk_size = int(chunk_size)
+        self.profile = profile
+        self.messages_written = 0
+        # A temp file that a killed earlier run (SIGKILL, power loss) left behind; it is removed when writing starts.
+        self.stale_temp: Path | None = self.temp_path if (self.temp_path.exists() or self.temp_path.is_symlink()) else None
+        self._file: IO[bytes] | None = None
+        self._writer: Writer | None = None
+        self._schema_ids: dict[int, int] = {}  # input schema id -> output schema id
+        self._channel_ids: dict[int, int] = {}  # input channel id -> output channel id
+        self._schema_by_content: dict[tuple[str, str, bytes], int] = {}
+        self._check_paths(force, input_path)
+
+    def _check_paths(self, force: bool, input_path: str | os.PathLike[str] | None) -> None:
+        """Refuse an output that is the input, a folder, inside a missing folder, or exists without force."""
+        p = self.path
+        if self.chunk_size <= 0:
+            msg = f"chunk size must be positive, not {self.chunk_size}"
+            raise OutputError(msg)
+        if p.is_dir():
+            msg = f"{p}: is a directory; give a file name for the output log"
+            raise OutputError(msg)
+        if input_path is not None and _same_file(p, Path(input_path)):
+            msg = f"{p}: is the input log itself; give a different output path (pedlog never modifies its input)"
+            raise OutputError(msg)
+        if not p.parent.is_dir():
+            msg = f"{p}: folder {p.parent} does not exist; create it or choose another output path"
+            raise OutputError(msg)
+        if (p.exists() or p.is_symlink()) and not force:
+            msg = f"{p}: output exists; pass --force to overwrite it"
+            raise OutputError(msg)
+
+    # -- lifecycle --------------------------------------------------------------------------------------------------
+
+    def open(self) -> OutputLog:
+        """Start writing to the temporary file (removing one a killed run left behind)."""
+        if self.temp_path.exists() or self.temp_path.is_symlink():
+            self.stale_temp = self.temp_path
+            try:
+                self.temp_path.unlink()
+            except OSError as err:
+                msg = f"{self.temp_path}: cannot remove the stale temporary file of an earlier run: {err.strerror or err}"
+                raise OutputError(msg) from err
+        try:
+            # "xb": never follow something that appeared under the temp name since the check above
+            self._file = open(self.temp_path, "xb")  # noqa: SIM115 - closed in close()/abort()
+            self._writer = Writer(
+                self._file,
+                chunk_size=self.chunk_size,
+                compression=_COMPRESSION_TYPES[self.compression],
+                index_types=IndexType.ALL,
+                repeat_channels=True,
+                repeat_schemas=True,
+                use_chunking=True,
+                use_statistics=True,
+                use_summary_offsets=True,
+            )
+            self._writer.start(profile=self.profile, library="pedlog")
+        except OSError as err:
+            self._fail(err)
+        return self
+
+    def close(self) -> None:
+        """Finish the log, fsync it and rename it onto the output name."""
+        if self._writer is None or self._file is None:
+            return
+        try:
+            self._writer.finish()
+            self._file.flush()
+            os.fsync(self._file.fileno())
+            self._file.close()
+            self._file = None
+            self._writer = None
+            os.replace(self.temp_path, self.path)
+            _fsync_dir(self.path.parent)
+        except OSError as err:
+            self._fail(err)
+
+    def abort(self) -> None:
+        """Drop the partial output: close and delete the temporary file."""
+        self._writer = None
+        if self._file is not None:
+            try:
+                self._file.close()
+            except OSError:
+                pass  # the file is being thrown away; a failing close changes nothing
+            self._file = None
+        try:
+            self.temp_path.unlink()
+        except FileNotFoundError:
+            pass
+        except OSError:
+            pass  # best effort: the next run names and removes it as stale_temp
+
+    def _fail(self, err: OSError) -> None:
+        """Drop the partial output and raise OutputError naming the path."""
+        self.abort()
+        reason = err.strerror or str(err)
+        msg = f"{self.path}: cannot write the output log: {reason}; free disk space or choose another output path"
+        raise OutputError(msg) from err
+
+    def __enter__(self) -> OutputLog:
+        return self.open()
+
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        if exc_type is None:
+            self.close()
+        else:  # any exception, KeyboardInterrupt included: never leave a partial log behind
+            self.abort()
+
+    def _w(self) -> Writer:
+        if self._writer is None:
+            msg = f"{self.path}: the output log is not open (use `with OutputLog(...) as out:`)"
+            raise OutputError(msg)
+        return self._writer
+
+    # -- copying input records --------------------------------------------------------------------------------------
+
+    def copy_schema(self, schema: Schema | None) -> int:
+        """Register an input schema once (name, encoding and data unchanged) and return its output id; None -> 0."""
+        if schema is None:
+            return 0
+        sid = self._schema_ids.get(schema.id)
+        if sid is None:
+            sid = self._register_schema(schema.name, schema.encoding, bytes(schema.data))
+            self._schema_ids[schema.id] = sid
+        return sid
+
+    def copy_channel(self, channel: Channel, schema: Schema | None) -> int:
+        """Register an input channel once (topic, encoding and metadata unchanged) and return its output id."""
+        cid = self._channel_ids.get(channel.id)
+        if cid is None:
+            if channel.schema_id and (schema is None or schema.id != channel.schema_id):
+                msg = f"copy_channel({channel.topic}): give the channel's schema {channel.schema_id}"
+                raise ValueError(msg)
+            sid = self.copy_schema(schema)
+            try:
+                cid = self._w().register_channel(channel.topic, channel.message_encoding, sid, dict(channel.metadata))
+            except OSError as err:
+                self._fail(err)
+            self._channel_ids[channel.id] = cid
+        return cid
+
+    def copy_message(self, channel: Channel, message: Message, schema: Schema | None = None) -> None:
+        """Write an input message unchanged (data, log_time, publish_time, sequence) on its copied channel."""
+        cid = self._channel_ids.get(channel.id)
+        if cid is None:
+            cid = self.copy_channel(channel, schema)
+        self.write(cid, message.log_time, message.publish_time, message.data, message.sequence)
+
+    def add_attachment(self, attachment: Attachment) -> None:
+        """Copy an input attachment unchanged."""
+        try:
+            self._w().add_attachment(
+                create_time=attachment.create_time, log_time=attachment.log_time, name=attachment.name,
+                media_type=attachment.media_type, data=attachment.data,
+            )
+        except OSError as err:
+            self._fail(err)
+
+    def add_metadata(self, name: str, data: dict[str, str]) -> None:
+        """Write a metadata record (string keys and values)."""
+        try:
+            self._w().add_metadata(name, {str(k): str(v) for k, v in data.items()})
+        except OSError as err:
+            self._fail(err)
+
+    # -- pedlog's own channels --------------------------------------------------------------------------------------
+
+    def add_channel(
+        self,
+        topic: str,
+        message_encoding: str,
+        schema_name: str,
+        schema_encoding: str,
+        schema_data: bytes | str,
+        metadata: dict[str, str] | None = None,
+    ) -> int:
+        """Register one of pedlog's channels (its schema only once per content) and return its id."""
+        data = schema_data.encode() if isinstance(schema_data, str) else bytes(schema_data)
+        sid = self._register_schema(schema_name, schema_encoding, data)
+        try:
+            return self._w().register_channel(topic, message_encoding, sid, dict(metadata or {}))
+        except OSError as err:
+            self._fail(err)
+            raise  # unreachable: _fail raises
+
+    def write(self, channel_id: int, log_time: int, publish_time: int, data: bytes, sequence: int = 0) -> None:
+        """Write one message on an output channel."""
+        try:
+            self._w().add_message(channel_id, log_time=log_time, data=data, publish_time=publish_time, sequence=sequence)
+        except OSError as err:
+            self._fail(err)
+        self.messages_written += 1
+
+    def _register_schema(self, name: str, encoding: str, data: bytes) -> int:
+        """Register a schema unless one with the same name, encoding and data already is; return its id."""
+        key = (name, encoding, data)
+        sid = self._schema_by_content.get(key)
+        if sid is None:
+            try:
+                sid = self._w().register_schema(name, encoding, data)
+            except OSError as err:
+                self._fail(err)
+            self._schema_by_content[key] = sid
+        return sid
+
+
+def _same_file(a: Path, b: Path) -> bool:
+    """Say whether two paths name the same file (through symlinks and hard links too)."""
+    try:
+        if a.exists() and b.exists():
+            return os.path.samefile(a, b)
+    except OSError:
+        pass
+    return a.resolve() == b.resolve()
+
+
+def _fsync_dir(folder: Path) -> None:
+    """Make a rename durable (POSIX); ignored where folders cannot be opened."""
+    try:
+        fd = os.open(folder, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass  # some filesystems refuse fsync on a folder; the rename itself already happened
+    finally:
+        os.close(fd)
+
+
+__all__ = ["COMPRESSIONS", "TEMP_SUFFIX", "OutputLog", "resolve_compression", "temp_path_for"]

@@ -1,0 +1,183 @@
+"""Per-track range smoothing: one filterpy Kalman filter per track, constant velocity on the ground plane.
+
+State x = [x, z, vx, vz] (lateral right and forward position in m, their rates in m/s) in the camera's level frame.
+Each frame every filter is predicted over the real dt since its last step (F and Q rebuilt from dt), then updated with
+the track's position (R from the detection's radial and lateral sigmas) or with None when the track was not seen.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from filterpy.common import Q_discrete_white_noise
+from filterpy.kalman import KalmanFilter
+
+from pedlog.types import Detections
+
+# Measurement function H (2, 4): the detection measures position only, z = H x = [x, z].
+_H = np.array([[1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0]])
+
+
+@dataclass
+class _TrackFilter:
+    kf: KalmanFilter
+    t_ns: int  # time the filter state refers to
+    last_seen_ns: int  # time of its last accepted or rejected measurement
+    rejected: int = 0  # measurements rejected in a row by the innovation gate
+
+
+def transition(dt: float) -> np.ndarray:
+    """Return the constant-velocity state transition F (4, 4) over dt seconds: position += velocity * dt."""
+    f = np.eye(4)
+    f[0, 2] = f[1, 3] = dt
+    return f
+
+
+def process_noise(dt: float, accel_sigma_mps2: float) -> np.ndarray:
+    """Return Q (4, 4) for white acceleration of sigma accel_sigma_mps2 over dt, state order [x, z, vx, vz].
+
+    Per axis Q = var * [[dt^4/4, dt^3/2], [dt^3/2, dt^2]] (piecewise white acceleration, Bar-Shalom p. 274).
+    """
+    return Q_discrete_white_noise(dim=2, dt=dt, var=accel_sigma_mps2**2, block_size=2, order_by_dim=False)
+
+
+def measurement_noise(position: np.ndarray, radial_sigma: float, lateral_sigma: float) -> np.ndarray:
+    """Return R (2, 2) in (x, z) for a position (2,) known to radial_sigma along its ray and lateral_sigma across."""
+    r = float(np.hypot(position[0], position[1]))
+    u_r = np.array([position[0], position[1]]) / r if r > 1e-9 else np.array([0.0, 1.0])  # unit radial (2,)
+    u_l = np.array([u_r[1], -u_r[0]])  # unit lateral (2,)
+    # R = s_r^2 u_r u_r^T + s_l^2 u_l u_l^T: the range error lies along the ray, the bearing error across it.
+    return radial_sigma**2 * np.outer(u_r, u_r) + lateral_sigma**2 * np.outer(u_l, u_l)
+
+
+class RangeSmoother:
+    """Smooth each track's ground position; report its range, range sigma, range rate and time to contact."""
+
+    def __init__(
+        self,
+        *,
+        accel_sigma_mps2: float = 1.5,
+        init_velocity_sigma_mps: float = 3.0,
+        bearing_sigma_rad: float = 0.005,
+        min_sigma_m: float = 0.05,
+        max_age_s: float = 1.5,
+        gate_nis: float = 25.0,
+        max_rejected: int = 3,
+        min_closing_speed_mps: float = 0.1,
+    ) -> None:
+        """Set the process noise, the start-up velocity sigma, the lateral error used when dets carry none, the
+        innovation gate (NIS above gate_nis is skipped, max_rejected in a row restarts the filter), how long a
+        filter outlives its last measurement, and the closing speed below which ttc_s is NaN."""
+        self.accel_sigma_mps2 = float(accel_sigma_mps2)
+        self.init_velocity_sigma_mps = float(init_velocity_sigma_mps)
+        self.bearing_sigma_rad = float(bearing_sigma_rad)
+        self.min_sigma_m = float(min_sigma_m)
+        self.max_age_s = float(max_age_s)
+        self.gate_nis = float(gate_nis)
+        self.max_rejected = int(max_rejected)
+        self.min_closing_speed_mps = float(min_closing_speed_mps)
+        self._filters: dict[int, _TrackFilter] = {}
+
+    @property
+    def track_ids(self) -> list[int]:
+        """Return the ids of the tracks that have a filter now."""
+        return list(self._filters)
+
+    def drop(self, track_ids: list[int]) -> None:
+        """Forget the filters of these tracks (e.g. Tracker.removed_ids)."""
+        for tid in track_ids:
+            self._filters.pop(int(tid), None)
+
+    def _new_filter(self, z: np.ndarray, r: np.ndarray, t_ns: int) -> _TrackFilter:
+        kf = KalmanFilter(dim_x=4, dim_z=2)
+        kf.x = np.array([z[0], z[1], 0.0, 0.0])  # state (4,): start at the measurement, at rest
+        kf.P = np.zeros((4, 4))  # covariance (4, 4): the position as measured, velocity unknown
+        kf.P[:2, :2] = r
+        kf.P[2, 2] = kf.P[3, 3] = self.init_velocity_sigma_mps**2
+        kf.H = _H.copy()  # (2, 4)
+        kf.R = r.copy()  # (2, 2), replaced on every update
+        return _TrackFilter(kf, int(t_ns), int(t_ns))
+
+    def update(self, dets: Detections, t_ns: int) -> Detections:
+        """Return dets with track_range_m, track_range_sigma_m, range_rate_mps (negative = closing), ttc_s (n,).
+
+        Needs track_id, position_m and range_sigma_m; NaN for detections without a track id or a filter.
+        """
+        n = len(dets)
+        out = {k: np.full(n, np.nan) for k in ("track_range_m", "track_range_sigma_m", "range_rate_mps", "ttc_s")}
+        ids = dets.track_id if dets.track_id is not None else np.full(n, -1, np.int64)
+        pos = dets.position_m if dets.position_m is not None else np.full((n, 2), np.nan)
+        sig = dets.range_sigma_m if dets.range_sigma_m is not None else np.full(n, np.nan)
+        lat = dets.extra.get("lateral_sigma_m")
+        if lat is None and dets.range_m is not None:
+            lat = np.asarray(dets.range_m, dtype=np.float64) * self.bearing_sigma_rad
+        elif lat is None:
+            lat = np.hypot(pos[:, 0], pos[:, 1]) * self.bearing_sigma_rad
+
+        # 1. This frame's measurement per track id: position z (2,) and its R (2, 2).
+        measured: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        rows: dict[int, list[int]] = {}
+        for i in range(n):
+            tid = int(ids[i])
+            if tid < 0:
+                continue
+            rows.setdefault(tid, []).append(i)
+            z = np.asarray(pos[i], dtype=np.float64)
+            s_r, s_l = float(sig[i]), float(lat[i])
+            if not (np.all(np.isfinite(z)) and np.isfinite(s_r) and np.isfinite(s_l)) or tid in measured:
+                continue  # no usable position (or a second detection of one track: keep the first)
+            s_r, s_l = max(s_r, self.min_sigma_m), max(s_l, self.min_sigma_m)
+            measured[tid] = (z, measurement_noise(z, s_r, s_l))
+
+        # 2. Predict every filter to t_ns, then update with its measurement or with None.
+        for tid, tf in self._filters.items():
+            dt = max((t_ns - tf.t_ns) * 1e-9, 0.0)  # a timestamp going backwards holds the state still
+            tf.kf.predict(F=transition(dt), Q=process_noise(dt, self.accel_sigma_mps2))
+            tf.t_ns = max(int(t_ns), tf.t_ns)
+            if tid not in measured:
+                tf.kf.update(None)
+                continue
+            z, r = measured[tid]
+            # Innovation y = z - H x, S = H P H^T + R; NIS = y^T S^-1 y is chi-square with 2 dof for a good fit.
+            y = z - _H @ tf.kf.x
+            s = _H @ tf.kf.P @ _H.T + r
+            nis = float(y @ np.linalg.solve(s, y))
+            tf.last_seen_ns = int(t_ns)
+            if nis > self.gate_nis and tf.rejected < self.max_rejected:
+                tf.rejected += 1
+                tf.kf.update(None)  # an outlier (bad foot point, a swap): coast on the prediction
+                continue
+            if nis > self.gate_nis:  # the filter, not the measurements, is wrong: start again from here
+                self._filters[tid] = self._new_filter(z, r, t_ns)
+                continue
+            tf.rejected = 0
+            tf.kf.update(z, R=r)
+
+        # 3. New tracks start a filter at their first usable measurement.
+        for tid, (z, r) in measured.items():
+            if tid not in self._filters:
+                self._filters[tid] = self._new_filter(z, r, t_ns)
+
+        # 4. Drop filters of tracks not seen for max_age_s (dead in the tracker, or never coming back).
+        for tid in [k for k, tf in self._filters.items() if (t_ns - tf.last_seen_ns) * 1e-9 > self.max_age_s]:
+            del self._filters[tid]
+
+        # 5. Report range r = |(x, z)|, its sigma sqrt(J P J^T) with J = (x/r, z/r, 0, 0), rate dr/dt = (x vx + z vz)/r.
+        for tid, idx in rows.items():
+            tf = self._filters.get(tid)
+            if tf is None:
+                continue
+            x, zf, vx, vz = (float(v) for v in tf.kf.x)
+            rng = float(np.hypot(x, zf))
+            if rng < 1e-9:
+                continue
+            jac = np.array([x / rng, zf / rng, 0.0, 0.0])
+            rate = (x * vx + zf * vz) / rng
+            ttc = rng / -rate if -rate >= self.min_closing_speed_mps else np.nan
+            for i in idx:
+                out["track_range_m"][i] = rng
+                out["track_range_sigma_m"][i] = float(np.sqrt(max(jac @ tf.kf.P @ jac, 0.0)))
+                out["range_rate_mps"][i] = rate
+                out["ttc_s"][i] = ttc
+        return dets.with_fields(**out)

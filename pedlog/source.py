@@ -1,0 +1,700 @@
+"""Open an MCAP log read-only: its channels, camera and calibration channels, and its raw messages in log-time order.
+
+Indexed logs are read through mcap's SeekingReader (log-time order, one chunk or a few in memory at a time). Logs
+without a usable summary (unindexed, or cut off when the recorder was killed) are read by a linear scan in file order
+that stops at the first damaged record and says in `LogSource.damage` where it stopped and what was recovered.
+Record and chunk sizes are checked against the file size and a limit before anything is allocated, because a
+corrupted length field must not turn into a multi-gigabyte read.
+"""
+
+from __future__ import annotations
+
+import io
+import os
+import struct
+import zlib
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import IO, Any
+
+import lz4.frame
+import zstandard
+from mcap.exceptions import McapError
+from mcap.reader import make_reader
+from mcap.records import Attachment, Channel, Message, Metadata, Schema, Statistics
+from mcap.summary import Summary
+
+from pedlog.decode import MessageDecoder, classify
+from pedlog.errors import InputError
+
+MAGIC = b"\x89MCAP0\r\n"
+MAX_RECORD_BYTES = 1 << 30  # a single record or a chunk's uncompressed data larger than 1 GiB is taken as corruption
+_FOOTER_LEN = 9 + 20  # opcode + length + summary_start, summary_offset_start, summary_crc
+_OP_HEADER, _OP_FOOTER, _OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE, _OP_CHUNK = 0x01, 0x02, 0x03, 0x04, 0x05, 0x06
+_OP_MESSAGE_INDEX, _OP_ATTACHMENT, _OP_METADATA, _OP_DATA_END = 0x07, 0x09, 0x0C, 0x0F
+_OP_NAMES = {
+    0x01: "header", 0x02: "footer", 0x03: "schema", 0x04: "channel", 0x05: "message", 0x06: "chunk",
+    0x07: "message index", 0x08: "chunk index", 0x09: "attachment", 0x0A: "attachment index", 0x0B: "statistics",
+    0x0C: "metadata", 0x0D: "metadata index", 0x0E: "summary offset", 0x0F: "data end",
+}
+_COMPRESSIONS = ("", "lz4", "zstd")
+# What a damaged byte stream makes mcap, struct, lz4 and zstandard raise; all of it becomes `damage` or InputError.
+_READ_ERRORS = (
+    McapError, ValueError, struct.error, EOFError, KeyError, IndexError, RuntimeError, MemoryError,
+    zstandard.ZstdError, UnicodeDecodeError,
+)
+_CAMERA_KINDS = ("image", "compressed_image")
+_SIBLING_CALIBRATION = ("camera_info", "calibration")
+
+@dataclass
+class ChannelSummary:
+    """One channel of the log: what it carries, how many messages and over which log times (ns)."""
+
+    channel_id: int
+    topic: str
+    message_encoding: str
+    schema_name: str
+    schema_encoding: str
+    message_count: int
+    first_log_time: int
+    last_log_time: int
+    kind: str | None = None
+
+    @property
+    def rate_hz(self) -> float:
+        """Return the mean message rate over the channel's span, 0.0 when it cannot be told."""
+        span = self.last_log_time - self.first_log_time
+        if self.message_count < 2 or span <= 0:
+            return 0.0
+        return (self.message_count - 1) / (span / 1e9)
+
+
+@dataclass
+class CameraChannel:
+    """An image channel pedlog can run on, with the calibration channel paired to it."""
+
+    topic: str
+    channel_id: int
+    kind: str  # "image" | "compressed_image"
+    calibration_topic: str | None = None
+    frame_id: str = ""
+
+
+class _Damage(Exception):
+    """Internal: the byte stream stops making sense here (offset and what is wrong)."""
+
+    def __init__(self, offset: int, what: str) -> None:
+        super().__init__(what)
+        self.offset = offset
+        self.what = what
+
+
+class _GuardedFile:
+    """A read-only file view that refuses reads longer than the limit or than what is left of the file.
+
+    mcap's readers call `read(length)` with lengths taken from the file; a buffered read allocates that many bytes
+    before it finds out the file is shorter, so a corrupted length must be refused here first.
+    """
+
+    def __init__(self, f: IO[bytes], size: int, limit: int) -> None:
+        self._f = f
+        self._size = size
+        self._limit = limit
+
+    def read(self, n: int | None = -1) -> bytes:
+        """Read n bytes, refusing an implausible n."""
+        pos = self._f.tell()
+        if n is None or n < 0:
+            n = self._size - pos
+        if n > self._limit or n > self._size - pos:
+            msg = f"a record at byte {pos} claims {n} bytes, but only {self._size - pos} are left in the file"
+            raise McapError(msg)
+        return self._f.read(n)
+
+    def seek(self, offset: int, whence: int = io.SEEK_SET) -> int:
+        """Seek like the underlying file."""
+        return self._f.seek(offset, whence)
+
+    def tell(self) -> int:
+        """Return the position."""
+        return self._f.tell()
+
+    def seekable(self) -> bool:
+        """Say it can seek."""
+        return True
+
+
+class LogSource:
+    """An MCAP log opened read-only. Use as a context manager; `damage` is set when reading hit a damaged part."""
+
+    def __init__(self, path: str | os.PathLike[str], *, max_record_bytes: int = MAX_RECORD_BYTES) -> None:
+        self.path = Path(path)
+        self.damage: str | None = None
+        self.scan_reason: str | None = None  # why the log is read by linear scan instead of through its index
+        self._limit = max_record_bytes
+        self._file: IO[bytes] | None = None
+        self._summary: Summary | None = None
+        self._channels: list[ChannelSummary] | None = None
+        self._frame_ids: dict[str, str] = {}  # topic -> frame_id of its first message
+        self._open()
+
+    # -- opening ----------------------------------------------------------------------------------------------------
+
+    def _open(self) -> None:
+        """Open the file, check the magic and decide between indexed reading and a linear scan."""
+        p = self.path
+        if p.is_dir():
+            msg = f"{p}: is a directory, not an MCAP file; give the .mcap file itself (a rosbag2 folder holds one)"
+            raise InputError(msg)
+        try:
+            self._file = open(p, "rb")  # noqa: SIM115 - closed in close()
+        except FileNotFoundError as err:
+            msg = f"{p}: no such file; check the path"
+            raise InputError(msg) from err
+        except PermissionError as err:
+            msg = f"{p}: permission denied; make the file readable (pedlog only reads it)"
+            raise InputError(msg) from err
+        except OSError as err:
+            msg = f"{p}: cannot open: {err.strerror or err}"
+            raise InputError(msg) from err
+        self._size = os.fstat(self._file.fileno()).st_size
+        head = self._file.read(len(MAGIC))
+        if self._size == 0:
+            self.close()
+            msg = f"{p}: file is empty (0 bytes); the recording wrote nothing, use another log"
+            raise InputError(msg)
+        if head != MAGIC:
+            self.close()
+            msg = f"{p}: not an MCAP file (wrong magic bytes at its start); give a .mcap log (convert a ROS 1 bag with `mcap convert`)"
+            raise InputError(msg)
+        try:
+            self._summary, self.scan_reason = self._read_summary()
+        except BaseException:
+            self.close()
+            raise
+
+    def _read_summary(self) -> tuple[Summary | None, str | None]:
+        """Return the validated summary, or None and why the log must be scanned instead."""
+        f = self._file
+        assert f is not None
+        if self._size < 2 * len(MAGIC) + _FOOTER_LEN:
+            return None, "the file is too short to hold a footer (cut off)"
+        f.seek(self._size - len(MAGIC) - _FOOTER_LEN)
+        tail = f.read(_FOOTER_LEN + len(MAGIC))
+        opcode, length, summary_start, _summary_offset_start, _crc = struct.unpack("<BQQQI", tail[:_FOOTER_LEN])
+        if tail[_FOOTER_LEN:] != MAGIC or opcode != _OP_FOOTER or length != 20:
+            return None, "no footer at the end of the file (the recording was cut off)"
+        if summary_start == 0:
+            return None, "the log has no summary section"
+        if summary_start >= self._size:
+            return None, f"the footer points at a summary beyond the end of the file (byte {summary_start})"
+        f.seek(0)  # SeekingReader checks the magic wherever the file stands
+        try:
+            summary = make_reader(_GuardedFile(f, self._size, self._limit)).get_summary()
+        except _READ_ERRORS as err:
+            return None, f"its summary section is unreadable ({err})"
+        if summary is None or not summary.chunk_indexes:
+            # Without chunk indexes mcap would sort every message in memory; the scan streams them instead.
+            return None, "the log has no chunk index"
+        problem = self._check_chunk_indexes(summary)
+        if problem:
+            return None, problem
+        return summary, None
+
+    def _check_chunk_indexes(self, summary: Summary) -> str | None:
+        """Return what is wrong with the summary's chunk indexes and the chunks they point at, or None."""
+        f = self._file
+        assert f is not None
+        for ci in summary.chunk_indexes:
+            end = ci.chunk_start_offset + ci.chunk_length
+            if ci.chunk_start_offset < len(MAGIC) or end > self._size:
+                return f"a chunk index points outside the file (bytes {ci.chunk_start_offset}..{end})"
+            if ci.uncompressed_size > self._limit or ci.chunk_length > self._limit + 1024:
+                return f"the chunk at byte {ci.chunk_start_offset} claims {ci.uncompressed_size} uncompressed bytes"
+            if ci.compression not in _COMPRESSIONS:
+                msg = (
+                    f"{self.path}: chunk compression {ci.compression!r} is not supported (lz4, zstd or none); "
+                    f"recompress the log with `mcap recompress`"
+                )
+                raise InputError(msg)
+            f.seek(ci.chunk_start_offset)
+            head = f.read(9 + 28)
+            if len(head) < 37:
+                return f"the chunk at byte {ci.chunk_start_offset} is cut off"
+            opcode, length, _s, _e, usize = struct.unpack_from("<BQQQQ", head)
+            if opcode != _OP_CHUNK or length + 9 != ci.chunk_length or usize != ci.uncompressed_size:
+                return f"the chunk at byte {ci.chunk_start_offset} does not match its index"
+        for ch in summary.channels.values():
+            if ch.schema_id and ch.schema_id not in summary.schemas:
+                return f"channel {ch.topic} refers to a missing schema {ch.schema_id}"
+        return None
+
+    def close(self) -> None:
+        """Close the file."""
+        if self._file is not None:
+            self._file.close()
+            self._file = None
+
+    def __enter__(self) -> LogSource:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    @property
+    def indexed(self) -> bool:
+        """Say whether messages come through the log's index (in log-time order) rather than a scan (file order)."""
+        return self._summary is not None
+
+    # -- channels and cameras ---------------------------------------------------------------------------------------
+
+    def channels(self) -> list[ChannelSummary]:
+        """Return every channel with its message count and log-time span."""
+        if self._channels is None:
+            stats = self._summary.statistics if self._summary is not None else None
+            if self._summary is not None and stats is not None:
+                self._channels = self._channels_from_summary(self._summary, stats)
+            else:
+                self._channels = self._channels_by_scan()
+        return list(self._channels)
+
+    def _channels_from_summary(self, summary: Summary, stats: Statistics) -> list[ChannelSummary]:
+        """Build channel summaries from statistics and, for exact first/last times, the message indexes."""
+        out = []
+        for cid, ch in sorted(summary.channels.items()):
+            schema = summary.schemas.get(ch.schema_id)
+            count = stats.channel_message_counts.get(cid, 0)
+            first, last = self._channel_span(summary, cid) if count else (0, 0)
+            out.append(self._summary_of(ch, schema, count, first, last))
+        return out
+
+    def _channel_span(self, summary: Summary, cid: int) -> tuple[int, int]:
+        """Return a channel's first and last log time, reading only the message indexes that can hold them."""
+        chunks = [ci for ci in summary.chunk_indexes if cid in ci.message_index_offsets]
+        if not chunks:  # no message indexes: chunk bounds are the best the index knows
+            chunks = summary.chunk_indexes
+            return min(c.message_start_time for c in chunks), max(c.message_end_time for c in chunks)
+        first, last = None, None
+        for ci in sorted(chunks, key=lambda c: c.message_start_time):
+            if first is not None and ci.message_start_time >= first:
+                break
+            times = self._index_times(ci.message_index_offsets[cid])
+            if times is None:
+                return ci.message_start_time, max(c.message_end_time for c in chunks)
+            first = min(times) if first is None else min(first, min(times))
+        for ci in sorted(chunks, key=lambda c: -c.message_end_time):
+            if last is not None and ci.message_end_time <= last:
+                break
+            times = self._index_times(ci.message_index_offsets[cid])
+            if times is None:
+                return first or 0, ci.message_end_time
+            last = max(times) if last is None else max(last, max(times))
+        return first or 0, last or 0
+
+    def _index_times(self, offset: int) -> list[int] | None:
+        """Return the log times in the message index record at offset, or None when it is unreadable."""
+        f = self._file
+        assert f is not None
+        f.seek(offset)
+        head = f.read(9)
+        if len(head) < 9:
+            return None
+        opcode, length = struct.unpack("<BQ", head)
+        if opcode != _OP_MESSAGE_INDEX or length < 6 or length > min(self._limit, self._size - offset - 9):
+            return None
+        body = f.read(length)
+        _cid, n = struct.unpack_from("<HI", body)
+        n = min(n, len(body) - 6) // 16
+        if n == 0:
+            return None
+        return [struct.unpack_from("<Q", body, 6 + 16 * i)[0] for i in range(n)]
+
+    def _summary_of(self, ch: Channel, schema: Schema | None, count: int, first: int, last: int) -> ChannelSummary:
+        """Build one ChannelSummary."""
+        name = schema.name if schema else ""
+        return ChannelSummary(
+            channel_id=ch.id, topic=ch.topic, message_encoding=ch.message_encoding, schema_name=name,
+            schema_encoding=schema.encoding if schema else "", message_count=count, first_log_time=first,
+            last_log_time=last, kind=classify(name, ch.message_encoding),
+        )
+
+    def _channels_by_scan(self) -> list[ChannelSummary]:
+        """Count messages per channel by reading the whole log."""
+        schemas: dict[int, Schema] = {}
+        channels: dict[int, Channel] = {}
+        count: dict[int, int] = {}
+        first: dict[int, int] = {}
+        last: dict[int, int] = {}
+        for rec in self._scan(chunks=True):
+            if isinstance(rec, Schema):
+                schemas[rec.id] = rec
+            elif isinstance(rec, Channel):
+                channels[rec.id] = rec
+            elif isinstance(rec, Message):
+                c = rec.channel_id
+                count[c] = count.get(c, 0) + 1
+                first[c] = min(first.get(c, rec.log_time), rec.log_time)
+                last[c] = max(last.get(c, rec.log_time), rec.log_time)
+        return [
+            self._summary_of(ch, schemas.get(ch.schema_id), count.get(cid, 0), first.get(cid, 0), last.get(cid, 0))
+            for cid, ch in sorted(channels.items())
+        ]
+
+    @property
+    def duration_ns(self) -> int:
+        """Return the log-time span of all messages (ns)."""
+        stats = self._summary.statistics if self._summary is not None else None
+        if stats is not None and stats.message_count:
+            return stats.message_end_time - stats.message_start_time
+        used = [c for c in self.channels() if c.message_count]
+        if not used:
+            return 0
+        return max(c.last_log_time for c in used) - min(c.first_log_time for c in used)
+
+    def cameras(self, topics: list[str] | None = None) -> list[CameraChannel]:
+        """Return the camera channels (all of them, or those named by --topics) with their calibration paired."""
+        chans = self.channels()
+        cams = [c for c in chans if c.kind in _CAMERA_KINDS]
+        if topics:
+            known = ", ".join(sorted({c.topic for c in cams})) or "none"
+            by_topic = {c.topic: c for c in chans}
+            for t in topics:
+                ch = by_topic.get(t)
+                if ch is None:
+                    msg = f"{self.path}: --topics {t}: no such channel in the log; camera topics are: {known}"
+                    raise InputError(msg)
+                if ch.kind not in _CAMERA_KINDS:
+                    msg = (
+                        f"{self.path}: --topics {t}: not a camera channel (schema {ch.schema_name or 'none'!r}); "
+                        f"camera topics are: {known}"
+                    )
+                    raise InputError(msg)
+            order = {t: i for i, t in enumerate(topics)}
+            cams = sorted((c for c in cams if c.topic in order), key=lambda c: order[c.topic])
+        calibs = [c for c in chans if c.kind == "camera_info"]
+        out = []
+        for c in cams:
+            frame_id = self._frame_id(c.topic)
+            out.append(CameraChannel(c.topic, c.channel_id, c.kind, self._pair(c.topic, frame_id, calibs), frame_id))
+        return out
+
+    def _pair(self, topic: str, frame_id: str, calibs: list[ChannelSummary]) -> str | None:
+        """Return the calibration topic for a camera topic: a sibling topic first, else one with the same frame_id."""
+        names = {c.topic for c in calibs}
+        for cand in sibling_calibration_topics(topic):
+            if cand in names:
+                return cand
+        if frame_id:
+            for c in calibs:
+                if self._frame_id(c.topic) == frame_id:
+                    return c.topic
+        return None
+
+    def _frame_id(self, topic: str) -> str:
+        """Return the frame_id of a topic's first message, "" when unknown."""
+        if topic in self._frame_ids:
+            return self._frame_ids[topic]
+        frame_id = ""
+        first = self.first_message(topic)
+        if first is not None:
+            frame_id = _frame_id_of_message(*first)
+        self._frame_ids[topic] = frame_id
+        return frame_id
+
+    # -- messages ---------------------------------------------------------------------------------------------------
+
+    def first_message(self, topic: str) -> tuple[Schema | None, Channel, Message] | None:
+        """Return the first (schema, channel, message) of a topic in log time, or None when it has none."""
+        for item in self.topic_messages(topic):
+            return item
+        return None
+
+    def topic_messages(self, topic: str) -> Iterator[tuple[Schema | None, Channel, Message]]:
+        """Yield the messages of one topic (log-time order when indexed)."""
+        return self._messages([topic])
+
+    def messages(self) -> Iterator[tuple[Schema | None, Channel, Message]]:
+        """Yield every message of the log as (schema, channel, message), in log-time order when the log is indexed."""
+        return self._messages(None)
+
+    def _messages(self, topics: list[str] | None) -> Iterator[tuple[Schema | None, Channel, Message]]:
+        """Yield messages through the index, or by a scan; stop at damage and describe it."""
+        if self._summary is None:
+            yield from self._scan_messages(topics)
+            return
+        n = 0
+        try:
+            f = open(self.path, "rb")  # noqa: SIM115 - own handle so that two iterations do not share a position
+        except OSError as err:
+            msg = f"{self.path}: cannot open: {err.strerror or err}"
+            raise InputError(msg) from err
+        with f:
+            guarded = _GuardedFile(f, os.fstat(f.fileno()).st_size, self._limit)
+            it = make_reader(guarded, validate_crcs=True).iter_messages(topics=topics, log_time_order=True)
+            while True:
+                try:
+                    item = next(it)
+                except StopIteration:
+                    return
+                except _READ_ERRORS as err:
+                    self.damage = (
+                        f"{self.path}: damaged chunk ({err}); stopped after {n} messages in log-time order, "
+                        "the rest of the log was not read"
+                    )
+                    return
+                except OSError as err:
+                    msg = f"{self.path}: read error: {err.strerror or err}"
+                    raise InputError(msg) from err
+                n += 1
+                yield item
+
+    def _scan_messages(self, topics: list[str] | None) -> Iterator[tuple[Schema | None, Channel, Message]]:
+        """Yield messages in file order by a linear scan."""
+        schemas: dict[int, Schema] = {}
+        channels: dict[int, Channel] = {}
+        for rec in self._scan(chunks=True, topics=topics, channels=channels):
+            if isinstance(rec, Schema):
+                schemas[rec.id] = rec
+            elif isinstance(rec, Channel):
+                channels[rec.id] = rec
+            elif isinstance(rec, Message):
+                ch = channels[rec.channel_id]
+                yield (schemas.get(ch.schema_id) if ch.schema_id else None), ch, rec
+
+    def attachments(self) -> Iterator[Attachment]:
+        """Yield the log's attachments in file order."""
+        for rec in self._scan(chunks=False):
+            if isinstance(rec, Attachment):
+                yield rec
+
+    def metadata(self) -> Iterator[Metadata]:
+        """Yield the log's metadata records in file order."""
+        for rec in self._scan(chunks=False):
+            if isinstance(rec, Metadata):
+                yield rec
+
+    # -- the linear scan --------------------------------------------------------------------------------------------
+
+    def _scan(
+        self, *, chunks: bool, topics: list[str] | None = None, channels: dict[int, Channel] | None = None
+    ) -> Iterator[Schema | Channel | Message | Attachment | Metadata]:
+        """Yield the data records in file order; skip chunk bodies unless `chunks`; set `damage` where it stops.
+
+        Messages of channels whose topic is not in `topics` are not yielded (schemas and channels always are).
+        """
+        try:
+            f = open(self.path, "rb")  # noqa: SIM115 - own handle so that scans do not share a position
+        except OSError as err:
+            msg = f"{self.path}: cannot open: {err.strerror or err}"
+            raise InputError(msg) from err
+        chans = channels if channels is not None else {}
+        keep = set(topics) if topics is not None else None
+        n = 0
+        with f:
+            size = os.fstat(f.fileno()).st_size
+            pos = len(MAGIC)
+            in_data = True
+            f.seek(pos)
+            try:
+                while True:
+                    head = f.read(9)
+                    if not head:
+                        raise _Damage(pos, "the file ends without a footer (the recording was cut off)")
+                    if len(head) < 9:
+                        raise _Damage(pos, "the file ends inside a record header (the recording was cut off)")
+                    opcode, length = struct.unpack("<BQ", head)
+                    name = _OP_NAMES.get(opcode, f"unknown (opcode {opcode:#x})")
+                    left = size - pos - 9
+                    if opcode == _OP_FOOTER:
+                        f.seek(pos + 9 + length)
+                        if length > left or f.read(len(MAGIC)) != MAGIC:
+                            raise _Damage(pos, "the file ends inside its footer (cut off)")
+                        return
+                    if opcode == _OP_DATA_END:
+                        in_data = False  # the summary section repeats schemas and channels; nothing more to yield
+                    if not in_data and length <= left:
+                        f.seek(length, io.SEEK_CUR)
+                    elif opcode == _OP_CHUNK and chunks:
+                        for rec in self._scan_chunk(f, pos, length, left):
+                            if isinstance(rec, Channel):
+                                chans[rec.id] = rec
+                            elif isinstance(rec, Message):
+                                n += 1
+                                if not self._wanted(rec, chans, keep, pos):
+                                    continue
+                            yield rec
+                    elif length > left:
+                        raise _Damage(pos, f"a {name} record claims {length} bytes but only {left} are left (cut off)")
+                    elif length > self._limit:
+                        raise _Damage(pos, f"a {name} record claims {length} bytes, more than pedlog accepts")
+                    elif opcode in (_OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE, _OP_ATTACHMENT, _OP_METADATA):
+                        rec = _parse(opcode, f.read(length), pos)
+                        if isinstance(rec, Channel):
+                            chans[rec.id] = rec
+                        elif isinstance(rec, Message):
+                            n += 1
+                            if not self._wanted(rec, chans, keep, pos):
+                                pos += 9 + length
+                                continue
+                        yield rec
+                    else:  # header, indexes, statistics, data end, unknown: nothing to yield
+                        f.seek(length, io.SEEK_CUR)
+                    pos += 9 + length
+            except _Damage as dmg:
+                if not in_data:  # every message had been read; only the index at the end is lost
+                    self.damage = (
+                        f"{self.path}: cut off at byte {dmg.offset} in its summary section ({dmg.what}); "
+                        f"all messages before it were recovered"
+                    )
+                elif chunks:
+                    self.damage = (
+                        f"{self.path}: damaged at byte {dmg.offset}: {dmg.what}; "
+                        f"{n} complete messages recovered before it, the rest is lost"
+                    )
+                elif self.damage is None:  # a records-only scan cannot count messages; keep a message scan's count
+                    self.damage = f"{self.path}: damaged at byte {dmg.offset}: {dmg.what}; nothing after it was read"
+            except OSError as err:
+                msg = f"{self.path}: read error: {err.strerror or err}"
+                raise InputError(msg) from err
+
+    @staticmethod
+    def _wanted(rec: Message, chans: dict[int, Channel], keep: set[str] | None, pos: int) -> bool:
+        """Say whether a scanned message is yielded; a message of an unknown channel is damage."""
+        ch = chans.get(rec.channel_id)
+        if ch is None:
+            raise _Damage(pos, f"a message refers to channel {rec.channel_id}, which was never defined")
+        return keep is None or ch.topic in keep
+
+    def _scan_chunk(self, f: IO[bytes], pos: int, length: int, left: int) -> Iterator[Schema | Channel | Message]:
+        """Yield the records of the chunk at pos; recover the complete records of a cut-off chunk, then stop."""
+        if length > self._limit + 1024:
+            raise _Damage(pos, f"a chunk claims {length} bytes, more than pedlog accepts")
+        cut = length > left
+        body = f.read(min(length, left))
+        if len(body) < 8 + 8 + 8 + 4 + 4:
+            raise _Damage(pos, "the file ends inside a chunk header (the recording was cut off)")
+        _start, _end, usize, crc, clen = struct.unpack_from("<QQQII", body)
+        if usize > self._limit:
+            raise _Damage(pos, f"a chunk claims {usize} uncompressed bytes, more than pedlog accepts")
+        p = 32
+        compression = body[p : p + clen].decode("utf-8", "replace")
+        p += clen
+        if compression not in _COMPRESSIONS:
+            raise _Damage(pos, f"a chunk uses unsupported compression {compression!r}")
+        if len(body) < p + 8:
+            raise _Damage(pos, "the file ends inside a chunk header (the recording was cut off)")
+        (dlen,) = struct.unpack_from("<Q", body, p)
+        p += 8
+        data = body[p : p + dlen]
+        if cut or len(data) < dlen:
+            # Cut off: decompress what is there and keep the records that are whole; no CRC can vouch for them.
+            buf = _decompress_prefix(compression, data)
+            yield from _chunk_records(buf, pos, partial=True)
+            raise _Damage(pos, f"the file ends inside a chunk of {length} bytes (the recording was cut off)")
+        try:
+            if compression == "zstd":
+                buf = zstandard.ZstdDecompressor().decompress(data, max_output_size=usize)
+            elif compression == "lz4":
+                buf = lz4.frame.decompress(data)
+            else:
+                buf = data
+        except _READ_ERRORS as err:
+            raise _Damage(pos, f"a {compression} chunk does not decompress ({err})") from err
+        if len(buf) != usize:
+            raise _Damage(pos, f"a chunk decompressed to {len(buf)} bytes instead of {usize}")
+        if crc and zlib.crc32(buf) != crc:
+            raise _Damage(pos, "a chunk fails its CRC check (corrupted)")
+        yield from _chunk_records(buf, pos, partial=False)
+
+
+def sibling_calibration_topics(topic: str) -> list[str]:
+    """Return the calibration topics that sit beside an image topic, most likely first."""
+    t = topic.rstrip("/")
+    if t.endswith("/compressed"):
+        t = t[: -len("/compressed")]
+    parent, _, last = t.rpartition("/")
+    out = []
+    if last.startswith("image"):  # image_raw, image_rect, image_rect_color, image (foxglove), ...
+        out += [f"{parent}/{name}" for name in _SIBLING_CALIBRATION]
+    out += [f"{t}/{name}" for name in _SIBLING_CALIBRATION]
+    return out
+
+
+def _frame_id_of_message(schema: Schema | None, channel: Channel, message: Message) -> str:
+    """Return the frame_id in a message, "" when it cannot be decoded."""
+    try:
+        obj = MessageDecoder().decode(schema, channel, message.data)
+    except Exception:  # noqa: BLE001 - the frame_id is a pairing hint; a message that does not decode has none
+        return ""
+    return _frame_id_of(obj)
+
+
+def _frame_id_of(obj: Any) -> str:
+    """Return obj.header.frame_id, obj.frame_id or the same keys of a dict, "" when absent."""
+    if isinstance(obj, dict):
+        fid = obj.get("frame_id")
+        if fid is None and isinstance(obj.get("header"), dict):
+            fid = obj["header"].get("frame_id")
+        return fid if isinstance(fid, str) else ""
+    header = getattr(obj, "header", None)
+    fid = getattr(header, "frame_id", None) if header is not None else None
+    if not isinstance(fid, str) or not fid:
+        fid = getattr(obj, "frame_id", None)
+    return fid if isinstance(fid, str) else ""
+
+
+def _decompress_prefix(compression: str, data: bytes) -> bytes:
+    """Return as much of a cut-off chunk's data as decompresses."""
+    try:
+        if compression == "zstd":
+            return zstandard.ZstdDecompressor().decompressobj().decompress(data)
+        if compression == "lz4":
+            return lz4.frame.LZ4FrameDecompressor().decompress(data)
+    except _READ_ERRORS:
+        return b""
+    return data
+
+
+def _chunk_records(buf: bytes, pos: int, *, partial: bool) -> Iterator[Schema | Channel | Message]:
+    """Yield the schema, channel and message records in a chunk's data; a record running past the end is damage."""
+    p, end = 0, len(buf)
+    view = memoryview(buf)
+    while p < end:
+        if end - p < 9:
+            if partial:
+                return
+            raise _Damage(pos, "a chunk ends inside a record header (corrupted)")
+        opcode, length = struct.unpack_from("<BQ", buf, p)
+        if length > end - p - 9:
+            if partial:
+                return
+            raise _Damage(pos, f"a record inside the chunk claims {length} bytes, more than the chunk holds (corrupted)")
+        if opcode in (_OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE):
+            yield _parse(opcode, bytes(view[p + 9 : p + 9 + length]), pos)
+        p += 9 + length
+
+
+def _parse(opcode: int, body: bytes, pos: int) -> Schema | Channel | Message | Attachment | Metadata:
+    """Parse one whole record body with mcap's record classes; a body that does not parse is damage."""
+    from mcap.data_stream import ReadDataStream
+
+    try:
+        if opcode == _OP_MESSAGE:
+            if len(body) < 22:
+                raise _Damage(pos, "a message record is shorter than its fixed fields (corrupted)")
+            channel_id, sequence, log_time, publish_time = struct.unpack_from("<HIQQ", body)
+            return Message(channel_id=channel_id, sequence=sequence, log_time=log_time, publish_time=publish_time, data=body[22:])
+        stream = ReadDataStream(io.BytesIO(body))
+        if opcode == _OP_SCHEMA:
+            return Schema.read(stream)
+        if opcode == _OP_CHANNEL:
+            return Channel.read(stream)
+        if opcode == _OP_ATTACHMENT:
+            return Attachment.read(stream)
+        return Metadata.read(stream)
+    except _READ_ERRORS as err:
+        raise _Damage(pos, f"a {_OP_NAMES[opcode]} record does not parse ({err})") from err
+
+
+__all__ = ["MAX_RECORD_BYTES", "CameraChannel", "ChannelSummary", "LogSource", "sibling_calibration_topics"]

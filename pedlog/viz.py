@@ -1,0 +1,398 @@
+"""Stream frames, pedestrians and per-track ranges to rerun (file, spawned viewer, gRPC, web viewer); the only rerun import."""
+
+from __future__ import annotations
+
+import math
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+import urllib.parse
+import uuid
+from dataclasses import dataclass, field
+from pathlib import Path
+from types import TracebackType
+from typing import IO, Self
+
+import numpy as np
+
+from pedlog.annotate import label, track_color
+from pedlog.errors import OutputError, UsageError
+from pedlog.types import Detections, Frame
+
+try:
+    import rerun as rr
+    import rerun.blueprint as rrb
+except ImportError:  # rerun-sdk is a core dependency; a broken or stripped install still gets a one-line message
+    rr = None
+    rrb = None
+
+KEYPOINTS = ("head", "left_foot", "right_foot")
+# Head to each foot: the two lines rerun draws between a pedestrian's keypoints.
+KEYPOINT_CONNECTIONS = ((0, 1), (0, 2))
+DEFAULT_GRPC_PORT = 9876  # rerun's own default, where a spawned viewer listens
+
+
+def _entity(topic: str) -> str:
+    """Return the rerun entity path for an image topic ('/cam/front/image' -> 'cam/front/image')."""
+    parts = [p for p in topic.split("/") if p]
+    # rerun escapes odd characters itself, but plain names keep the viewer's tree readable.
+    return "/".join("".join(c if c.isalnum() or c in "_-" else "_" for c in p) for p in parts) or "camera"
+
+
+def _rgb8(track_id: int | None, confirmed: bool) -> tuple[int, int, int]:
+    r, g, b = track_color(track_id, confirmed)
+    return round(r * 255), round(g * 255), round(b * 255)
+
+
+@dataclass
+class _Series:
+    """Buffered scalar samples of one entity, sent with one send_columns call per flush."""
+
+    log_time: list[int] = field(default_factory=list)
+    frame: list[int] = field(default_factory=list)
+    time: list[int] = field(default_factory=list)
+    values: list[float] = field(default_factory=list)
+
+
+class RerunSink:
+    """Log camera frames, pedestrians (boxes, head/feet keypoints) and per-track range and TTC series to rerun.
+
+    Sinks (any combination, at least one): `save` an .rrd file, `spawn` a native viewer, `connect` to a viewer's gRPC
+    URL, `serve_web` a gRPC server plus web viewer (both bound to `web_host`, localhost unless told otherwise; it
+    stops at close(), so a caller that wants people to keep watching waits before closing; `web_url` says where).
+    `thin` logs only every Nth frame's image per camera; detections and ranges are logged for every frame.
+    Timelines: 'log_time' (the image message's MCAP log time), 'frame' (its index in the channel) and 'time' (the time
+    pedlog's output messages carry, `time_ns`).
+    """
+
+    def __init__(
+        self,
+        application_id: str = "pedlog",
+        *,
+        save: Path | None = None,
+        spawn: bool = False,
+        connect: str | None = None,
+        serve_web: bool = False,
+        web_host: str = "127.0.0.1",
+        thin: int = 1,
+        grpc_port: int = DEFAULT_GRPC_PORT,
+        web_port: int = 9090,
+        flush_every: int = 30,
+    ) -> None:
+        if rr is None:
+            msg = "the rerun viewer output needs rerun-sdk: pip install 'pedlog[rerun]'"
+            raise UsageError(msg)
+        if int(thin) < 1:
+            msg = f"thin must be a whole number >= 1 (log every Nth image), got {thin}"
+            raise UsageError(msg)
+        if not (save or spawn or connect or serve_web):
+            msg = "the rerun output needs a destination: save to an .rrd file, spawn a viewer, connect or serve_web"
+            raise UsageError(msg)
+        self.thin = int(thin)
+        self.flush_every = max(1, int(flush_every))
+        self.web_url: str | None = None  # where the web viewer can be opened, when serve_web
+        self._server: subprocess.Popen[bytes] | None = None  # the `rerun --serve-web` process, when serve_web
+        self._server_log: IO[bytes] | None = None
+        self._rec = rr.RecordingStream(application_id, recording_id=uuid.uuid4())
+        # rerun would add its own wall-clock 'log_time' timeline; ours is the recording's log time.
+        self._rec.set_log_time_enabled(False)
+        try:
+            self._rec.set_sinks(*self._make_sinks(save, spawn, connect, serve_web, web_host, grpc_port, web_port))
+        except BaseException:
+            self._stop_server()  # never leave a server of ours running behind a failed start
+            raise
+        self._cameras: list[str] = []  # entity roots in the order first seen, for the blueprint
+        self._images_seen: dict[str, int] = {}
+        self._series: dict[str, _Series] = {}
+        self._styled: set[str] = set()
+        self._frames_since_flush = 0
+        self._closed = False
+
+    def _make_sinks(
+        self,
+        save: Path | None,
+        spawn: bool,
+        connect: str | None,
+        serve_web: bool,
+        web_host: str,
+        grpc_port: int,
+        web_port: int,
+    ) -> list[object]:
+        sinks: list[object] = []
+        if save is not None:
+            save = Path(save)
+            if not save.parent.is_dir():
+                msg = f"{save}: folder {save.parent} does not exist; create it first"
+                raise OutputError(msg)
+            sinks.append(rr.FileSink(save))
+        urls = []
+        if spawn:
+            try:
+                self._rec.spawn(port=DEFAULT_GRPC_PORT, connect=False)
+            except Exception as err:  # the viewer binary is missing or cannot start (no display, port taken)
+                msg = f"cannot start the rerun viewer ({err}); save to an .rrd file instead and open it later"
+                raise OutputError(msg) from err
+            urls.append(f"rerun+http://127.0.0.1:{DEFAULT_GRPC_PORT}/proxy")
+        if connect and connect not in urls:
+            urls.append(connect)
+        for url in urls:
+            try:
+                sinks.append(rr.GrpcSink(url))
+            except (ValueError, RuntimeError) as err:
+                msg = f"cannot connect to rerun at {url!r} ({err}); give a URL like rerun+http://127.0.0.1:9876/proxy"
+                raise UsageError(msg) from err
+        if serve_web:
+            # A spawned viewer already listens on the default port; the server then takes the next one.
+            port = grpc_port + 1 if spawn and grpc_port == DEFAULT_GRPC_PORT else grpc_port
+            sinks.append(rr.GrpcSink(self._start_web_server(web_host, port, web_port)))
+        return sinks
+
+    def _start_web_server(self, host: str, grpc_port: int, web_port: int) -> str:
+        """Start `rerun --serve-web` bound to host (gRPC and HTTP); return the gRPC URL to log to."""
+        # The SDK's serve_web_viewer() binds its HTTP server to every interface with no way to narrow it; the CLI
+        # binds both servers to --bind, so the recording stays on localhost unless the user asks otherwise.
+        exe = Path(sys.executable).parent / "rerun"
+        cli = str(exe) if exe.exists() else shutil.which("rerun")
+        if cli is None:
+            msg = "cannot serve the web viewer: the `rerun` command of rerun-sdk is not on PATH; reinstall rerun-sdk"
+            raise OutputError(msg)
+        for port in (grpc_port, web_port):
+            # A server already there would answer our readiness check below while ours fails to start.
+            try:
+                with socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET) as probe:
+                    probe.bind((host, port))
+            except OSError as err:
+                msg = f"cannot serve rerun on {host}:{port} ({err.strerror or err}); choose another port or host"
+                raise OutputError(msg) from err
+        args = [cli, "--serve-web", "--bind", host, "--port", str(grpc_port), "--web-viewer-port", str(web_port)]
+        # Its log goes to a file, not a pipe: nobody drains a pipe while frames are logged, and a full one would stall it.
+        log = tempfile.TemporaryFile()  # noqa: SIM115 - lives as long as the server; closed in _stop_server
+        self._server_log = log
+        # Its own session: the `rerun` on PATH is a Python wrapper that runs the real binary as a child, and close()
+        # has to stop both.
+        self._server = subprocess.Popen(
+            args, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT, start_new_session=os.name == "posix"
+        )
+        deadline = time.monotonic() + 10.0
+        while True:
+            if self._server.poll() is not None:
+                log.seek(0)
+                err = log.read().decode(errors="replace").strip()
+                last = err.splitlines()[-1] if err else f"exit code {self._server.returncode}"
+                msg = f"cannot serve rerun on {host}:{grpc_port} / web {web_port} ({last}); choose other ports"
+                raise OutputError(msg)
+            try:
+                with socket.create_connection((host, grpc_port), timeout=0.2):
+                    break
+            except OSError:
+                if time.monotonic() > deadline:
+                    self._stop_server()
+                    msg = f"rerun's web server did not start listening on {host}:{grpc_port} within 10 s"
+                    raise OutputError(msg) from None
+                time.sleep(0.1)
+        url = f"rerun+http://{host}:{grpc_port}/proxy"
+        self.web_url = f"http://{host}:{web_port}/?url={urllib.parse.quote(url, safe='')}"
+        return url
+
+    def _stop_server(self) -> None:
+        proc, self._server = self._server, None
+        if proc is None:
+            return
+        if self._server_log is not None:
+            self._server_log.close()  # the process keeps its own descriptor until it exits
+            self._server_log = None
+        if os.name != "posix":
+            proc.terminate()
+            proc.wait(timeout=10)
+            return
+        # Signal the group we started (wrapper and binary, nothing else) and wait until all of it is gone, so the
+        # ports are free when close() returns.
+        for sig, wait_s in ((signal.SIGTERM, 5.0), (signal.SIGKILL, 5.0)):
+            try:
+                os.killpg(proc.pid, sig)
+            except ProcessLookupError:
+                break
+            deadline = time.monotonic() + wait_s
+            while time.monotonic() < deadline:
+                proc.poll()  # reap the wrapper so that it does not keep the group alive as a zombie
+                try:
+                    os.killpg(proc.pid, 0)
+                except ProcessLookupError:
+                    return
+                time.sleep(0.05)
+
+    def _camera(self, frame: Frame) -> str:
+        """Return the camera's entity root, announcing it (keypoint skeleton, blueprint) on first sight."""
+        cam = _entity(frame.topic)
+        if cam not in self._cameras:
+            self._cameras.append(cam)
+            self._send_blueprint()
+        return cam
+
+    def _send_blueprint(self) -> None:
+        rows = [
+            rrb.Horizontal(
+                rrb.Spatial2DView(origin=cam, contents=["$origin/image/**", "$origin/pedestrians/**"], name=cam),
+                rrb.Vertical(
+                    rrb.TimeSeriesView(origin=f"{cam}/range", name=f"{cam} range (m)"),
+                    rrb.TimeSeriesView(origin=f"{cam}/ttc", name=f"{cam} TTC (s)"),
+                    row_shares=[2, 1],
+                ),
+                column_shares=[3, 2],
+            )
+            for cam in self._cameras
+        ]
+        layout = rows[0] if len(rows) == 1 else rrb.Tabs(*rows)
+        self._rec.send_blueprint(rrb.Blueprint(layout, collapse_panels=False))
+
+    def log_frame(self, frame: Frame, dets: Detections, time_ns: int) -> None:
+        """Log one processed frame: its image (every `thin`th), boxes, keypoints and range samples per track."""
+        cam = self._camera(frame)
+        rec = self._rec
+        rec.set_time("log_time", timestamp=np.datetime64(int(frame.log_time), "ns"))
+        rec.set_time("frame", sequence=int(frame.index))
+        rec.set_time("time", timestamp=np.datetime64(int(time_ns), "ns"))
+
+        seen = self._images_seen.get(cam, 0)
+        self._images_seen[cam] = seen + 1
+        if seen % self.thin == 0:
+            if frame.compressed is not None:
+                # Passed through undecoded: the viewer decodes JPEG / PNG itself, and the .rrd stays small.
+                media = "image/png" if frame.compressed[:4] == b"\x89PNG" else "image/jpeg"
+                rec.log(f"{cam}/image", rr.EncodedImage(contents=frame.compressed, media_type=media))
+            else:
+                rec.log(f"{cam}/image", rr.Image(frame.image, color_model="RGB"))
+
+        rec.log(f"{cam}/pedestrians", *self._pedestrians(dets))
+        self._buffer_series(cam, frame, dets, time_ns)
+        self._frames_since_flush += 1
+        if self._frames_since_flush >= self.flush_every:
+            self.flush()
+
+    def _pedestrians(self, dets: Detections) -> tuple[object, ...]:
+        """Return boxes, keypoints and the annotation context of one frame, logged together on one entity."""
+        n = len(dets)
+        tids = [None if dets.track_id is None or dets.track_id[i] < 0 else int(dets.track_id[i]) for i in range(n)]
+        conf = [bool(dets.confirmed[i]) if dets.confirmed is not None else False for i in range(n)]
+        ranges = []
+        for i in range(n):
+            r = math.nan
+            for arr in (dets.track_range_m, dets.range_m):
+                if arr is not None and math.isfinite(float(arr[i])):
+                    r = float(arr[i])
+                    break
+            ranges.append(None if math.isnan(r) else r)
+        colors = np.array([_rgb8(tids[i], conf[i]) for i in range(n)], dtype=np.uint8).reshape(n, 3)
+        # rerun joins keypoints per (entity, class id), so each pedestrian of this frame gets its own class id; the
+        # context (re-logged each frame, tiny) gives that class the track's colour and the head-to-feet connections.
+        slots = np.arange(n, dtype=np.uint16)
+        context = rr.AnnotationContext(
+            [
+                rr.ClassDescription(
+                    info=rr.AnnotationInfo(id=i, label=label(tids[i], None), color=tuple(colors[i])),
+                    keypoint_annotations=[rr.AnnotationInfo(id=k, label=name) for k, name in enumerate(KEYPOINTS)],
+                    keypoint_connections=KEYPOINT_CONNECTIONS,
+                )
+                for i in range(n)
+            ]
+        )
+        boxes = rr.Boxes2D(
+            array=dets.xyxy,
+            array_format=rr.Box2DFormat.XYXY,
+            colors=colors,
+            labels=[label(tids[i], ranges[i]) for i in range(n)],
+            class_ids=slots,
+        )
+        points = rr.Points2D(
+            dets.parts.reshape(n * 3, 2),
+            colors=np.repeat(colors, 3, axis=0),
+            radii=3.0,
+            class_ids=np.repeat(slots, 3),
+            keypoint_ids=np.tile(np.arange(3, dtype=np.uint16), n),
+        )
+        return boxes, points, context
+
+    def _buffer_series(self, cam: str, frame: Frame, dets: Detections, time_ns: int) -> None:
+        if dets.track_id is None:
+            return
+        for i in range(len(dets)):
+            tid = int(dets.track_id[i])
+            if tid < 0:
+                continue
+            confirmed = bool(dets.confirmed[i]) if dets.confirmed is not None else True
+            smoothed = _at(dets.track_range_m, i)
+            sigma = _at(dets.track_range_sigma_m, i)
+            samples = {
+                f"{cam}/range/track_{tid}/measured": _at(dets.range_m, i),
+                f"{cam}/range/track_{tid}/smoothed": smoothed,
+                f"{cam}/range/track_{tid}/upper": smoothed + sigma,
+                f"{cam}/range/track_{tid}/lower": smoothed - sigma,
+                f"{cam}/ttc/track_{tid}": _at(dets.ttc_s, i),
+            }
+            for path, value in samples.items():
+                if not math.isfinite(value):
+                    continue  # leave a gap rather than a NaN sample
+                if path not in self._styled:
+                    self._style(path, tid, confirmed)
+                s = self._series.setdefault(path, _Series())
+                s.log_time.append(int(frame.log_time))
+                s.frame.append(int(frame.index))
+                s.time.append(int(time_ns))
+                s.values.append(value)
+
+    def _style(self, path: str, tid: int, confirmed: bool) -> None:
+        """Log the static look of one series: the track's colour; points for measurements, lines for the filter."""
+        self._styled.add(path)
+        color = _rgb8(tid, True)  # series keep the track's colour even while it is still unconfirmed
+        name = f"track {tid} " + path.rsplit("/", 1)[-1]
+        if path.endswith("/measured"):
+            style = rr.SeriesPoints(colors=[color], names=[name], marker_sizes=[2.0])
+        elif path.endswith(("/upper", "/lower")):
+            style = rr.SeriesLines(colors=[(*color, 110)], names=[name], widths=[0.5])
+        else:
+            style = rr.SeriesLines(colors=[color], names=[f"track {tid}" if "/ttc/" in path else name], widths=[1.5])
+        self._rec.log(path, style, static=True)
+
+    def flush(self) -> None:
+        """Send the buffered range samples (one send_columns call per series) and flush the stream."""
+        for path, s in self._series.items():
+            if not s.values:
+                continue
+            self._rec.send_columns(
+                path,
+                indexes=[
+                    rr.TimeColumn("log_time", timestamp=np.array(s.log_time, dtype="datetime64[ns]")),
+                    rr.TimeColumn("frame", sequence=np.array(s.frame, dtype=np.int64)),
+                    rr.TimeColumn("time", timestamp=np.array(s.time, dtype="datetime64[ns]")),
+                ],
+                columns=rr.Scalars.columns(scalars=np.array(s.values, dtype=np.float64)),
+            )
+            self._series[path] = _Series()
+        self._frames_since_flush = 0
+
+    def close(self) -> None:
+        """Send what is buffered and close every sink (the .rrd file is complete; the web server, if any, stops)."""
+        if self._closed:
+            return
+        self._closed = True
+        self.flush()
+        self._rec.flush()
+        self._rec.disconnect()
+        self._stop_server()
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        self.close()
+
+
+def _at(arr: np.ndarray | None, i: int) -> float:
+    return math.nan if arr is None else float(arr[i])

@@ -1,0 +1,240 @@
+"""Tests of pedlog.detector with small ONNX models built here with onnx's helper API (no trained weights needed)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import onnx
+import pytest
+from onnx import TensorProto, helper, numpy_helper
+
+from pedlog.detector import Detector, boxes_from_parts, nms
+from pedlog.errors import ModelError
+from pedlog.types import Detections
+
+WIN_H, WIN_W, STRIDE = 72, 40, 8
+META = {
+    "pedlog.window_h": "72",
+    "pedlog.window_w": "40",
+    "pedlog.stride": "8",
+    "pedlog.person_top": "10.0",
+    "pedlog.person_bottom": "62.0",
+    "pedlog.center_x": "20.0",
+    "pedlog.parts": "1",
+    "pedlog.name": "toy",
+}
+# The nominal head point and ankles of the window, as fractions (rows 13 and 59, column 20).
+NOMINAL = np.array([20 / 40, 13 / 72, 20 / 40, 59 / 72, 20 / 40, 59 / 72], np.float32)
+
+
+def build_test_model(
+    path: Path, input_name: str = "image", meta: dict[str, str] | None = None, parts_bias: np.ndarray = NOMINAL
+) -> Path:
+    """Write a contract-following ONNX model: a bright upright bar on a dark window scores high.
+
+    One 72x40 convolution at stride 8 compares the mean brightness of the nominal pedestrian's box (rows 10..61,
+    columns 10..30) with the rest of the window; the parts output is constant (`parts_bias`).
+    """
+    k = 20.0
+    w = np.zeros((1, 3, WIN_H, WIN_W), np.float32)
+    inside = np.zeros((WIN_H, WIN_W), bool)
+    inside[10:62, 10:31] = True
+    w[:, :, inside] = k / (3 * inside.sum() * 255.0)
+    w[:, :, ~inside] = -k / (3 * (~inside).sum() * 255.0)
+    nodes = [
+        helper.make_node("Conv", [input_name, "w", "b"], ["logit"], strides=[STRIDE, STRIDE]),
+        helper.make_node("Sigmoid", ["logit"], ["score"]),
+        helper.make_node("Conv", [input_name, "wp", "bp"], ["parts"], strides=[STRIDE, STRIDE]),
+    ]
+    inits = [
+        numpy_helper.from_array(w, "w"),
+        numpy_helper.from_array(np.array([-k / 2], np.float32), "b"),
+        numpy_helper.from_array(np.zeros((6, 3, WIN_H, WIN_W), np.float32), "wp"),
+        numpy_helper.from_array(parts_bias.astype(np.float32), "bp"),
+    ]
+    graph = helper.make_graph(
+        nodes,
+        "toy",
+        [helper.make_tensor_value_info(input_name, TensorProto.FLOAT, ["n", 3, "h", "w"])],
+        [
+            helper.make_tensor_value_info("score", TensorProto.FLOAT, ["n", 1, "oh", "ow"]),
+            helper.make_tensor_value_info("parts", TensorProto.FLOAT, ["n", 6, "oh", "ow"]),
+        ],
+        inits,
+    )
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    model.ir_version = 8
+    for key, value in (META if meta is None else meta).items():
+        model.metadata_props.add(key=key, value=value)
+    onnx.checker.check_model(model)
+    onnx.save(model, str(path))
+    return path
+
+
+@pytest.fixture(scope="module")
+def model(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return build_test_model(tmp_path_factory.mktemp("m") / "toy.onnx")
+
+
+def scene(people: list[tuple[int, int, int]], h: int = 240, w: int = 320) -> np.ndarray:
+    """Draw white upright bars (x centre, top, height) 0.4 x height wide on black."""
+    img = np.zeros((h, w, 3), np.uint8)
+    for cx, top, ph in people:
+        half = int(round(0.2 * ph))
+        img[top : top + ph, cx - half : cx + half] = 255
+    return img
+
+
+def iou(a: np.ndarray, b: np.ndarray) -> float:
+    w = max(0.0, min(a[2], b[2]) - max(a[0], b[0]))
+    h = max(0.0, min(a[3], b[3]) - max(a[1], b[1]))
+    inter = w * h
+    return inter / ((a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter)
+
+
+def test_blank_image_gives_no_detections(model: Path) -> None:
+    det = Detector(model, threshold=0.5, threads=1).detect(np.zeros((200, 300, 3), np.uint8))
+    assert isinstance(det, Detections)
+    assert len(det) == 0
+    assert det.xyxy.shape == (0, 4) and det.parts.shape == (0, 3, 2)
+
+
+def test_finds_a_bar_with_valid_shapes_and_consistent_parts(model: Path) -> None:
+    d = Detector(model, threshold=0.5, threads=1)
+    assert d.name == "toy"
+    assert len(d.sha256) == 64
+    assert d.contract.parts and d.contract.person_height == 52.0
+    truth = np.array([150 - 26, 60, 150 + 26, 190], float)  # a 130 px tall bar
+    det = d.detect(scene([(150, 60, 130)]))
+    assert det.xyxy.shape == (len(det), 4) and det.score.shape == (len(det),) and det.parts.shape == (len(det), 3, 2)
+    assert len(det) >= 1
+    assert np.all(det.score >= 0.5) and np.all(np.diff(det.score) <= 0)
+    assert iou(det.xyxy[0], truth) > 0.5
+    # The box follows from the parts: head above the feet, box 0.41 x height wide.
+    assert np.all(det.head[:, 1] < det.feet[:, 1])
+    h = det.xyxy[:, 3] - det.xyxy[:, 1]
+    np.testing.assert_allclose(det.xyxy[:, 2] - det.xyxy[:, 0], 0.41 * h, rtol=1e-4)
+    np.testing.assert_allclose(boxes_from_parts(det.parts), det.xyxy, atol=1e-3)
+
+
+def test_people_as_tall_as_the_image_are_found(model: Path) -> None:
+    img = scene([(100, 0, 160)], h=160, w=200)
+    det = Detector(model, threshold=0.5, threads=1).detect(img)
+    assert len(det) >= 1
+    assert iou(det.xyxy[0], np.array([100 - 33, 0, 100 + 33, 160], float)) > 0.5
+
+
+def test_threshold_and_nms(model: Path) -> None:
+    img = scene([(80, 40, 100), (230, 50, 120)])
+    low = Detector(model, threshold=0.05, nms_iou=1.0, threads=1)
+    high = Detector(model, threshold=0.9, nms_iou=1.0, threads=1)
+    raw = low.candidates(img)
+    assert np.all(raw.score >= 0.05)
+    assert len(high.candidates(img).score) == int(np.sum(raw.score >= 0.9))
+    # NMS leaves one detection per bar; without it (IoU 1.0) many overlapping windows remain.
+    assert len(low.detect(img)) > 2
+    # (the toy model also half-fires on windows over part of a bar: a high threshold keeps the whole-bar windows)
+    nmsd = Detector(model, threshold=0.9, nms_iou=0.4, threads=1).detect(img)
+    assert len(nmsd) == 2
+    assert sorted(float(c) for c in nmsd.xyxy[:, [0, 2]].mean(axis=1).round(-1)) == pytest.approx([80, 230], abs=15)
+
+
+def test_nms_is_greedy_by_score() -> None:
+    boxes = np.array([[0, 0, 10, 10], [1, 0, 11, 10], [50, 50, 60, 60], [0, 0, 10, 5]], float)
+    scores = np.array([0.5, 0.9, 0.3, 0.8])
+    # Box 1 wins and suppresses box 0 (IoU 0.82); box 3 overlaps box 1 by IoU 0.45 > 0.4 and goes too.
+    assert nms(boxes, scores, 0.4).tolist() == [1, 2]
+    assert nms(boxes, scores, 0.5).tolist() == [1, 3, 2]
+    assert nms(np.zeros((0, 4)), np.zeros(0), 0.4).tolist() == []
+
+
+def test_band_search_matches_the_full_pyramid_inside_the_band(model: Path) -> None:
+    img = scene([(60, 30, 60), (160, 80, 100), (260, 20, 140)], h=260, w=330)
+
+    def feet_rows(p: float) -> tuple[float, float]:
+        return 150.0 + 0.2 * p, 190.0 + 0.2 * p
+
+    d = Detector(model, threshold=0.2, nms_iou=1.0, threads=1)
+    full = d.candidates(img)
+    band = d.candidates(img, feet_rows)
+    assert 0 < len(band.score) < len(full.score)
+    # Level indices differ when levels are skipped: key the windows by the level's person height and their cell.
+    lv_full = {i: lv.person_px for i, lv in enumerate(d.levels(*img.shape[:2]))}
+    lv_band = {i: lv.person_px for i, lv in enumerate(d.levels(*img.shape[:2], feet_rows))}
+    full_map = {(lv_full[int(li)], *map(int, c)): (s, p) for li, c, s, p in zip(full.level, full.cell, full.score, full.parts)}
+    for li, c, s, p in zip(band.level, band.cell, band.score, band.parts, strict=True):
+        key = (lv_band[int(li)], *map(int, c))
+        assert key in full_map
+        np.testing.assert_allclose(s, full_map[key][0], atol=1e-5)
+        np.testing.assert_allclose(p, full_map[key][1], atol=1e-3)
+    # And every full-pyramid window whose nominal feet lie inside the band is also scored by the band search.
+    band_keys = {(lv_band[int(li)], *map(int, c)) for li, c in zip(band.level, band.cell)}
+    feet_y = full.parts[:, 1:, 1].mean(axis=1)
+    for li, c, fy in zip(full.level, full.cell, feet_y):
+        lo, hi = feet_rows(lv_full[int(li)])
+        if lo + 10 <= fy <= hi - 10:
+            assert (lv_full[int(li)], *map(int, c)) in band_keys
+    # A band below the image leaves nothing to search.
+    assert len(d.candidates(img, lambda p: (1e4, 2e4)).score) == 0
+
+
+def test_detection_only_model_uses_the_nominal_box(tmp_path: Path) -> None:
+    meta = dict(META, **{"pedlog.parts": "0"})
+    # Garbage parts output: a detection-only model's parts are never read.
+    path = build_test_model(tmp_path / "detonly.onnx", meta=meta, parts_bias=np.full(6, 7.0, np.float32))
+    d = Detector(path, threshold=0.5, threads=1)
+    assert not d.contract.parts
+    det = d.detect(scene([(150, 60, 130)]))
+    assert len(det) >= 1
+    assert iou(det.xyxy[0], np.array([124, 60, 176, 190], float)) > 0.5
+    assert np.all(det.head[:, 1] < det.feet[:, 1])
+
+
+def test_score_windows(model: Path) -> None:
+    d = Detector(model, threads=1)
+    wins = np.zeros((3, WIN_H, WIN_W, 3), np.uint8)
+    wins[1, 10:62, 10:31] = 255
+    score, parts = d.score_windows(wins, batch=2)
+    assert score.shape == (3,) and parts.shape == (3, 3, 2)
+    assert score[1] > 0.99 and score[0] < 0.01
+    np.testing.assert_allclose(parts[1], [[20, 13], [20, 59], [20, 59]], atol=1e-4)
+    with pytest.raises(ValueError, match="windows must have shape"):
+        d.score_windows(np.zeros((2, 10, 10, 3), np.uint8))
+
+
+def test_missing_model_file(tmp_path: Path) -> None:
+    with pytest.raises(ModelError, match=r"nope\.onnx does not exist"):
+        Detector(tmp_path / "nope.onnx")
+
+
+def test_text_file_named_onnx(tmp_path: Path) -> None:
+    p = tmp_path / "fake.onnx"
+    p.write_text("this is not a model\n")
+    with pytest.raises(ModelError, match=r"fake\.onnx is not a loadable ONNX model"):
+        Detector(p)
+
+
+def test_wrong_input_name(tmp_path: Path) -> None:
+    p = build_test_model(tmp_path / "wrong.onnx", input_name="input")
+    with pytest.raises(ModelError, match=r"expected one float32 input 'image'.*'input'"):
+        Detector(p)
+
+
+def test_missing_metadata(tmp_path: Path) -> None:
+    meta = {k: v for k, v in META.items() if k != "pedlog.stride"}
+    p = build_test_model(tmp_path / "nometa.onnx", meta=meta)
+    with pytest.raises(ModelError, match=r"metadata key pedlog\.stride is missing"):
+        Detector(p)
+
+
+def test_window_geometry_that_does_not_fit_the_graph(tmp_path: Path) -> None:
+    meta = dict(META, **{"pedlog.window_h": "80"})  # the graph gives 2 rows of output for an 80-row window
+    p = build_test_model(tmp_path / "geom.onnx", meta=meta)
+    with pytest.raises(ModelError, match=r"one 80x40 window must give score \(1,1,1,1\)"):
+        Detector(p)
+
+
+def test_bad_image(model: Path) -> None:
+    with pytest.raises(ValueError, match="uint8 RGB"):
+        Detector(model, threads=1).detect(np.zeros((100, 100), np.uint8))

@@ -1,0 +1,237 @@
+"""exports and reader: an annotated MCAP written here with mcap's writer and annotate, exported to every format."""
+
+from __future__ import annotations
+
+import csv
+import importlib.util
+import json
+import math
+import os
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from mcap.writer import Writer
+
+from pedlog import annotate
+from pedlog.errors import InputError, OutputError, UsageError
+from pedlog.exports import FORMATS, export
+from pedlog.reader import TABLE_COLUMNS, read_events, read_pedestrians, read_ranges, track_series, tracks_table
+from pedlog.types import Detections, Frame
+
+T0 = 1_700_000_000_000_000_000
+FRONT, REAR = "/cam/front/image", "/cam/rear/image"
+NOTEBOOK = Path(__file__).resolve().parent.parent / "notebooks" / "review.ipynb"
+
+
+def frame(topic: str, index: int) -> Frame:
+    t = T0 + index * 100_000_000
+    return Frame(topic, np.zeros((4, 4, 3), np.uint8), t, t, None, frame_id="cam", index=index)
+
+
+def dets(track_ids: list[int], rng: float, confirmed: list[bool] | None = None) -> Detections:
+    n = len(track_ids)
+    xyxy = np.array([[10.0 + 40 * i, 20.0, 30.0 + 40 * i, 80.0] for i in range(n)]).reshape(n, 4)
+    parts = np.array([[[20.0 + 40 * i, 22.0], [15.0 + 40 * i, 79.0], [25.0 + 40 * i, 79.0]] for i in range(n)])
+    return Detections(
+        xyxy,
+        np.full(n, 0.75),
+        parts.reshape(n, 3, 2),
+        track_id=np.array(track_ids, np.int64),
+        confirmed=np.array(confirmed if confirmed is not None else [True] * n),
+        range_m=np.full(n, rng + 0.3),
+        range_sigma_m=np.full(n, 0.5),
+        position_m=np.tile([0.5, rng], (n, 1)),
+        track_range_m=np.full(n, rng),
+        track_range_sigma_m=np.full(n, 0.3),
+        range_rate_mps=np.full(n, -2.0),
+        ttc_s=np.full(n, rng / 2.0),
+    ).with_fields(ttc_s=np.where(np.array(track_ids) == 2, np.nan, rng / 2.0))
+
+
+# Per processed frame of the front camera: track 1 (confirmed) and track 2 (unconfirmed, then confirmed), an empty
+# frame, and an untracked detection (-1) that MOT and KITTI leave out.
+FRONT_FRAMES = [
+    dets([1, 2], 12.0, [True, False]),
+    dets([1, 2], 11.0),
+    Detections.empty(),
+    dets([1, -1], 9.0, [True, False]),
+]
+
+
+def write_annotated(path: Path, *, rear: bool = False) -> None:
+    """Write an annotated MCAP the way pedlog's sink does: JSON channels with the JSON Schemas, one message per frame."""
+    with path.open("wb") as f:
+        writer = Writer(f)
+        writer.start(profile="", library="pedlog-test")
+        ids = {
+            name: writer.register_schema(name=name, encoding="jsonschema", data=annotate.load_schema(name))
+            for name in annotate.SCHEMA_NAMES
+        }
+        channels: dict[str, int] = {}
+
+        def channel(topic: str, schema: str) -> int:
+            if topic not in channels:
+                channels[topic] = writer.register_channel(topic=topic, message_encoding="json", schema_id=ids[schema])
+            return channels[topic]
+
+        events = annotate.EventDetector(range_threshold_m=10.0)
+        frames = [(frame(FRONT, i), d) for i, d in enumerate(FRONT_FRAMES)]
+        if rear:
+            frames += [(frame(REAR, i), dets([1], 20.0)) for i in range(2)]
+        for fr, d in sorted(frames, key=lambda x: x[0].log_time):
+            t = fr.log_time
+            msg = annotate.encode_json(annotate.pedestrian_array(fr, d, t))
+            cid = channel(annotate.output_topic(fr.topic, "pedestrians"), annotate.PEDESTRIAN_ARRAY)
+            writer.add_message(cid, log_time=t, data=msg, publish_time=fr.publish_time)
+            cid = channel(annotate.output_topic(fr.topic, "ranges"), annotate.TRACK_RANGES)
+            writer.add_message(cid, log_time=t, data=annotate.range_series(fr, d, t), publish_time=fr.publish_time)
+            for event in events.update(fr, d, t):
+                cid = channel(annotate.EVENTS_TOPIC, annotate.EVENT)
+                writer.add_message(cid, log_time=t, data=annotate.encode_json(event), publish_time=t)
+        writer.finish()
+
+
+@pytest.fixture
+def annotated(tmp_path: Path) -> Path:
+    path = tmp_path / "annotated.mcap"
+    write_annotated(path)
+    return path
+
+
+def test_reader_reads_every_frame_and_table(annotated: Path) -> None:
+    msgs = list(read_pedestrians(annotated))
+    assert [len(m["pedestrians"]) for _, _, m in msgs] == [2, 2, 0, 2]
+    assert {topic for topic, _, _ in msgs} == {f"{FRONT}/pedlog/pedestrians"}
+    rows = tracks_table(annotated)
+    assert len(rows) == 6 and set(rows[0]) == set(TABLE_COLUMNS)
+    assert rows[0]["track_id"] == 1 and rows[0]["range_m"] == pytest.approx(12.3)
+    assert rows[-1]["track_id"] is None and rows[-1]["frame_index"] == 3
+    series = track_series(rows)
+    assert sorted(series) == [(FRONT, 1), (FRONT, 2)]
+    assert series[(FRONT, 1)]["track_range_m"].tolist() == [12.0, 11.0, 9.0]
+    assert math.isnan(series[(FRONT, 2)]["ttc_s"][0])
+    assert [len(m["tracks"]) for _, _, m in read_ranges(annotated)] == [2, 2, 0, 1]
+    assert [(e["kind"], e["track_id"]) for e in read_events(annotated)] == [("range_below", 1)]
+
+
+def test_csv_export(annotated: Path, tmp_path: Path) -> None:
+    out = tmp_path / "tracks.csv"
+    assert export(annotated, "csv", out) == 6
+    with out.open(newline="") as f:
+        reader = csv.DictReader(f)
+        assert tuple(reader.fieldnames) == TABLE_COLUMNS
+        rows = list(reader)
+    assert rows[0]["image_topic"] == FRONT and float(rows[0]["track_range_m"]) == 12.0
+    assert rows[-1]["track_id"] == "" and rows[1]["ttc_s"] == ""  # None -> empty cell
+
+
+def test_parquet_export(annotated: Path, tmp_path: Path) -> None:
+    pq = pytest.importorskip("pyarrow.parquet")
+    out = tmp_path / "tracks.parquet"
+    assert export(annotated, "parquet", out) == 6
+    table = pq.read_table(out)
+    assert tuple(table.column_names) == TABLE_COLUMNS
+    assert str(table.schema.field("track_id").type) == "int64"
+    assert table.column("track_id").to_pylist() == [1, 2, 1, 2, 1, None]
+    assert table.column("x1").to_pylist()[:2] == [10.0, 50.0]
+
+
+def test_mot_export(annotated: Path, tmp_path: Path) -> None:
+    out = tmp_path / "front.txt"
+    assert export(annotated, "mot", out) == 4  # unconfirmed track 2 in frame 0 and the untracked one are left out
+    lines = out.read_text().splitlines()
+    fields = [line.split(",") for line in lines]
+    assert all(len(f) == 10 for f in fields)
+    assert [(int(f[0]), int(f[1])) for f in fields] == [(1, 1), (2, 1), (2, 2), (4, 1)]  # 1-based frames
+    first = [float(v) for v in fields[0]]
+    assert first[2:7] == [10.0, 20.0, 20.0, 60.0, 0.75] and first[7:] == [-1, -1, -1]
+    assert export(annotated, "mot", tmp_path / "all.txt", confirmed_only=False) == 5
+
+
+def test_kitti_export(annotated: Path, tmp_path: Path) -> None:
+    out = tmp_path / "0000.txt"
+    assert export(annotated, "kitti", out) == 4
+    cols = [line.split(" ") for line in out.read_text().splitlines()]
+    assert all(len(c) == 18 for c in cols)
+    first = cols[0]
+    assert first[:3] == ["0", "1", "Pedestrian"]  # 0-based frames
+    assert [float(v) for v in first[3:6]] == [-1, -1, -10]
+    assert [float(v) for v in first[6:10]] == [10.0, 20.0, 30.0, 80.0]
+    assert [float(v) for v in first[10:17]] == [-1, -1, -1, -1000, -1000, -1000, -10]
+    assert float(first[17]) == 0.75
+    assert [int(c[0]) for c in cols] == [0, 1, 1, 3]
+
+
+def test_every_format_writes_a_file(annotated: Path, tmp_path: Path) -> None:
+    for fmt in FORMATS:
+        out = tmp_path / f"out.{fmt}"
+        assert export(annotated, fmt, out) > 0 and out.stat().st_size > 0
+
+
+def test_several_cameras_need_a_topic(tmp_path: Path) -> None:
+    path = tmp_path / "two.mcap"
+    write_annotated(path, rear=True)
+    with pytest.raises(UsageError, match="several cameras .*/cam/front/image, /cam/rear/image"):
+        export(path, "mot", tmp_path / "x.txt")
+    assert export(path, "mot", tmp_path / "rear.txt", topic=REAR) == 2
+    assert export(path, "csv", tmp_path / "all.csv") == 8
+    with pytest.raises(InputError, match="no pedlog output for image topic '/cam/side'"):
+        export(path, "kitti", tmp_path / "y.txt", topic="/cam/side")
+
+
+def test_bad_inputs(annotated: Path, tmp_path: Path) -> None:
+    with pytest.raises(UsageError, match="unknown export format 'xlsx'; choose one of csv, parquet, mot, kitti"):
+        export(annotated, "xlsx", tmp_path / "t.xlsx")
+    (tmp_path / "exists.csv").write_text("x")
+    with pytest.raises(OutputError, match="exists.csv exists; remove it or pass force"):
+        export(annotated, "csv", tmp_path / "exists.csv")
+    assert export(annotated, "csv", tmp_path / "exists.csv", force=True) == 6
+    with pytest.raises(OutputError, match="does not exist; create it first"):
+        export(annotated, "csv", tmp_path / "nowhere" / "t.csv")
+    with pytest.raises(InputError, match="missing.mcap: no such file"):
+        export(tmp_path / "missing.mcap", "csv", tmp_path / "m.csv")
+    junk = tmp_path / "junk.mcap"
+    junk.write_bytes(b"this is not an mcap file at all")
+    with pytest.raises(InputError, match="junk.mcap: not a readable MCAP file"):
+        tracks_table(junk)
+
+
+def test_newer_major_version_is_refused(tmp_path: Path) -> None:
+    path = tmp_path / "future.mcap"
+    with path.open("wb") as f:
+        writer = Writer(f)
+        writer.start()
+        sid = writer.register_schema(
+            name=annotate.PEDESTRIAN_ARRAY, encoding="jsonschema", data=annotate.load_schema(annotate.PEDESTRIAN_ARRAY)
+        )
+        cid = writer.register_channel(topic="/x/pedlog/pedestrians", message_encoding="json", schema_id=sid)
+        body = {"schema_version": "2.0", "image_topic": "/x", "frame_id": "", "timestamp": {"sec": 0, "nsec": 0}}
+        writer.add_message(cid, log_time=1, data=json.dumps({**body, "pedestrians": []}).encode(), publish_time=1)
+        writer.finish()
+    with pytest.raises(InputError, match="schema_version 2.0, this pedlog reads 1.x"):
+        tracks_table(path)
+
+
+@pytest.mark.skipif(
+    importlib.util.find_spec("nbclient") is None or importlib.util.find_spec("nbformat") is None,
+    reason="nbclient/nbformat not installed (pip install 'pedlog[test]')",
+)
+def test_review_notebook_executes(annotated: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import nbformat
+    from nbclient import NotebookClient
+
+    monkeypatch.setenv("PEDLOG_REVIEW_MCAP", str(annotated))
+    monkeypatch.setenv("MPLBACKEND", "Agg")
+    # The kernel must import this checkout's pedlog, installed or not.
+    repo = str(NOTEBOOK.parent.parent)
+    monkeypatch.setenv("PYTHONPATH", os.pathsep.join(p for p in (repo, os.environ.get("PYTHONPATH")) if p))
+    # The venv's kernelspec runs plain `python`: make that this interpreter even when the venv is not activated.
+    monkeypatch.setenv("PATH", os.pathsep.join((str(Path(sys.executable).parent), os.environ.get("PATH", ""))))
+    nb = nbformat.read(NOTEBOOK, as_version=4)
+    NotebookClient(
+        nb, timeout=120, kernel_name="python3", resources={"metadata": {"path": str(annotated.parent)}}
+    ).execute()
+    outputs = "".join(o.get("text", "") for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", []))
+    assert "2 tracks" in outputs

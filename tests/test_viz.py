@@ -1,0 +1,147 @@
+"""viz: a few frames saved to an .rrd file, checked with the `rerun` CLI that rerun-sdk ships."""
+
+from __future__ import annotations
+
+import re
+import shutil
+import socket
+import subprocess
+import sys
+import urllib.request
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from pedlog.errors import OutputError, UsageError
+from pedlog.types import Detections, Frame
+from pedlog.viz import RerunSink, _entity
+
+T0 = 1_700_000_000_000_000_000
+TOPIC = "/cam/front/image/compressed"
+
+
+def rerun_cli() -> str:
+    """Return the rerun binary installed beside this interpreter (or on PATH)."""
+    beside = Path(sys.executable).parent / "rerun"
+    found = str(beside) if beside.exists() else shutil.which("rerun")
+    if found is None:
+        pytest.skip("the rerun CLI (shipped with rerun-sdk) is not installed")
+    return found
+
+
+def run_cli(*args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([rerun_cli(), *args], capture_output=True, text=True, timeout=60, check=False)
+
+
+def frames(n: int, *, jpeg: bool) -> list[tuple[Frame, Detections]]:
+    """Return n small frames with 0..2 tracked pedestrians (track 3 unconfirmed at first, one untracked)."""
+    img = np.full((48, 64, 3), 90, np.uint8)
+    data = cv2.imencode(".jpg", img)[1].tobytes() if jpeg else None
+    out = []
+    for k in range(n):
+        t = T0 + k * 33_000_000
+        fr = Frame(
+            TOPIC, img, t, t, t - 1000, frame_id="cam", encoding="jpeg" if jpeg else "rgb8", compressed=data, index=k
+        )
+        m = k % 3  # 0, 1, 2 pedestrians: an empty frame has to clear the previous boxes
+        d = Detections(
+            np.tile([[10.0, 5.0, 20.0, 40.0]], (m, 1)) + np.arange(m)[:, None] * 25,
+            np.full(m, 0.9),
+            np.tile([[[15.0, 6.0], [12.0, 39.0], [18.0, 39.0]]], (m, 1, 1)) + np.arange(m)[:, None, None] * 25,
+            track_id=np.array([3, -1][:m], np.int64),
+            confirmed=np.array([k > 1, False][:m]),
+            range_m=np.full(m, 12.0 - k),
+            range_sigma_m=np.full(m, 0.5),
+            track_range_m=np.full(m, 12.0 - k),
+            track_range_sigma_m=np.full(m, 0.4),
+            range_rate_mps=np.full(m, -1.0),
+            ttc_s=np.full(m, np.nan) if k < 3 else np.full(m, 4.0),
+        )
+        out.append((fr, d))
+    return out
+
+
+def chunks(rrd: Path) -> list[tuple[int, str, str]]:
+    """Return (rows, entity, data columns) of each chunk `rerun rrd print` lists."""
+    res = run_cli("rrd", "print", str(rrd))
+    assert res.returncode == 0, res.stderr
+    pattern = re.compile(r"with (\d+) rows .* - (/\S+) - data columns: \[(.*)\]")
+    return [(int(m[1]), m[2], m[3]) for m in pattern.finditer(res.stdout + res.stderr)]
+
+
+def test_saved_rrd_verifies_and_holds_the_entities(tmp_path: Path) -> None:
+    rrd = tmp_path / "run.rrd"
+    with RerunSink(save=rrd, thin=2) as sink:
+        for fr, d in frames(5, jpeg=True):
+            sink.log_frame(fr, d, fr.header_stamp)
+    res = run_cli("rrd", "verify", str(rrd))
+    assert res.returncode == 0, res.stdout + res.stderr
+    listed = chunks(rrd)
+    cam = "/" + _entity(TOPIC)
+    images = [c for c in listed if c[1] == f"{cam}/image"]
+    assert sum(rows for rows, _, _ in images) == 3  # thin=2: frames 0, 2, 4
+    assert all("EncodedImage:blob" in cols and "EncodedImage:media_type" in cols for _, _, cols in images)
+    peds = [c for c in listed if c[1] == f"{cam}/pedestrians"]
+    assert sum(rows for rows, _, _ in peds) == 5  # detections every frame, also the empty ones
+    cols = " ".join(c for _, _, c in peds)
+    for needed in ("Boxes2D:labels", "Points2D:keypoint_ids", "Points2D:class_ids", "AnnotationContext:context"):
+        assert needed in cols
+    entities = {e for _, e, _ in listed}
+    assert {f"{cam}/range/track_3/measured", f"{cam}/range/track_3/smoothed", f"{cam}/ttc/track_3"} <= entities
+    # Untracked detections get boxes but no range series.
+    assert not any("track_-1" in e for e in entities)
+    scalars = [rows for rows, e, c in listed if e == f"{cam}/range/track_3/smoothed" and "Scalars:scalars" in c]
+    assert sum(scalars) == 3  # track 3 is in the frames with a pedestrian: 1, 2 and 4
+
+
+def test_raw_pixels_when_not_compressed(tmp_path: Path) -> None:
+    rrd = tmp_path / "raw.rrd"
+    sink = RerunSink(save=rrd)
+    for fr, d in frames(2, jpeg=False):
+        sink.log_frame(fr, d, fr.log_time)
+    sink.close()
+    sink.close()  # closing twice is harmless
+    assert run_cli("rrd", "verify", str(rrd)).returncode == 0
+    images = [c for c in chunks(rrd) if c[1].endswith("/image")]
+    assert sum(rows for rows, _, _ in images) == 2 and all("Image:buffer" in cols for _, _, cols in images)
+
+
+def test_bad_arguments() -> None:
+    with pytest.raises(UsageError, match="thin must be a whole number >= 1"):
+        RerunSink(save=Path("x.rrd"), thin=0)
+    with pytest.raises(UsageError, match="needs a destination"):
+        RerunSink()
+    with pytest.raises(OutputError, match="does not exist; create it first"):
+        RerunSink(save=Path("/nonexistent-folder-for-pedlog/run.rrd"))
+
+
+def test_entity_paths() -> None:
+    assert _entity("/cam/front/image_raw") == "cam/front/image_raw"
+    assert _entity("/cam:1/img.jpg") == "cam_1/img_jpg"
+    assert _entity("/") == "camera"
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_serve_web_binds_localhost_and_stops_on_close() -> None:
+    rerun_cli()
+    grpc_port, web_port = free_port(), free_port()
+    sink = RerunSink(serve_web=True, grpc_port=grpc_port, web_port=web_port)
+    try:
+        assert sink.web_url is not None and sink.web_url.startswith(f"http://127.0.0.1:{web_port}/?url=")
+        with urllib.request.urlopen(f"http://127.0.0.1:{web_port}/", timeout=5) as page:
+            assert page.status == 200
+        fr, d = frames(2, jpeg=True)[1]
+        sink.log_frame(fr, d, fr.log_time)
+        with pytest.raises(OutputError, match=f"cannot serve rerun on 127.0.0.1:{grpc_port}"):
+            RerunSink(serve_web=True, grpc_port=grpc_port, web_port=free_port())
+    finally:
+        sink.close()
+    with pytest.raises(OSError):
+        socket.create_connection(("127.0.0.1", grpc_port), timeout=0.5).close()
