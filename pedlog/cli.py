@@ -138,7 +138,7 @@ def _run(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
         for ev in summary.events:
-            print(f"  event: {ev.get('description', json.dumps(ev))}", file=sys.stderr)
+            print(f"  event: {_describe_event(ev)}", file=sys.stderr)
         for topic, reasons in summary.skipped.items():
             for reason, n in reasons.items():
                 print(f"  skipped {n} frame(s) of {topic}: {reason}", file=sys.stderr)
@@ -146,6 +146,17 @@ def _run(args: argparse.Namespace) -> int:
         print(f"pedlog: warning: {summary.damage}", file=sys.stderr)
         return EXIT_DAMAGED
     return 0
+
+
+def _describe_event(ev: dict) -> str:
+    """One line for an event: when, which track, what crossed which threshold."""
+    ts = ev.get("timestamp") or {}
+    t = ts.get("sec", 0) + ts.get("nsec", 0) * 1e-9
+    what = {"range_below": ("range", "m"), "ttc_below": ("time to collision", "s")}.get(ev.get("kind"), (ev.get("kind"), ""))
+    return (
+        f"t={t:.2f} {ev.get('image_topic', '')} track {ev.get('track_id')}: {what[0]} {ev.get('value', float('nan')):.1f} {what[1]}"
+        f" < {ev.get('threshold')} {what[1]}"
+    )
 
 
 def _info(args: argparse.Namespace) -> int:

@@ -224,7 +224,7 @@ def _check_size(topic: str, width: int, height: int, what: str) -> None:
 # ---------------------------------------------------------------------------------------------------------------------
 # Raw images
 
-# encoding -> (bytes per pixel, converter from the (H, W*bpp) uint8 rows to RGB (H, W, 3) uint8)
+# Other names for the same layouts (OpenCV type names, foxglove's synonyms).
 _ALIASES = {
     "8UC1": "mono8",
     "8UC3": "bgr8",
@@ -240,7 +240,7 @@ _BAYER = {
     "bayer_gbrg8": cv2.COLOR_BayerGR2RGB,
     "bayer_grbg8": cv2.COLOR_BayerGB2RGB,
 }
-_BPP = {
+_BPP = {  # bytes per pixel of each encoding _raw_to_rgb converts
     "rgb8": 3,
     "bgr8": 3,
     "rgba8": 4,
@@ -404,11 +404,13 @@ def decode_compressed(data: bytes | memoryview, fmt: str, *, topic: str = "") ->
     width, height = size
     _check_size(topic, width, height, f"{kind.upper()} header")
     if kind == "jpeg":
-        # libjpeg fills a truncated image with grey and only warns; an end-of-image marker near the end proves it whole.
-        # 0xFFD9 cannot occur inside entropy-coded data (0xFF is always stuffed), so this search has no false hits.
-        tail = bytes(memoryview(data)[-256:])
-        if b"\xff\xd9" not in tail:
-            msg = f"{topic}: field 'data' is a truncated JPEG (no end-of-image marker, {len(data)} bytes)"
+        # libjpeg fills a truncated image with grey and only warns, so require an end-of-image marker after the last
+        # start-of-scan. Neither marker can occur inside entropy-coded data (0xFF is always stuffed), an EXIF
+        # thumbnail's markers come before the main scan, and zero padding after EOI (UVC MJPEG buffers) is fine.
+        raw = data if isinstance(data, bytes) else bytes(data)
+        sos = raw.rfind(b"\xff\xda")
+        if sos < 0 or raw.rfind(b"\xff\xd9") < sos:
+            msg = f"{topic}: field 'data' is a truncated JPEG (no scan or no end-of-image marker after it, {len(data)} bytes)"
             raise DecodeError(msg)
     img = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
     if img is None or img.shape[0] != height or img.shape[1] != width:

@@ -194,7 +194,11 @@ class Detector:
     @staticmethod
     def _open(path: Path, threads: int | None) -> ort.InferenceSession:
         if not path.is_file():
-            hint = " (the shipped model is missing: reinstall pedlog or pass --model)" if path.name == DEFAULT_MODEL_NAME else ""
+            hint = (
+                " (the shipped model is missing: reinstall pedlog or pass --model)"
+                if path.name == DEFAULT_MODEL_NAME
+                else ""
+            )
             msg = f"model file {path} does not exist{hint}"
             raise ModelError(msg)
         opts = ort.SessionOptions()
@@ -202,6 +206,9 @@ class Detector:
         opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
         opts.intra_op_num_threads = threads or os.cpu_count() or 1
         opts.inter_op_num_threads = 1
+        # No busy-waiting between ops: on a small machine the decoder, tracker and viewer share the cores, and
+        # spinning workers steal their time (on 2 shared cores, spinning made a frame 2x slower).
+        opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
         opts.log_severity_level = 3  # onnxruntime's warnings would reach the user's terminal
         try:
             # Bytes, not a path: onnxruntime then never looks for external data next to an untrusted file.
@@ -295,7 +302,7 @@ class Detector:
         for k in range(n):
             person = self.min_height_px * self.scale_step**k
             s = c.person_height / person
-            w, h = max(1, int(round(width * s))), max(1, int(round(height * s)))
+            w, h = max(1, round(width * s)), max(1, round(height * s))
             # cv2's INTER_AREA is slow for non-integer factors: halve the image by exact 2x2 box filtering (cheap,
             # anti-aliased) as often as the level allows, then resample bilinearly by a factor in (0.5, 1].
             octave = 0
@@ -330,7 +337,7 @@ class Detector:
         if not (np.isfinite(lo) and np.isfinite(hi)):
             return None
         # Window row i has its nominal feet at level row stride*i - pad_top + person_bottom.
-        to_i = lambda y_img: ((y_img + 0.5) * sy - 0.5 + pad_top - c.person_bottom) / c.stride  # noqa: E731
+        to_i = lambda y_img: ((y_img + 0.5) * sy - 0.5 + pad_top - c.person_bottom) / c.stride
         i0 = max(0, int(np.floor(to_i(lo))))
         i1 = min(last, int(np.ceil(to_i(hi))))
         if i1 < i0:
@@ -366,7 +373,9 @@ class Detector:
         if not res["score"]:
             z = np.zeros(0, np.float32)
             e = np.zeros(0, np.int64)
-            return Candidates(z, np.zeros((0, 3, 2), np.float32), np.zeros((0, 4), np.float32), e, np.zeros((0, 2), np.int64))
+            return Candidates(
+                z, np.zeros((0, 3, 2), np.float32), np.zeros((0, 4), np.float32), e, np.zeros((0, 2), np.int64)
+            )
         parts = np.concatenate(res["parts"]).astype(np.float32)
         boxes = boxes_from_parts(parts)
         # A trained model can still put the head below the feet on an odd window: use the window's box there.

@@ -300,7 +300,9 @@ def _cv_distortion(camera: CameraModel) -> np.ndarray:
     dist = np.asarray(camera.distortion, dtype=np.float64)
     size = next((n for n in _CV_DIST_LENGTHS if n >= dist.size), None)
     if size is None:
-        msg = f"camera {camera.source or camera.frame_id}: {dist.size} distortion coefficients, at most 14 are supported"
+        msg = (
+            f"camera {camera.source or camera.frame_id}: {dist.size} distortion coefficients, at most 14 are supported"
+        )
         raise CalibrationError(msg)
     return np.concatenate([dist, np.zeros(size - dist.size)])
 

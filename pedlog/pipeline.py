@@ -164,15 +164,21 @@ def _mounting_for(cfg: RunConfig, cam: CameraModel | None, frame_id: str, tfs: l
 
 
 def _register_outputs(out: OutputLog, cr: CameraRun) -> None:
-    """Add pedlog's channels for one camera (schemas are registered once by the sink)."""
-    base = cr.channel.topic.rstrip("/")
-    ped_name, ped_schema = "pedlog.PedestrianArray", annotate.load_schema("pedlog.PedestrianArray")
+    """Add pedlog's channels for one camera (the sink registers each schema once)."""
+    topic = cr.channel.topic
+    meta = {"image_topic": topic}
     ann_name, ann_schema = annotate.image_annotations_schema()
-    rng_name, rng_schema = "pedlog.TrackRanges", annotate.load_schema("pedlog.TrackRanges")
-    meta = {"image_topic": cr.channel.topic}
-    cr.out_ids["pedestrians"] = out.add_channel(f"{base}/pedlog/pedestrians", "json", ped_name, "jsonschema", ped_schema, meta)
-    cr.out_ids["annotations"] = out.add_channel(f"{base}/pedlog/annotations", "protobuf", ann_name, "protobuf", ann_schema, meta)
-    cr.out_ids["ranges"] = out.add_channel(f"{base}/pedlog/ranges", "json", rng_name, "jsonschema", rng_schema, meta)
+    cr.out_ids["pedestrians"] = out.add_channel(
+        annotate.output_topic(topic, "pedestrians"), "json", annotate.PEDESTRIAN_ARRAY, "jsonschema",
+        annotate.load_schema(annotate.PEDESTRIAN_ARRAY), meta,
+    )
+    cr.out_ids["annotations"] = out.add_channel(
+        annotate.output_topic(topic, "annotations"), "protobuf", ann_name, "protobuf", ann_schema, meta
+    )
+    cr.out_ids["ranges"] = out.add_channel(
+        annotate.output_topic(topic, "ranges"), "json", annotate.TRACK_RANGES, "jsonschema",
+        annotate.load_schema(annotate.TRACK_RANGES), meta,
+    )
 
 
 def _process(
@@ -183,6 +189,7 @@ def _process(
     if cr.camera is not None and cr.mounting is not None:
         dets = geometry.estimate_range(dets, cr.camera, cr.mounting, (frame.image.shape[1], frame.image.shape[0]))
     dets = cr.tracker.update(dets, t)
+    cr.smoother.drop(cr.tracker.removed_ids)  # keep the filters in step with the tracks
     return cr.smoother.update(dets, t)
 
 
@@ -231,7 +238,7 @@ def run(cfg: RunConfig) -> RunSummary:
                 for cr in runs.values():
                     _register_outputs(out, cr)
                 events_id = out.add_channel(
-                    "/pedlog/events", "json", "pedlog.Event", "jsonschema", annotate.load_schema("pedlog.Event")
+                    annotate.EVENTS_TOPIC, "json", annotate.EVENT, "jsonschema", annotate.load_schema(annotate.EVENT)
                 )
                 for schema, channel, message in src.messages():
                     out.copy_message(channel, message, schema)
@@ -279,11 +286,28 @@ def run(cfg: RunConfig) -> RunSummary:
                     damage=src.damage,
                     seconds=time.perf_counter() - t_start,
                 )
+                # Attachments and metadata records are copied after the messages; readers find them by index.
+                for att in src.attachments():
+                    out.add_attachment(att)
+                for meta in src.metadata():
+                    out.add_metadata(meta.name, meta.metadata)
                 out.add_metadata("pedlog", _metadata(cfg, detector, runs, summary))
+            if viz is not None and cfg.rerun_web:
+                _serve_until_interrupted(viz, say)
         finally:
             if viz is not None:
                 viz.close()
     return summary
+
+
+def _serve_until_interrupted(viz: object, say: Callable[[str], None]) -> None:
+    """Keep the web viewer up after the output is complete, until Ctrl-C (the viewer dies with the process)."""
+    say(f"rerun web viewer at {getattr(viz, 'web_url', '?')}; the output is written; press Ctrl-C to stop serving")
+    try:
+        while True:
+            time.sleep(3600)
+    except KeyboardInterrupt:
+        pass
 
 
 def _payload_kind(cams: list[CameraChannel]) -> str:

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import argparse
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -213,7 +213,7 @@ def run_scenario(
     t_prev_ns = -1
     for k in range(n_frames):
         t_s = k / sc.fps + (rng.normal(0.0, sc.jitter_s) if k else 0.0)
-        t_ns = max(int(round(t_s * 1e9)), t_prev_ns + 1)  # stamps stay increasing however large the jitter
+        t_ns = max(round(t_s * 1e9), t_prev_ns + 1)  # stamps stay increasing however large the jitter
         t_prev_ns = t_ns
         # 1. The vehicle's real pitch this frame (the estimate only knows the nominal one).
         bounce = math.radians(rng.normal(0.0, sc.pitch_bounce_deg)) if sc.pitch_bounce_deg else 0.0
@@ -272,12 +272,17 @@ def main(argv: list[str] | None = None) -> int:
     """Print the simulation figures for every default scenario."""
     parser = argparse.ArgumentParser(prog="python -m pedlog.simulate", description=__doc__.splitlines()[0])
     parser.add_argument("--seed", type=int, default=None, help="override every scenario's seed")
+    parser.add_argument("--duration", type=float, default=None, help="override every scenario's length (s)")
     args = parser.parse_args(argv)
-    print(f"{'scenario':<16} {'frames':>6} {'dets':>5} {'raw RMSE m':>10} {'smooth m':>9} {'ratio':>6} "
-          f"{'id sw':>5} {'tracks':>6} {'walkers':>7} {'max IoU':>7}")
+    print(
+        f"{'scenario':<16} {'frames':>6} {'dets':>5} {'raw RMSE m':>10} {'smooth m':>9} {'ratio':>6} "
+        f"{'id sw':>5} {'tracks':>6} {'walkers':>7} {'max IoU':>7}"
+    )
     for sc in default_scenarios():
         if args.seed is not None:
-            sc = Scenario(**{**sc.__dict__, "seed": args.seed})
+            sc = replace(sc, seed=args.seed)
+        if args.duration is not None:
+            sc = replace(sc, duration_s=args.duration)
         res = run_scenario(sc)
         print(
             f"{res.name:<16} {res.frames:>6} {res.detections:>5} {res.raw_rmse_m:>10.3f} {res.smoothed_rmse_m:>9.3f} "

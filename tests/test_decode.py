@@ -518,8 +518,23 @@ def test_json_bad_base64() -> None:
 
 def test_truncated_jpeg(tmp_path: Path, frames: list[np.ndarray]) -> None:
     data = jpeg_bytes(frames[0])
-    with pytest.raises(DecodeError, match=r"/cam/image: field 'data' is a truncated JPEG \(no end-of-image marker"):
-        compressed(tmp_path, data[: len(data) // 2])
+    sos = data.index(b"\xff\xda")
+    for cut in (sos - 10, sos + 40, len(data) - 2):  # in the tables, just into the scan, just before EOI
+        with pytest.raises(DecodeError, match=r"/cam/image: field 'data' is a truncated JPEG \(no scan or no end-of"):
+            compressed(tmp_path, data[:cut])
+
+
+def test_jpeg_with_zero_padding_after_eoi(tmp_path: Path, frames: list[np.ndarray]) -> None:
+    # UVC MJPEG drivers hand over fixed-size buffers: the JPEG ends early and zeros follow.
+    fr = compressed(tmp_path, jpeg_bytes(cv2.cvtColor(frames[0], cv2.COLOR_RGB2BGR)) + bytes(1000))
+    check_pixels("jpeg", fr.image, frames[0])
+
+
+def test_truncated_png(tmp_path: Path, frames: list[np.ndarray]) -> None:
+    ok, buf = cv2.imencode(".png", frames[0])
+    assert ok
+    with pytest.raises(DecodeError, match=r"/cam/image: field 'data' is a corrupt PNG"):
+        compressed(tmp_path, buf.tobytes()[: buf.size // 2], "png")
 
 
 def test_garbage_jpeg(tmp_path: Path) -> None:

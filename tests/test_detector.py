@@ -81,7 +81,7 @@ def scene(people: list[tuple[int, int, int]], h: int = 240, w: int = 320) -> np.
     """Draw white upright bars (x centre, top, height) 0.4 x height wide on black."""
     img = np.zeros((h, w, 3), np.uint8)
     for cx, top, ph in people:
-        half = int(round(0.2 * ph))
+        half = round(0.2 * ph)
         img[top : top + ph, cx - half : cx + half] = 255
     return img
 
@@ -162,7 +162,9 @@ def test_band_search_matches_the_full_pyramid_inside_the_band(model: Path) -> No
     # Level indices differ when levels are skipped: key the windows by the level's person height and their cell.
     lv_full = {i: lv.person_px for i, lv in enumerate(d.levels(*img.shape[:2]))}
     lv_band = {i: lv.person_px for i, lv in enumerate(d.levels(*img.shape[:2], feet_rows))}
-    full_map = {(lv_full[int(li)], *map(int, c)): (s, p) for li, c, s, p in zip(full.level, full.cell, full.score, full.parts)}
+    full_map = {
+        (lv_full[int(li)], *map(int, c)): (s, p) for li, c, s, p in zip(full.level, full.cell, full.score, full.parts)
+    }
     for li, c, s, p in zip(band.level, band.cell, band.score, band.parts, strict=True):
         key = (lv_band[int(li)], *map(int, c))
         assert key in full_map

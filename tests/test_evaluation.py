@@ -9,6 +9,9 @@ import cv2
 import numpy as np
 import pytest
 
+# The builder of contract-following toy models lives with the detector's tests (pytest puts tests/ on sys.path).
+from test_detector import build_test_model, scene
+
 from pedlog.errors import InputError
 from pedlog.evaluation import frames
 from pedlog.evaluation.common import (
@@ -26,9 +29,6 @@ from pedlog.evaluation.common import (
 )
 from pedlog.evaluation.windows import miss_rate_at_fppw, part_errors
 
-# The builder of contract-following toy models lives with the detector's tests (pytest puts tests/ on sys.path).
-from test_detector import build_test_model, scene
-
 
 def box(cx: float, top: float, h: float, aspect: float = 0.41) -> list[float]:
     return [cx - aspect * h / 2, top, cx + aspect * h / 2, top + h]
@@ -40,14 +40,16 @@ def box(cx: float, top: float, h: float, aspect: float = 0.41) -> list[float]:
 def test_match_frame_true_false_and_ignored() -> None:
     truth = np.array([box(100, 50, 100), box(300, 60, 80)])
     ignore = np.array([[500, 40, 600, 200]])
-    dets = np.array([
-        box(101, 51, 100),  # matches truth 0
-        box(99, 50, 98),  # duplicate of truth 0: false positive
-        box(550, 60, 100),  # inside the ignore region
-        box(700, 60, 100),  # nothing there
-        box(302, 62, 78),  # matches truth 1
-        box(300, 60, 30),  # below 50 / 1.25 px: dropped before matching
-    ])
+    dets = np.array(
+        [
+            box(101, 51, 100),  # matches truth 0
+            box(99, 50, 98),  # duplicate of truth 0: false positive
+            box(550, 60, 100),  # inside the ignore region
+            box(700, 60, 100),  # nothing there
+            box(302, 62, 78),  # matches truth 1
+            box(300, 60, 30),  # below 50 / 1.25 px: dropped before matching
+        ]
+    )
     m = match_frame(dets, np.array([0.9, 0.8, 0.7, 0.6, 0.5, 0.95]), truth, ignore)
     assert m.n_truth == 2
     assert m.score.tolist() == [0.9, 0.8, 0.7, 0.6, 0.5]
@@ -244,7 +246,7 @@ def test_frames_command_on_a_generated_kitti_folder(tmp_path: Path, capsys: pyte
         (root / sub).mkdir(parents=True)
     # One bar per frame, standing so that its feet fit a level camera 1.65 m up (feet at cy + 1.65*P/1.7).
     for i, (cx, ph) in enumerate([(120, 100), (260, 80)]):
-        top = int(round(172.854 + 1.65 * ph / 1.7 - ph))
+        top = round(172.854 + 1.65 * ph / 1.7 - ph)
         img = scene([(cx, top, ph)], h=320, w=400)
         cv2.imwrite(str(root / "image_2" / f"{i:06d}.png"), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
         b = box(cx, top, ph, aspect=0.4)

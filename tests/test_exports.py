@@ -215,8 +215,8 @@ def test_newer_major_version_is_refused(tmp_path: Path) -> None:
 
 
 @pytest.mark.skipif(
-    importlib.util.find_spec("nbclient") is None or importlib.util.find_spec("nbformat") is None,
-    reason="nbclient/nbformat not installed (pip install 'pedlog[test]')",
+    any(importlib.util.find_spec(m) is None for m in ("nbclient", "nbformat", "ipykernel")),
+    reason="nbclient/nbformat/ipykernel not installed (pip install 'pedlog[test]')",
 )
 def test_review_notebook_executes(annotated: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     import nbformat

@@ -23,7 +23,15 @@ import numpy as np
 
 from pedlog.detector import Detector, nms
 from pedlog.errors import PedlogError
-from pedlog.evaluation.common import FrameMatch, FrameTruth, curve, level_camera_feet_rows, load_kitti, load_pennfudan, match_frame
+from pedlog.evaluation.common import (
+    FrameMatch,
+    FrameTruth,
+    curve,
+    level_camera_feet_rows,
+    load_kitti,
+    load_pennfudan,
+    match_frame,
+)
 
 FeetRows = Callable[[float], tuple[float, float]]
 
@@ -128,15 +136,24 @@ def evaluate(
         matches.append(match_frame(boxes, scores, fr.boxes, fr.ignore, min_height=min_height))
     c = curve(matches)
     return Result(
-        dataset, name, c.n_images, c.n_truth, c.log_average_miss_rate(), c.miss_at(0.1), c.miss_at(1.0),
+        dataset,
+        name,
+        c.n_images,
+        c.n_truth,
+        c.log_average_miss_rate(),
+        c.miss_at(0.1),
+        c.miss_at(1.0),
         1000 * spent / max(len(frames), 1),
     )
 
 
 def main(argv: list[str] | None = None) -> int:
     """Evaluate pedlog's detector (and optionally HOG) on KITTI-format and Penn-Fudan folders; print a table."""
-    ap = argparse.ArgumentParser(prog="python -m pedlog.evaluation.frames", description=__doc__,
-                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        prog="python -m pedlog.evaluation.frames",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     ap.add_argument("--kitti", type=Path, help="KITTI object folder with image_2/, label_2/ and optional calib/")
     ap.add_argument("--pennfudan", type=Path, help="Penn-Fudan folder with images/ and annotations/")
     ap.add_argument("--model", type=Path, default=None, help="ONNX model (default: the shipped pedlog model)")
@@ -174,39 +191,40 @@ def run(args: argparse.Namespace) -> list[Result]:
         sets.append(("kitti", load_kitti(args.kitti, args.min_height)))
     if args.pennfudan is not None:
         sets.append(("pennfudan", load_pennfudan(args.pennfudan, args.min_height)))
+    h = args.camera_height
+
+    def plain(img: np.ndarray, fr: FrameTruth) -> tuple[np.ndarray, np.ndarray]:
+        d = det.detect(img)
+        return d.xyxy, d.score
+
+    def ground(img: np.ndarray, fr: FrameTruth) -> tuple[np.ndarray, np.ndarray]:
+        d = det.detect(img, feet_rows_for(fr, h))
+        return d.xyxy, d.score
+
+    hog_seen: dict[Path, tuple[np.ndarray, np.ndarray]] = {}
+
+    def hog_plain(img: np.ndarray, fr: FrameTruth) -> tuple[np.ndarray, np.ndarray]:
+        assert hog is not None
+        hog_seen[fr.image] = hog.detect(img)
+        return hog_seen[fr.image]
+
+    def hog_ground(img: np.ndarray, fr: FrameTruth) -> tuple[np.ndarray, np.ndarray]:
+        # The same HOG detections, kept only where their feet fit the ground plane: the constraint's effect alone.
+        assert hog is not None
+        b, s = hog_seen.pop(fr.image) if fr.image in hog_seen else hog.detect(img)
+        ok = ground_filter(b, feet_rows_for(fr, h))
+        return b[ok], s[ok]
+
     out: list[Result] = []
     for dataset, frames in sets:
         frames = frames[: args.limit] if args.limit else frames
-
-        def plain(img: np.ndarray, fr: FrameTruth) -> tuple[np.ndarray, np.ndarray]:
-            d = det.detect(img)
-            return d.xyxy, d.score
-
-        out.append(evaluate(det.name, frames, plain, dataset, args.min_height))
         has_geometry = any(fr.calib is not None for fr in frames)
+        out.append(evaluate(det.name, frames, plain, dataset, args.min_height))
         if has_geometry:
-
-            def ground(img: np.ndarray, fr: FrameTruth) -> tuple[np.ndarray, np.ndarray]:
-                d = det.detect(img, feet_rows_for(fr, args.camera_height))
-                return d.xyxy, d.score
-
             out.append(evaluate(det.name + " +ground", frames, ground, dataset, args.min_height))
         if hog is not None:
-
-            cache: dict[Path, tuple[np.ndarray, np.ndarray]] = {}
-
-            def hog_plain(img: np.ndarray, fr: FrameTruth) -> tuple[np.ndarray, np.ndarray]:
-                cache[fr.image] = hog.detect(img)
-                return cache[fr.image]
-
             out.append(evaluate("opencv-hog", frames, hog_plain, dataset, args.min_height))
             if has_geometry:
-                # Same HOG detections, kept only where their feet fit the ground plane: a fair view of the constraint.
-                def hog_ground(img: np.ndarray, fr: FrameTruth) -> tuple[np.ndarray, np.ndarray]:
-                    b, s = cache.pop(fr.image) if fr.image in cache else hog.detect(img)
-                    ok = ground_filter(b, feet_rows_for(fr, args.camera_height))
-                    return b[ok], s[ok]
-
                 # (its ms/frame is the filter's only: HOG ran once per frame, above)
                 out.append(evaluate("opencv-hog +ground filter", frames, hog_ground, dataset, args.min_height))
     return out

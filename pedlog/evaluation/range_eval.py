@@ -177,9 +177,7 @@ def evaluate_labels(frames: list[KittiFrame]) -> list[dict[str, object]]:
     truth, est = [], {k: [] for k in ESTIMATES}
     for fr in frames:
         dets = label_detections(fr.boxes)
-        dets = estimate_range(
-            dets, fr.camera, Mounting(KITTI_HEIGHT_M), fr.size, foot_height_m=0.0, head_offset_m=0.0
-        )
+        dets = estimate_range(dets, fr.camera, Mounting(KITTI_HEIGHT_M), fr.size, foot_height_m=0.0, head_offset_m=0.0)
         truth.append(fr.ranges)
         for k, v in _estimates(dets).items():
             est[k].append(v)
@@ -236,8 +234,12 @@ def evaluate_detections(frames: list[KittiFrame], found: dict[str, Detections]) 
         di = [p[0] for p in pairs]
         ti = [p[1] for p in pairs]
         dets = estimate_range(
-            dets[di], fr.camera, Mounting(KITTI_HEIGHT_M), fr.size,
-            foot_height_m=ANKLE_HEIGHT_M, head_offset_m=HEAD_POINT_BELOW_TOP_M,
+            dets[di],
+            fr.camera,
+            Mounting(KITTI_HEIGHT_M),
+            fr.size,
+            foot_height_m=ANKLE_HEIGHT_M,
+            head_offset_m=HEAD_POINT_BELOW_TOP_M,
         )
         truth.append(fr.ranges[ti])
         for k, v in _estimates(dets).items():
@@ -263,7 +265,9 @@ def format_table(title: str, rows: list[dict[str, object]]) -> str:
 def main(argv: list[str] | None = None) -> int:
     """Print the range accuracy tables; return the exit code."""
     ap = argparse.ArgumentParser(
-        prog="python -m pedlog.evaluation.range_eval", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+        prog="python -m pedlog.evaluation.range_eval",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     ap.add_argument("--kitti", type=Path, required=True, help="KITTI object folder with image_2/, label_2/, calib/")
     src = ap.add_mutually_exclusive_group()

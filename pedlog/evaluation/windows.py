@@ -35,7 +35,9 @@ def miss_rate_at_fppw(score: np.ndarray, y: np.ndarray, fppw: float) -> tuple[fl
     return float(np.mean(score[y == 1] <= thr)), thr
 
 
-def part_errors(pred: np.ndarray, true: np.ndarray, head_to_ankle_frac: float = 46.0 / 52.0) -> dict[str, dict[str, float]]:
+def part_errors(
+    pred: np.ndarray, true: np.ndarray, head_to_ankle_frac: float = 46.0 / 52.0
+) -> dict[str, dict[str, float]]:
     """Mean Euclidean error per part, in px and as a fraction of pedestrian height: (n, 3, 2), (n, 3, 2) -> dict."""
     err = np.hypot(*(pred - true).transpose(2, 0, 1))  # (n, 3)
     span = true[:, 1:, 1].mean(axis=1) - true[:, 0, 1]
@@ -75,7 +77,9 @@ def run(model: Path | None, root: Path, n_neg: int, seed: int, threads: int | No
         cls[f"{r:g}"] = {"miss_rate": mr, "threshold": thr}
     is_market = ws.has_parts
     is_inria = (ws.y == 1) & ~ws.has_parts
-    mr_m, _ = miss_rate_at_fppw(np.r_[score[is_market], score[ws.y == 0]], np.r_[ws.y[is_market], ws.y[ws.y == 0]], 1e-4)
+    mr_m, _ = miss_rate_at_fppw(
+        np.r_[score[is_market], score[ws.y == 0]], np.r_[ws.y[is_market], ws.y[ws.y == 0]], 1e-4
+    )
     mr_i, _ = miss_rate_at_fppw(np.r_[score[is_inria], score[ws.y == 0]], np.r_[ws.y[is_inria], ws.y[ws.y == 0]], 1e-4)
 
     parts: dict[str, object] = {}
@@ -102,8 +106,10 @@ def format_table(rep: dict[str, object]) -> str:
     """Format the report as text tables."""
     lines = [
         f"model {rep['model']} (sha256 {str(rep['sha256'])[:12]}), parts trained: {rep['model_parts_trained']}",
-        f"test windows: {rep['positives']['market']} Market + {rep['positives']['inria']} INRIA positives, "  # type: ignore[index]
-        f"{rep['negatives']} negatives (seed {rep['seed']})",
+        (
+            f"test windows: {rep['positives']['market']} Market + {rep['positives']['inria']} INRIA positives, "  # type: ignore[index]
+            f"{rep['negatives']} negatives (seed {rep['seed']})"
+        ),
         "",
         f"{'FPPW':>8} {'miss rate':>10} {'threshold':>10}",
     ]
@@ -124,8 +130,11 @@ def main(argv: list[str] | None = None) -> int:
     """Evaluate a model on the held-out test windows and print a table (or JSON)."""
     from pedlog.training.data import default_data_root
 
-    ap = argparse.ArgumentParser(prog="python -m pedlog.evaluation.windows", description=__doc__,
-                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        prog="python -m pedlog.evaluation.windows",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     ap.add_argument("--model", type=Path, default=None, help="ONNX model (default: the shipped pedlog model)")
     ap.add_argument("--data", type=Path, default=default_data_root(), help="the shared data folder")
     ap.add_argument("--negatives", type=int, default=100_000, help="negative windows (>= 1e4 per 1e-4 point)")
