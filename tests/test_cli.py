@@ -1,0 +1,230 @@
+"""End to end through the command line: every input flavour in, an annotated copy out, checked with mcap's own decoders."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+
+import jsonschema
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+from mcap_protobuf.decoder import DecoderFactory as ProtobufDecoderFactory
+
+from pedlog import annotate
+from pedlog.cli import main
+from pedlog.logwriters import write_foxglove_json, write_foxglove_protobuf, write_ros1, write_ros2
+from pedlog.sample import SAMPLE_LOG
+from pedlog.types import CameraModel, Transform
+
+H, W = 120, 160
+CAMERA = CameraModel(W, H, 150.0, 150.0, 79.5, 59.5, "plumb_bob", (0.0, 0.0, 0.0, 0.0, 0.0), "cam_optical")
+# base_footprint -> optical frame of a level camera 1.5 m up (z forward, x right, y down).
+MOUNT = Transform("base_footprint", "cam_optical", (0.0, 0.0, 1.5), (-0.5, 0.5, -0.5, 0.5), static=True)
+
+
+def _frames(n: int = 4) -> list[np.ndarray]:
+    rng = np.random.default_rng(0)
+    base = rng.integers(0, 255, (H, W, 3), dtype=np.uint8)
+    return [np.roll(base, 3 * i, axis=1) for i in range(n)]
+
+
+def _write(flavour: str, path: Path) -> Path:
+    frames = _frames()
+    if flavour == "ros2_rgb8":
+        write_ros2(path, frames, CAMERA, encoding="rgb8", tf_static=MOUNT, extra_channels=True,
+                   attachments=[("calib.txt", "text/plain", b"factory calibration")], metadata={"drive": {"car": "7"}})
+    elif flavour == "ros2_jpeg":
+        write_ros2(path, frames, CAMERA, encoding="jpeg", tf_static=MOUNT)
+    elif flavour == "ros1_bgr8":
+        write_ros1(path, frames, CAMERA, encoding="bgr8", tf_static=MOUNT, extra_channels=True)
+    elif flavour == "ros1_bayer":
+        write_ros1(path, frames, CAMERA, encoding="bayer_rggb8", tf_static=MOUNT)
+    elif flavour == "foxglove_protobuf_jpeg":
+        write_foxglove_protobuf(path, frames, CAMERA, encoding="jpeg", tf_static=MOUNT, extra_channels=True)
+    elif flavour == "foxglove_json_png":
+        write_foxglove_json(path, frames, CAMERA, encoding="png", tf_static=MOUNT)
+    elif flavour == "foxglove_json_mono8":
+        write_foxglove_json(path, frames, CAMERA, encoding="mono8", tf_static=MOUNT)
+    elif flavour == "rosbag2":
+        from logmakers import write_rosbag2_mcap
+
+        return write_rosbag2_mcap(path.with_suffix(""), frames, CAMERA, encoding="rgb8", frame_id="cam_optical", tf_static=MOUNT)
+    elif flavour == "foxglove_sdk":
+        from logmakers import write_foxglove_sdk
+
+        return write_foxglove_sdk(path, frames, CAMERA, encoding="jpeg", frame_id="cam_optical", tf_static=MOUNT)
+    else:
+        raise AssertionError(flavour)
+    return path
+
+
+FLAVOURS = [
+    "ros2_rgb8", "ros2_jpeg", "ros1_bgr8", "ros1_bayer", "foxglove_protobuf_jpeg", "foxglove_json_png",
+    "foxglove_json_mono8", "rosbag2", "foxglove_sdk",
+]
+
+
+def _records(path: Path) -> dict:
+    with path.open("rb") as f:
+        r = make_reader(f)
+        msgs = [(c.topic, s.name if s else "", m.log_time, m.publish_time, bytes(m.data)) for s, c, m in r.iter_messages(log_time_order=True)]
+        atts = [(a.name, a.media_type, bytes(a.data)) for a in r.iter_attachments()]
+        meta = {m.name: dict(m.metadata) for m in r.iter_metadata()}
+    return {"messages": msgs, "attachments": atts, "metadata": meta}
+
+
+def _sha(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+@pytest.mark.parametrize("flavour", FLAVOURS)
+def test_run_copies_every_record_and_adds_pedlog_channels(tmp_path: Path, flavour: str, capsys: pytest.CaptureFixture) -> None:
+    src = _write(flavour, tmp_path / f"{flavour}.mcap")
+    before = _sha(src)
+    out = tmp_path / "out.mcap"
+    assert main(["run", str(src), "-o", str(out), "--quiet"]) == 0, capsys.readouterr().err
+    assert _sha(src) == before  # input untouched
+    a, b = _records(src), _records(out)
+    # Every input message is in the output with identical bytes, channel and times, in the same order.
+    pedlog_topics = {t for t, *_ in b["messages"]} - {t for t, *_ in a["messages"]}
+    copied = [m for m in b["messages"] if m[0] not in pedlog_topics]
+    assert copied == a["messages"]
+    for att in a["attachments"]:
+        assert att in b["attachments"]
+    for name, meta in a["metadata"].items():
+        assert b["metadata"][name] == meta
+    assert "pedlog" in b["metadata"] and b["metadata"]["pedlog"]["model_sha256"]
+    # One pedestrian message per frame at the image's log and publish times, valid against its JSON Schema.
+    image_topic = next(t for t, s, *_ in a["messages"] if s.endswith(("Image", "RawImage")))
+    image_times = [(lt, pt) for t, _s, lt, pt, _d in a["messages"] if t == image_topic]
+    ped = [m for m in b["messages"] if m[0] == annotate.output_topic(image_topic, "pedestrians")]
+    assert [(m[2], m[3]) for m in ped] == image_times
+    schema = json.loads(annotate.load_schema(annotate.PEDESTRIAN_ARRAY))
+    for m in ped:
+        msg = json.loads(m[4])
+        jsonschema.validate(msg, schema)
+        assert msg["image_topic"] == image_topic
+    ann = [m for m in b["messages"] if m[0] == annotate.output_topic(image_topic, "annotations")]
+    assert len(ann) == len(image_times)
+
+
+def test_annotations_decode_with_mcap_protobuf(tmp_path: Path) -> None:
+    src = _write("ros2_jpeg", tmp_path / "in.mcap")
+    out = tmp_path / "out.mcap"
+    assert main(["run", str(src), "-o", str(out), "--quiet", "--detector-threshold", "0.01"]) == 0
+    with out.open("rb") as f:
+        r = make_reader(f, decoder_factories=[ProtobufDecoderFactory()])
+        topic = annotate.output_topic("/camera/image_raw/compressed", "annotations")
+        decoded = [m for _s, _c, _m, m in r.iter_decoded_messages(topics=[topic])]
+    assert len(decoded) == 4
+    assert all(type(d).__name__ == "ImageAnnotations" for d in decoded)
+
+
+@pytest.mark.parametrize("flavour", ["ros2_jpeg", "ros1_bgr8", "foxglove_json_png", "rosbag2", "foxglove_sdk"])
+def test_info_reads_every_flavour(tmp_path: Path, flavour: str, capsys: pytest.CaptureFixture) -> None:
+    src = _write(flavour, tmp_path / f"{flavour}.mcap")
+    assert main(["info", str(src), "--json"]) == 0
+    info = json.loads(capsys.readouterr().out)
+    (cam,) = info["cameras"]
+    assert cam["width"] == W and cam["height"] == H and cam["calibration_topic"]
+    assert main(["info", str(src)]) == 0
+    table = capsys.readouterr().out
+    assert cam["topic"] in table
+
+
+def test_time_source_header_labels_output(tmp_path: Path) -> None:
+    src = _write("ros2_jpeg", tmp_path / "in.mcap")
+    out = tmp_path / "out.mcap"
+    assert main(["run", str(src), "-o", str(out), "--quiet", "--time-source", "header"]) == 0
+    recs = _records(out)["messages"]
+    ped = [json.loads(m[4]) for m in recs if m[0].endswith("/pedlog/pedestrians")]
+    img = [m for m in recs if m[0] == "/camera/image_raw/compressed"]
+    # Header stamps are written 3 ms before the log time by the test writer; the label follows --time-source.
+    for p, m in zip(ped, img, strict=True):
+        stamp = p["timestamp"]["sec"] * 1_000_000_000 + p["timestamp"]["nsec"]
+        assert stamp < m[2]
+
+
+def test_max_frames_still_copies_everything(tmp_path: Path) -> None:
+    src = _write("ros2_rgb8", tmp_path / "in.mcap")
+    out = tmp_path / "out.mcap"
+    summary = tmp_path / "summary.json"
+    assert main(["run", str(src), "-o", str(out), "--quiet", "--max-frames", "2", "--summary-json", str(summary)]) == 0
+    s = json.loads(summary.read_text())
+    assert s["frames"] == {"/camera/image_raw": 2}
+    assert len(_records(src)["messages"]) == s["messages_copied"]
+
+
+def _err(capsys: pytest.CaptureFixture) -> str:
+    err = capsys.readouterr().err
+    assert "Traceback" not in err
+    return err
+
+
+def test_existing_output_refused_without_force(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    src = _write("ros2_jpeg", tmp_path / "in.mcap")
+    out = tmp_path / "out.mcap"
+    out.write_bytes(b"keep me")
+    assert main(["run", str(src), "-o", str(out), "--quiet"]) == 1
+    assert "--force" in _err(capsys)
+    assert out.read_bytes() == b"keep me"
+    assert main(["run", str(src), "-o", str(out), "--quiet", "--force"]) == 0
+
+
+def test_missing_calibration_names_the_flags(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    src = tmp_path / "nocal.mcap"
+    write_ros2(src, _frames(), CAMERA, encoding="jpeg", camera_info_topic=None, tf_static=MOUNT)
+    out = tmp_path / "out.mcap"
+    assert main(["run", str(src), "-o", str(out)]) == 1
+    err = _err(capsys)
+    assert err.count("\n") == 1 and "no calibration" in err and "--fx" in err
+    assert not out.exists()
+    # Supplying the intrinsics on the command line makes it work.
+    assert main(["run", str(src), "-o", str(out), "--quiet", "--fx", "150", "--fy", "150", "--cx", "80", "--cy", "60"]) == 0
+
+
+def test_missing_mounting_names_the_flags(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    src = tmp_path / "nomount.mcap"
+    write_ros2(src, _frames(), CAMERA, encoding="jpeg")
+    out = tmp_path / "out.mcap"
+    assert main(["run", str(src), "-o", str(out)]) == 1
+    assert "--camera-height" in _err(capsys)
+    assert main(["run", str(src), "-o", str(out), "--quiet", "--camera-height", "1.5", "--camera-pitch", "2"]) == 0
+
+
+def test_unknown_topic_lists_the_cameras(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    src = _write("ros2_jpeg", tmp_path / "in.mcap")
+    assert main(["run", str(src), "-o", str(tmp_path / "o.mcap"), "--topics", "/nope"]) == 1
+    err = _err(capsys)
+    assert "/nope" in err and "/camera/image_raw/compressed" in err
+
+
+def test_not_an_mcap(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    bad = tmp_path / "notes.mcap"
+    bad.write_text("hello")
+    assert main(["info", str(bad)]) == 1
+    assert str(bad) in _err(capsys)
+
+
+def test_usage_errors_exit_2(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    assert main(["run", "x.mcap"]) == 2  # no -o
+    assert "-o" in _err(capsys)
+    assert main(["run", "x.mcap", "-o", "y.mcap", "--detector-threshold", "2"]) == 2
+    assert "probability" in _err(capsys)
+    assert main(["frobnicate"]) == 2
+
+
+def test_sample_log_finds_pedestrians_and_writes_rrd(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    out, rrd, summary = tmp_path / "s.mcap", tmp_path / "s.rrd", tmp_path / "s.json"
+    argv = ["run", str(SAMPLE_LOG), "-o", str(out), "--rerun-save", str(rrd), "--max-frames", "12", "--summary-json", str(summary)]
+    assert main(argv) == 0, capsys.readouterr().err
+    s = json.loads(summary.read_text())
+    assert s["frames"]["/camera/image_raw/compressed"] == 12
+    assert s["detections"]["/camera/image_raw/compressed"] >= 12  # several people walk through every frame
+    recs = _records(out)["messages"]
+    peds = [json.loads(m[4]) for m in recs if m[0].endswith("/pedlog/pedestrians")]
+    tracked = [p for msg in peds for p in msg["pedestrians"] if p["track_id"] is not None]
+    assert tracked and all(p["range_m"] is None or 1.0 < p["range_m"] < 80.0 for p in tracked)
+    assert rrd.stat().st_size > 10_000
