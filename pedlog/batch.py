@@ -39,6 +39,7 @@ OUTPUT_SUFFIX = ".annotated.mcap"
 RERUN_SUFFIX = ".rrd"
 EXIT_FAILED = 1
 EXIT_DAMAGED = 3
+EXIT_INTERRUPTED = 130  # as pedlog.cli
 RAY_EXTRA_HINT = "pip install 'pedlog[ray]'"
 # Glob characters: an input holding one that is not an existing path is expanded by pedlog (quoted or Windows shells).
 _GLOB_CHARS = frozenset("*?[")
@@ -158,9 +159,7 @@ def output_complete(path: Path) -> bool:
         return False
 
 
-def plan(
-    logs: Sequence[Path], outdir: Path, base: RunConfig, rerun_save_dir: Path | None = None
-) -> list[RunConfig]:
+def plan(logs: Sequence[Path], outdir: Path, base: RunConfig, rerun_save_dir: Path | None = None) -> list[RunConfig]:
     """Return one RunConfig per log, copied from `base` with its input, output (and rerun recording) set."""
     names = output_names(logs)
     outdir = outdir.resolve()
@@ -172,6 +171,28 @@ def plan(
 
 
 # -- running ------------------------------------------------------------------------------------------------------------
+
+
+_busy = False  # in a worker process: whether a log is being processed (then Ctrl-C must let the pipeline clean up)
+_stopping = False  # in a worker process: Ctrl-C was pressed; logs already queued to this worker are not started
+
+
+def _worker_sigint(_signum: int, _frame: object) -> None:
+    """Handle Ctrl-C in a local worker: interrupt the log being processed, or leave quietly when idle."""
+    global _stopping
+    _stopping = True
+    if _busy:
+        raise KeyboardInterrupt
+    # SystemExit ends a multiprocessing worker without the traceback an uncaught KeyboardInterrupt prints.
+    raise SystemExit(EXIT_INTERRUPTED)
+
+
+def _init_local_worker(threads: int) -> None:
+    """Set up a local worker process: quiet Ctrl-C handling and thread pools sized to share the cores."""
+    import signal
+
+    signal.signal(signal.SIGINT, _worker_sigint)
+    _init_worker(threads)
 
 
 def _init_worker(threads: int) -> None:
@@ -191,13 +212,21 @@ def _with_threads(cfg: RunConfig, threads: int) -> RunConfig:
 
 def run_one(cfg: RunConfig, threads: int = 1) -> LogResult:
     """Process one log and return its result; never raises for a failing log (only for an interrupt)."""
+    global _busy
     from pedlog.pipeline import run
 
     _init_worker(threads)
     t0 = time.perf_counter()
     res = LogResult(input=str(cfg.input), output=str(cfg.output), status="failed")
+    if _stopping:
+        res.reason = "interrupted"
+        return res
+    _busy = True
     try:
         summary = run(_with_threads(cfg, threads))
+    except KeyboardInterrupt:
+        # The pipeline has removed its temporary output; the parent is stopping the batch and reports it.
+        res.reason = "interrupted"
     except PedlogError as err:
         res.reason = _one_line(str(err))
     except Exception as err:  # noqa: BLE001 - a bug on one log must not stop the batch; the reason says it is one
@@ -208,6 +237,8 @@ def run_one(cfg: RunConfig, threads: int = 1) -> LogResult:
         res.detections = sum(summary.detections.values())
         res.status = "damaged" if summary.damage else "done"
         res.reason = _one_line(summary.damage or "")
+    finally:
+        _busy = False
     res.seconds = time.perf_counter() - t0
     return res
 
@@ -255,12 +286,13 @@ def run_batch(
         raise UsageError(msg)
     say = progress or (lambda _s: None)
     total = len(cfgs)
+    shown = _display_names([Path(c.input) for c in cfgs])
     results: dict[int, LogResult] = {}
     todo: list[tuple[int, RunConfig]] = []
     for i, cfg in enumerate(cfgs):
         if not cfg.force and output_complete(cfg.output) and (cfg.rerun_save is None or cfg.rerun_save.exists()):
             results[i] = LogResult(str(cfg.input), str(cfg.output), "skipped", reason=f"output exists: {cfg.output}")
-            say(_progress_line(len(results), total, results[i]))
+            say(_progress_line(len(results), total, shown[i], results[i]))
             continue
         if cfg.output.exists() or cfg.output.is_symlink():
             # Ours but unfinished (or lacking the recording asked for): redo it rather than stop at "output exists".
@@ -269,7 +301,7 @@ def run_batch(
 
     def finished(i: int, res: LogResult) -> None:
         results[i] = res
-        say(_progress_line(len(results), total, res))
+        say(_progress_line(len(results), total, shown[i], res))
 
     if todo:
         if engine == "local":
@@ -279,8 +311,14 @@ def run_batch(
     return [results[i] for i in range(total)]
 
 
-def _progress_line(k: int, total: int, res: LogResult) -> str:
-    head = f"[{k}/{total}] {res.name} {res.status}"
+def _display_names(paths: Sequence[Path]) -> list[str]:
+    """Return each log's file name, or its full path where two logs share a name."""
+    dup = {n for n, c in Counter(p.name for p in paths).items() if c > 1}
+    return [str(p) if p.name in dup else p.name for p in paths]
+
+
+def _progress_line(k: int, total: int, shown: str, res: LogResult) -> str:
+    head = f"[{k}/{total}] {shown} {res.status}"
     if res.status == "done":
         return f"{head} {res.frames} frames {res.seconds:.1f} s"
     if res.status == "damaged":
@@ -299,7 +337,7 @@ def _run_local(
     # spawn: a fresh interpreter per worker, never a fork of a parent holding threads or onnxruntime sessions.
     ctx = multiprocessing.get_context("spawn")
     broken: list[tuple[int, RunConfig]] = []
-    pool = ProcessPoolExecutor(max_workers=jobs, mp_context=ctx, initializer=_init_worker, initargs=(threads,))
+    pool = ProcessPoolExecutor(max_workers=jobs, mp_context=ctx, initializer=_init_local_worker, initargs=(threads,))
     try:
         futures: dict[Future[LogResult], tuple[int, RunConfig]] = {
             pool.submit(run_one, cfg, threads): (i, cfg) for i, cfg in todo
@@ -329,7 +367,9 @@ def _run_isolated(
     """Run each log in a one-process pool of its own, `jobs` at a time, so a crash is pinned on its log."""
 
     def one(cfg: RunConfig) -> LogResult:
-        with ProcessPoolExecutor(max_workers=1, mp_context=ctx, initializer=_init_worker, initargs=(threads,)) as p:  # type: ignore[arg-type]
+        with ProcessPoolExecutor(
+            max_workers=1, mp_context=ctx, initializer=_init_local_worker, initargs=(threads,)
+        ) as p:  # type: ignore[arg-type]
             try:
                 return p.submit(run_one, cfg, threads).result()
             except BrokenProcessPool:
@@ -344,11 +384,13 @@ def _run_isolated(
                 finished(futures[fut], fut.result())
 
 
-def _import_ray():  # noqa: ANN202 - ray is optional; its module type is not importable here
+def _import_ray():
     try:
         import ray
     except ImportError as err:
-        msg = f"--engine ray needs Ray, which is not installed; install it with {RAY_EXTRA_HINT} (or use --engine local)"
+        msg = (
+            f"--engine ray needs Ray, which is not installed; install it with {RAY_EXTRA_HINT} (or use --engine local)"
+        )
         raise UsageError(msg) from err
     return ray
 
@@ -415,19 +457,19 @@ def exit_status(results: Iterable[LogResult]) -> int:
 
 def format_table(results: Sequence[LogResult]) -> str:
     """Return the results as an aligned text table: log, status, frames, detections, seconds, reason."""
-    names = [r.name for r in results]
-    dup = {n for n, c in Counter(names).items() if c > 1}
     rows = [("log", "status", "frames", "detections", "seconds", "reason")]
-    for r in results:
+    for shown, r in zip(_display_names([Path(r.input) for r in results]), results, strict=True):
         ran = r.status in ("done", "damaged")
-        rows.append((
-            r.input if r.name in dup else r.name,
-            r.status,
-            str(r.frames) if ran else "-",
-            str(r.detections) if ran else "-",
-            f"{r.seconds:.1f}" if r.status != "skipped" else "-",
-            r.reason,
-        ))
+        rows.append(
+            (
+                shown,
+                r.status,
+                str(r.frames) if ran else "-",
+                str(r.detections) if ran else "-",
+                f"{r.seconds:.1f}" if r.status != "skipped" else "-",
+                r.reason,
+            )
+        )
     widths = [max(len(row[c]) for row in rows) for c in range(5)]
     lines = []
     for row in rows:
@@ -460,12 +502,22 @@ def add_batch_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser
 
     p = sub.add_parser("batch", help="run over many logs in parallel (local processes or Ray)")
     p.add_argument("inputs", nargs="+", metavar="INPUT", help=".mcap files, folders (searched recursively) or globs")
-    p.add_argument("-o", "--output-dir", type=Path, required=True, metavar="OUTDIR",
-                   help="where OUTDIR/<stem>.annotated.mcap go (created if missing)")
+    p.add_argument(
+        "-o",
+        "--output-dir",
+        type=Path,
+        required=True,
+        metavar="OUTDIR",
+        help="where OUTDIR/<stem>.annotated.mcap go (created if missing)",
+    )
     p.add_argument("--engine", choices=ENGINES, default="local", help="local processes (default) or Ray tasks")
     p.add_argument("--jobs", type=_positive_int, metavar="N", help="logs at once (default: cores // --threads)")
-    p.add_argument("--threads", type=_positive_int, metavar="N",
-                   help="detector threads per log (default: local cores // jobs; ray 1)")
+    p.add_argument(
+        "--threads",
+        type=_positive_int,
+        metavar="N",
+        help="detector threads per log (default: local cores // jobs; ray 1)",
+    )
     p.add_argument("--ray-address", metavar="ADDR", help="join this Ray cluster (default: start a local one)")
     p.add_argument("--rerun-save-dir", type=Path, metavar="DIR", help="also save OUTDIR-named .rrd recordings here")
     p.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
@@ -479,22 +531,43 @@ def run_config_from_args(args: argparse.Namespace, command_line: str) -> RunConf
     from pedlog.pipeline import RunConfig
 
     return RunConfig(
-        input=Path(), output=Path(), force=args.force, topics=args.topics,
-        camera_height=args.camera_height, camera_pitch_deg=args.camera_pitch, camera_roll_deg=args.camera_roll,
+        input=Path(),
+        output=Path(),
+        force=args.force,
+        topics=args.topics,
+        camera_height=args.camera_height,
+        camera_pitch_deg=args.camera_pitch,
+        camera_roll_deg=args.camera_roll,
         camera_file=args.camera_file.resolve() if args.camera_file else None,
-        fx=args.fx, fy=args.fy, cx=args.cx, cy=args.cy, ground_frame=args.ground_frame,
-        detector_threshold=args.detector_threshold, model=args.model.resolve() if args.model else None,
-        min_height_px=args.min_height, max_frames=args.max_frames, time_source=args.time_source,
-        chunk_size=args.chunk_size, compression=args.compression, range_event_m=args.range_event,
-        ttc_event_s=args.ttc_event, rerun_connect=args.rerun_connect, rerun_web_host=args.rerun_web_host,
-        rerun_thin=args.rerun_thin, command_line=command_line,
+        fx=args.fx,
+        fy=args.fy,
+        cx=args.cx,
+        cy=args.cy,
+        ground_frame=args.ground_frame,
+        detector_threshold=args.detector_threshold,
+        model=args.model.resolve() if args.model else None,
+        min_height_px=args.min_height,
+        max_frames=args.max_frames,
+        time_source=args.time_source,
+        chunk_size=args.chunk_size,
+        compression=args.compression,
+        range_event_m=args.range_event,
+        ttc_event_s=args.ttc_event,
+        rerun_connect=args.rerun_connect,
+        rerun_web_host=args.rerun_web_host,
+        rerun_thin=args.rerun_thin,
+        command_line=command_line,
     )
 
 
 def run_batch_command(args: argparse.Namespace) -> int:
     """Run `pedlog batch` from parsed arguments; print progress and the results table; return the exit status."""
     # One viewer or one .rrd cannot take many logs at once; --rerun-connect can (each log is its own recording).
-    for flag, value in (("--rerun-save", args.rerun_save), ("--rerun-spawn", args.rerun_spawn), ("--rerun-web", args.rerun_web)):
+    for flag, value in (
+        ("--rerun-save", args.rerun_save),
+        ("--rerun-spawn", args.rerun_spawn),
+        ("--rerun-web", args.rerun_web),
+    ):
         if value:
             hint = "; use --rerun-save-dir DIR for one .rrd per log" if flag == "--rerun-save" else ""
             msg = f"pedlog batch: {flag} is for a single log (pedlog run){hint}"
@@ -519,9 +592,22 @@ def run_batch_command(args: argparse.Namespace) -> int:
         if not args.quiet:
             print(line, file=sys.stderr, flush=True)
 
-    results = run_batch(
-        cfgs, engine=args.engine, jobs=args.jobs, threads=args.threads, ray_address=args.ray_address, progress=progress
-    )
+    try:
+        results = run_batch(
+            cfgs,
+            engine=args.engine,
+            jobs=args.jobs,
+            threads=args.threads,
+            ray_address=args.ray_address,
+            progress=progress,
+        )
+    except KeyboardInterrupt:
+        msg = (
+            "pedlog: interrupted; the logs reported done above have complete outputs, the others none: "
+            "run the same command again to do the rest"
+        )
+        print(msg, file=sys.stderr)
+        return EXIT_INTERRUPTED
     print(format_table(results), flush=True)
     if args.summary_json:
         args.summary_json.write_text(json.dumps([asdict(r) for r in results], indent=2))

@@ -14,6 +14,7 @@ import sys
 from pathlib import Path
 
 from pedlog import __version__
+from pedlog.batch import add_batch_parser, run_batch_command
 from pedlog.errors import PedlogError, UsageError
 
 EXIT_DAMAGED = 3
@@ -105,6 +106,7 @@ def build_parser() -> argparse.ArgumentParser:
     exp.add_argument("log", type=Path, help="an MCAP written by pedlog run")
     exp.add_argument("--format", required=True, choices=("csv", "parquet", "mot", "kitti"))
     exp.add_argument("-o", "--output", type=Path, required=True)
+    add_batch_parser(sub)
     return p
 
 
@@ -183,7 +185,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.command is None:
             build_parser().print_help(sys.stderr)
             return 2
-        return {"info": _info, "run": _run, "export": _export}[args.command](args)
+        return {"info": _info, "run": _run, "export": _export, "batch": run_batch_command}[args.command](args)
     except PedlogError as err:
         print(f"pedlog: error: {err}", file=sys.stderr)
         return err.exit_code

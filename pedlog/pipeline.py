@@ -6,15 +6,17 @@ which camera, what to count when a frame is skipped, and the order in which reco
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import json
 import shlex
 import sys
 import time
 from collections import Counter
-from collections.abc import Callable
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import TypeVar
 
 import numpy as np
 
@@ -28,6 +30,35 @@ from pedlog.tracker import Tracker
 from pedlog.types import CameraModel, Detections, Frame, Mounting, Transform
 
 TIME_SOURCES = ("log", "publish", "header")
+T = TypeVar("T")
+
+
+class StageClock:
+    """Add up wall time per stage (read, decode, detect, geometry, track, write, rerun) for the run's summary."""
+
+    def __init__(self) -> None:
+        self.totals: dict[str, float] = {}
+
+    @contextlib.contextmanager
+    def __call__(self, stage: str) -> Iterator[None]:
+        t0 = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.totals[stage] = self.totals.get(stage, 0.0) + time.perf_counter() - t0
+
+    def iterate(self, stage: str, items: Iterable[T]) -> Iterator[T]:
+        """Yield from `items`, charging the time spent producing each one to `stage`."""
+        it = iter(items)
+        while True:
+            t0 = time.perf_counter()
+            try:
+                item = next(it)
+            except StopIteration:
+                return
+            finally:
+                self.totals[stage] = self.totals.get(stage, 0.0) + time.perf_counter() - t0
+            yield item
 
 
 @dataclass
@@ -50,6 +81,7 @@ class RunConfig:
     detector_threshold: float = 0.5
     model: Path | None = None
     min_height_px: float = 50.0
+    threads: int | None = None  # onnxruntime intra-op threads (None: all cores); batch sets it per worker
     max_frames: int | None = None
     time_source: str = "log"
     chunk_size: int = 4 * 1024 * 1024
@@ -82,6 +114,17 @@ class CameraRun:
     skipped: Counter[str] = field(default_factory=Counter)
     last_time: int | None = None
 
+    @property
+    def feet_rows(self) -> Callable[[float], tuple[float, float]] | None:
+        """Return the ground-plane constraint for the detector, or None without a mounting."""
+        if self.camera is None or self.mounting is None:
+            return None
+        if self._feet_rows is None:
+            self._feet_rows = functools.partial(geometry.feet_rows, self.camera, self.mounting)
+        return self._feet_rows
+
+    _feet_rows: Callable[[float], tuple[float, float]] | None = None
+
 
 @dataclass
 class RunSummary:
@@ -96,6 +139,7 @@ class RunSummary:
     events: list[dict]
     damage: str | None
     seconds: float
+    stage_seconds: dict[str, float] = field(default_factory=dict)
 
     def to_json(self) -> str:
         """Return the summary as JSON."""
@@ -181,16 +225,28 @@ def _register_outputs(out: OutputLog, cr: CameraRun) -> None:
     )
 
 
-def _process(
-    frame: Frame, cr: CameraRun, detector: Detector, feet_rows: Callable[[float], tuple[float, float]] | None, t: int
-) -> Detections:
+def _decode_frame(decoder: decode.MessageDecoder, cr: CameraRun, schema, channel, message) -> Frame | None:  # noqa: ANN001
+    """Decode one image message, or count why it was skipped and return None."""
+    try:
+        obj = decoder.decode(schema, channel, message.data)
+        return decode.frame_from(cr.channel.kind, obj, channel.topic, message.log_time, message.publish_time, cr.frames)
+    except DecodeError as err:
+        cr.skipped[str(err)] += 1
+        return None
+
+
+def _process(frame: Frame, cr: CameraRun, detector: Detector, clock: StageClock, t: int) -> Detections:
     """Run detection, range, tracking and smoothing on one frame."""
-    dets = detector.detect(frame.image, feet_rows)
-    if cr.camera is not None and cr.mounting is not None:
-        dets = geometry.estimate_range(dets, cr.camera, cr.mounting, (frame.image.shape[1], frame.image.shape[0]))
-    dets = cr.tracker.update(dets, t)
-    cr.smoother.drop(cr.tracker.removed_ids)  # keep the filters in step with the tracks
-    return cr.smoother.update(dets, t)
+    with clock("detect"):
+        dets = detector.detect(frame.image, cr.feet_rows)
+    with clock("geometry"):
+        if cr.camera is not None and cr.mounting is not None:
+            dets = geometry.estimate_range(dets, cr.camera, cr.mounting, (frame.image.shape[1], frame.image.shape[0]))
+    with clock("track"):
+        dets = cr.tracker.update(dets, t)
+        cr.smoother.drop(cr.tracker.removed_ids)  # keep the filters in step with the tracks
+        dets = cr.smoother.update(dets, t)
+    return dets
 
 
 def run(cfg: RunConfig) -> RunSummary:
@@ -227,8 +283,11 @@ def run(cfg: RunConfig) -> RunSummary:
                 cam, model, mounting, Tracker(), RangeSmoother(),
                 annotate.EventDetector(range_threshold_m=cfg.range_event_m, ttc_threshold_s=cfg.ttc_event_s),
             )
-        detector = Detector(cfg.model, threshold=cfg.detector_threshold, min_height_px=cfg.min_height_px)
+        detector = Detector(
+            cfg.model, threshold=cfg.detector_threshold, min_height_px=cfg.min_height_px, threads=cfg.threads
+        )
         viz = _open_viz(cfg)
+        clock = StageClock()
         copied = 0
         try:
             with OutputLog(
@@ -240,39 +299,35 @@ def run(cfg: RunConfig) -> RunSummary:
                 events_id = out.add_channel(
                     annotate.EVENTS_TOPIC, "json", annotate.EVENT, "jsonschema", annotate.load_schema(annotate.EVENT)
                 )
-                for schema, channel, message in src.messages():
-                    out.copy_message(channel, message, schema)
+                for schema, channel, message in clock.iterate("read", src.messages()):
+                    with clock("write"):
+                        out.copy_message(channel, message, schema)
                     copied += 1
                     cr = runs.get(channel.id)
                     if cr is None or (cfg.max_frames is not None and cr.frames >= cfg.max_frames):
                         continue
-                    try:
-                        obj = decoder.decode(schema, channel, message.data)
-                        frame = decode.frame_from(
-                            cr.channel.kind, obj, channel.topic, message.log_time, message.publish_time, cr.frames
-                        )
-                    except DecodeError as err:
-                        cr.skipped[str(err)] += 1
+                    with clock("decode"):
+                        frame = _decode_frame(decoder, cr, schema, channel, message)
+                    if frame is None:
                         continue
                     t = frame.time(cfg.time_source)
                     if cr.last_time is not None and t <= cr.last_time:
                         cr.skipped[f"{channel.topic}: {cfg.time_source} time did not advance (went backwards or repeated)"] += 1
                         continue
                     cr.last_time = t
-                    rows = None
-                    if cr.mounting is not None:
-                        rows = functools.partial(geometry.feet_rows, cr.camera, cr.mounting)
-                    dets = _process(frame, cr, detector, rows, t)
+                    dets = _process(frame, cr, detector, clock, t)
                     cr.frames += 1
                     cr.detections += len(dets)
                     lt, pt = message.log_time, message.publish_time
-                    out.write(cr.out_ids["pedestrians"], lt, pt, annotate.encode_json(annotate.pedestrian_array(frame, dets, t)))
-                    out.write(cr.out_ids["annotations"], lt, pt, annotate.image_annotations(frame, dets, t))
-                    out.write(cr.out_ids["ranges"], lt, pt, annotate.range_series(frame, dets, t))
-                    for ev in cr.events.update(frame, dets, t):
-                        out.write(events_id, lt, pt, annotate.encode_json(ev))
+                    with clock("write"):
+                        out.write(cr.out_ids["pedestrians"], lt, pt, annotate.encode_json(annotate.pedestrian_array(frame, dets, t)))
+                        out.write(cr.out_ids["annotations"], lt, pt, annotate.image_annotations(frame, dets, t))
+                        out.write(cr.out_ids["ranges"], lt, pt, annotate.range_series(frame, dets, t))
+                        for ev in cr.events.update(frame, dets, t):
+                            out.write(events_id, lt, pt, annotate.encode_json(ev))
                     if viz is not None:
-                        viz.log_frame(frame, dets, t)
+                        with clock("rerun"):
+                            viz.log_frame(frame, dets, t)
                     if cr.frames % 50 == 0:
                         say(f"{channel.topic}: {cr.frames} frames")
                 summary = RunSummary(
@@ -285,6 +340,7 @@ def run(cfg: RunConfig) -> RunSummary:
                     events=[e for cr in runs.values() for e in cr.events.summary],
                     damage=src.damage,
                     seconds=time.perf_counter() - t_start,
+                    stage_seconds=clock.totals,
                 )
                 # Attachments and metadata records are copied after the messages; readers find them by index.
                 for att in src.attachments():
