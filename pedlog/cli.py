@@ -15,6 +15,7 @@ from pathlib import Path
 
 from pedlog import __version__
 from pedlog.batch import add_batch_parser, run_batch_command
+from pedlog.bench import add_bench_parser, run_bench_command
 from pedlog.errors import PedlogError, UsageError
 
 EXIT_DAMAGED = 3
@@ -107,6 +108,7 @@ def build_parser() -> argparse.ArgumentParser:
     exp.add_argument("--format", required=True, choices=("csv", "parquet", "mot", "kitti"))
     exp.add_argument("-o", "--output", type=Path, required=True)
     add_batch_parser(sub)
+    add_bench_parser(sub)
     return p
 
 
@@ -185,7 +187,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.command is None:
             build_parser().print_help(sys.stderr)
             return 2
-        return {"info": _info, "run": _run, "export": _export, "batch": run_batch_command}[args.command](args)
+        return {"info": _info, "run": _run, "export": _export, "batch": run_batch_command, "bench": run_bench_command}[args.command](args)
     except PedlogError as err:
         print(f"pedlog: error: {err}", file=sys.stderr)
         return err.exit_code

@@ -294,6 +294,8 @@ def run(cfg: RunConfig) -> RunSummary:
                 cfg.output, force=cfg.force, input_path=cfg.input, chunk_size=cfg.chunk_size,
                 compression=cfg.compression, image_payload=_payload_kind(cams),
             ) as out:
+                if out.stale_temp is not None:
+                    say(f"removed {out.stale_temp}, left behind by an earlier run that was killed")
                 for cr in runs.values():
                     _register_outputs(out, cr)
                 events_id = out.add_channel(

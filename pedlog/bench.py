@@ -1,0 +1,196 @@
+"""`pedlog bench`: build logs of realistic frames with pedestrians and print speed, time per stage and peak memory.
+
+All figures of one table come from one run on one machine, so their ratios hold even on a shared, noisy machine:
+end-to-end frames per second, seconds per frame for each stage, the ratio of end-to-end time to only reading and decoding
+the same JPEGs (the floor), the extra cost of saving an .rrd, peak memory for a log and for one ten times longer, and how
+fast the non-camera channels are copied compared with reading them.
+
+The frames come from the bundled sample log (real pedestrians, elevated camera), resized to each benchmark size; the logs
+are written with pedlog.logwriters (mcap_ros2) as JPEG CompressedImage + CameraInfo + /tf_static.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from pedlog import decode
+from pedlog.logwriters import write_ros2
+from pedlog.sample import SAMPLE_LOG
+from pedlog.source import LogSource
+from pedlog.types import CameraModel, Transform
+
+# Level cameras like a car's: KITTI's colour camera, and a 1280x720 camera with a 90 degree field of view.
+SIZES = {
+    "1242x375": (CameraModel(1242, 375, 707.0, 707.0, 621.0, 187.5, frame_id="cam"), 1.65),
+    "1280x720": (CameraModel(1280, 720, 640.0, 640.0, 640.0, 360.0, frame_id="cam"), 1.5),
+}
+LEVEL_OPTICAL = (-0.5, 0.5, -0.5, 0.5)  # base_footprint -> optical frame (z forward, x right, y down)
+
+
+def sample_frames() -> list[np.ndarray]:
+    """Decode the bundled sample log's frames (RGB)."""
+    dec = decode.MessageDecoder()
+    out = []
+    with LogSource(SAMPLE_LOG) as src:
+        (cam,) = src.cameras()
+        for schema, channel, message in src.topic_messages(cam.topic):
+            obj = dec.decode(schema, channel, message.data)
+            out.append(decode.frame_from(cam.kind, obj, channel.topic, message.log_time, message.publish_time, 0).image)
+    return out
+
+
+def _fit(img: np.ndarray, w: int, h: int) -> np.ndarray:
+    """Scale and centre-crop to w x h so people keep their proportions."""
+    s = max(w / img.shape[1], h / img.shape[0])
+    big = cv2.resize(img, (round(img.shape[1] * s), round(img.shape[0] * s)), interpolation=cv2.INTER_LINEAR)
+    y0, x0 = (big.shape[0] - h) // 2, (big.shape[1] - w) // 2
+    return big[y0 : y0 + h, x0 : x0 + w]
+
+
+def build_log(path: Path, size: str, n: int, frames: list[np.ndarray]) -> None:
+    """Write a JPEG camera log of n frames of one benchmark size (frames cycle forward and back)."""
+    camera, height = SIZES[size]
+    fitted = [_fit(f, camera.width, camera.height) for f in frames]
+    cycle = fitted + fitted[-2:0:-1]
+
+    def gen() -> Iterator[np.ndarray]:
+        for i in range(n):
+            yield cycle[i % len(cycle)]
+
+    tf = Transform("base_footprint", "cam", (0.0, 0.0, height), LEVEL_OPTICAL, static=True)
+    write_ros2(path, gen(), camera, topic="/cam/image_raw/compressed", camera_info_topic="/cam/camera_info",
+               encoding="jpeg", fps=10.0, frame_id="cam", tf_static=tf, jpeg_quality=90, compression="none")
+
+
+def decode_floor(path: Path) -> float:
+    """Return the seconds to read and decode every image of a log, and nothing else."""
+    dec = decode.MessageDecoder()
+    t0 = time.perf_counter()
+    with LogSource(path) as src:
+        (cam,) = src.cameras()
+        for schema, channel, message in src.topic_messages(cam.topic):
+            decode.frame_from(cam.kind, dec.decode(schema, channel, message.data), channel.topic, message.log_time,
+                              message.publish_time, 0)
+    return time.perf_counter() - t0
+
+
+def _run_child(log: Path, out: Path, extra: list[str]) -> dict:
+    """Run the pipeline in a fresh process (so peak memory is its own) and return its summary plus peak RSS."""
+    code = (
+        "import json,resource,sys;from pathlib import Path;from pedlog.pipeline import RunConfig,run;"
+        "a=json.loads(sys.argv[1]);"
+        "s=run(RunConfig(input=Path(a['log']),output=Path(a['out']),force=True,"
+        "rerun_save=Path(a['rrd']) if a.get('rrd') else None,max_frames=a.get('max_frames')));"
+        "print(json.dumps({'seconds':s.seconds,'frames':sum(s.frames.values()),'stages':s.stage_seconds,"
+        "'copied':s.messages_copied,'peak_rss_mb':resource.getrusage(resource.RUSAGE_SELF).ru_maxrss/1024}))"
+    )
+    args = {"log": str(log), "out": str(out)}
+    if "--rerun-save" in extra:
+        args["rrd"] = str(out.with_suffix(".rrd"))
+    if "--max-frames" in extra:
+        args["max_frames"] = int(extra[extra.index("--max-frames") + 1])
+    res = subprocess.run([sys.executable, "-c", code, json.dumps(args)], capture_output=True, text=True, check=False)
+    if res.returncode != 0:
+        msg = f"benchmark run failed: {res.stderr.strip().splitlines()[-1] if res.stderr.strip() else res.returncode}"
+        raise RuntimeError(msg)
+    return json.loads(res.stdout.strip().splitlines()[-1])
+
+
+def bench_size(tmp: Path, size: str, n: int, frames: list[np.ndarray], long_factor: int) -> dict:
+    """Measure one benchmark size; return its figures."""
+    log = tmp / f"{size}.mcap"
+    build_log(log, size, n, frames)
+    floor = decode_floor(log)
+    plain = _run_child(log, tmp / f"{size}.out.mcap", [])
+    rrd = _run_child(log, tmp / f"{size}.rrd.mcap", ["--rerun-save"])
+    result = {
+        "size": size,
+        "frames": plain["frames"],
+        "fps": plain["frames"] / plain["seconds"],
+        "ms_per_frame": {k: 1000 * v / plain["frames"] for k, v in sorted(plain["stages"].items())},
+        "end_to_end_over_decode_floor": plain["seconds"] / floor,
+        "decode_floor_fps": plain["frames"] / floor,
+        "rrd_extra_cost": rrd["seconds"] / plain["seconds"] - 1.0,
+        "peak_rss_mb": plain["peak_rss_mb"],
+    }
+    if long_factor > 1:
+        long_log = tmp / f"{size}-long.mcap"
+        build_log(long_log, size, n * long_factor, frames)
+        long = _run_child(long_log, tmp / f"{size}-long.out.mcap", [])
+        result["long_frames"] = long["frames"]
+        result["long_fps"] = long["frames"] / long["seconds"]
+        result["long_peak_rss_mb"] = long["peak_rss_mb"]
+        # Copying without processing: every message read and written, no frame processed.
+        copy = _run_child(long_log, tmp / f"{size}-copy.mcap", ["--max-frames", "0"])
+        t0 = time.perf_counter()
+        with LogSource(long_log) as src:
+            nread = sum(1 for _ in src.messages())
+        read_s = time.perf_counter() - t0
+        # Only the copying itself: reading plus writing, without start-up (imports, model load).
+        result["copy_over_read"] = (copy["stages"].get("read", 0.0) + copy["stages"].get("write", 0.0)) / read_s
+        result["copy_messages"] = nread
+    return result
+
+
+def format_report(results: list[dict], machine: str) -> str:
+    """Return a readable table of the figures."""
+    lines = [f"machine: {machine}", ""]
+    stages = sorted({k for r in results for k in r["ms_per_frame"]})
+    head = ["size", "frames", "fps", "x floor", "rrd +%", "peak MB", "long log", "long peak MB", "copy/read"] + [f"{s} ms" for s in stages]
+    lines.append(" | ".join(head))
+    lines.append(" | ".join("---" for _ in head))
+    for r in results:
+        row = [
+            r["size"], str(r["frames"]), f"{r['fps']:.1f}", f"{r['end_to_end_over_decode_floor']:.2f}",
+            f"{100 * r['rrd_extra_cost']:.0f}", f"{r['peak_rss_mb']:.0f}", str(r.get("long_frames", "-")),
+            f"{r.get('long_peak_rss_mb', float('nan')):.0f}",
+            f"{r.get('copy_over_read', float('nan')):.2f}",
+        ] + [f"{r['ms_per_frame'].get(s, 0.0):.2f}" for s in stages]
+        lines.append(" | ".join(row))
+    return "\n".join(lines)
+
+
+def machine_description() -> str:
+    """Describe this machine in one line."""
+    cpu = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return f"{cpu}, {os.cpu_count()} cores, Python {platform.python_version()}"
+
+
+def add_bench_parser(sub: argparse._SubParsersAction) -> None:
+    """Add `pedlog bench` to the command line."""
+    p = sub.add_parser("bench", help="measure speed, time per stage and peak memory on generated logs")
+    p.add_argument("--frames", type=int, default=200, help="frames per log (default 200)")
+    p.add_argument("--sizes", nargs="+", choices=sorted(SIZES), default=sorted(SIZES))
+    p.add_argument("--long-factor", type=int, default=10, help="also run a log this many times longer (1: skip)")
+    p.add_argument("--json", type=Path, metavar="PATH", help="also write the figures as JSON")
+
+
+def run_bench_command(args: argparse.Namespace) -> int:
+    """Run the benchmark and print the report."""
+    frames = sample_frames()
+    with tempfile.TemporaryDirectory(prefix="pedlog-bench-") as tmp:
+        results = [bench_size(Path(tmp), s, args.frames, frames, args.long_factor) for s in args.sizes]
+    report = format_report(results, machine_description())
+    print(report)
+    if args.json:
+        args.json.write_text(json.dumps({"machine": machine_description(), "results": results}, indent=2))
+    return 0
