@@ -3,7 +3,10 @@
 from __future__ import annotations
 
 import base64
+import contextlib
+import io
 import json
+import logging
 import re
 import struct
 from collections.abc import Callable
@@ -24,6 +27,11 @@ MAX_SIDE = 16384
 MAX_PIXELS = 100_000_000
 
 KINDS = ("image", "compressed_image", "camera_info", "tf")
+
+# genpy (mcap_ros1's vendored ROS 1 decoder) logs an error on logger "rosout" when a string field is not UTF-8; with
+# no handler configured anywhere, logging's last-resort handler prints it on stderr, an extra line beside pedlog's
+# own. A NullHandler keeps it off stderr; an application that configures logging still receives it through the root.
+logging.getLogger("rosout").addHandler(logging.NullHandler())
 
 _ROS_KINDS = {
     "sensor_msgs/Image": "image",
@@ -101,9 +109,13 @@ class MessageDecoder:
         if factory_cls is None:
             msg = f"{channel.topic}: unsupported message encoding {enc!r} (supported: cdr, ros1, protobuf, json)"
             raise DecodeError(msg)
+        chatter = io.StringIO()
         try:
-            # A fresh factory per schema: the factories cache by schema id, which another file may reuse.
-            fn = factory_cls().decoder_for(enc, schema)
+            # mcap_ros2's vendored rosidl parser prints "Error processing ..." / "Error with: ..." to sys.stderr
+            # before it raises; pedlog reports one line of its own, so the parsers' output is captured, not shown.
+            with contextlib.redirect_stderr(chatter), contextlib.redirect_stdout(chatter):
+                # A fresh factory per schema: the factories cache by schema id, which another file may reuse.
+                fn = factory_cls().decoder_for(enc, schema)
         except Exception as err:
             msg = f"{channel.topic}: cannot parse schema {schema.name!r} ({type(err).__name__}: {_one_line(err)})"
             raise DecodeError(msg) from err
@@ -390,6 +402,21 @@ def compressed_kind(fmt: str) -> tuple[str, bool] | None:
     return kind, stored_as_rgb
 
 
+def _imdecode_quietly(data: bytes | memoryview) -> np.ndarray | None:
+    """Return cv2.imdecode's image, with OpenCV's own "[ WARN ...]" / "[ERROR ...]" log lines off meanwhile.
+
+    A damaged PNG makes OpenCV log on stderr beside pedlog's one-line report; the DecodeError says it instead.
+    (libpng's and libjpeg's own messages are written by C code to fd 2 and are not covered by this.)
+    """
+    log = cv2.utils.logging
+    level = log.getLogLevel()
+    log.setLogLevel(log.LOG_LEVEL_SILENT)
+    try:
+        return cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
+    finally:
+        log.setLogLevel(level)
+
+
 def decode_compressed(data: bytes | memoryview, fmt: str, *, topic: str = "") -> tuple[np.ndarray, str]:
     """Decode JPEG / PNG bytes into an (H, W, 3) uint8 RGB array; return it and "jpeg" or "png"."""
     parsed = compressed_kind(fmt)
@@ -412,7 +439,7 @@ def decode_compressed(data: bytes | memoryview, fmt: str, *, topic: str = "") ->
         if sos < 0 or raw.rfind(b"\xff\xd9") < sos:
             msg = f"{topic}: field 'data' is a truncated JPEG (no scan or no end-of-image marker after it, {len(data)} bytes)"
             raise DecodeError(msg)
-    img = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
+    img = _imdecode_quietly(data)
     if img is None or img.shape[0] != height or img.shape[1] != width:
         msg = f"{topic}: field 'data' is a corrupt {kind.upper()} ({len(data)} bytes, header says {width}x{height})"
         raise DecodeError(msg)

@@ -9,6 +9,7 @@ corrupted length field must not turn into a multi-gigabyte read.
 
 from __future__ import annotations
 
+import heapq
 import io
 import os
 import struct
@@ -41,7 +42,7 @@ _OP_NAMES = {
 _COMPRESSIONS = ("", "lz4", "zstd")
 # What a damaged byte stream makes mcap, struct, lz4 and zstandard raise; all of it becomes `damage` or InputError.
 _READ_ERRORS = (
-    McapError, ValueError, struct.error, EOFError, KeyError, IndexError, RuntimeError, MemoryError,
+    McapError, ValueError, struct.error, EOFError, KeyError, IndexError, RuntimeError, MemoryError, OverflowError,
     zstandard.ZstdError, UnicodeDecodeError,
 )
 _CAMERA_KINDS = ("image", "compressed_image")
@@ -113,8 +114,13 @@ class _GuardedFile:
         return self._f.read(n)
 
     def seek(self, offset: int, whence: int = io.SEEK_SET) -> int:
-        """Seek like the underlying file."""
-        return self._f.seek(offset, whence)
+        """Seek like the underlying file, refusing a target outside it (a corrupted offset in the summary)."""
+        base = {io.SEEK_SET: 0, io.SEEK_CUR: self._f.tell(), io.SEEK_END: self._size}.get(whence, 0)
+        target = base + offset
+        if target < 0 or target > self._size:
+            msg = f"an offset in the log points at byte {target}, outside the file ({self._size} bytes)"
+            raise McapError(msg)
+        return self._f.seek(target)
 
     def tell(self) -> int:
         """Return the position."""
@@ -296,6 +302,8 @@ class LogSource:
         """Return the log times in the message index record at offset, or None when it is unreadable."""
         f = self._file
         assert f is not None
+        if offset < len(MAGIC) or offset > self._size - 9:  # a corrupted offset may not even fit a seek
+            return None
         f.seek(offset)
         head = f.read(9)
         if len(head) < 9:
@@ -423,31 +431,64 @@ class LogSource:
         if self._summary is None:
             yield from self._scan_messages(topics)
             return
-        n = 0
+        yield from self._indexed_messages(self._summary, topics)
+
+    def _indexed_messages(
+        self, summary: Summary, topics: list[str] | None
+    ) -> Iterator[tuple[Schema | None, Channel, Message]]:
+        """Yield the messages of the indexed chunks in log-time order, one chunk in memory at a time.
+
+        The chunks are read through `_scan_chunk`, not mcap's SeekingReader: mcap decompresses with
+        zstandard.decompress, which allocates whatever size the zstd frame header states, and lz4.frame.decompress,
+        which has no limit at all, so a small chunk claiming a few KiB could expand to gigabytes before any check.
+        The order is mcap's: chunks by (message start time, offset), messages by (log time, chunk offset, position).
+        """
         try:
             f = open(self.path, "rb")  # noqa: SIM115 - own handle so that two iterations do not share a position
         except OSError as err:
             msg = f"{self.path}: cannot open: {err.strerror or err}"
             raise InputError(msg) from err
+        keep = set(topics) if topics is not None else None
+        heap: list[tuple[int, int, int, int, Any]] = []
+        for ci in summary.chunk_indexes:
+            # A chunk without message indexes may hold any topic; one with them is skipped when none is wanted.
+            if keep is not None and ci.message_index_offsets and not any(
+                cid in summary.channels and summary.channels[cid].topic in keep for cid in ci.message_index_offsets
+            ):
+                continue
+            heap.append((ci.message_start_time, ci.chunk_start_offset, -1, len(heap), ci))
+        heapq.heapify(heap)
+        seq = len(heap)  # a unique tie-breaker: duplicated chunk indexes must not compare the records themselves
+        n = 0
         with f:
-            guarded = _GuardedFile(f, os.fstat(f.fileno()).st_size, self._limit)
-            it = make_reader(guarded, validate_crcs=True).iter_messages(topics=topics, log_time_order=True)
-            while True:
-                try:
-                    item = next(it)
-                except StopIteration:
-                    return
-                except _READ_ERRORS as err:
-                    self.damage = (
-                        f"{self.path}: damaged chunk ({err}); stopped after {n} messages in log-time order, "
-                        "the rest of the log was not read"
-                    )
-                    return
-                except OSError as err:
-                    msg = f"{self.path}: read error: {err.strerror or err}"
-                    raise InputError(msg) from err
-                n += 1
-                yield item
+            size = os.fstat(f.fileno()).st_size
+            try:
+                while heap:
+                    _t, off, index, _seq, item = heapq.heappop(heap)
+                    if index >= 0:
+                        n += 1
+                        yield item
+                        continue
+                    f.seek(off + 9)
+                    for i, rec in enumerate(self._scan_chunk(f, off, item.chunk_length - 9, size - off - 9)):
+                        if not isinstance(rec, Message):
+                            continue
+                        ch = summary.channels.get(rec.channel_id)
+                        if ch is None:
+                            raise _Damage(off, f"a message refers to channel {rec.channel_id}, which the summary lacks")
+                        if keep is not None and ch.topic not in keep:
+                            continue
+                        schema = summary.schemas.get(ch.schema_id) if ch.schema_id else None
+                        heapq.heappush(heap, (rec.log_time, off, i, seq, (schema, ch, rec)))
+                        seq += 1
+            except _Damage as dmg:
+                self.damage = (
+                    f"{self.path}: damaged chunk at byte {dmg.offset} ({dmg.what}); stopped after {n} messages in "
+                    "log-time order, the rest of the log was not read"
+                )
+            except OSError as err:
+                msg = f"{self.path}: read error: {err.strerror or err}"
+                raise InputError(msg) from err
 
     def _scan_messages(self, topics: list[str] | None) -> Iterator[tuple[Schema | None, Channel, Message]]:
         """Yield messages in file order by a linear scan."""
@@ -507,8 +548,11 @@ class LogSource:
                     name = _OP_NAMES.get(opcode, f"unknown (opcode {opcode:#x})")
                     left = size - pos - 9
                     if opcode == _OP_FOOTER:
+                        # Check the length before seeking: a huge one does not fit a file offset (ValueError).
+                        if length > left:
+                            raise _Damage(pos, "the file ends inside its footer (cut off)")
                         f.seek(pos + 9 + length)
-                        if length > left or f.read(len(MAGIC)) != MAGIC:
+                        if f.read(len(MAGIC)) != MAGIC:
                             raise _Damage(pos, "the file ends inside its footer (cut off)")
                         return
                     if opcode == _OP_DATA_END:
@@ -586,21 +630,25 @@ class LogSource:
             raise _Damage(pos, "the file ends inside a chunk header (the recording was cut off)")
         (dlen,) = struct.unpack_from("<Q", body, p)
         p += 8
+        if not cut and dlen > len(body) - p:
+            msg = f"a chunk's data claims {dlen} bytes, but the chunk holds only {len(body) - p} (corrupted)"
+            raise _Damage(pos, msg)
         data = body[p : p + dlen]
-        if cut or len(data) < dlen:
+        if cut:
             # Cut off: decompress what is there and keep the records that are whole; no CRC can vouch for them.
-            buf = _decompress_prefix(compression, data)
+            try:
+                buf = _decompress(compression, data, usize)[:usize]
+            except _READ_ERRORS:
+                buf = b""
             yield from _chunk_records(buf, pos, partial=True)
             raise _Damage(pos, f"the file ends inside a chunk of {length} bytes (the recording was cut off)")
         try:
-            if compression == "zstd":
-                buf = zstandard.ZstdDecompressor().decompress(data, max_output_size=usize)
-            elif compression == "lz4":
-                buf = lz4.frame.decompress(data)
-            else:
-                buf = data
+            buf = _decompress(compression, data, usize)
         except _READ_ERRORS as err:
             raise _Damage(pos, f"a {compression} chunk does not decompress ({err})") from err
+        if len(buf) > usize:
+            msg = f"a {compression} chunk expands past the {usize} bytes it claims (corrupted, or a decompression bomb)"
+            raise _Damage(pos, msg)
         if len(buf) != usize:
             raise _Damage(pos, f"a chunk decompressed to {len(buf)} bytes instead of {usize}")
         if crc and zlib.crc32(buf) != crc:
@@ -644,15 +692,18 @@ def _frame_id_of(obj: Any) -> str:
     return fid if isinstance(fid, str) else ""
 
 
-def _decompress_prefix(compression: str, data: bytes) -> bytes:
-    """Return as much of a cut-off chunk's data as decompresses."""
-    try:
-        if compression == "zstd":
-            return zstandard.ZstdDecompressor().decompressobj().decompress(data)
-        if compression == "lz4":
-            return lz4.frame.LZ4FrameDecompressor().decompress(data)
-    except _READ_ERRORS:
-        return b""
+def _decompress(compression: str, data: bytes, usize: int) -> bytes:
+    """Return a chunk's data decompressed, at most usize + 1 bytes whatever its frame header says.
+
+    One byte more than claimed is enough to tell a lying chunk; a decompression bomb never gets further.
+    zstandard's one-shot decompress(data, max_output_size) is not used: it ignores the limit and allocates the
+    content size that the frame header states. lz4.frame.decompress has no limit; its decompressor object does.
+    """
+    if compression == "zstd":
+        with zstandard.ZstdDecompressor().stream_reader(data) as reader:
+            return reader.read(usize + 1)
+    if compression == "lz4":
+        return lz4.frame.LZ4FrameDecompressor().decompress(data, max_length=usize + 1)
     return data
 
 

@@ -615,6 +615,50 @@ def test_unparseable_schema_names_the_topic() -> None:
         MessageDecoder().decode(schema, channel, b"\x00\x01\x00\x00")
 
 
+@pytest.mark.parametrize(
+    "text", [b"floaty32 x\n", b"int32[x] a\n", b"bogus\n", b"uint8 a b c\n", b"int32 a\n===\nMSG: foo\nint33[ x\n"]
+)
+def test_unparseable_schema_prints_nothing(text: bytes, capfd: pytest.CaptureFixture[str]) -> None:
+    """mcap_ros2's parser prints "Error processing ..." before it raises; pedlog's DecodeError is the only report."""
+    from mcap.records import Channel, Schema
+
+    schema = Schema(id=1, name="pkg/msg/T", encoding="ros2msg", data=text)
+    channel = Channel(id=1, topic="/t", message_encoding="cdr", schema_id=1, metadata={})
+    with pytest.raises(DecodeError, match=r"^/t: cannot parse schema 'pkg/msg/T' \(\w+: .+\)$"):
+        MessageDecoder().decode(schema, channel, b"\x00\x01\x00\x00")
+    out, err = capfd.readouterr()
+    assert (out, err) == ("", "")
+
+
+def test_decoders_write_nothing_to_stderr_in_a_plain_process(tmp_path: Path) -> None:
+    """Outside pytest (no log handlers): a bad ROS 2 schema and a ROS 1 string that is not UTF-8 print nothing.
+
+    genpy logs the replaced characters on logger "rosout"; without a handler, logging would print it on stderr.
+    """
+    import subprocess
+    import sys
+
+    code = (
+        "import struct\n"
+        "from mcap.records import Channel, Schema\n"
+        "from pedlog.decode import MessageDecoder\n"
+        "from pedlog.errors import DecodeError\n"
+        "s = Schema(id=1, name='pkg/msg/T', encoding='ros2msg', data=b'bogus\\n')\n"
+        "c = Channel(id=1, topic='/t', message_encoding='cdr', schema_id=1, metadata={})\n"
+        "try:\n"
+        "    MessageDecoder().decode(s, c, b'\\0\\1\\0\\0')\n"
+        "except DecodeError:\n"
+        "    pass\n"
+        "s = Schema(id=1, name='std_msgs/String', encoding='ros1msg', data=b'string data\\n')\n"
+        "c = Channel(id=1, topic='/s', message_encoding='ros1', schema_id=1, metadata={})\n"
+        "obj = MessageDecoder().decode(s, c, struct.pack('<I', 5) + b'\\xff\\xfeabc')\n"
+        "assert obj.data.endswith('abc'), obj.data\n"
+    )
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, cwd=tmp_path, check=False)
+    assert p.returncode == 0, p.stderr
+    assert (p.stdout, p.stderr) == ("", "")
+
+
 def test_camera_info_with_short_k() -> None:
     obj = {"width": 64, "height": 48, "K": [1.0, 0.0, 2.0], "D": [], "distortion_model": ""}
     with pytest.raises(DecodeError, match="/cam/info: field 'K' has 3 values, expected 9"):

@@ -459,6 +459,155 @@ def test_huge_chunk_data_length_behind_a_good_index(tmp_path: Path) -> None:
     assert got == by_time(w.messages)[: len(got)]
 
 
+def _bomb_log(path: Path, compression: CompressionType, claim: int, **writer_kw: object) -> int:
+    """Write a log whose one chunk holds 32 MiB of zeros, then make the chunk (and its index) claim `claim` bytes.
+
+    The real writer stores the true size in the zstd / lz4 frame header, so the frame still says 32 MiB: a
+    decompressor that trusts the header expands it all. Return the chunk's offset.
+    """
+    with open(path, "wb") as f:
+        b = LogBuilder(f, chunk_size=1 << 26, compression=compression, **writer_kw)
+        b.json("/imu", "pedlog_test.Imu")
+        b.add("/imu", T0, b"\0" * (32 << 20))
+        b.finish()
+    raw = bytearray(path.read_bytes())
+    start = raw.index(bytes([0x06]), 8)  # the one chunk; schema and channel records live inside it
+    usize = struct.unpack_from("<Q", raw, start + 9 + 16)[0]
+    old = struct.pack("<Q", usize)
+    (clen,) = struct.unpack_from("<I", raw, start + 9 + 28)
+    data_start = start + 9 + 32 + clen + 8
+    data_end = data_start + struct.unpack_from("<Q", raw, data_start - 8)[0]
+    # The chunk's field and its index's, not the lz4 frame header's copy of the size inside the data.
+    hits = [i for i in range(len(raw) - 7) if raw[i : i + 8] == old and not data_start <= i < data_end]
+    assert len(hits) == (2 if writer_kw.get("index_types") != IndexType.NONE else 1), hits  # chunk (+ chunk index)
+    for i in hits:
+        struct.pack_into("<Q", raw, i, claim)
+    path.write_bytes(bytes(raw))
+    return start
+
+
+@pytest.mark.parametrize("compression", [CompressionType.ZSTD, CompressionType.LZ4], ids=["zstd", "lz4"])
+@pytest.mark.parametrize("indexed", [True, False], ids=["indexed", "scan"])
+def test_decompression_bomb_is_refused_before_expanding(
+    tmp_path: Path, compression: CompressionType, indexed: bool
+) -> None:
+    """A chunk claiming 4 KiB whose frame expands to 32 MiB: damage, and no buffer of the frame's size is allocated."""
+    import tracemalloc
+
+    p = tmp_path / "bomb.mcap"
+    _bomb_log(p, compression, 4096, **({} if indexed else UNINDEXED))
+    tracemalloc.start()
+    try:
+        with LogSource(p) as src:
+            assert src.indexed is indexed
+            got = rows(src)
+            src.channels()
+            damage = src.damage
+        _, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    assert got == []
+    assert damage is not None and "expands past the 4096 bytes it claims" in damage
+    assert peak < 4 << 20, f"peak {peak / 2**20:.1f} MiB traced: the chunk was expanded"
+
+
+@pytest.mark.parametrize("compression", [CompressionType.ZSTD, CompressionType.LZ4], ids=["zstd", "lz4"])
+def test_cut_off_bomb_is_not_expanded(tmp_path: Path, compression: CompressionType) -> None:
+    """A bomb chunk cut off mid-frame (the prefix-recovery path) is decompressed only up to its claimed size."""
+    import tracemalloc
+
+    p = tmp_path / "bomb.mcap"
+    start = _bomb_log(p, compression, 4096, **UNINDEXED)
+    raw = p.read_bytes()
+    (length,) = struct.unpack_from("<Q", raw, start + 1)
+    p.write_bytes(raw[: start + 9 + length - 8])  # keep nearly all of the frame
+    tracemalloc.start()
+    try:
+        with LogSource(p) as src:
+            got = rows(src)
+            damage = src.damage
+        _, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    assert got == [] and damage is not None and "cut off" in damage
+    assert peak < 4 << 20, f"peak {peak / 2**20:.1f} MiB traced: the chunk was expanded"
+
+
+def test_indexed_order_matches_mcap_reader(tmp_path: Path) -> None:
+    """pedlog reads indexed chunks itself; the order must stay exactly mcap's (overlapping chunks, equal times)."""
+    p = tmp_path / "late.mcap"
+    with open(p, "wb") as f:
+        b = LogBuilder(f, chunk_size=300, compression=CompressionType.ZSTD)
+        b.ros2("/chatter", "std_msgs/msg/String")
+        b.json("/imu", "pedlog_test.Imu")
+        for i, dt in enumerate([5, 1, 4, 2, 3, 0, 9, 7, 8, 6, 3, 3, 0, 9]):
+            b.add("/chatter" if i % 3 else "/imu", T0 + dt, string_msg(f"m{i}" * 20), seq=i)
+        b.finish()
+    with open(p, "rb") as f:
+        want = [(c.topic, m.log_time, m.sequence) for _s, c, m in make_reader(f).iter_messages(log_time_order=True)]
+    with open(p, "rb") as f:
+        want_imu = [m.sequence for _s, _c, m in make_reader(f).iter_messages(topics=["/imu"], log_time_order=True)]
+    with LogSource(p) as src:
+        assert len(src._summary.chunk_indexes) > 3  # the point of the test is several chunks
+        assert [(c.topic, m.log_time, m.sequence) for _s, c, m in src.messages()] == want
+        assert [m.sequence for _s, _c, m in src.topic_messages("/imu")] == want_imu
+        assert src.damage is None
+
+
+def test_huge_footer_length_is_damage(tmp_path: Path) -> None:
+    """A footer whose length field is 2**63 - 1 (too big for a file offset): a cut-off summary, not ValueError."""
+    p = tmp_path / "footer.mcap"
+    w = make_log(p, n=2)
+    footer = w.size - 8 - 29  # the footer record: opcode, length, 20 bytes of fields, then the closing magic
+    _patch(p, footer + 1, "<Q", 2**63 - 1)
+    with LogSource(p) as src:
+        assert not src.indexed and "no footer" in src.scan_reason
+        assert rows(src) == w.messages
+        assert src.channels() and "inside its footer" in src.damage
+
+
+@pytest.mark.parametrize("bad", [2**64 - 1, 2**63, 3], ids=["u64-max", "2^63", "inside-magic"])
+def test_message_index_offset_outside_the_file(tmp_path: Path, bad: int) -> None:
+    """A chunk index whose message index offset cannot be sought (or points at the magic): channels still listed."""
+    p = tmp_path / "mi.mcap"
+    w = make_log(p, n=3)
+    with open(p, "rb") as f:
+        ci = make_reader(f).get_summary().chunk_indexes[0]
+    raw = p.read_bytes()
+    good = ci.message_index_offsets[min(ci.message_index_offsets)]
+    at = raw.index(struct.pack("<Q", good), ci.chunk_start_offset + ci.chunk_length + 8)  # in the summary, not a chunk
+    _patch(p, at, "<Q", bad)
+    with LogSource(p) as src:
+        assert src.indexed
+        spans = {c.topic: (c.message_count, c.first_log_time) for c in src.channels()}
+        assert rows(src) == by_time(w.messages) and src.damage is None
+    assert spans["/cam/image_raw"] == (3, T0)
+
+
+def test_summary_offset_outside_the_file_is_refused(tmp_path: Path) -> None:
+    """A footer whose summary offset section points past the end: the guarded file refuses the seek; scan instead."""
+    p = tmp_path / "so.mcap"
+    w = make_log(p, n=2)
+    _patch(p, w.size - 8 - 20 + 8, "<Q", 2**64 - 1)  # footer: summary_start, then summary_offset_start
+    with LogSource(p) as src:
+        assert rows(src) == (by_time(w.messages) if src.indexed else w.messages)
+
+
+def test_attachment_data_length_overflowing_is_damage(tmp_path: Path) -> None:
+    """An attachment whose data length is 2**64 - 1 inside a plausible record (OverflowError in mcap): damage."""
+    p = tmp_path / "att.mcap"
+    make_log(p, n=2, use_chunking=False, **UNINDEXED)
+    raw = p.read_bytes()
+    start = raw.index(b"calib.yaml") - 4 - 16 - 9  # name length, log and create time, record header
+    assert raw[start] == 0x09
+    name_end = start + 9 + 16 + 4 + len("calib.yaml")
+    (mlen,) = struct.unpack_from("<I", raw, name_end)
+    _patch(p, name_end + 4 + mlen, "<Q", 2**64 - 1)  # the data length after the media type
+    with LogSource(p) as src:
+        assert list(src.attachments()) == []
+        assert "attachment record does not parse" in src.damage
+
+
 def test_garbage_after_magic(tmp_path: Path) -> None:
     p = tmp_path / "garbage.mcap"
     p.write_bytes(b"\x89MCAP0\r\n" + os.urandom(3000))
