@@ -198,14 +198,24 @@ class Jitter:
 
 
 def market_positive(
-    crop: PartCrop, bg: np.ndarray, rng: np.random.Generator, jit: Jitter
+    crop: PartCrop,
+    bg: np.ndarray,
+    rng: np.random.Generator,
+    jit: Jitter,
+    placement: tuple[float, np.ndarray] | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Warp one Market crop into a window over a real background; return the window and 6 part targets (px)."""
+    """Warp one Market crop into a window over a real background; return the window and 6 part targets (px).
+
+    `placement` (log scale offset, (dx, dy) px) overrides the jitter: misaligned negatives use it.
+    """
     feet = (crop.left_foot + crop.right_foot) / 2
     span = feet[1] - crop.head[1]
-    scale = HEAD_TO_ANKLE / span * np.exp(rng.uniform(-jit.log_scale, jit.log_scale))
+    log_s, shift = placement if placement is not None else (
+        rng.uniform(-jit.log_scale, jit.log_scale), rng.uniform(-jit.shift, jit.shift, 2)
+    )
+    scale = HEAD_TO_ANKLE / span * np.exp(log_s)
     mid = (crop.head + feet) / 2
-    dst = np.array([CENTER_X, (HEAD_Y + ANKLE_Y) / 2]) + rng.uniform(-jit.shift, jit.shift, 2)
+    dst = np.array([CENTER_X, (HEAD_Y + ANKLE_Y) / 2]) + shift
     m = _similarity(scale, rng.uniform(-jit.angle, jit.angle), mid, dst)
     fg = cv2.warpAffine(crop.image, m, (WIN_W, WIN_H), flags=cv2.INTER_AREA, borderMode=cv2.BORDER_REPLICATE)
     alpha = cv2.warpAffine(_feather(128, 64, 6), m, (WIN_W, WIN_H), flags=cv2.INTER_LINEAR)[..., None]
@@ -215,11 +225,16 @@ def market_positive(
     return win, pts.reshape(-1).astype(np.float32)
 
 
-def inria_positive(img: np.ndarray, rng: np.random.Generator, jit: Jitter) -> np.ndarray:
+def inria_positive(
+    img: np.ndarray, rng: np.random.Generator, jit: Jitter, placement: tuple[float, np.ndarray] | None = None
+) -> np.ndarray:
     """Warp one INRIA 96x160 positive (person 96 px tall from row 32, centred at column 48) into a window."""
-    scale = PERSON_HEIGHT / 96.0 * np.exp(rng.uniform(-jit.log_scale, jit.log_scale))
+    log_s, shift = placement if placement is not None else (
+        rng.uniform(-jit.log_scale, jit.log_scale), rng.uniform(-jit.shift, jit.shift, 2)
+    )
+    scale = PERSON_HEIGHT / 96.0 * np.exp(log_s)
     src = np.array([48.0, 80.0])
-    dst = np.array([CENTER_X, PERSON_TOP + PERSON_HEIGHT / 2]) + rng.uniform(-jit.shift, jit.shift, 2)
+    dst = np.array([CENTER_X, PERSON_TOP + PERSON_HEIGHT / 2]) + shift
     m = _similarity(scale, rng.uniform(-jit.angle, jit.angle), src, dst)
     return cv2.warpAffine(img, m, (WIN_W, WIN_H), flags=cv2.INTER_AREA, borderMode=cv2.BORDER_REFLECT101)
 
@@ -242,6 +257,28 @@ def pasted_negative(frames: list[NegativeFrame], rng: np.random.Generator) -> np
     region = out[y : y + ph, x : x + pw]
     out[y : y + ph, x : x + pw] = patch[:ph, :pw] * alpha[:ph, :pw] + region * (1 - alpha[:ph, :pw])
     return out.astype(np.uint8)
+
+
+def misplacement(rng: np.random.Generator, allow_smaller: bool = True) -> tuple[float, np.ndarray]:
+    """Draw a placement well outside the positives' jitter: the wrong scale, or the person off centre.
+
+    These windows hold (part of) a real person but are not the window the detector should fire on: without them a
+    sliding-window network fires on every scale and offset around a pedestrian (torso-only, legs-only, a person half
+    in the window), which NMS cannot clean up. Between the positives' jitter (4.5 px, 12%) and these (>= 12 px, >= 45%)
+    lies a band that is neither, so labels never contradict each other.
+    """
+    mode = rng.integers(3)
+    log_s = 0.0
+    shift = rng.uniform(-3, 3, 2)
+    if mode == 0:  # too big (zoomed in on the torso or legs) or, for pasted crops, too small
+        mag = rng.uniform(0.45, 1.1)
+        log_s = mag if (not allow_smaller or rng.random() < 0.7) else -mag
+        shift = rng.uniform(-12, 12, 2)
+    elif mode == 1:  # beside the window's axis
+        shift = np.array([rng.choice([-1, 1]) * rng.uniform(12, 26), rng.uniform(-6, 6)])
+    else:  # above or below the window's nominal position
+        shift = np.array([rng.uniform(-6, 6), rng.choice([-1, 1]) * rng.uniform(16, 40)])
+    return log_s, shift
 
 
 @dataclass
@@ -283,8 +320,12 @@ def make_windows(
     rng: np.random.Generator,
     jit: Jitter | None = None,
     hard: np.ndarray | None = None,
+    n_misaligned: int = 0,
 ) -> WindowSet:
-    """Draw a fresh augmented set of windows (the paper grew its positives the same way)."""
+    """Draw a fresh augmented set of windows (the paper grew its positives the same way).
+
+    `n_misaligned` of the negatives are real pedestrians at the wrong scale or offset (see `misplacement`).
+    """
     jit = jit or Jitter()
     xs: list[np.ndarray] = []
     parts: list[np.ndarray] = []
@@ -295,6 +336,14 @@ def make_windows(
     for i in rng.integers(len(inria), size=n_inria):
         xs.append(inria_positive(inria[i], rng, jit))
         parts.append(np.zeros(6, np.float32))
+    for k in range(n_misaligned):
+        if k % 3 == 2 and inria:  # INRIA has real context, but only enough of it for zooming in
+            xs.append(inria_positive(inria[rng.integers(len(inria))], rng, jit, misplacement(rng, allow_smaller=False)))
+        else:
+            c = market[rng.integers(len(market))]
+            xs.append(market_positive(c, random_background(negatives, rng), rng, jit, misplacement(rng))[0])
+        parts.append(np.zeros(6, np.float32))
+    n_neg = max(n_neg - n_misaligned, 0)
     n_paste = n_neg // 4
     for _ in range(n_neg - n_paste):
         xs.append(random_background(negatives, rng))
@@ -303,8 +352,9 @@ def make_windows(
         xs.append(pasted_negative(negatives, rng))
         parts.append(np.zeros(6, np.float32))
     n_pos = n_market + n_inria
-    y = np.r_[np.ones(n_pos, np.int64), np.zeros(n_neg, np.int64)]
-    has = np.r_[np.ones(n_market, bool), np.zeros(n_inria + n_neg, bool)]
+    n_all_neg = n_neg + n_misaligned
+    y = np.r_[np.ones(n_pos, np.int64), np.zeros(n_all_neg, np.int64)]
+    has = np.r_[np.ones(n_market, bool), np.zeros(n_inria + n_all_neg, bool)]
     ws = WindowSet(np.stack(xs), y, np.stack(parts), has)
     if hard is not None and len(hard):
         k = len(hard)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import json
 from pathlib import Path
 from typing import Any
@@ -15,10 +16,28 @@ from pedlog.training.model import ExportNet, PedNet
 from pedlog.training.window import CENTER_X, PERSON_BOTTOM, PERSON_TOP, STRIDE, WIN_H, WIN_W
 
 
-def export_onnx(net: PedNet, out: Path, parts: bool, history: list[dict[str, Any]], args: dict[str, Any]) -> None:
+def fit_temperature(logits: np.ndarray, y: np.ndarray) -> float:
+    """Return the temperature minimising the validation log-loss of softmax(logits / T): (n, 2), (n,) -> T."""
+    best_t, best_nll = 1.0, np.inf
+    for t in np.exp(np.linspace(np.log(0.5), np.log(20.0), 60)):
+        z = logits / t
+        z = z - z.max(axis=1, keepdims=True)
+        logp = z - np.log(np.exp(z).sum(axis=1, keepdims=True))
+        nll = -float(np.mean(logp[np.arange(len(y)), y]))
+        if nll < best_nll:
+            best_t, best_nll = float(t), nll
+    return best_t
+
+
+def export_onnx(
+    net: PedNet, out: Path, parts: bool, history: list[dict[str, Any]], args: dict[str, Any], temperature: float = 1.0
+) -> None:
     """Write `out` (ONNX, opset 17, dynamic N/H/W) and fail if onnxruntime disagrees with torch."""
     net.eval()
-    model = ExportNet(net).eval()
+    reference = ExportNet(net, temperature).eval()
+    folded = copy.deepcopy(net)
+    folded.fold_input_normalisation()
+    model = ExportNet(folded, temperature).eval()
     dummy = torch.zeros(1, 3, 96, 200)
     out.parent.mkdir(parents=True, exist_ok=True)
     torch.onnx.export(
@@ -41,6 +60,7 @@ def export_onnx(net: PedNet, out: Path, parts: bool, history: list[dict[str, Any
         "pedlog.person_bottom": str(PERSON_BOTTOM),
         "pedlog.center_x": str(CENTER_X),
         "pedlog.parts": "1" if parts else "0",
+        "pedlog.temperature": f"{temperature:.4f}",
         "pedlog.name": out.stem,
         "pedlog.training": json.dumps({"args": {k: str(v) for k, v in args.items()}, "last": history[-1] if history else {}}),
     }
@@ -50,10 +70,10 @@ def export_onnx(net: PedNet, out: Path, parts: bool, history: list[dict[str, Any
     m.producer_name = "pedlog.training"
     onnx.checker.check_model(m)
     onnx.save(m, str(out))
-    check_parity(model, out)
+    check_parity(reference, out)  # the shipped (folded) graph against the network as trained
 
 
-def check_parity(model: ExportNet, path: Path, tol: float = 1e-4) -> float:
+def check_parity(model: ExportNet, path: Path, tol: float = 2e-4) -> float:
     """Run torch and onnxruntime on the same random images; raise if they differ by more than `tol`."""
     model.eval()  # torch.onnx.export restores the mode it found, recursively: be explicit
     sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
@@ -70,3 +90,33 @@ def check_parity(model: ExportNet, path: Path, tol: float = 1e-4) -> float:
         raise RuntimeError(msg)
     print(f"onnxruntime matches torch: max abs difference {worst:.2e}", flush=True)
     return worst
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Export a training checkpoint (.pt), fitting the score temperature on the validation windows."""
+    import argparse
+
+    from pedlog.training import data
+    from pedlog.training.train import predict_logits
+
+    ap = argparse.ArgumentParser(description=main.__doc__)
+    ap.add_argument("checkpoint", type=Path)
+    ap.add_argument("--out", type=Path, required=True)
+    ap.add_argument("--data", type=Path, default=data.default_data_root())
+    a = ap.parse_args(argv)
+    ck = torch.load(a.checkpoint, weights_only=False)
+    net = PedNet(width=ck["width"])
+    net.load_state_dict(ck["state"])
+    net.eval()
+    val = data.make_windows(
+        data.load_market(a.data, "val"), data.load_inria(a.data, "val"), data.load_negatives(a.data, "val"),
+        3000, 1000, 30000, np.random.default_rng(7), n_misaligned=5000,
+    )
+    t = fit_temperature(predict_logits(net, val.x), val.y)
+    print(f"temperature fitted on {len(val.y)} validation windows: {t:.3f}", flush=True)
+    no_parts = str(ck["args"].get("no_parts", False)) == "True"
+    export_onnx(net, a.out, parts=not no_parts, history=ck["history"], args=ck["args"], temperature=t)
+
+
+if __name__ == "__main__":
+    main()

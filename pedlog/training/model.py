@@ -34,11 +34,27 @@ class PedNet(nn.Module):
         # The paper's fully connected layer, as a conv over the whole 6x2 map.
         self.fc = nn.Sequential(nn.Conv2d(c[3], c[4], (fh, fw)), nn.ReLU(inplace=True), nn.Dropout(dropout))
         self.cls = nn.Conv2d(c[4], 2, 1)  # pedestrian / background logits (softmax)
+        self.normalise_input = True  # x/128 - 1 inside the graph until fold_input_normalisation()
         self.reg = nn.Conv2d(c[4], 6, 1)  # head, left foot, right foot (x, y) as fractions of the window
 
     def features(self, x: torch.Tensor) -> torch.Tensor:
         """Return the shared fully connected features."""
-        return self.fc(self.trunk(x * (1.0 / 128.0) - 1.0))
+        if self.normalise_input:
+            x = x * (1.0 / 128.0) - 1.0
+        return self.fc(self.trunk(x))
+
+    def fold_input_normalisation(self) -> None:
+        """Fold x/128 - 1 into the first convolution (exact: it is unpadded), saving a pass over every pixel.
+
+        W * (x/128 - 1) = (W/128) * x - sum(W): scale the weights, and add a bias of minus their sum per output channel.
+        """
+        conv = self.trunk[0][0]
+        folded = nn.Conv2d(conv.in_channels, conv.out_channels, conv.kernel_size, stride=conv.stride, bias=True)
+        with torch.no_grad():
+            folded.weight.copy_(conv.weight / 128.0)
+            folded.bias.copy_(-conv.weight.sum(dim=(1, 2, 3)))
+        self.trunk[0][0] = folded
+        self.normalise_input = False
 
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Return (logits (N,2,h,w), parts (N,6,h,w))."""
@@ -47,12 +63,18 @@ class PedNet(nn.Module):
 
 
 class ExportNet(nn.Module):
-    """The shipped ONNX graph: probability of pedestrian instead of logits."""
+    """The shipped ONNX graph: probability of pedestrian instead of logits, temperature-scaled.
 
-    def __init__(self, net: PedNet) -> None:
+    Trained with hard negatives, the raw softmax is so confident that float32 rounds most detections to exactly 1.0,
+    which leaves nothing to rank them by. Dividing the logits by a temperature fitted on validation windows (Guo et al.
+    2017) keeps the ranking, makes the probabilities honest and gives the score its resolution back.
+    """
+
+    def __init__(self, net: PedNet, temperature: float = 1.0) -> None:
         super().__init__()
         self.net = net
+        self.temperature = float(temperature)
 
     def forward(self, image: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         logits, parts = self.net(image)
-        return torch.softmax(logits, dim=1)[:, 1:2], parts
+        return torch.softmax(logits / self.temperature, dim=1)[:, 1:2], parts

@@ -22,7 +22,7 @@ import torch
 import torch.nn.functional as F
 
 from pedlog.training import data
-from pedlog.training.export import export_onnx
+from pedlog.training.export import export_onnx, fit_temperature
 from pedlog.training.model import PedNet
 from pedlog.training.window import STRIDE, WIN_H, WIN_W
 
@@ -71,6 +71,16 @@ def predict(net: PedNet, x: np.ndarray, batch: int = 2048) -> tuple[np.ndarray, 
             parts.append(reg[:, :, 0, 0].numpy())
     scale = np.array([WIN_W, WIN_H] * 3, np.float32)
     return np.concatenate(probs), np.concatenate(parts) * scale
+
+
+def predict_logits(net: PedNet, x: np.ndarray, batch: int = 2048) -> np.ndarray:
+    """Return the raw (n, 2) logits of windows."""
+    net.eval()
+    out = []
+    with torch.no_grad():
+        for i in range(0, len(x), batch):
+            out.append(net(to_tensor(x[i : i + batch]))[0][:, :, 0, 0].numpy())
+    return np.concatenate(out)
 
 
 def miss_rate_at_fppw(scores: np.ndarray, y: np.ndarray, fppw: float) -> float:
@@ -128,7 +138,9 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--epochs", type=int, default=24)
     ap.add_argument("--market", type=int, default=40000, help="Market positives drawn per epoch")
     ap.add_argument("--inria", type=int, default=12000, help="INRIA positives drawn per epoch")
-    ap.add_argument("--neg", type=int, default=110000, help="random negatives drawn per epoch")
+    ap.add_argument("--neg", type=int, default=110000, help="negatives drawn per epoch (including misaligned ones)")
+    ap.add_argument("--misaligned", type=int, default=25000,
+                    help="of those, pedestrians at the wrong scale or offset (0: background only)")
     ap.add_argument("--hard-every", type=int, default=5, help="mine hard negatives every N epochs")
     ap.add_argument("--hard-max", type=int, default=40000)
     ap.add_argument("--width", type=float, default=1.0)
@@ -151,7 +163,7 @@ def main(argv: list[str] | None = None) -> None:
     vm, vi, vn = data.load_market(args.data, "val"), data.load_inria(args.data, "val"), data.load_negatives(args.data, "val")
     print(f"train: {len(market)} market, {len(inria)} inria, {len(negs)} negative frames; "
           f"val: {len(vm)}, {len(vi)}, {len(vn)} ({time.time() - t0:.0f}s)", flush=True)
-    val = data.make_windows(vm, vi, vn, 3000, 1000, 30000, np.random.default_rng(7))
+    val = data.make_windows(vm, vi, vn, 3000, 1000, 30000, np.random.default_rng(7), n_misaligned=5000)
 
     net = PedNet(width=args.width)
     opt = torch.optim.AdamW(net.parameters(), lr=args.lr, weight_decay=1e-4)
@@ -167,7 +179,9 @@ def main(argv: list[str] | None = None) -> None:
             new = mine_hard(net, negs, rng, limit=args.hard_max // 2)
             hard = np.concatenate([hard, new])[-args.hard_max :]
             print(f"  mined {len(new)} hard negatives, pool {len(hard)}", flush=True)
-        ws = data.make_windows(market, inria, negs, args.market, args.inria, args.neg, rng, hard=hard)
+        ws = data.make_windows(
+            market, inria, negs, args.market, args.inria, args.neg, rng, hard=hard, n_misaligned=args.misaligned
+        )
         blur_some(ws, rng)
         tgen = time.time() - te
         net.train()
@@ -192,8 +206,8 @@ def main(argv: list[str] | None = None) -> None:
             opt.step()
             sched.step()
             step += 1
-            tot["cls"] += float(loss_cls)
-            tot["reg"] += float(loss_reg)
+            tot["cls"] += loss_cls.item()
+            tot["reg"] += loss_reg.item()
             tot["n"] += 1
         sv, pv = predict(net, val.x)
         mr3 = miss_rate_at_fppw(sv, val.y, 1e-3)
@@ -216,7 +230,9 @@ def main(argv: list[str] | None = None) -> None:
         ckpt.parent.mkdir(parents=True, exist_ok=True)
         torch.save({"state": net.state_dict(), "width": args.width, "history": history, "args": vars(args)}, ckpt)
     net.eval()
-    export_onnx(net, args.out, parts=not args.no_parts, history=history, args=vars(args))
+    temperature = fit_temperature(predict_logits(net, val.x), val.y)
+    print(f"score temperature fitted on the validation windows: {temperature:.3f}", flush=True)
+    export_onnx(net, args.out, parts=not args.no_parts, history=history, args=vars(args), temperature=temperature)
     print(f"exported {args.out} after {time.time() - t0:.0f}s", flush=True)
 
 
