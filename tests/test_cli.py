@@ -4,6 +4,10 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
+import shutil
+import subprocess
+import sys
 from pathlib import Path
 
 import jsonschema
@@ -216,15 +220,64 @@ def test_usage_errors_exit_2(tmp_path: Path, capsys: pytest.CaptureFixture) -> N
     assert main(["frobnicate"]) == 2
 
 
-def test_sample_log_finds_pedestrians_and_writes_rrd(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
-    out, rrd, summary = tmp_path / "s.mcap", tmp_path / "s.rrd", tmp_path / "s.json"
-    argv = ["run", str(SAMPLE_LOG), "-o", str(out), "--rerun-save", str(rrd), "--max-frames", "12", "--summary-json", str(summary)]
-    assert main(argv) == 0, capsys.readouterr().err
-    s = json.loads(summary.read_text())
-    assert s["frames"]["/camera/image_raw/compressed"] == 12
-    assert s["detections"]["/camera/image_raw/compressed"] >= 12  # several people walk through every frame
-    recs = _records(out)["messages"]
+@pytest.fixture(scope="module")
+def sample_run(tmp_path_factory: pytest.TempPathFactory) -> dict:
+    """Run the README's main job on the bundled sample (first 20 frames) once for the tests below."""
+    tmp = tmp_path_factory.mktemp("sample")
+    out, rrd, summary = tmp / "sample.mcap", tmp / "sample.rrd", tmp / "summary.json"
+    argv = ["run", str(SAMPLE_LOG), "-o", str(out), "--rerun-save", str(rrd), "--max-frames", "20",
+            "--summary-json", str(summary), "--quiet"]
+    assert main(argv) == 0
+    return {"out": out, "rrd": rrd, "summary": json.loads(summary.read_text())}
+
+
+def test_sample_log_finds_and_tracks_pedestrians(sample_run: dict) -> None:
+    s = sample_run["summary"]
+    assert s["frames"]["/camera/image_raw/compressed"] == 20
+    assert s["detections"]["/camera/image_raw/compressed"] >= 20  # several people walk through every frame
+    recs = _records(sample_run["out"])["messages"]
     peds = [json.loads(m[4]) for m in recs if m[0].endswith("/pedlog/pedestrians")]
-    tracked = [p for msg in peds for p in msg["pedestrians"] if p["track_id"] is not None]
-    assert tracked and all(p["range_m"] is None or 1.0 < p["range_m"] < 80.0 for p in tracked)
-    assert rrd.stat().st_size > 10_000
+    tracked = [p for msg in peds for p in msg["pedestrians"] if p["confirmed"]]
+    assert len({p["track_id"] for p in tracked}) >= 2
+    assert all(p["range_m"] is None or 1.0 < p["range_m"] < 80.0 for p in tracked)
+    assert all(p["track_range_m"] is not None for p in tracked)
+
+
+def _rerun(*args: str) -> subprocess.CompletedProcess:
+    exe = shutil.which("rerun") or str(Path(sys.executable).with_name("rerun"))
+    return subprocess.run([exe, *args], capture_output=True, text=True, timeout=300, check=False)
+
+
+def test_sample_rrd_verifies(sample_run: dict) -> None:
+    res = _rerun("rrd", "verify", str(sample_run["rrd"]))
+    assert res.returncode == 0, res.stdout + res.stderr
+
+
+def test_sample_output_passes_rerun_mcap_check(sample_run: dict) -> None:
+    res = _rerun("mcap", "check", "--full", str(sample_run["out"]))
+    text = res.stdout + res.stderr
+    assert res.returncode == 0, text
+    assert "PROBLEM" not in text, text
+    assert text.count("ok") >= 5, text  # one row per topic: image, camera_info, tf_static and pedlog's channels
+
+
+def test_review_notebook_runs_on_the_sample_output(sample_run: dict, monkeypatch: pytest.MonkeyPatch) -> None:
+    import nbformat
+    from nbclient import NotebookClient
+
+    notebook = Path(__file__).resolve().parents[1] / "notebooks" / "review.ipynb"
+    monkeypatch.setenv("PEDLOG_REVIEW_MCAP", str(sample_run["out"]))
+    monkeypatch.setenv("MPLBACKEND", "Agg")
+    monkeypatch.setenv("PYTHONPATH", os.pathsep.join(p for p in (str(notebook.parents[1]), os.environ.get("PYTHONPATH")) if p))
+    monkeypatch.setenv("PATH", os.pathsep.join((str(Path(sys.executable).parent), os.environ.get("PATH", ""))))
+    nb = nbformat.read(notebook, as_version=4)
+    NotebookClient(nb, timeout=180, kernel_name="python3").execute()
+    errors = [o for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", []) if o.get("output_type") == "error"]
+    assert not errors
+
+
+@pytest.mark.parametrize("fmt", ["csv", "mot", "kitti", "parquet"])
+def test_sample_exports(sample_run: dict, tmp_path: Path, fmt: str) -> None:
+    out = tmp_path / f"tracks.{fmt}"
+    assert main(["export", str(sample_run["out"]), "--format", fmt, "-o", str(out)]) == 0
+    assert out.stat().st_size > 0
