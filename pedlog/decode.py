@@ -7,9 +7,10 @@ import contextlib
 import io
 import json
 import logging
+import os
 import re
 import struct
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from typing import Any
 
 import cv2
@@ -402,17 +403,41 @@ def compressed_kind(fmt: str) -> tuple[str, bool] | None:
     return kind, stored_as_rgb
 
 
-def _imdecode_quietly(data: bytes | memoryview) -> np.ndarray | None:
-    """Return cv2.imdecode's image, with OpenCV's own "[ WARN ...]" / "[ERROR ...]" log lines off meanwhile.
+@contextlib.contextmanager
+def _fd2_silenced() -> Iterator[None]:
+    """Point file descriptor 2 at /dev/null meanwhile: libjpeg and libpng print warnings there from C code.
 
-    A damaged PNG makes OpenCV log on stderr beside pedlog's one-line report; the DecodeError says it instead.
-    (libpng's and libjpeg's own messages are written by C code to fd 2 and are not covered by this.)
+    pedlog reports a damaged image as one DecodeError line in the run's summary; libjpeg's "Corrupt JPEG data: ..."
+    lines beside it would break the one-line rule. Three syscalls per image; decoding runs on the main thread only.
+    """
+    try:
+        saved = os.dup(2)
+    except OSError:  # no stderr at all: nothing to silence
+        yield
+        return
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        try:
+            os.dup2(devnull, 2)
+        finally:
+            os.close(devnull)
+        yield
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
+
+
+def _imdecode_quietly(data: bytes | memoryview) -> np.ndarray | None:
+    """Return cv2.imdecode's image, with OpenCV's log and libjpeg / libpng's warnings on fd 2 off meanwhile.
+
+    A damaged image makes these libraries print on stderr beside pedlog's one-line report; the DecodeError says it.
     """
     log = cv2.utils.logging
     level = log.getLogLevel()
     log.setLogLevel(log.LOG_LEVEL_SILENT)
     try:
-        return cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
+        with _fd2_silenced():
+            return cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
     finally:
         log.setLogLevel(level)
 

@@ -104,7 +104,11 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("--data", type=Path, default=data.default_data_root())
     a = ap.parse_args(argv)
-    ck = torch.load(a.checkpoint, weights_only=False)
+    import pathlib
+
+    # weights_only: a checkpoint is data; the only non-tensor objects allowed in are the paths among the arguments.
+    with torch.serialization.safe_globals([pathlib.PosixPath]):
+        ck = torch.load(a.checkpoint, weights_only=True)
     net = PedNet(width=ck["width"])
     net.load_state_dict(ck["state"])
     net.eval()

@@ -228,7 +228,7 @@ def main(argv: list[str] | None = None) -> None:
         print(json.dumps(rec), flush=True)
         ckpt = args.out.with_suffix(".pt")
         ckpt.parent.mkdir(parents=True, exist_ok=True)
-        torch.save({"state": net.state_dict(), "width": args.width, "history": history, "args": vars(args)}, ckpt)
+        torch.save({"state": net.state_dict(), "width": args.width, "history": history, "args": {k: str(v) for k, v in vars(args).items()}}, ckpt)
     net.eval()
     temperature = fit_temperature(predict_logits(net, val.x), val.y)
     print(f"score temperature fitted on the validation windows: {temperature:.3f}", flush=True)
