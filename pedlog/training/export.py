@@ -30,7 +30,13 @@ def fit_temperature(logits: np.ndarray, y: np.ndarray) -> float:
 
 
 def export_onnx(
-    net: PedNet, out: Path, parts: bool, history: list[dict[str, Any]], args: dict[str, Any], temperature: float = 1.0
+    net: PedNet,
+    out: Path,
+    parts: bool,
+    history: list[dict[str, Any]],
+    args: dict[str, Any],
+    temperature: float = 1.0,
+    name: str | None = None,
 ) -> None:
     """Write `out` (ONNX, opset 17, dynamic N/H/W) and fail if onnxruntime disagrees with torch."""
     net.eval()
@@ -61,7 +67,7 @@ def export_onnx(
         "pedlog.center_x": str(CENTER_X),
         "pedlog.parts": "1" if parts else "0",
         "pedlog.temperature": f"{temperature:.4f}",
-        "pedlog.name": out.stem,
+        "pedlog.name": name or out.stem,
         "pedlog.training": json.dumps({"args": {k: str(v) for k, v in args.items()}, "last": history[-1] if history else {}}),
     }
     del m.metadata_props[:]
@@ -103,6 +109,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("checkpoint", type=Path)
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("--data", type=Path, default=data.default_data_root())
+    ap.add_argument("--name", help="model name recorded in the metadata (default: the output's stem)")
     a = ap.parse_args(argv)
     import pathlib
 
@@ -119,7 +126,7 @@ def main(argv: list[str] | None = None) -> None:
     t = fit_temperature(predict_logits(net, val.x), val.y)
     print(f"temperature fitted on {len(val.y)} validation windows: {t:.3f}", flush=True)
     no_parts = str(ck["args"].get("no_parts", False)) == "True"
-    export_onnx(net, a.out, parts=not no_parts, history=ck["history"], args=ck["args"], temperature=t)
+    export_onnx(net, a.out, parts=not no_parts, history=ck["history"], args=ck["args"], temperature=t, name=a.name)
 
 
 if __name__ == "__main__":
