@@ -18,8 +18,6 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import TypeVar
 
-import numpy as np
-
 from pedlog import __version__, annotate, decode, geometry
 from pedlog.detector import Detector
 from pedlog.errors import CalibrationError, DecodeError, InputError, UsageError
@@ -114,16 +112,12 @@ class CameraRun:
     skipped: Counter[str] = field(default_factory=Counter)
     last_time: int | None = None
 
-    @property
-    def feet_rows(self) -> Callable[[float], tuple[float, float]] | None:
-        """Return the ground-plane constraint for the detector, or None without a mounting."""
-        if self.camera is None or self.mounting is None:
-            return None
-        if self._feet_rows is None:
-            self._feet_rows = functools.partial(geometry.feet_rows, self.camera, self.mounting)
-        return self._feet_rows
+    feet_rows: Callable[[float], tuple[float, float]] | None = field(default=None, init=False, repr=False)
 
-    _feet_rows: Callable[[float], tuple[float, float]] | None = None
+    def __post_init__(self) -> None:
+        # One partial per camera: the detector caches its row bands per (equal) constraint.
+        if self.camera is not None and self.mounting is not None:
+            self.feet_rows = functools.partial(geometry.feet_rows, self.camera, self.mounting)
 
 
 @dataclass
@@ -187,24 +181,14 @@ def _static_transforms(src: LogSource, decoder: decode.MessageDecoder) -> list[T
     return out
 
 
-def _mounting_for(cfg: RunConfig, cam: CameraModel | None, frame_id: str, tfs: list[Transform]) -> Mounting | None:
+def _mounting_for(cfg: RunConfig, cam: CameraChannel, frame_id: str, tfs: list[Transform]) -> Mounting:
     """Pick the mounting: flags, then the camera file, then /tf_static from the ground frame to the camera."""
-    file_mount = None
-    if cfg.camera_file is not None:
-        _, file_mount = geometry.load_camera_file(cfg.camera_file)
-    base = file_mount
-    if base is None and tfs and frame_id:
-        base = geometry.mounting_from_transforms(tfs, cfg.ground_frame, frame_id)
-    if cfg.camera_height is None and base is None:
-        return None
-    height = cfg.camera_height if cfg.camera_height is not None else base.height_m
-    pitch = np.deg2rad(cfg.camera_pitch_deg) if cfg.camera_pitch_deg is not None else (base.pitch_rad if base else 0.0)
-    roll = np.deg2rad(cfg.camera_roll_deg) if cfg.camera_roll_deg is not None else (base.roll_rad if base else 0.0)
-    if not (np.isfinite(height) and 0.0 < height < 100.0):
-        msg = f"camera height {height} m is not plausible; pass --camera-height in metres"
-        raise UsageError(msg)
-    source = "flags" if cfg.camera_height is not None else (base.source if base else "")
-    return Mounting(height_m=float(height), pitch_rad=float(pitch), roll_rad=float(roll), source=source)
+    file_mount = geometry.load_camera_file(cfg.camera_file)[1] if cfg.camera_file is not None else None
+    tf_mount = geometry.mounting_from_transforms(tfs, cfg.ground_frame, frame_id) if tfs and frame_id else None
+    return geometry.resolve_mounting(
+        height_m=cfg.camera_height, pitch_deg=cfg.camera_pitch_deg, roll_deg=cfg.camera_roll_deg,
+        file_mounting=file_mount, tf_mounting=tf_mount, what=f"camera {cam.topic} of {cfg.input}",
+    )
 
 
 def _register_outputs(out: OutputLog, cr: CameraRun) -> None:
@@ -225,7 +209,7 @@ def _register_outputs(out: OutputLog, cr: CameraRun) -> None:
     )
 
 
-def _decode_frame(decoder: decode.MessageDecoder, cr: CameraRun, schema, channel, message) -> Frame | None:  # noqa: ANN001
+def _decode_frame(decoder: decode.MessageDecoder, cr: CameraRun, schema, channel, message) -> Frame | None:
     """Decode one image message, or count why it was skipped and return None."""
     try:
         obj = decoder.decode(schema, channel, message.data)
@@ -272,13 +256,7 @@ def run(cfg: RunConfig) -> RunSummary:
                     "found); give --fx --fy --cx --cy or --camera-file"
                 )
                 raise CalibrationError(msg)
-            mounting = _mounting_for(cfg, model, cam.frame_id or model.frame_id, tfs)
-            if mounting is None:
-                msg = (
-                    f"{cfg.input}: no mounting for camera {cam.topic} (frame {cam.frame_id or '?'}): no /tf_static "
-                    f"from {cfg.ground_frame}; give --camera-height (m) and --camera-pitch (deg) or --camera-file"
-                )
-                raise CalibrationError(msg)
+            mounting = _mounting_for(cfg, cam, cam.frame_id or model.frame_id, tfs)
             runs[cam.channel_id] = CameraRun(
                 cam, model, mounting, Tracker(), RangeSmoother(),
                 annotate.EventDetector(range_threshold_m=cfg.range_event_m, ttc_threshold_s=cfg.ttc_event_s),
@@ -393,7 +371,7 @@ def _metadata(cfg: RunConfig, detector: Detector, runs: dict[int, CameraRun], su
     }
 
 
-def _open_viz(cfg: RunConfig):  # noqa: ANN202 - viz is imported lazily so rerun loads only when asked for
+def _open_viz(cfg: RunConfig):
     """Open the rerun sinks the run asked for, or return None."""
     if not (cfg.rerun_save or cfg.rerun_spawn or cfg.rerun_connect or cfg.rerun_web):
         return None
