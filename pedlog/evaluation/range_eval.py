@@ -204,14 +204,16 @@ def _load_detection_file(path: Path) -> dict[str, Detections]:
     return out
 
 
-def run_detector(frames: list[KittiFrame]) -> tuple[dict[str, Detections] | None, str]:
+def run_detector(
+    frames: list[KittiFrame], model: Path | None = None, threshold: float = 0.5
+) -> tuple[dict[str, Detections] | None, str]:
     """Run pedlog's detector on every frame; return (None, why) when it is not available."""
     try:
         from pedlog.detector import Detector  # optional: another stage, maybe without its model here
     except ImportError as err:
         return None, f"pedlog.detector not importable ({err})"
     try:
-        detector = Detector(model_path=None)
+        detector = Detector(model_path=model, threshold=threshold)
     except (PedlogError, OSError) as err:
         return None, f"detector not available ({err})"
     out = {}
@@ -274,6 +276,8 @@ def main(argv: list[str] | None = None) -> int:
     src.add_argument("--detections", type=Path, help="JSON detections per image stem instead of running the detector")
     src.add_argument("--use-labels", action="store_true", help="score the label boxes only")
     ap.add_argument("--json", action="store_true", help="print JSON instead of tables")
+    ap.add_argument("--model", type=Path, help="ONNX model for the detector (default: the shipped one)")
+    ap.add_argument("--threshold", type=float, default=0.5, help="detector score threshold (matched boxes only count)")
     args = ap.parse_args(argv)
     try:
         frames = load_frames(args.kitti)
@@ -285,7 +289,7 @@ def main(argv: list[str] | None = None) -> int:
             found, det_note = _load_detection_file(args.detections), f"--detections {args.detections}"
         elif not args.use_labels:
             t0 = time.perf_counter()
-            found, det_note = run_detector(frames)
+            found, det_note = run_detector(frames, args.model, args.threshold)
             if found is not None:
                 det_note += f", {time.perf_counter() - t0:.1f} s for {len(frames)} frames"
         result["detector_source"] = det_note
