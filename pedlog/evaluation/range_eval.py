@@ -29,6 +29,7 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 
 from pedlog.errors import InputError, PedlogError
+from pedlog.evaluation.common import read_kitti_calib
 from pedlog.geometry import ANKLE_HEIGHT_M, HEAD_POINT_BELOW_TOP_M, estimate_range
 from pedlog.tracker import iou_matrix
 from pedlog.types import CameraModel, Detections, Mounting
@@ -49,25 +50,6 @@ class KittiFrame:
     camera: CameraModel
     boxes: np.ndarray
     ranges: np.ndarray
-
-
-def _read_p2(path: Path) -> np.ndarray:
-    try:
-        text = path.read_text()
-    except OSError as err:
-        msg = f"cannot read KITTI calibration {path}: {err.strerror}"
-        raise InputError(msg) from err
-    for line in text.splitlines():
-        if line.startswith("P2:"):
-            try:
-                vals = [float(v) for v in line.split()[1:]]
-            except ValueError as err:
-                msg = f"{path}: the P2 line has a field that is not a number"
-                raise InputError(msg) from err
-            if len(vals) == 12:
-                return np.array(vals).reshape(3, 4)
-    msg = f"{path}: no 'P2:' line with 12 numbers (KITTI object calibration format)"
-    raise InputError(msg)
 
 
 def _read_pedestrians(path: Path) -> tuple[np.ndarray, np.ndarray]:
@@ -110,7 +92,7 @@ def load_frames(root: Path) -> list[KittiFrame]:
             msg = f"{label}: no image {stem}.png or {stem}.jpg in {root / 'image_2'}"
             raise InputError(msg)
         calib = root / "calib" / f"{stem}.txt"
-        p2 = _read_p2(calib)
+        p2 = read_kitti_calib(calib)
         gray = cv2.imread(str(image), cv2.IMREAD_GRAYSCALE)  # only the size is needed here
         if gray is None:
             msg = f"{image}: not a readable image"
