@@ -123,8 +123,17 @@ def main(argv: list[str] | None = None) -> None:
         data.load_market(a.data, "val"), data.load_inria(a.data, "val"), data.load_negatives(a.data, "val"),
         3000, 1000, 30000, np.random.default_rng(7), n_misaligned=5000,
     )
-    t = fit_temperature(predict_logits(net, val.x), val.y)
+    logits = predict_logits(net, val.x)
+    t = fit_temperature(logits, val.y)
     print(f"temperature fitted on {len(val.y)} validation windows: {t:.3f}", flush=True)
+    # An operating point chosen on validation windows, not on the frames the evaluation commands score.
+    z = logits / t
+    score = 1.0 / (1.0 + np.exp(-(z[:, 1] - z[:, 0])))
+    for fppw in (1e-3, 1e-4):
+        neg = np.sort(score[val.y == 0])[::-1]
+        thr = float(neg[int(fppw * len(neg))])
+        print(f"validation: score {thr:.4f} lets {fppw:g} of negative windows through, "
+              f"missing {np.mean(score[val.y == 1] <= thr):.3f} of positives", flush=True)
     no_parts = str(ck["args"].get("no_parts", False)) == "True"
     export_onnx(net, a.out, parts=not no_parts, history=ck["history"], args=ck["args"], temperature=t, name=a.name)
 
