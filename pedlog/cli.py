@@ -67,7 +67,10 @@ def _add_run_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--time-source", choices=("log", "publish", "header"), default="log",
                    help="which timestamp orders and labels the output (default: log)")
     d = p.add_argument_group("detector")
-    d.add_argument("--detector-threshold", type=_probability, default=0.5, metavar="P")
+    # 0.99: between the shipped model's validation operating points at 1e-3 (0.93) and 1e-4 (0.998) false positives
+    # per window (see pedlog/models/MODEL_CARD.md); about 0.1 false positives per KITTI frame.
+    d.add_argument("--detector-threshold", type=_probability, default=0.99, metavar="P",
+                   help="pedestrian probability a window needs (default 0.99)")
     d.add_argument("--model", type=Path, help="an ONNX model following pedlog's model contract (default: shipped)")
     d.add_argument("--min-height", type=_positive_float, default=50.0, metavar="PX",
                    help="smallest pedestrian height searched for (px)")

@@ -76,7 +76,7 @@ class RunConfig:
     cx: float | None = None
     cy: float | None = None
     ground_frame: str = "base_footprint"
-    detector_threshold: float = 0.5
+    detector_threshold: float = 0.99  # see cli.py
     model: Path | None = None
     min_height_px: float = 50.0
     threads: int | None = None  # onnxruntime intra-op threads (None: all cores); batch sets it per worker
