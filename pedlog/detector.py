@@ -24,16 +24,24 @@ An image pyramid with one level per ``scale_step`` of pedestrian height, from ``
 person_bottom - person_top (52) px tall, edge-replicated so that people at the border (and as tall as the image) still
 fit a window, and the whole level is scored in one fully convolutional pass. With ``feet_rows`` (the ground-plane
 constraint: person height in px -> the image rows where that person's feet can be) only the band of rows that windows
-with their feet in that range can occupy is scored. Windows above ``threshold`` are decoded: the parts to image
-pixels, the box from the parts (or, for detection-only models, the window's nominal box), then greedy NMS.
+with their feet in that range can occupy is scored. ``feet_rows`` must be a pure function of the height; it may
+also take an array of heights and return two arrays (as ``pedlog.geometry.feet_rows`` does), and an infinite limit
+leaves that side unconstrained. The bands are cached per constraint (equal ``functools.partial`` objects of hashable
+arguments count as one) and image size, so the constraint is evaluated once per camera, not once per frame.
+Windows above ``threshold`` are decoded: the parts to image pixels, the box from the parts (top = head_y - 3/46 span,
+bottom = ankle_y + 3/46 span, width 0.41 x height; for detection-only models the window's nominal box), then greedy
+NMS at ``nms_iou``, which also drops detections mostly (``nms_contained``) inside a better one.
+
+Sessions run sequentially with ``threads`` intra-op threads (default: all cores) and without busy-waiting.
 """
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import os
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from importlib import resources
 from pathlib import Path
 
@@ -78,6 +86,14 @@ class ModelContract:
     def person_height(self) -> float:
         """Height of the nominal pedestrian in the window (px)."""
         return self.person_bottom - self.person_top
+
+    @property
+    def nominal_parts(self) -> np.ndarray:
+        """The nominal pedestrian's head, left and right foot (3, 2) in window px (head and ankles 3/52 inside)."""
+        inset = PART_INSET * self.person_height
+        head = (self.center_x, self.person_top + inset)
+        foot = (self.center_x, self.person_bottom - inset)
+        return np.array([head, foot, foot], np.float32)
 
 
 @dataclass
@@ -133,18 +149,66 @@ def _read_contract(path: Path, meta: dict[str, str]) -> ModelContract:
     return c
 
 
-def nms(xyxy: np.ndarray, score: np.ndarray, iou: float) -> np.ndarray:
-    """Return the indices kept by greedy non-maximum suppression, best score first: (n, 4), (n,) -> (k,)."""
-    if len(score) == 0:
+def nms(xyxy: np.ndarray, score: np.ndarray, iou: float, contained: float | None = None) -> np.ndarray:
+    """Return the indices kept by greedy non-maximum suppression, best score first: (n, 4), (n,) -> (k,).
+
+    A box is suppressed by a better-scoring kept box when their IoU exceeds `iou`, or, with `contained`, when more
+    than that fraction of the smaller of the two lies inside the other (the 'min' overlap of Dollar's ACF detector):
+    this removes detections of a person's torso or legs that sit inside the whole-person detection.
+    """
+    n = len(score)
+    if n == 0:
         return np.zeros(0, np.int64)
-    b = np.asarray(xyxy, np.float64)
-    rects = np.stack([b[:, 0], b[:, 1], b[:, 2] - b[:, 0], b[:, 3] - b[:, 1]], axis=1)
-    s = np.asarray(score, np.float32)
-    # cv2's greedy NMS in C++ (a Python loop costs ~20 ms on a few hundred candidates); suppress when IoU > iou.
-    # It drops scores <= its (non-negative) score threshold: shift the scores, which keeps their order, above it.
-    keep = cv2.dnn.NMSBoxes(rects.tolist(), (s - s.min() + 1.0).tolist(), 0.5, float(iou))
-    keep = np.asarray(keep, np.int64).reshape(-1)
-    return keep[np.argsort(-s[keep], kind="stable")]
+    b = np.asarray(xyxy, np.float64).reshape(-1, 4)
+    area = np.clip(b[:, 2] - b[:, 0], 0, None) * np.clip(b[:, 3] - b[:, 1], 0, None)
+    order = np.argsort(-np.asarray(score, np.float64), kind="stable")
+    keep: list[int] = []
+    # One vectorised pass per kept box: a frame keeps tens of boxes, so the loop is short.
+    while order.size:
+        i = order[0]
+        keep.append(int(i))
+        rest = order[1:]
+        w = np.clip(np.minimum(b[i, 2], b[rest, 2]) - np.maximum(b[i, 0], b[rest, 0]), 0, None)
+        h = np.clip(np.minimum(b[i, 3], b[rest, 3]) - np.maximum(b[i, 1], b[rest, 1]), 0, None)
+        inter = w * h
+        union = area[i] + area[rest] - inter
+        drop = inter > iou * np.where(union > 0, union, np.inf)
+        if contained is not None:
+            drop |= inter > contained * np.where(
+                np.minimum(area[i], area[rest]) > 0, np.minimum(area[i], area[rest]), np.inf
+            )
+        order = rest[~drop]
+    return np.array(keep, np.int64)
+
+
+def _cache_key(feet_rows: FeetRows, height: int, width: int) -> tuple[object, ...] | None:
+    """Return a hashable key that identifies a ground-plane constraint, or None when it cannot be cached."""
+    # The pipeline builds functools.partial(geometry.feet_rows, camera, mounting) per frame: equal partials of frozen
+    # dataclasses give equal keys, so the (slow, bisection-based) rows are computed once per camera.
+    if isinstance(feet_rows, functools.partial):
+        key: tuple[object, ...] = (feet_rows.func, feet_rows.args, tuple(sorted(feet_rows.keywords.items())))
+    else:
+        key = (feet_rows,)
+    key = (*key, height, width)
+    try:
+        hash(key)
+    except TypeError:
+        return None
+    return key
+
+
+def _feet_limits(feet_rows: FeetRows, heights: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Evaluate feet_rows at every height (k,): (lo (k,), hi (k,)); one call when it accepts an array."""
+    try:
+        res = feet_rows(heights)  # type: ignore[arg-type]
+    except Exception:  # noqa: BLE001 - a scalar-only callable: ask it one height at a time below
+        res = None
+    if res is not None and len(res) == 2:
+        lo, hi = np.asarray(res[0], np.float64), np.asarray(res[1], np.float64)
+        if lo.shape == hi.shape == heights.shape:
+            return np.minimum(lo, hi), np.maximum(lo, hi)
+    pairs = np.array([feet_rows(float(p)) for p in heights], np.float64).reshape(-1, 2)
+    return pairs.min(axis=1), pairs.max(axis=1)
 
 
 def boxes_from_parts(parts: np.ndarray) -> np.ndarray:
@@ -171,6 +235,7 @@ class Detector:
         scale_step: float = 1.25,
         threads: int | None = None,
         nms_iou: float = 0.4,
+        nms_contained: float | None = 0.65,
     ) -> None:
         if scale_step <= 1.0:
             msg = f"scale_step must be > 1 (got {scale_step:g})"
@@ -184,10 +249,12 @@ class Detector:
         self.max_height_px = None if max_height_px is None else float(max_height_px)
         self.scale_step = float(scale_step)
         self.nms_iou = float(nms_iou)
+        self.nms_contained = None if nms_contained is None else float(nms_contained)
         self._session = self._open(self.path, threads)
         self._contract = _read_contract(self.path, self._session.get_modelmeta().custom_metadata_map)
         self._check_shapes()
         self._sha256: str | None = None
+        self._band_cache: dict[tuple[object, ...], list[Level]] = {}
 
     # -- loading -------------------------------------------------------------------------------------------------
 
@@ -288,6 +355,29 @@ class Detector:
 
     def levels(self, height: int, width: int, feet_rows: FeetRows | None = None) -> list[Level]:
         """Plan the pyramid for an image of this size: one Level per scale (the band of rows when feet_rows is given)."""
+        if feet_rows is None:
+            return self._plan(height, width)
+        key = _cache_key(feet_rows, height, width)
+        if key is not None and key in self._band_cache:
+            return self._band_cache[key]
+        plan = self._plan(height, width)
+        # Sample each level's range of heights; one vectorised call where feet_rows takes arrays (geometry.feet_rows).
+        half_step = np.sqrt(self.scale_step)
+        heights = np.concatenate([np.geomspace(lv.person_px / half_step, lv.person_px * half_step, 5) for lv in plan])
+        lo, hi = _feet_limits(feet_rows, heights)
+        out = []
+        for k, lv in enumerate(plan):
+            band = self._band(float(np.min(lo[5 * k : 5 * k + 5])), float(np.max(hi[5 * k : 5 * k + 5])), lv)
+            if band is not None:
+                out.append(replace(lv, rows=band))
+        if key is not None:
+            if len(self._band_cache) >= 16:
+                self._band_cache.pop(next(iter(self._band_cache)))
+            self._band_cache[key] = out
+        return out
+
+    def _plan(self, height: int, width: int) -> list[Level]:
+        """Return every level of the full pyramid for an image of this size."""
         c = self._contract
         top_h = float(height) if self.max_height_px is None else min(self.max_height_px, float(height))
         top_h = max(top_h, self.min_height_px)
@@ -298,7 +388,6 @@ class Detector:
         pb = int(np.ceil(c.window_h - c.person_bottom))
         pl = int(np.ceil(c.window_w / 2))
         out: list[Level] = []
-        half_step = np.sqrt(self.scale_step)
         for k in range(n):
             person = self.min_height_px * self.scale_step**k
             s = c.person_height / person
@@ -314,32 +403,22 @@ class Detector:
             extra_b = max(0, c.window_h - (h + pt + pb))
             extra_r = max(0, c.window_w - (w + 2 * pl))
             pad = (pt, pb + extra_b, pl, pl + extra_r)
-            hp = h + pad[0] + pad[1]
-            last = (hp - c.window_h) // c.stride  # windows that lie wholly inside the padded level
-            rows = (0, int(last))
-            if feet_rows is not None:
-                band = self._band(feet_rows, person, half_step, sy, pad[0], int(last))
-                if band is None:
-                    continue
-                rows = band
-            out.append(Level(person, octave, sx, sy, w, h, pad, rows))
+            last = (h + pad[0] + pad[1] - c.window_h) // c.stride  # windows that lie wholly inside the padded level
+            out.append(Level(person, octave, sx, sy, w, h, pad, (0, int(last))))
         return out
 
-    def _band(
-        self, feet_rows: FeetRows, person: float, half_step: float, sy: float, pad_top: int, last: int
-    ) -> tuple[int, int] | None:
-        """Return the output rows whose windows put the feet inside feet_rows over this level's heights, or None."""
+    def _band(self, lo: float, hi: float, lv: Level) -> tuple[int, int] | None:
+        """Return the output rows whose windows put the feet in image rows lo..hi, or None when no window does."""
         c = self._contract
-        lo, hi = np.inf, -np.inf
-        for p in np.geomspace(person / half_step, person * half_step, 5):
-            a, b = feet_rows(float(p))
-            lo, hi = min(lo, a, b), max(hi, a, b)
-        if not (np.isfinite(lo) and np.isfinite(hi)):
-            return None
+        last = lv.rows[1]
+
         # Window row i has its nominal feet at level row stride*i - pad_top + person_bottom.
-        to_i = lambda y_img: ((y_img + 0.5) * sy - 0.5 + pad_top - c.person_bottom) / c.stride
-        i0 = max(0, int(np.floor(to_i(lo))))
-        i1 = min(last, int(np.ceil(to_i(hi))))
+        def to_i(y_img: float) -> float:
+            return ((y_img + 0.5) * lv.sy - 0.5 + lv.pad[0] - c.person_bottom) / c.stride
+
+        # An infinite or undefined limit (geometry says no standing person fits) constrains nothing on that side.
+        i0 = max(0, int(np.floor(to_i(lo)))) if np.isfinite(lo) else 0
+        i1 = min(last, int(np.ceil(to_i(hi)))) if np.isfinite(hi) else last
         if i1 < i0:
             return None
         return i0, i1
@@ -352,10 +431,8 @@ class Detector:
         res: dict[str, list[np.ndarray]] = {"score": [], "parts": [], "nominal": [], "level": [], "cell": []}
         octaves = [image]  # image, then halved by 2x2 box filtering: cheap, anti-aliased sources for every level
         for li, lv in enumerate(self.levels(h0, w0, feet_rows)):
-            img = self._resample(octaves, lv)
-            img = cv2.copyMakeBorder(img, *lv.pad, cv2.BORDER_REPLICATE)
             i0, i1 = lv.rows
-            band = img[i0 * c.stride : i1 * c.stride + c.window_h]
+            band = self._band_pixels(octaves, lv)
             x = np.ascontiguousarray(band.transpose(2, 0, 1)[None], dtype=np.float32)
             s, p = self._run(x)
             s = s[0, 0, : i1 - i0 + 1]
@@ -390,25 +467,28 @@ class Detector:
             np.concatenate(res["cell"]),
         )
 
-    @staticmethod
-    def _resample(octaves: list[np.ndarray], lv: Level) -> np.ndarray:
-        """Return the image resized to the level's size from its octave (octaves[k] = image halved k times)."""
-        while len(octaves) <= lv.octave:
+    def _band_pixels(self, octaves: list[np.ndarray], lv: Level) -> np.ndarray:
+        """Return the padded level's rows that hold the windows of lv.rows (edge-replicated beyond the image)."""
+        c = self._contract
+        while len(octaves) <= lv.octave:  # octaves[k]: the image halved k times by exact 2x2 box filtering
             src = octaves[-1]
             h2, w2 = src.shape[0] // 2, src.shape[1] // 2
             octaves.append(cv2.resize(src[: 2 * h2, : 2 * w2], (w2, h2), interpolation=cv2.INTER_AREA))
         src = octaves[lv.octave]
-        if src.shape[:2] == (lv.height, lv.width):
-            return src
-        return cv2.resize(src, (lv.width, lv.height), interpolation=cv2.INTER_LINEAR)
+        # (A single cv2.warpAffine onto the band was measured slower than resize + crop + pad here.)
+        img = src if src.shape[:2] == (lv.height, lv.width) else cv2.resize(src, (lv.width, lv.height))
+        # Rows r0..r1 of the padded level, i.e. r0 - pad_top .. r1 - pad_top of the level; pad only what lies outside.
+        r0 = lv.rows[0] * c.stride - lv.pad[0]
+        r1 = lv.rows[1] * c.stride + c.window_h - lv.pad[0]
+        crop = img[max(r0, 0) : min(r1, lv.height)]
+        top, bottom = max(0, -r0), max(0, r1 - lv.height)
+        return cv2.copyMakeBorder(crop, top, bottom, lv.pad[2], lv.pad[3], cv2.BORDER_REPLICATE)
 
     def _nominal_parts(self, n: int) -> np.ndarray:
         """Return the nominal head and feet (n, 3, 2) as fractions of the window."""
         c = self._contract
-        inset = PART_INSET * c.person_height
-        head = (c.center_x / c.window_w, (c.person_top + inset) / c.window_h)
-        foot = (c.center_x / c.window_w, (c.person_bottom - inset) / c.window_h)
-        return np.tile(np.array([head, foot, foot], np.float32), (n, 1, 1))
+        frac = c.nominal_parts / np.array([c.window_w, c.window_h], np.float32)
+        return np.tile(frac, (n, 1, 1))
 
     def _to_image(self, frac: np.ndarray, lv: Level, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
         """Map parts (n, 3, 2) in window fractions of windows at (rows, cols) of a level to image px."""
@@ -423,7 +503,7 @@ class Detector:
         cand = self.candidates(image, feet_rows)
         if len(cand.score) == 0:
             return Detections.empty()
-        keep = nms(cand.xyxy, cand.score, self.nms_iou)
+        keep = nms(cand.xyxy, cand.score, self.nms_iou, self.nms_contained)
         return Detections(cand.xyxy[keep], cand.score[keep], cand.parts[keep])
 
     def _check_image(self, image: np.ndarray) -> np.ndarray:

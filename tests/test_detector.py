@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 from pathlib import Path
 
 import numpy as np
@@ -127,8 +128,8 @@ def test_people_as_tall_as_the_image_are_found(model: Path) -> None:
 
 def test_threshold_and_nms(model: Path) -> None:
     img = scene([(80, 40, 100), (230, 50, 120)])
-    low = Detector(model, threshold=0.05, nms_iou=1.0, threads=1)
-    high = Detector(model, threshold=0.9, nms_iou=1.0, threads=1)
+    low = Detector(model, threshold=0.05, nms_iou=1.0, nms_contained=None, threads=1)
+    high = Detector(model, threshold=0.9, nms_iou=1.0, nms_contained=None, threads=1)
     raw = low.candidates(img)
     assert np.all(raw.score >= 0.05)
     assert len(high.candidates(img).score) == int(np.sum(raw.score >= 0.9))
@@ -149,13 +150,24 @@ def test_nms_is_greedy_by_score() -> None:
     assert nms(np.zeros((0, 4)), np.zeros(0), 0.4).tolist() == []
 
 
+def test_nms_drops_boxes_inside_a_better_one() -> None:
+    person = [0, 0, 40, 100]
+    torso = [5, 10, 35, 50]  # wholly inside: IoU 0.3, but all of it is covered
+    boxes = np.array([person, torso, [100, 0, 140, 100]], float)
+    scores = np.array([0.9, 0.95, 0.5])
+    assert nms(boxes, scores, 0.4).tolist() == [1, 0, 2]
+    # The torso scores higher and is kept first; the person box is suppressed by it only by containment.
+    assert nms(boxes, scores, 0.4, contained=0.65).tolist() == [1, 2]
+    assert nms(boxes, np.array([0.95, 0.9, 0.5]), 0.4, contained=0.65).tolist() == [0, 2]
+
+
 def test_band_search_matches_the_full_pyramid_inside_the_band(model: Path) -> None:
     img = scene([(60, 30, 60), (160, 80, 100), (260, 20, 140)], h=260, w=330)
 
     def feet_rows(p: float) -> tuple[float, float]:
         return 150.0 + 0.2 * p, 190.0 + 0.2 * p
 
-    d = Detector(model, threshold=0.2, nms_iou=1.0, threads=1)
+    d = Detector(model, threshold=0.2, threads=1)
     full = d.candidates(img)
     band = d.candidates(img, feet_rows)
     assert 0 < len(band.score) < len(full.score)
@@ -179,6 +191,34 @@ def test_band_search_matches_the_full_pyramid_inside_the_band(model: Path) -> No
             assert (lv_full[int(li)], *map(int, c)) in band_keys
     # A band below the image leaves nothing to search.
     assert len(d.candidates(img, lambda p: (1e4, 2e4)).score) == 0
+
+
+def test_unbounded_feet_rows_search_everything(model: Path) -> None:
+    img = scene([(60, 30, 60), (200, 80, 100)])
+    d = Detector(model, threshold=0.2, threads=1)
+    full = d.candidates(img)
+    # pedlog.geometry.feet_rows answers (-inf, inf) where no standing person fits: nothing may be skipped then.
+    free = d.candidates(img, lambda p: (-np.inf, np.inf))
+    np.testing.assert_array_equal(free.score, full.score)
+    half = d.candidates(img, lambda p: (-np.inf, 100.0))
+    assert 0 < len(half.score) < len(full.score)
+
+
+def test_feet_rows_called_once_per_camera(model: Path) -> None:
+    calls: list[object] = []
+
+    def rows(camera_height: float, p: float | np.ndarray) -> tuple[float | np.ndarray, float | np.ndarray]:
+        calls.append(np.shape(p))
+        return 100.0 + 0 * np.asarray(p), 200.0 + camera_height + 0 * np.asarray(p)
+
+    d = Detector(model, threshold=0.5, threads=1)
+    img = scene([(150, 60, 100)])
+    a = d.detect(img, functools.partial(rows, 1.5))
+    b = d.detect(img, functools.partial(rows, 1.5))  # a new but equal partial, as the pipeline makes per frame
+    assert len(calls) == 1 and calls[0] == (5 * len(d.levels(*img.shape[:2])),)  # one vectorised call
+    np.testing.assert_array_equal(a.xyxy, b.xyxy)
+    d.detect(img, functools.partial(rows, 1.6))
+    assert len(calls) == 2
 
 
 def test_detection_only_model_uses_the_nominal_box(tmp_path: Path) -> None:

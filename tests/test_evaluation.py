@@ -93,6 +93,7 @@ def test_curve_miss_rate_and_fppi() -> None:
     np.testing.assert_allclose(c.fppi, [0, 0, 0.5, 1.0, 1.5])
     np.testing.assert_allclose(c.miss_rate, [1, 2 / 3, 2 / 3, 2 / 3, 2 / 3])
     assert c.miss_at(0.01) == pytest.approx(2 / 3)
+    assert c.threshold_at(0.5) == 0.8 and c.threshold_at(0.0) == 0.9 and c.threshold_at(-1) == np.inf
     assert c.log_average_miss_rate() == pytest.approx(2 / 3)
 
 
@@ -235,6 +236,7 @@ def test_part_errors() -> None:
     assert e["head"]["px"] == pytest.approx(3) and e["left_foot"]["px"] == pytest.approx(5)
     assert e["right_foot"]["px"] == 0
     assert e["head"]["frac_height"] == pytest.approx(3 / 52)  # span 46 px = 52 px of pedestrian
+    assert e["feet_mid"]["px"] == pytest.approx(2.5)  # the mid-point moves by half the left foot's (3, 4)
 
 
 # -- the frames command end to end -------------------------------------------------------------------------------

@@ -286,6 +286,11 @@ class Curve:
         ok = self.fppi <= fppi
         return float(self.miss_rate[ok].min()) if ok.any() else 1.0
 
+    def threshold_at(self, fppi: float) -> float:
+        """Return the lowest score threshold that keeps false positives per image at or below `fppi`."""
+        ok = np.flatnonzero(self.fppi <= fppi)
+        return float(self.threshold[ok[-1]]) if ok.size else float("inf")
+
     def log_average_miss_rate(self, refs: np.ndarray = FPPI_REFS) -> float:
         """Return the geometric mean of the miss rate at the reference FPPIs (9 points, 1e-2..1 by default)."""
         mr = np.array([self.miss_at(float(r)) for r in refs])

@@ -47,17 +47,19 @@ class Result:
     lamr: float
     mr_at_0_1: float
     mr_at_1: float
+    threshold_at_0_1: float
     ms_per_frame: float
 
     def row(self) -> str:
         """Format as a table row."""
         return (
             f"{self.dataset:<10} {self.detector:<28} {self.images:>6} {self.pedestrians:>6} "
-            f"{self.lamr:>7.3f} {self.mr_at_0_1:>9.3f} {self.mr_at_1:>7.3f} {self.ms_per_frame:>9.1f}"
+            f"{self.lamr:>7.3f} {self.mr_at_0_1:>9.3f} {self.mr_at_1:>7.3f} {self.threshold_at_0_1:>9.3f} "
+            f"{self.ms_per_frame:>9.1f}"
         )
 
 
-HEADER = f"{'dataset':<10} {'detector':<28} {'images':>6} {'peds':>6} {'LAMR':>7} {'MR@0.1fp':>9} {'MR@1fp':>7} {'ms/frame':>9}"
+HEADER = f"{'dataset':<10} {'detector':<28} {'images':>6} {'peds':>6} {'LAMR':>7} {'MR@0.1fp':>9} {'MR@1fp':>7} {'thr@0.1fp':>9} {'ms/frame':>9}"
 
 
 def read_rgb(path: Path) -> np.ndarray:
@@ -143,6 +145,7 @@ def evaluate(
         c.log_average_miss_rate(),
         c.miss_at(0.1),
         c.miss_at(1.0),
+        c.threshold_at(0.1),
         1000 * spent / max(len(frames), 1),
     )
 
@@ -178,7 +181,10 @@ def main(argv: list[str] | None = None) -> int:
         print(HEADER)
         for r in results:
             print(r.row())
-        print("LAMR: log-average miss rate over 9 FPPI points in 1e-2..1; MR@x: miss rate at x false positives/image")
+        print(
+            "LAMR: log-average miss rate over 9 FPPI points in 1e-2..1; MR@x: miss rate at x false positives/image; "
+            "thr@0.1fp: the score threshold that gives 0.1 false positives/image"
+        )
     return 0
 
 

@@ -3,7 +3,7 @@
     python -m pedlog.evaluation.windows [--model PATH] [--data DIR] [--json]
 
 (a) Positives are Market-1501 test-folder crops (pasted over test-split street background) and INRIA test-split
-positives; negatives are >= 100,000 windows cut from the test-split negative frames (a quarter of them pasted
+positives, as many windows as there are crops, drawn with replacement; negatives are >= 100,000 windows cut from the test-split negative frames (a quarter of them pasted
 feathered patches, as in training). The windows come from pedlog.training.data with a fixed seed, so every model is
 scored on the same windows. (b) Head, left-foot and right-foot errors on the Market test positives, in px of the 72x40
 window and as a fraction of each pedestrian's height (its true head-to-ankle span / (46/52)), once without any
@@ -24,7 +24,7 @@ from pedlog.detector import Detector
 from pedlog.errors import InputError, PedlogError
 
 FPPW_REFS = (1e-4, 1e-3, 1e-2)
-PART_NAMES = ("head", "left_foot", "right_foot")
+PART_NAMES = ("head", "left_foot", "right_foot", "feet_mid")
 
 
 def miss_rate_at_fppw(score: np.ndarray, y: np.ndarray, fppw: float) -> tuple[float, float]:
@@ -39,8 +39,11 @@ def part_errors(
     pred: np.ndarray, true: np.ndarray, head_to_ankle_frac: float = 46.0 / 52.0
 ) -> dict[str, dict[str, float]]:
     """Mean Euclidean error per part, in px and as a fraction of pedestrian height: (n, 3, 2), (n, 3, 2) -> dict."""
-    err = np.hypot(*(pred - true).transpose(2, 0, 1))  # (n, 3)
-    span = true[:, 1:, 1].mean(axis=1) - true[:, 0, 1]
+    # The three parts, then the feet's mid-point: the ground contact that range estimation uses.
+    pred = np.concatenate([pred, pred[:, 1:].mean(axis=1, keepdims=True)], axis=1)
+    true = np.concatenate([true, true[:, 1:].mean(axis=1, keepdims=True)], axis=1)
+    err = np.hypot(*(pred - true).transpose(2, 0, 1))  # (n, 4)
+    span = true[:, 3, 1] - true[:, 0, 1]
     height = span / head_to_ankle_frac
     out: dict[str, dict[str, float]] = {}
     for k, name in enumerate(PART_NAMES):
@@ -58,6 +61,11 @@ def run(model: Path | None, root: Path, n_neg: int, seed: int, threads: int | No
     from pedlog.training import data
 
     det = Detector(model, threads=threads)
+    need = [root / "market1501" / "keypoints-test.csv", root / "inria_pos", root / "negatives"]
+    missing = [str(p) for p in need if not p.exists()]
+    if missing:
+        msg = f"{root}: not pedlog's data folder (missing {', '.join(missing)}); pass --data or set PEDLOG_DATA"
+        raise InputError(msg)
     t0 = time.perf_counter()
     market = data.load_market(root, "test")
     inria = data.load_inria(root, "test")
@@ -87,7 +95,11 @@ def run(model: Path | None, root: Path, n_neg: int, seed: int, threads: int | No
     for key, jit in jitters.items():
         pw = data.make_windows(market, inria[:1], negs, len(market), 0, 0, np.random.default_rng(seed + 1), jit=jit)
         _, pred = det.score_windows(pw.x)
-        parts[key] = part_errors(pred, pw.parts.reshape(-1, 3, 2))
+        true = pw.parts.reshape(-1, 3, 2)
+        nominal = np.broadcast_to(det.contract.nominal_parts, true.shape)
+        # A detection-only model's parts output is untrained: the detector uses the nominal positions instead.
+        parts[key] = part_errors(pred if det.contract.parts else nominal, true)
+        parts[key + " (nominal)"] = part_errors(nominal, true)
     return {
         "model": det.name,
         "sha256": det.sha256,
@@ -117,12 +129,14 @@ def format_table(rep: dict[str, object]) -> str:
         lines.append(f"{k:>8} {v['miss_rate']:>10.4f} {v['threshold']:>10.4f}")
     src = rep["miss_rate_at_1e-4_by_source"]
     lines.append(f"miss rate at 1e-4 by source: Market {src['market']:.4f}, INRIA {src['inria']:.4f}")  # type: ignore[index]
-    lines += ["", f"{'parts (Market test)':<20} {'part':<11} {'mean px':>8} {'median px':>9} {'/height':>8}"]
+    lines += ["", f"{'parts (Market test)':<26} {'part':<11} {'mean px':>8} {'median px':>9} {'/height':>8}"]
     if not rep["model_parts_trained"]:
-        lines.append("(detection-only model: its parts output is untrained; the detector uses nominal positions)")
+        lines.append("(detection-only model: the detector uses the nominal positions, so both rows are those)")
+    else:
+        lines.append("(nominal: the fixed head and feet positions of the window, what a detection-only model gives)")
     for key, per in rep["parts"].items():  # type: ignore[attr-defined]
         for name, e in per.items():
-            lines.append(f"{key:<20} {name:<11} {e['px']:>8.2f} {e['median_px']:>9.2f} {e['frac_height']:>8.3f}")
+            lines.append(f"{key:<26} {name:<11} {e['px']:>8.2f} {e['median_px']:>9.2f} {e['frac_height']:>8.3f}")
     return "\n".join(lines)
 
 
