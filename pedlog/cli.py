@@ -134,6 +134,8 @@ def _run(args: argparse.Namespace) -> int:
         command_line=shlex.join(["pedlog", *sys.argv[1:]]), progress=progress,
     )
     summary = run(cfg)
+    if summary.removed_stale_temp:
+        print(f"pedlog: warning: removed {summary.removed_stale_temp}, left by an earlier run that was killed", file=sys.stderr)
     if args.summary_json:
         args.summary_json.write_text(summary.to_json())
     if not args.quiet:

@@ -134,6 +134,7 @@ class RunSummary:
     damage: str | None
     seconds: float
     stage_seconds: dict[str, float] = field(default_factory=dict)
+    removed_stale_temp: str | None = None  # a temporary file left by a killed run, removed by this one
 
     def to_json(self) -> str:
         """Return the summary as JSON."""
@@ -272,8 +273,7 @@ def run(cfg: RunConfig) -> RunSummary:
                 cfg.output, force=cfg.force, input_path=cfg.input, chunk_size=cfg.chunk_size,
                 compression=cfg.compression, image_payload=_payload_kind(cams),
             ) as out:
-                if out.stale_temp is not None:
-                    say(f"removed {out.stale_temp}, left behind by an earlier run that was killed")
+                stale = str(out.stale_temp) if out.stale_temp is not None else None
                 for cr in runs.values():
                     _register_outputs(out, cr)
                 events_id = out.add_channel(
@@ -321,6 +321,7 @@ def run(cfg: RunConfig) -> RunSummary:
                     damage=src.damage,
                     seconds=time.perf_counter() - t_start,
                     stage_seconds=clock.totals,
+                    removed_stale_temp=stale,
                 )
                 # Attachments and metadata records are copied after the messages; readers find them by index.
                 for att in src.attachments():

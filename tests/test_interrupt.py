@@ -91,6 +91,7 @@ def test_sigkill_leaves_at_most_the_temp_file_and_the_next_run_cleans_it(long_lo
     assert not out.exists()
     assert {x.name for x in tmp_path.iterdir()} <= {temp_path_for(out).name}
     assert sha(long_log) == digest
+    left = temp_path_for(out).exists()
     r = subprocess.run(
         [sys.executable, "-m", "pedlog", "run", str(long_log), "-o", str(out), "--max-frames", "5", *model_args()],
         capture_output=True, text=True, timeout=300,
@@ -98,3 +99,5 @@ def test_sigkill_leaves_at_most_the_temp_file_and_the_next_run_cleans_it(long_lo
     assert r.returncode == 0, r.stderr
     assert out.exists() and not temp_path_for(out).exists()
     assert sha(long_log) == digest
+    if left:  # the next run names what it removed
+        assert f"removed {temp_path_for(out)}" in r.stderr
