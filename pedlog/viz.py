@@ -108,6 +108,7 @@ class RerunSink:
             raise
         self._cameras: list[str] = []  # entity roots in the order first seen, for the blueprint
         self._images_seen: dict[str, int] = {}
+        self._context_key: dict[str, tuple] = {}  # per camera: the (track, colour) slots of the last context logged
         self._series: dict[str, _Series] = {}
         self._styled: set[str] = set()
         self._frames_since_flush = 0
@@ -268,15 +269,19 @@ class RerunSink:
             else:
                 rec.log(f"{cam}/image", rr.Image(frame.image, color_model="RGB"))
 
-        rec.log(f"{cam}/pedestrians", *self._pedestrians(dets))
+        rec.log(f"{cam}/pedestrians", *self._pedestrians(cam, dets))
         self._buffer_series(cam, frame, dets, time_ns)
         self._frames_since_flush += 1
         if self._frames_since_flush >= self.flush_every:
             self.flush()
 
-    def _pedestrians(self, dets: Detections) -> tuple[object, ...]:
-        """Return boxes, keypoints and the annotation context of one frame, logged together on one entity."""
+    def _pedestrians(self, cam: str, dets: Detections) -> tuple[object, ...]:
+        """Return boxes, keypoints and, when it changed, the annotation context of one frame, for one entity."""
         n = len(dets)
+        if n and dets.track_id is not None:
+            # Tracked pedestrians first, by id: the same tracks then keep the same slots, and the context its key.
+            tid_arr = np.asarray(dets.track_id, dtype=np.int64)
+            dets = dets[np.lexsort((tid_arr, tid_arr < 0))]
         tids = [None if dets.track_id is None or dets.track_id[i] < 0 else int(dets.track_id[i]) for i in range(n)]
         conf = [bool(dets.confirmed[i]) if dets.confirmed is not None else False for i in range(n)]
         ranges = []
@@ -289,18 +294,24 @@ class RerunSink:
             ranges.append(None if math.isnan(r) else r)
         colors = np.array([_rgb8(tids[i], conf[i]) for i in range(n)], dtype=np.uint8).reshape(n, 3)
         # rerun joins keypoints per (entity, class id), so each pedestrian of this frame gets its own class id; the
-        # context (re-logged each frame, tiny) gives that class the track's colour and the head-to-feet connections.
+        # context gives that class the track's colour and the head-to-feet connections. The context is latest-at in
+        # the viewer: it is logged only when the slots' tracks or colours change. Tracks persist, so most frames reuse
+        # the last one; building it every frame was most of the cost of logging a frame.
         slots = np.arange(n, dtype=np.uint16)
-        context = rr.AnnotationContext(
-            [
-                rr.ClassDescription(
-                    info=rr.AnnotationInfo(id=i, label=label(tids[i], None), color=tuple(colors[i])),
-                    keypoint_annotations=[rr.AnnotationInfo(id=k, label=name) for k, name in enumerate(KEYPOINTS)],
-                    keypoint_connections=KEYPOINT_CONNECTIONS,
-                )
-                for i in range(n)
-            ]
-        )
+        key = tuple((tids[i], tuple(int(c) for c in colors[i])) for i in range(n))
+        context = None
+        if key != self._context_key.get(cam):
+            self._context_key[cam] = key
+            context = rr.AnnotationContext(
+                [
+                    rr.ClassDescription(
+                        info=rr.AnnotationInfo(id=i, label=label(tids[i], None), color=tuple(colors[i])),
+                        keypoint_annotations=[rr.AnnotationInfo(id=k, label=name) for k, name in enumerate(KEYPOINTS)],
+                        keypoint_connections=KEYPOINT_CONNECTIONS,
+                    )
+                    for i in range(n)
+                ]
+            )
         boxes = rr.Boxes2D(
             array=dets.xyxy,
             array_format=rr.Box2DFormat.XYXY,
@@ -315,7 +326,7 @@ class RerunSink:
             class_ids=np.repeat(slots, 3),
             keypoint_ids=np.tile(np.arange(3, dtype=np.uint16), n),
         )
-        return boxes, points, context
+        return (boxes, points) if context is None else (boxes, points, context)
 
     def _buffer_series(self, cam: str, frame: Frame, dets: Detections, time_ns: int) -> None:
         if dets.track_id is None:
