@@ -271,7 +271,7 @@ def run(cfg: RunConfig) -> RunSummary:
         try:
             with OutputLog(
                 cfg.output, force=cfg.force, input_path=cfg.input, chunk_size=cfg.chunk_size,
-                compression=cfg.compression, image_payload=_payload_kind(cams),
+                compression=cfg.compression, image_payload=_payload_kind(cams), profile=src.profile,
             ) as out:
                 stale = str(out.stale_temp) if out.stale_temp is not None else None
                 for cr in runs.values():

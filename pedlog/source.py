@@ -174,11 +174,33 @@ class LogSource:
             self.close()
             msg = f"{p}: not an MCAP file (wrong magic bytes at its start); give a .mcap log (convert a ROS 1 bag with `mcap convert`)"
             raise InputError(msg)
+        self.profile = self._read_profile()
         try:
             self._summary, self.scan_reason = self._read_summary()
         except BaseException:
             self.close()
             raise
+
+    def _read_profile(self) -> str:
+        """Return the Header record's profile ("ros1", "ros2", ...), or "" when the header is unreadable.
+
+        The output copies it, so that tools which key on the profile treat the annotated copy like the input.
+        """
+        self._file.seek(len(MAGIC))
+        head = self._file.read(9)
+        if len(head) < 9 or head[0] != 0x01:
+            return ""
+        length = struct.unpack("<Q", head[1:])[0]
+        if length < 4 or length > min(1 << 20, self._size):
+            return ""
+        body = self._file.read(length)
+        n = struct.unpack("<I", body[:4])[0] if len(body) >= 4 else 0
+        if 4 + n > len(body):
+            return ""
+        try:
+            return body[4 : 4 + n].decode("utf-8")
+        except UnicodeDecodeError:
+            return ""
 
     def _read_summary(self) -> tuple[Summary | None, str | None]:
         """Return the validated summary, or None and why the log must be scanned instead."""

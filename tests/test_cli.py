@@ -79,6 +79,11 @@ def _records(path: Path) -> dict:
     return {"messages": msgs, "attachments": atts, "metadata": meta}
 
 
+def _profile(path: Path) -> str:
+    with path.open("rb") as f:
+        return make_reader(f).get_header().profile
+
+
 def _sha(path: Path) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()
 
@@ -100,6 +105,7 @@ def test_run_copies_every_record_and_adds_pedlog_channels(tmp_path: Path, flavou
     for name, meta in a["metadata"].items():
         assert b["metadata"][name] == meta
     assert "pedlog" in b["metadata"] and b["metadata"]["pedlog"]["model_sha256"]
+    assert _profile(out) == _profile(src)  # the Header record's profile is copied too
     # One pedestrian message per frame at the image's log and publish times, valid against its JSON Schema.
     image_topic = next(t for t, s, *_ in a["messages"] if s.endswith(("Image", "RawImage")))
     image_times = [(lt, pt) for t, _s, lt, pt, _d in a["messages"] if t == image_topic]
