@@ -1,7 +1,7 @@
 """Train the multi-task pedestrian network and export it as ONNX.
 
     pip install -e '.[train]'          # torch==2.13.0, CPU build
-    python -m pedlog.training.train --out pedlog/models/pedlog-mtnet.onnx
+    python -m pedlog.training.train --out pedlog/models/pedlog-mtnet.onnx     # the defaults are the shipped recipe
 
 Positives: Market-1501 crops with OpenPose head and ankle targets pasted over real street background, and INRIA
 positives (classification only). Negatives: grey in-car street frames, INRIA negatives and person-free CamVid windows,
@@ -135,13 +135,13 @@ def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--data", type=Path, default=data.default_data_root())
     ap.add_argument("--out", type=Path, default=Path("pedlog/models/pedlog-mtnet.onnx"))
-    ap.add_argument("--epochs", type=int, default=24)
-    ap.add_argument("--market", type=int, default=40000, help="Market positives drawn per epoch")
-    ap.add_argument("--inria", type=int, default=12000, help="INRIA positives drawn per epoch")
-    ap.add_argument("--neg", type=int, default=110000, help="negatives drawn per epoch (including misaligned ones)")
+    ap.add_argument("--epochs", type=int, default=16)
+    ap.add_argument("--market", type=int, default=30000, help="Market positives drawn per epoch")
+    ap.add_argument("--inria", type=int, default=10000, help="INRIA positives drawn per epoch")
+    ap.add_argument("--neg", type=int, default=90000, help="negatives drawn per epoch (including misaligned ones)")
     ap.add_argument("--misaligned", type=int, default=25000,
                     help="of those, pedestrians at the wrong scale or offset (0: background only)")
-    ap.add_argument("--hard-every", type=int, default=5, help="mine hard negatives every N epochs")
+    ap.add_argument("--hard-every", type=int, default=4, help="mine hard negatives every N epochs")
     ap.add_argument("--hard-max", type=int, default=40000)
     ap.add_argument("--width", type=float, default=1.0)
     ap.add_argument("--reg-weight", type=float, default=10.0)
