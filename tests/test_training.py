@@ -1,0 +1,102 @@
+"""The training code: network geometry, the exact normalisation fold, temperature fitting, export parity, augmentation."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch", reason="training needs the train extra (pip install -e '.[train]')")
+
+from pedlog.detector import Detector  # noqa: E402
+from pedlog.training import data  # noqa: E402
+from pedlog.training.export import export_onnx, fit_temperature  # noqa: E402
+from pedlog.training.model import ExportNet, PedNet  # noqa: E402
+from pedlog.training.window import STRIDE, WIN_H, WIN_W  # noqa: E402
+
+
+def _net(seed: int = 0) -> PedNet:
+    torch.manual_seed(seed)
+    net = PedNet()
+    # Non-trivial batch-norm statistics, so that folding and export are tested on more than the identity.
+    for m in net.modules():
+        if isinstance(m, torch.nn.BatchNorm2d):
+            m.running_mean.uniform_(-0.2, 0.2)
+            m.running_var.uniform_(0.5, 2.0)
+    return net.eval()
+
+
+def test_one_window_gives_one_output_and_images_slide_at_the_stride() -> None:
+    net = _net()
+    logits, parts = net(torch.zeros(1, 3, WIN_H, WIN_W))
+    assert logits.shape == (1, 2, 1, 1) and parts.shape == (1, 6, 1, 1)
+    h, w = 200, 333
+    logits, _ = net(torch.zeros(1, 3, h, w))
+    assert logits.shape[2:] == ((h - 71) // STRIDE + 1, (w - 39) // STRIDE + 1)
+
+
+def test_window_at_a_grid_cell_scores_as_the_crop_does() -> None:
+    """Valid convolutions: the full-image output at cell (i, j) equals the output on the crop at (8i, 8j)."""
+    net = _net(1)
+    img = torch.rand(1, 3, 120, 96) * 255
+    full = torch.softmax(net(img)[0], 1)[0, 1]
+    crop = torch.softmax(net(img[:, :, 16 : 16 + WIN_H, 24 : 24 + WIN_W])[0], 1)[0, 1, 0, 0]
+    assert float(full[2, 3].detach()) == pytest.approx(float(crop.detach()), abs=1e-5)
+
+
+def test_folding_the_input_normalisation_is_exact() -> None:
+    net = _net(2)
+    x = torch.rand(2, 3, 90, 70) * 255
+    before = [t.detach().clone() for t in net(x)]
+    net.fold_input_normalisation()
+    after = net(x)
+    for a, b in zip(before, after, strict=True):
+        assert torch.allclose(a, b, atol=1e-4)
+
+
+def test_fit_temperature_recovers_a_known_overconfidence() -> None:
+    rng = np.random.default_rng(0)
+    y = rng.integers(0, 2, 20000)
+    x = rng.normal(np.where(y == 1, 1.5, -1.5), 1.0)
+    calibrated = 3.0 * x  # two unit Gaussians at +-1.5: the true log-odds are 2 * 1.5 * x
+    logits = np.stack([np.zeros_like(x), calibrated], 1) * 4.0  # the same, four times too confident
+    assert fit_temperature(logits, y) == pytest.approx(4.0, rel=0.15)
+
+
+def test_export_matches_torch_and_loads_in_the_detector(tmp_path: Path) -> None:
+    net = _net(3)
+    out = tmp_path / "m.onnx"
+    export_onnx(net, out, parts=True, history=[{"epoch": 0}], args={"seed": 1}, temperature=1.7, name="test-net")
+    det = Detector(out, threshold=0.0)
+    assert det.name == "test-net" and det.contract.parts
+    windows = (np.random.default_rng(1).random((4, WIN_H, WIN_W, 3)) * 255).astype(np.uint8)
+    score, _ = det.score_windows(windows)
+    with torch.no_grad():
+        ref = ExportNet(net, 1.7)(torch.from_numpy(windows).permute(0, 3, 1, 2).float())[0][:, 0, 0, 0].numpy()
+    assert np.allclose(score, ref, atol=2e-4)
+
+
+def test_flip_mirrors_pixels_and_swaps_the_feet() -> None:
+    x = np.zeros((1, WIN_H, WIN_W, 3), np.uint8)
+    x[0, :, 0] = 255
+    parts = np.array([[20.0, 13.0, 10.0, 59.0, 30.0, 59.0]], np.float32)
+    ws = data.WindowSet(x, np.ones(1, np.int64), parts, np.ones(1, bool))
+    data.flip(ws, np.array([True]))
+    assert ws.x[0, :, WIN_W - 1].min() == 255 and ws.x[0, :, 0].max() == 0
+    head, left, right = ws.parts[0].reshape(3, 2)
+    assert head[0] == pytest.approx(WIN_W - 1 - 20.0)
+    assert left[0] == pytest.approx(WIN_W - 1 - 30.0) and right[0] == pytest.approx(WIN_W - 1 - 10.0)
+
+
+def test_misplacements_stay_clear_of_the_positive_jitter() -> None:
+    """Misaligned negatives never overlap the positives' range (4.5 px shift, 12% scale): labels cannot contradict."""
+    rng = np.random.default_rng(0)
+    jit = data.Jitter()
+    for _ in range(2000):
+        log_s, shift = data.misplacement(rng)
+        off_scale = abs(log_s) >= 0.45
+        off_x = abs(shift[0]) >= 12
+        off_y = abs(shift[1]) >= 16
+        assert off_scale or off_x or off_y
+        assert abs(log_s) > jit.log_scale or max(abs(shift)) > jit.shift
