@@ -118,6 +118,18 @@ def test_run_copies_every_record_and_adds_pedlog_channels(tmp_path: Path, flavou
         assert msg["image_topic"] == image_topic
     ann = [m for m in b["messages"] if m[0] == annotate.output_topic(image_topic, "annotations")]
     assert len(ann) == len(image_times)
+    _validate_json_channels(b["messages"])
+
+
+def _validate_json_channels(messages: list) -> None:
+    """Every message on pedlog's JSON channels validates against its schema from schemas/."""
+    schemas = {name: json.loads(annotate.load_schema(name)) for name in (annotate.PEDESTRIAN_ARRAY, annotate.TRACK_RANGES, annotate.EVENT)}
+    seen = 0
+    for _topic, schema_name, _lt, _pt, data in messages:
+        if schema_name in schemas:
+            jsonschema.validate(json.loads(data), schemas[schema_name])
+            seen += 1
+    assert seen > 0
 
 
 def test_annotations_decode_with_mcap_protobuf(tmp_path: Path) -> None:
@@ -247,6 +259,7 @@ def test_sample_log_finds_and_tracks_pedestrians(sample_run: dict) -> None:
     assert len({p["track_id"] for p in tracked}) >= 2
     assert all(p["range_m"] is None or 1.0 < p["range_m"] < 80.0 for p in tracked)
     assert all(p["track_range_m"] is not None for p in tracked)
+    _validate_json_channels(recs)
 
 
 def _rerun(*args: str) -> subprocess.CompletedProcess:
