@@ -7,11 +7,13 @@ finished without error, so a crash, Ctrl-C or full disk never leaves a half-writ
 from __future__ import annotations
 
 import os
+import struct
 from pathlib import Path
 from types import TracebackType
 from typing import IO
 
-from mcap.records import Attachment, Channel, Message, Schema
+from mcap.opcode import Opcode
+from mcap.records import Attachment, Channel, Message, MessageIndex, Schema
 from mcap.writer import CompressionType, IndexType, Writer
 
 from pedlog.errors import OutputError
@@ -35,6 +37,52 @@ def resolve_compression(compression: str, image_payload: str | None) -> str:
     if compression != "auto":
         return compression
     return "none" if image_payload == "compressed" else "lz4"
+
+
+_MESSAGE_HEAD = struct.Struct("<BQHIQQ")  # opcode, record length, channel id, sequence, log time, publish time
+
+
+class _FastWriter(Writer):
+    """mcap's Writer with a faster add_message for chunked output: the same bytes, indexes and statistics.
+
+    mcap builds each Message record field by field (six small writes and a length patch: about 29 us a message);
+    copying a log is mostly that. This packs the record header in one struct call and does the chunk builder's and the
+    statistics' bookkeeping inline. It reaches into mcap's private state, so it checks that state exists once and
+    otherwise falls back to mcap's own path; the copy tests compare every record with the input.
+    """
+
+    def __init__(self, *args: object, **kwargs: object) -> None:
+        super().__init__(*args, **kwargs)
+        self._fast = all(
+            hasattr(self, a) for a in ("_Writer__statistics", "_Writer__chunk_builder", "_Writer__chunk_size", "_Writer__finalize_chunk")
+        )
+
+    def add_message(self, channel_id: int, log_time: int, data: bytes, publish_time: int, sequence: int = 0) -> None:
+        chunk = self._Writer__chunk_builder if self._fast else None
+        buf = getattr(getattr(chunk, "record_writer", None), "_buffer", None)
+        if buf is None:
+            super().add_message(channel_id, log_time, data, publish_time, sequence)
+            return
+        stats = self._Writer__statistics
+        if stats.message_count == 0 or log_time < stats.message_start_time:
+            stats.message_start_time = log_time
+        if log_time > stats.message_end_time:
+            stats.message_end_time = log_time
+        stats.channel_message_counts[channel_id] += 1
+        stats.message_count += 1
+        if chunk.num_messages == 0 or log_time < chunk.message_start_time:
+            chunk.message_start_time = log_time
+        if log_time > chunk.message_end_time:
+            chunk.message_end_time = log_time
+        index = chunk.message_indices.get(channel_id)
+        if index is None:
+            index = chunk.message_indices[channel_id] = MessageIndex(channel_id=channel_id, records=[])
+        index.records.append((log_time, buf.tell()))
+        chunk.num_messages += 1
+        buf.write(_MESSAGE_HEAD.pack(Opcode.MESSAGE, 22 + len(data), channel_id, sequence, log_time, publish_time))
+        buf.write(data)
+        if buf.tell() > self._Writer__chunk_size:
+            self._Writer__finalize_chunk()
 
 
 class OutputLog:
@@ -99,7 +147,7 @@ class OutputLog:
         try:
             # "xb": never follow something that appeared under the temp name since the check above
             self._file = open(self.temp_path, "xb")  # noqa: SIM115 - closed in close()/abort()
-            self._writer = Writer(
+            self._writer = _FastWriter(
                 self._file,
                 chunk_size=self.chunk_size,
                 compression=_COMPRESSION_TYPES[self.compression],
