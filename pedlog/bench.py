@@ -144,6 +144,32 @@ def bench_size(tmp: Path, size: str, n: int, frames: list[np.ndarray], long_fact
     return result
 
 
+def small_message_copy(tmp: Path, n: int = 100_000) -> float:
+    """Return copy time over read time for a log of n small JSON messages (an IMU-like channel), in-process."""
+    from mcap.writer import Writer
+
+    from pedlog.sink import OutputLog
+
+    src = tmp / "small.mcap"
+    with src.open("wb") as f:
+        w = Writer(f)
+        w.start(profile="", library="pedlog-bench")
+        cid = w.register_channel("/imu", "json", w.register_schema("imu", "jsonschema", b"{}"))
+        for i in range(n):
+            w.add_message(cid, i * 1000, json.dumps({"seq": i, "accel": [0.1, 0.2, 9.8]}).encode(), i * 1000, i)
+        w.finish()
+    t0 = time.perf_counter()
+    with LogSource(src) as s:
+        for _ in s.messages():
+            pass
+    read_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    with LogSource(src) as s, OutputLog(tmp / "small.out.mcap", force=True) as out:
+        for schema, channel, message in s.messages():
+            out.copy_message(channel, message, schema)
+    return (time.perf_counter() - t0) / read_s
+
+
 def format_report(results: list[dict], machine: str) -> str:
     """Return a readable table of the figures."""
     lines = [f"machine: {machine}", ""]
@@ -189,8 +215,12 @@ def run_bench_command(args: argparse.Namespace) -> int:
     frames = sample_frames()
     with tempfile.TemporaryDirectory(prefix="pedlog-bench-") as tmp:
         results = [bench_size(Path(tmp), s, args.frames, frames, args.long_factor) for s in args.sizes]
+        small = small_message_copy(Path(tmp))
     report = format_report(results, machine_description())
     print(report)
+    print(f"\ncopying 100,000 small JSON messages takes {small:.2f}x the time of reading them")
     if args.json:
-        args.json.write_text(json.dumps({"machine": machine_description(), "results": results}, indent=2))
+        args.json.write_text(
+            json.dumps({"machine": machine_description(), "results": results, "small_copy_over_read": small}, indent=2)
+        )
     return 0
