@@ -9,11 +9,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from mcap.exceptions import McapError
-from mcap.reader import make_reader
 
 from pedlog.annotate import EVENT, PEDESTRIAN_ARRAY, SCHEMA_VERSION, TRACK_RANGES
 from pedlog.errors import InputError
+from pedlog.source import LogSource
 
 # Columns of tracks_table(), in order; exports write them in this order too.
 TABLE_COLUMNS = (
@@ -54,24 +53,22 @@ def read_messages(path: str | Path, schema_name: str) -> Iterator[tuple[str, int
     if not path.is_file():
         msg = f"{path}: no such file; give the annotated MCAP that pedlog wrote"
         raise InputError(msg)
+    # LogSource, not mcap's reader: the same bounded decompression and damage handling as pedlog's input side.
     try:
-        with path.open("rb") as f:
-            reader = make_reader(f)
-            summary = reader.get_summary()
-            topics = None
-            if summary is not None:
-                # Only read the channels that carry this schema; a drive log holds far more image bytes than JSON.
-                ids = {sid for sid, s in summary.schemas.items() if s.name == schema_name}
-                topics = sorted({c.topic for c in summary.channels.values() if c.schema_id in ids})
-                if not topics:
-                    return
-            for schema, channel, message in reader.iter_messages(topics=topics):
-                if schema is None or schema.name != schema_name or channel.message_encoding != "json":
-                    continue
-                yield channel.topic, message.log_time, _decode(path, channel.topic, message.log_time, message.data)
-    except McapError as err:
-        msg = f"{path}: not a readable MCAP file ({err}); give the annotated MCAP that pedlog wrote"
+        src = LogSource(path)
+    except InputError as err:
+        msg = f"{path}: not a readable MCAP file ({str(err).removeprefix(f'{path}: ')}); give the annotated MCAP that pedlog wrote"
         raise InputError(msg) from err
+    with src:
+        # Only read the channels that carry this schema; a drive log holds far more image bytes than JSON.
+        topics = sorted({c.topic for c in src.channels() if c.schema_name == schema_name and c.message_encoding == "json"})
+        if not topics:
+            return
+        for _schema, channel, message in src.messages(topics):
+            yield channel.topic, message.log_time, _decode(path, channel.topic, message.log_time, message.data)
+        if src.damage:
+            msg = f"{path}: {src.damage}; the annotated MCAP is damaged, run pedlog again to rewrite it"
+            raise InputError(msg)
 
 
 def _decode(path: Path, topic: str, log_time: int, data: bytes) -> dict[str, Any]:

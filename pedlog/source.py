@@ -444,9 +444,9 @@ class LogSource:
         """Yield the messages of one topic (log-time order when indexed)."""
         return self._messages([topic])
 
-    def messages(self) -> Iterator[tuple[Schema | None, Channel, Message]]:
-        """Yield every message of the log as (schema, channel, message), in log-time order when the log is indexed."""
-        return self._messages(None)
+    def messages(self, topics: list[str] | None = None) -> Iterator[tuple[Schema | None, Channel, Message]]:
+        """Yield every message (or those of `topics`) as (schema, channel, message), in log-time order when indexed."""
+        return self._messages(topics)
 
     def _messages(self, topics: list[str] | None) -> Iterator[tuple[Schema | None, Channel, Message]]:
         """Yield messages through the index, or by a scan; stop at damage and describe it."""
