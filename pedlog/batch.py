@@ -484,21 +484,9 @@ def format_table(results: Sequence[LogResult]) -> str:
 # -- command line -------------------------------------------------------------------------------------------------------
 
 
-def _positive_int(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        msg = f"expected a whole number, got {text!r}"
-        raise argparse.ArgumentTypeError(msg) from None
-    if v < 1:
-        msg = f"expected a whole number of at least 1, got {text}"
-        raise argparse.ArgumentTypeError(msg)
-    return v
-
-
 def add_batch_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     """Add the `batch` subcommand (with every per-log option of `pedlog run`) to cli's subparsers."""
-    from pedlog.cli import _add_run_options
+    from pedlog.cli import _add_run_options, positive_int
 
     p = sub.add_parser("batch", help="run over many logs in parallel (local processes or Ray)")
     p.add_argument("inputs", nargs="+", metavar="INPUT", help=".mcap files, folders (searched recursively) or globs")
@@ -511,10 +499,10 @@ def add_batch_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser
         help="where OUTDIR/<stem>.annotated.mcap go (created if missing)",
     )
     p.add_argument("--engine", choices=ENGINES, default="local", help="local processes (default) or Ray tasks")
-    p.add_argument("--jobs", type=_positive_int, metavar="N", help="logs at once (default: cores // --threads)")
+    p.add_argument("--jobs", type=positive_int, metavar="N", help="logs at once (default: cores // --threads)")
     p.add_argument(
         "--threads",
-        type=_positive_int,
+        type=positive_int,
         metavar="N",
         help="detector threads per log (default: local cores // jobs; ray 1)",
     )

@@ -11,7 +11,9 @@ import argparse
 import json
 import shlex
 import sys
+from collections.abc import Callable
 from pathlib import Path
+from typing import TypeVar
 
 from pedlog import __version__
 from pedlog.batch import add_batch_parser, run_batch_command
@@ -19,6 +21,7 @@ from pedlog.bench import add_bench_parser, run_bench_command
 from pedlog.errors import PedlogError, UsageError
 
 EXIT_DAMAGED = 3
+T = TypeVar("T")
 EXIT_INTERRUPTED = 130
 
 
@@ -30,28 +33,26 @@ class _Parser(argparse.ArgumentParser):
         raise UsageError(msg)
 
 
-def _positive_float(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        msg = f"expected a number, got {text!r}"
-        raise argparse.ArgumentTypeError(msg) from None
-    if not v > 0:
-        msg = f"expected a positive number, got {text}"
-        raise argparse.ArgumentTypeError(msg)
-    return v
+def number_type(convert: Callable[[str], T], ok: Callable[[T], bool], expected: str) -> Callable[[str], T]:
+    """Return an argparse type that converts the text and checks it; its errors say what was `expected`."""
+
+    def parse(text: str) -> T:
+        try:
+            value = convert(text)
+        except ValueError:
+            msg = f"expected {expected}, got {text!r}"
+            raise argparse.ArgumentTypeError(msg) from None
+        if not ok(value):
+            msg = f"expected {expected}, got {text}"
+            raise argparse.ArgumentTypeError(msg)
+        return value
+
+    return parse
 
 
-def _probability(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        msg = f"expected a probability, got {text!r}"
-        raise argparse.ArgumentTypeError(msg) from None
-    if not 0.0 <= v <= 1.0:
-        msg = f"expected a probability between 0 and 1, got {text}"
-        raise argparse.ArgumentTypeError(msg)
-    return v
+_positive_float = number_type(float, lambda v: v > 0, "a positive number")
+_probability = number_type(float, lambda v: 0.0 <= v <= 1.0, "a probability between 0 and 1")
+positive_int = number_type(int, lambda v: v >= 1, "a whole number of at least 1")
 
 
 def _add_run_options(p: argparse.ArgumentParser) -> None:
