@@ -38,21 +38,23 @@ class FrameTruth:
 # -- readers -----------------------------------------------------------------------------------------------------
 
 
+def kitti_label_lines(path: Path) -> list[tuple[int, str, list[str]]]:
+    """Return (line number, line, fields) of every non-empty line of a KITTI label_2 file."""
+    try:
+        lines = path.read_text().splitlines()
+    except OSError as err:
+        msg = f"cannot read KITTI label file {path}: {err.strerror}"
+        raise InputError(msg) from err
+    return [(n, line, f) for n, line in enumerate(lines, 1) if (f := line.split())]
+
+
 def read_kitti_labels(
     path: Path, min_height: float = 50.0, max_occlusion: int = 1, max_truncation: float = 0.3
 ) -> tuple[np.ndarray, np.ndarray]:
     """Read a KITTI label_2 file: counted pedestrian boxes (n, 4) and ignore regions (m, 4)."""
     boxes: list[list[float]] = []
     ignore: list[list[float]] = []
-    try:
-        lines = path.read_text().splitlines()
-    except OSError as err:
-        msg = f"cannot read KITTI label file {path}: {err.strerror}"
-        raise InputError(msg) from err
-    for n, line in enumerate(lines, 1):
-        f = line.split()
-        if not f:
-            continue
+    for n, line, f in kitti_label_lines(path):
         if len(f) < 8:
             msg = f"{path}:{n}: a KITTI label line needs at least 8 fields (type trunc occ alpha x1 y1 x2 y2), got {len(f)}"
             raise InputError(msg)

@@ -29,7 +29,7 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 
 from pedlog.errors import InputError, PedlogError
-from pedlog.evaluation.common import read_kitti_calib
+from pedlog.evaluation.common import kitti_label_lines, read_kitti_calib
 from pedlog.geometry import ANKLE_HEIGHT_M, HEAD_POINT_BELOW_TOP_M, estimate_range
 from pedlog.tracker import iou_matrix
 from pedlog.types import CameraModel, Detections, Mounting
@@ -55,14 +55,8 @@ class KittiFrame:
 def _read_pedestrians(path: Path) -> tuple[np.ndarray, np.ndarray]:
     """Return the Pedestrian boxes (n, 4) and true ranges hypot(x, z) (n,) of a KITTI label_2 file."""
     boxes, ranges = [], []
-    try:
-        lines = path.read_text().splitlines()
-    except OSError as err:
-        msg = f"cannot read KITTI label file {path}: {err.strerror}"
-        raise InputError(msg) from err
-    for n, line in enumerate(lines, 1):
-        f = line.split()
-        if not f or f[0] != "Pedestrian":
+    for n, line, f in kitti_label_lines(path):
+        if f[0] != "Pedestrian":
             continue
         if len(f) < 15:
             msg = f"{path}:{n}: a KITTI label line needs 15 fields (type ... x1 y1 x2 y2 h w l x y z ry), got {len(f)}"
