@@ -516,6 +516,7 @@ def add_batch_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser
 
 def run_config_from_args(args: argparse.Namespace, command_line: str) -> RunConfig:
     """Return the per-log options of a parsed `batch` command as a RunConfig template (input/output unset)."""
+    from pedlog.cli import verifier_choice
     from pedlog.pipeline import RunConfig
 
     return RunConfig(
@@ -534,6 +535,7 @@ def run_config_from_args(args: argparse.Namespace, command_line: str) -> RunConf
         ground_frame=args.ground_frame,
         detector_threshold=args.detector_threshold,
         model=args.model.resolve() if args.model else None,
+        verifier=verifier_choice(args),
         min_height_px=args.min_height,
         max_frames=args.max_frames,
         time_source=args.time_source,

@@ -68,11 +68,14 @@ def _add_run_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--time-source", choices=("log", "publish", "header"), default="log",
                    help="which timestamp orders and labels the output (default: log)")
     d = p.add_argument_group("detector")
-    # 0.99: between the shipped model's validation operating points at 1e-3 (0.93) and 1e-4 (0.998) false positives
-    # per window (see pedlog/models/MODEL_CARD.md); about 0.1 false positives per KITTI frame.
-    d.add_argument("--detector-threshold", type=_probability, default=0.99, metavar="P",
-                   help="pedestrian probability a window needs (default 0.99)")
+    d.add_argument("--detector-threshold", type=_probability, default=None, metavar="P",
+                   help="final pedestrian score a detection needs (default: the model's validated operating point, "
+                        "recorded in its metadata; see pedlog/models/MODEL_CARD.md)")
     d.add_argument("--model", type=Path, help="an ONNX model following pedlog's model contract (default: shipped)")
+    v = d.add_mutually_exclusive_group()
+    v.add_argument("--verifier", type=Path, metavar="ONNX",
+                   help="second-stage model that rescores the proposals (default: the shipped one with the shipped model)")
+    v.add_argument("--no-verifier", action="store_true", help="one stage: report the first model's scores")
     d.add_argument("--min-height", type=_positive_float, default=50.0, metavar="PX",
                    help="smallest pedestrian height searched for (px)")
     d.add_argument("--max-frames", type=int, metavar="N", help="process at most N frames per camera (all messages are still copied)")
@@ -91,6 +94,13 @@ def _add_run_options(p: argparse.ArgumentParser) -> None:
     r.add_argument("--rerun-web", action="store_true", help="serve the web viewer")
     r.add_argument("--rerun-web-host", default="127.0.0.1", help="address the web viewer binds to (default localhost)")
     r.add_argument("--rerun-thin", type=int, default=1, metavar="N", help="send every Nth image to rerun (long logs)")
+
+
+def verifier_choice(args: argparse.Namespace) -> Path | str | None:
+    """Map --verifier / --no-verifier to RunConfig.verifier ("auto" when neither is given)."""
+    if getattr(args, "no_verifier", False):
+        return None
+    return args.verifier.resolve() if getattr(args, "verifier", None) else "auto"
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -127,7 +137,8 @@ def _run(args: argparse.Namespace) -> int:
         input=args.log, output=args.output, force=args.force, topics=args.topics,
         camera_height=args.camera_height, camera_pitch_deg=args.camera_pitch, camera_roll_deg=args.camera_roll,
         camera_file=args.camera_file, fx=args.fx, fy=args.fy, cx=args.cx, cy=args.cy, ground_frame=args.ground_frame,
-        detector_threshold=args.detector_threshold, model=args.model, min_height_px=args.min_height,
+        detector_threshold=args.detector_threshold, model=args.model, verifier=verifier_choice(args),
+        min_height_px=args.min_height,
         max_frames=args.max_frames, time_source=args.time_source, chunk_size=args.chunk_size,
         compression=args.compression, range_event_m=args.range_event, ttc_event_s=args.ttc_event,
         rerun_save=args.rerun_save, rerun_spawn=args.rerun_spawn, rerun_connect=args.rerun_connect,

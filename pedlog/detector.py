@@ -17,6 +17,18 @@ A pedlog model is an ONNX file with
 
 A 72x40 window gives a 1x1 output, so the same model scores single windows (``Detector.score_windows``).
 
+Optional keys: ``pedlog.feet_order`` ("image": the left-foot output is the foot on the image's left; "anatomical":
+the person's own left foot) and, for a second-stage model, ``pedlog.role`` ("verifier") with
+``pedlog.proposal_threshold``, the first-stage score its training proposals were drawn at; and
+``pedlog.operating_threshold``, the score threshold chosen on the model's validation windows, used when no threshold
+is given (that of the verifier when there is one). Whatever a model's order,
+pedlog reports ``left_foot`` as the foot on the image's left.
+
+A verifier follows the same contract and the same window geometry as the first stage. It is not slid over the frame:
+it rescores only the windows the first stage proposes (score >= its proposal threshold), and its score and parts
+replace the first stage's. The shipped model comes with a shipped verifier (``pedlog-verifier.onnx``), a wider network
+that could not be evaluated densely within the speed budget but costs little on a few dozen proposals per frame.
+
 How a frame is searched
 -----------------------
 An image pyramid with one level per ``scale_step`` of pedestrian height, from ``min_height_px`` up to the image height
@@ -53,6 +65,7 @@ from pedlog.errors import ModelError
 from pedlog.types import Detections
 
 DEFAULT_MODEL_NAME = "pedlog-mtnet.onnx"
+DEFAULT_VERIFIER_NAME = "pedlog-verifier.onnx"
 BOX_ASPECT = 0.41  # width / height of a pedestrian box, as in the Caltech protocol (Dollar et al.)
 # The nominal pedestrian's head point and ankles sit 3/52 of its height inside the box (rows 13 and 59 of 10..62).
 PART_INSET = 3.0 / 52.0
@@ -61,12 +74,12 @@ _REQUIRED_META = ("window_h", "window_w", "stride", "person_top", "person_bottom
 FeetRows = Callable[[float], tuple[float, float]]
 
 
-def default_model_path() -> Path:
-    """Return the path of the model shipped with pedlog (it may not exist in a source checkout without the model)."""
+def default_model_path(name: str = DEFAULT_MODEL_NAME) -> Path:
+    """Return the path of a model shipped with pedlog (it may not exist in a source checkout without the model)."""
     try:
-        return Path(str(resources.files("pedlog") / "models" / DEFAULT_MODEL_NAME))
+        return Path(str(resources.files("pedlog") / "models" / name))
     except (ModuleNotFoundError, TypeError):  # unusual loaders: fall back to the source tree
-        return Path(__file__).parent / "models" / DEFAULT_MODEL_NAME
+        return Path(__file__).parent / "models" / name
 
 
 @dataclass(frozen=True)
@@ -81,6 +94,14 @@ class ModelContract:
     center_x: float
     parts: bool
     name: str
+    feet_order: str = "anatomical"
+    proposal_threshold: float | None = None  # set for a second-stage (verifier) model
+    operating_threshold: float | None = None  # the score threshold recommended by the model's validation
+
+    @property
+    def geometry(self) -> tuple[float, ...]:
+        """The window geometry a first stage and its verifier must share."""
+        return (self.window_h, self.window_w, self.stride, self.person_top, self.person_bottom, self.center_x)
 
     @property
     def person_height(self) -> float:
@@ -119,6 +140,7 @@ class Candidates:
     xyxy: np.ndarray
     level: np.ndarray  # (n,) int
     cell: np.ndarray  # (n, 2) int: output row, column in the full (uncropped) level
+    windows: np.ndarray | None = None  # (n, window_h, window_w, 3) uint8: the pixels each score was computed on
 
 
 def _read_contract(path: Path, meta: dict[str, str]) -> ModelContract:
@@ -142,7 +164,30 @@ def _read_contract(path: Path, meta: dict[str, str]) -> ModelContract:
         center_x=vals["center_x"],
         parts=meta.get("pedlog.parts", "1").strip() != "0",
         name=meta.get("pedlog.name", path.stem),
+        feet_order=meta.get("pedlog.feet_order", "anatomical").strip(),
     )
+    if "pedlog.operating_threshold" in meta:
+        raw = meta["pedlog.operating_threshold"]
+        try:
+            op = float(raw)
+        except ValueError as err:
+            msg = f"{path}: metadata pedlog.operating_threshold={raw!r} is not a number"
+            raise ModelError(msg) from err
+        if not 0.0 <= op <= 1.0:
+            msg = f"{path}: metadata pedlog.operating_threshold={raw!r} must lie in [0, 1]"
+            raise ModelError(msg)
+        c = replace(c, operating_threshold=op)
+    if meta.get("pedlog.role", "").strip() == "verifier":
+        raw = meta.get("pedlog.proposal_threshold", "")
+        try:
+            thr = float(raw)
+        except ValueError as err:
+            msg = f"{path}: a verifier needs metadata pedlog.proposal_threshold as a number, found {raw!r}"
+            raise ModelError(msg) from err
+        if not 0.0 <= thr < 1.0:
+            msg = f"{path}: metadata pedlog.proposal_threshold={raw!r} must lie in [0, 1)"
+            raise ModelError(msg)
+        c = replace(c, proposal_threshold=thr)
     if not (c.window_h > 0 and c.window_w > 0 and c.stride > 0 and 0 <= c.person_top < c.person_bottom <= c.window_h):
         msg = f"{path}: inconsistent window geometry in metadata ({c})"
         raise ModelError(msg)
@@ -223,20 +268,48 @@ def boxes_from_parts(parts: np.ndarray) -> np.ndarray:
     return np.stack([cx - half, top, cx + half, bottom], axis=1)
 
 
+def _crop_windows(band: np.ndarray, ys: np.ndarray, xs: np.ndarray, wh: int, ww: int) -> np.ndarray:
+    """Cut (n, wh, ww, 3) windows with top-left corners (ys, xs) out of a level band, edge-replicating any shortfall.
+
+    The network's receptive field is one row and column short of the window, so the band may end one row early.
+    """
+    short_y = max(0, int(ys.max()) + wh - band.shape[0]) if len(ys) else 0
+    short_x = max(0, int(xs.max()) + ww - band.shape[1]) if len(xs) else 0
+    if short_y or short_x:
+        band = cv2.copyMakeBorder(band, 0, short_y, 0, short_x, cv2.BORDER_REPLICATE)
+    view = np.lib.stride_tricks.sliding_window_view(band, (wh, ww, 3))[:, :, 0]
+    return np.ascontiguousarray(view[ys, xs])
+
+
+def image_order_feet(parts: np.ndarray) -> np.ndarray:
+    """Return parts (n, 3, 2) with the left foot being the one further left in the image (a copy)."""
+    out = np.array(parts, copy=True)
+    swap = out[:, 1, 0] > out[:, 2, 0]
+    out[swap, 1], out[swap, 2] = parts[swap, 2], parts[swap, 1]
+    return out
+
+
 class Detector:
     """A pedestrian detector over pedlog's ONNX network (see the module docstring for the model contract)."""
 
     def __init__(
         self,
         model_path: Path | None = None,
-        threshold: float = 0.5,
+        threshold: float | None = None,
         min_height_px: float = 50.0,
         max_height_px: float | None = None,
         scale_step: float = 1.25,
         threads: int | None = None,
         nms_iou: float = 0.4,
         nms_contained: float | None = 0.65,
+        verifier: Path | str | None = "auto",
     ) -> None:
+        """Load a model (default: the shipped one) and, with `verifier`, a second stage that rescores its proposals.
+
+        verifier "auto" means the shipped verifier when the shipped first stage is used (and installed), else none;
+        None means one stage; a path names a verifier model. `threshold` applies to the final (verified) score;
+        None takes the operating point in the final stage's metadata (``pedlog.operating_threshold``), else 0.5.
+        """
         if scale_step <= 1.0:
             msg = f"scale_step must be > 1 (got {scale_step:g})"
             raise ValueError(msg)
@@ -244,7 +317,7 @@ class Detector:
             msg = f"min_height_px must be positive (got {min_height_px:g})"
             raise ValueError(msg)
         self.path = Path(model_path) if model_path is not None else default_model_path()
-        self.threshold = float(threshold)
+        self.threshold = 0.5 if threshold is None else float(threshold)
         self.min_height_px = float(min_height_px)
         self.max_height_px = None if max_height_px is None else float(max_height_px)
         self.scale_step = float(scale_step)
@@ -255,6 +328,26 @@ class Detector:
         self._check_shapes()
         self._sha256: str | None = None
         self._band_cache: dict[tuple[object, ...], list[Level]] = {}
+        self.verifier: Detector | None = None
+        if isinstance(verifier, str) and verifier == "auto":
+            shipped = default_model_path(DEFAULT_VERIFIER_NAME)
+            verifier = shipped if model_path is None and shipped.is_file() else None
+        if verifier is not None:
+            self.verifier = Detector(Path(verifier), threshold=0.0, threads=threads, verifier=None)
+            vc = self.verifier.contract
+            if vc.proposal_threshold is None:
+                msg = f"{verifier}: not a verifier (metadata pedlog.role is not 'verifier'); pass it as the model instead"
+                raise ModelError(msg)
+            if vc.geometry != self._contract.geometry:
+                msg = (
+                    f"{verifier}: its window geometry {vc.geometry} differs from the model's {self._contract.geometry}; "
+                    "a verifier must rescore the first stage's own windows"
+                )
+                raise ModelError(msg)
+        if threshold is None:
+            final = self.verifier.contract if self.verifier is not None else self._contract
+            if final.operating_threshold is not None:
+                self.threshold = final.operating_threshold
 
     # -- loading -------------------------------------------------------------------------------------------------
 
@@ -316,7 +409,9 @@ class Detector:
 
     @property
     def name(self) -> str:
-        """The model's name (metadata pedlog.name, else the file's stem)."""
+        """The model's name (metadata pedlog.name, else the file's stem), with the verifier's after a '+'."""
+        if self.verifier is not None:
+            return f"{self._contract.name}+{self.verifier.name}"
         return self._contract.name
 
     @property
@@ -350,6 +445,20 @@ class Detector:
             return np.zeros(0, np.float32), np.zeros((0, 3, 2), np.float32)
         p = np.concatenate(parts).reshape(-1, 3, 2) * np.array([c.window_w, c.window_h], np.float32)
         return np.concatenate(scores), p
+
+    def score_cascade(self, windows: np.ndarray, batch: int = 1024) -> tuple[np.ndarray, np.ndarray]:
+        """Score window crops through both stages: what detect() would report for each window (see score_windows).
+
+        A window the first stage does not propose scores 0; the others get the verifier's score and parts. Without a
+        verifier this is score_windows. The feet come in image order (left foot = the image-left one).
+        """
+        score, parts = self.score_windows(windows, batch)
+        if self.verifier is not None and len(score):
+            proposed = score >= float(self.verifier.contract.proposal_threshold or 0.0)
+            vs, vp = self.verifier.score_windows(windows, batch)
+            score = np.where(proposed, vs, 0.0).astype(np.float32)
+            parts = vp if self.verifier.contract.parts else np.broadcast_to(self._contract.nominal_parts, vp.shape)
+        return score, image_order_feet(parts)
 
     # -- frames --------------------------------------------------------------------------------------------------
 
@@ -423,12 +532,23 @@ class Detector:
             return None
         return i0, i1
 
-    def candidates(self, image: np.ndarray, feet_rows: FeetRows | None = None) -> Candidates:
-        """Score every pyramid window of an (H, W, 3) uint8 RGB image and return those above threshold, before NMS."""
+    def candidates(
+        self,
+        image: np.ndarray,
+        feet_rows: FeetRows | None = None,
+        with_windows: bool = False,
+        threshold: float | None = None,
+    ) -> Candidates:
+        """Score every pyramid window of an (H, W, 3) uint8 RGB image and return those above threshold, before NMS.
+
+        This is the first stage alone. With `with_windows` the candidates also carry their window crops (what a
+        second-stage model rescores); `threshold` overrides the detector's own.
+        """
+        thr = self.threshold if threshold is None else float(threshold)
         image = self._check_image(image)
         c = self._contract
         h0, w0 = image.shape[:2]
-        res: dict[str, list[np.ndarray]] = {"score": [], "parts": [], "nominal": [], "level": [], "cell": []}
+        res: dict[str, list[np.ndarray]] = {"score": [], "parts": [], "nominal": [], "level": [], "cell": [], "win": []}
         octaves = [image]  # image, then halved by 2x2 box filtering: cheap, anti-aliased sources for every level
         for li, lv in enumerate(self.levels(h0, w0, feet_rows)):
             i0, i1 = lv.rows
@@ -437,7 +557,7 @@ class Detector:
             s, p = self._run(x)
             s = s[0, 0, : i1 - i0 + 1]
             p = p[0, :, : i1 - i0 + 1]
-            ii, jj = np.nonzero(s >= self.threshold)
+            ii, jj = np.nonzero(s >= thr)
             if ii.size == 0:
                 continue
             nominal = self._nominal_parts(len(ii))
@@ -447,11 +567,15 @@ class Detector:
             res["score"].append(s[ii, jj])
             res["level"].append(np.full(ii.size, li))
             res["cell"].append(np.stack([ii + i0, jj], axis=1))
+            if with_windows:
+                res["win"].append(_crop_windows(band, ii * c.stride, jj * c.stride, c.window_h, c.window_w))
         if not res["score"]:
             z = np.zeros(0, np.float32)
             e = np.zeros(0, np.int64)
+            empty_win = np.zeros((0, c.window_h, c.window_w, 3), np.uint8) if with_windows else None
             return Candidates(
-                z, np.zeros((0, 3, 2), np.float32), np.zeros((0, 4), np.float32), e, np.zeros((0, 2), np.int64)
+                z, np.zeros((0, 3, 2), np.float32), np.zeros((0, 4), np.float32), e, np.zeros((0, 2), np.int64),
+                empty_win,
             )
         parts = np.concatenate(res["parts"]).astype(np.float32)
         boxes = boxes_from_parts(parts)
@@ -465,6 +589,7 @@ class Detector:
             boxes.astype(np.float32),
             np.concatenate(res["level"]),
             np.concatenate(res["cell"]),
+            np.concatenate(res["win"]) if with_windows else None,
         )
 
     def _band_pixels(self, octaves: list[np.ndarray], lv: Level) -> np.ndarray:
@@ -500,11 +625,42 @@ class Detector:
 
     def detect(self, image: np.ndarray, feet_rows: FeetRows | None = None) -> Detections:
         """Find pedestrians in an (H, W, 3) uint8 RGB image; feet_rows(height_px) -> (y_lo, y_hi) limits the search."""
-        cand = self.candidates(image, feet_rows)
+        cand = self.verified(image, feet_rows) if self.verifier is not None else self.candidates(image, feet_rows)
         if len(cand.score) == 0:
             return Detections.empty()
         keep = nms(cand.xyxy, cand.score, self.nms_iou, self.nms_contained)
-        return Detections(cand.xyxy[keep], cand.score[keep], cand.parts[keep])
+        return Detections(cand.xyxy[keep], cand.score[keep], image_order_feet(cand.parts[keep]))
+
+    def verified(self, image: np.ndarray, feet_rows: FeetRows | None = None) -> Candidates:
+        """Return the first stage's proposals rescored by the verifier, those at or above threshold, before NMS."""
+        assert self.verifier is not None
+        v = self.verifier
+        # Propose at the verifier's training threshold, whatever the final threshold: the verifier was trained on
+        # exactly those windows.
+        cand = self.candidates(image, feet_rows, with_windows=True, threshold=v.contract.proposal_threshold)
+        if len(cand.score) == 0 or cand.windows is None:
+            return cand
+        score, parts_px = v.score_windows(cand.windows)
+        ok = score >= self.threshold
+        if not ok.any():
+            return Candidates(
+                np.zeros(0, np.float32), np.zeros((0, 3, 2), np.float32), np.zeros((0, 4), np.float32),
+                np.zeros(0, np.int64), np.zeros((0, 2), np.int64),
+            )
+        c = self._contract
+        levels = self.levels(*image.shape[:2], feet_rows)
+        frac = (parts_px / np.array([c.window_w, c.window_h], np.float32))[ok]
+        lvl, cell = cand.level[ok], cand.cell[ok]
+        parts = np.empty_like(frac)
+        for li in np.unique(lvl):
+            sel = lvl == li
+            src = frac[sel] if v.contract.parts else self._nominal_parts(int(sel.sum()))
+            parts[sel] = self._to_image(src, levels[li], cell[sel, 0], cell[sel, 1])
+        boxes = boxes_from_parts(parts)
+        bad = ~(boxes[:, 3] > boxes[:, 1])
+        if bad.any():  # as in candidates(): an implausible regression falls back to the first stage's box
+            boxes[bad] = cand.xyxy[ok][bad]
+        return Candidates(score[ok].astype(np.float32), parts.astype(np.float32), boxes.astype(np.float32), lvl, cell)
 
     def _check_image(self, image: np.ndarray) -> np.ndarray:
         image = np.asarray(image)

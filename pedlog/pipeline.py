@@ -76,8 +76,9 @@ class RunConfig:
     cx: float | None = None
     cy: float | None = None
     ground_frame: str = "base_footprint"
-    detector_threshold: float = 0.99  # see cli.py
+    detector_threshold: float | None = None  # None: the model's operating point (its metadata), see cli.py
     model: Path | None = None
+    verifier: Path | str | None = "auto"  # "auto": the shipped verifier with the shipped model; None: one stage
     min_height_px: float = 50.0
     threads: int | None = None  # onnxruntime intra-op threads (None: all cores); batch sets it per worker
     max_frames: int | None = None
@@ -263,7 +264,8 @@ def run(cfg: RunConfig) -> RunSummary:
                 annotate.EventDetector(range_threshold_m=cfg.range_event_m, ttc_threshold_s=cfg.ttc_event_s),
             )
         detector = Detector(
-            cfg.model, threshold=cfg.detector_threshold, min_height_px=cfg.min_height_px, threads=cfg.threads
+            cfg.model, threshold=cfg.detector_threshold, min_height_px=cfg.min_height_px, threads=cfg.threads,
+            verifier=cfg.verifier,
         )
         viz = _open_viz(cfg)
         clock = StageClock()
@@ -362,7 +364,8 @@ def _metadata(cfg: RunConfig, detector: Detector, runs: dict[int, CameraRun], su
         "pedlog_version": __version__,
         "model_name": detector.name,
         "model_sha256": detector.sha256,
-        "detector_threshold": str(cfg.detector_threshold),
+        "detector_threshold": str(detector.threshold),
+        "verifier_sha256": detector.verifier.sha256 if detector.verifier is not None else "",
         "time_source": cfg.time_source,
         "cameras": json.dumps(cams, default=float),
         "command_line": cfg.command_line or shlex.join(sys.argv),

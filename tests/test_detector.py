@@ -280,3 +280,51 @@ def test_window_geometry_that_does_not_fit_the_graph(tmp_path: Path) -> None:
 def test_bad_image(model: Path) -> None:
     with pytest.raises(ValueError, match="uint8 RGB"):
         Detector(model, threads=1).detect(np.zeros((100, 100), np.uint8))
+
+
+def test_verifier_rescores_the_proposals_and_its_parts_replace_the_first_stage(tmp_path: Path, model: Path) -> None:
+    # A verifier whose parts put the head 4 px lower than the first stage does, and whose feet come in the anatomical
+    # order with the left foot on the image's right: pedlog reports the left foot as the image-left one anyway.
+    vparts = NOMINAL.copy()
+    vparts[1] += 4 / 72
+    vparts[2], vparts[4] = 24 / 40, 16 / 40
+    meta = dict(META, **{"pedlog.role": "verifier", "pedlog.proposal_threshold": "0.3", "pedlog.name": "toy-v"})
+    vpath = build_test_model(tmp_path / "verifier.onnx", meta=meta, parts_bias=vparts)
+    img = scene([(150, 60, 130)])
+    one = Detector(model, threshold=0.5, threads=1, verifier=None).detect(img)
+    two = Detector(model, threshold=0.5, threads=1, verifier=vpath)
+    assert two.name == "toy+toy-v" and two.verifier is not None
+    det = two.detect(img)
+    assert len(det) == len(one) >= 1
+    scale = (det.xyxy[0, 3] - det.xyxy[0, 1]) / 52.0 * (46 / 52)  # roughly image px per window px
+    assert det.head[0, 1] > one.head[0, 1] + 2 * scale
+    lf, rf = det.parts[0, 1], det.parts[0, 2]
+    assert lf[0] < rf[0]
+    # The verifier's score is the one reported and thresholded.
+    cand = two.candidates(img, with_windows=True, threshold=0.3)
+    assert cand.windows is not None and cand.windows.shape[1:] == (WIN_H, WIN_W, 3)
+    s, _ = two.verifier.score_windows(cand.windows)
+    np.testing.assert_allclose(s, cand.score, atol=1e-6)  # same toy network: the windows are the ones scored
+
+
+def test_a_first_stage_model_is_refused_as_verifier(model: Path) -> None:
+    with pytest.raises(ModelError, match=r"not a verifier .*pass it as the model instead"):
+        Detector(model, verifier=model)
+
+
+def test_a_verifier_with_other_window_geometry_is_refused(tmp_path: Path, model: Path) -> None:
+    meta = dict(META, **{"pedlog.role": "verifier", "pedlog.proposal_threshold": "0.3", "pedlog.center_x": "19"})
+    vpath = build_test_model(tmp_path / "v.onnx", meta=meta)
+    with pytest.raises(ModelError, match=r"window geometry .* differs"):
+        Detector(model, verifier=vpath)
+
+
+def test_a_verifier_needs_a_numeric_proposal_threshold(tmp_path: Path, model: Path) -> None:
+    meta = dict(META, **{"pedlog.role": "verifier", "pedlog.proposal_threshold": "high"})
+    vpath = build_test_model(tmp_path / "v.onnx", meta=meta)
+    with pytest.raises(ModelError, match=r"pedlog\.proposal_threshold as a number, found 'high'"):
+        Detector(model, verifier=vpath)
+
+
+def test_custom_model_gets_no_shipped_verifier_by_default(model: Path) -> None:
+    assert Detector(model, threads=1).verifier is None

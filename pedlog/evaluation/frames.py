@@ -22,9 +22,11 @@ import cv2
 import numpy as np
 
 from pedlog.detector import Detector, nms
+from pedlog.cli import verifier_choice
 from pedlog.errors import PedlogError
 from pedlog.evaluation.common import (
     FrameMatch,
+    add_verifier_args,
     FrameTruth,
     curve,
     level_camera_feet_rows,
@@ -53,13 +55,13 @@ class Result:
     def row(self) -> str:
         """Format as a table row."""
         return (
-            f"{self.dataset:<10} {self.detector:<28} {self.images:>6} {self.pedestrians:>6} "
+            f"{self.dataset:<10} {self.detector:<40} {self.images:>6} {self.pedestrians:>6} "
             f"{self.lamr:>7.3f} {self.mr_at_0_1:>9.3f} {self.mr_at_1:>7.3f} {self.threshold_at_0_1:>9.3f} "
             f"{self.ms_per_frame:>9.1f}"
         )
 
 
-HEADER = f"{'dataset':<10} {'detector':<28} {'images':>6} {'peds':>6} {'LAMR':>7} {'MR@0.1fp':>9} {'MR@1fp':>7} {'thr@0.1fp':>9} {'ms/frame':>9}"
+HEADER = f"{'dataset':<10} {'detector':<40} {'images':>6} {'peds':>6} {'LAMR':>7} {'MR@0.1fp':>9} {'MR@1fp':>7} {'thr@0.1fp':>9} {'ms/frame':>9}"
 
 
 def read_rgb(path: Path) -> np.ndarray:
@@ -167,6 +169,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--threads", type=int, default=None)
     ap.add_argument("--limit", type=int, default=None, help="evaluate only the first N images of each set")
     ap.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    add_verifier_args(ap)
     args = ap.parse_args(argv)
     if args.kitti is None and args.pennfudan is None:
         ap.error("give --kitti DIR and/or --pennfudan DIR")
@@ -190,7 +193,16 @@ def main(argv: list[str] | None = None) -> int:
 
 def run(args: argparse.Namespace) -> list[Result]:
     """Run every requested evaluation."""
-    det = Detector(args.model, threshold=args.threshold, min_height_px=args.min_height, threads=args.threads)
+    det = Detector(
+        args.model, threshold=args.threshold, min_height_px=args.min_height, threads=args.threads,
+        verifier=verifier_choice(args),
+    )
+    # With a verifier, the first stage alone is scored too: the verifier's effect on the same frames.
+    first = (
+        Detector(args.model, threshold=args.threshold, min_height_px=args.min_height, threads=args.threads, verifier=None)
+        if det.verifier is not None
+        else None
+    )
     hog = HogBaseline(args.min_height) if args.hog else None
     sets: list[tuple[str, list[FrameTruth]]] = []
     if args.kitti is not None:
@@ -221,10 +233,24 @@ def run(args: argparse.Namespace) -> list[Result]:
         ok = ground_filter(b, feet_rows_for(fr, h))
         return b[ok], s[ok]
 
+    def first_plain(img: np.ndarray, fr: FrameTruth) -> tuple[np.ndarray, np.ndarray]:
+        assert first is not None
+        d = first.detect(img)
+        return d.xyxy, d.score
+
+    def first_ground(img: np.ndarray, fr: FrameTruth) -> tuple[np.ndarray, np.ndarray]:
+        assert first is not None
+        d = first.detect(img, feet_rows_for(fr, h))
+        return d.xyxy, d.score
+
     out: list[Result] = []
     for dataset, frames in sets:
         frames = frames[: args.limit] if args.limit else frames
         has_geometry = any(fr.calib is not None for fr in frames)
+        if first is not None:
+            out.append(evaluate(first.name, frames, first_plain, dataset, args.min_height))
+            if has_geometry:
+                out.append(evaluate(first.name + " +ground", frames, first_ground, dataset, args.min_height))
         out.append(evaluate(det.name, frames, plain, dataset, args.min_height))
         if has_geometry:
             out.append(evaluate(det.name + " +ground", frames, ground, dataset, args.min_height))

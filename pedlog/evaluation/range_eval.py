@@ -28,8 +28,9 @@ import cv2
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
+from pedlog.cli import verifier_choice
 from pedlog.errors import InputError, PedlogError
-from pedlog.evaluation.common import kitti_label_lines, read_kitti_calib
+from pedlog.evaluation.common import add_verifier_args, kitti_label_lines, read_kitti_calib
 from pedlog.geometry import ANKLE_HEIGHT_M, HEAD_POINT_BELOW_TOP_M, estimate_range
 from pedlog.tracker import iou_matrix
 from pedlog.types import CameraModel, Detections, Mounting
@@ -181,7 +182,7 @@ def _load_detection_file(path: Path) -> dict[str, Detections]:
 
 
 def run_detector(
-    frames: list[KittiFrame], model: Path | None = None, threshold: float = 0.5
+    frames: list[KittiFrame], model: Path | None = None, threshold: float = 0.5, verifier: Path | str | None = "auto"
 ) -> tuple[dict[str, Detections] | None, str]:
     """Run pedlog's detector on every frame; return (None, why) when it is not available."""
     try:
@@ -189,14 +190,14 @@ def run_detector(
     except ImportError as err:
         return None, f"pedlog.detector not importable ({err})"
     try:
-        detector = Detector(model_path=model, threshold=threshold)
+        detector = Detector(model_path=model, threshold=threshold, verifier=verifier)
     except (PedlogError, OSError) as err:
         return None, f"detector not available ({err})"
     out = {}
     for fr in frames:
         bgr = cv2.imread(str(fr.image), cv2.IMREAD_COLOR)
         out[fr.stem] = detector.detect(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB))
-    return out, f"pedlog.detector {detector.path.name}"
+    return out, f"pedlog.detector {detector.name}"
 
 
 def evaluate_detections(frames: list[KittiFrame], found: dict[str, Detections]) -> tuple[list[dict[str, object]], int]:
@@ -254,6 +255,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", action="store_true", help="print JSON instead of tables")
     ap.add_argument("--model", type=Path, help="ONNX model for the detector (default: the shipped one)")
     ap.add_argument("--threshold", type=float, default=0.5, help="detector score threshold (matched boxes only count)")
+    add_verifier_args(ap)
     args = ap.parse_args(argv)
     try:
         frames = load_frames(args.kitti)
@@ -265,7 +267,7 @@ def main(argv: list[str] | None = None) -> int:
             found, det_note = _load_detection_file(args.detections), f"--detections {args.detections}"
         elif not args.use_labels:
             t0 = time.perf_counter()
-            found, det_note = run_detector(frames, args.model, args.threshold)
+            found, det_note = run_detector(frames, args.model, args.threshold, verifier_choice(args))
             if found is not None:
                 det_note += f", {time.perf_counter() - t0:.1f} s for {len(frames)} frames"
         result["detector_source"] = det_note

@@ -7,7 +7,10 @@ positives, as many windows as there are crops, drawn with replacement; negatives
 feathered patches, as in training). The windows come from pedlog.training.data with a fixed seed, so every model is
 scored on the same windows. (b) Head, left-foot and right-foot errors on the Market test positives, in px of the 72x40
 window and as a fraction of each pedestrian's height (its true head-to-ankle span / (46/52)), once without any
-geometric jitter and once with training's default jitter.
+geometric jitter and once with training's default jitter. The left foot is the one on the image's left, in the truth
+and in the prediction (pedlog reports feet in that order). With a verifier (the default for the shipped model) the
+windows are scored as the detector scores them: a window the first stage does not propose scores 0, the others get
+the verifier's score and parts; --no-verifier scores the first stage alone.
 """
 
 from __future__ import annotations
@@ -20,8 +23,10 @@ from pathlib import Path
 
 import numpy as np
 
-from pedlog.detector import Detector
+from pedlog.detector import Detector, image_order_feet
+from pedlog.cli import verifier_choice
 from pedlog.errors import InputError, PedlogError
+from pedlog.evaluation.common import add_verifier_args
 
 FPPW_REFS = (1e-4, 1e-3, 1e-2)
 PART_NAMES = ("head", "left_foot", "right_foot", "feet_mid")
@@ -55,12 +60,19 @@ def part_errors(
     return out
 
 
-def run(model: Path | None, root: Path, n_neg: int, seed: int, threads: int | None) -> dict[str, object]:
+def run(
+    model: Path | None,
+    root: Path,
+    n_neg: int,
+    seed: int,
+    threads: int | None,
+    verifier: Path | str | None = "auto",
+) -> dict[str, object]:
     """Build the test windows, score them and return the report."""
     # Training code needs only numpy and cv2 here (no torch).
     from pedlog.training import data
 
-    det = Detector(model, threads=threads)
+    det = Detector(model, threads=threads, verifier=verifier)
     need = [root / "market1501" / "keypoints-test.csv", root / "inria_pos", root / "negatives"]
     missing = [str(p) for p in need if not p.exists()]
     if missing:
@@ -77,7 +89,7 @@ def run(model: Path | None, root: Path, n_neg: int, seed: int, threads: int | No
     ws = data.make_windows(market, inria, negs, len(market), len(inria), n_neg, rng)
     t_build = time.perf_counter() - t0
     t1 = time.perf_counter()
-    score, _ = det.score_windows(ws.x)
+    score, _ = det.score_cascade(ws.x)
     t_score = time.perf_counter() - t1
     cls = {}
     for r in FPPW_REFS:
@@ -94,11 +106,12 @@ def run(model: Path | None, root: Path, n_neg: int, seed: int, threads: int | No
     jitters = {"no_jitter": data.Jitter(shift=0, log_scale=0, angle=0), "default_jitter": data.Jitter()}
     for key, jit in jitters.items():
         pw = data.make_windows(market, inria[:1], negs, len(market), 0, 0, np.random.default_rng(seed + 1), jit=jit)
-        _, pred = det.score_windows(pw.x)
-        true = pw.parts.reshape(-1, 3, 2)
+        _, pred = det.score_cascade(pw.x)
+        true = image_order_feet(pw.parts.reshape(-1, 3, 2))
         nominal = np.broadcast_to(det.contract.nominal_parts, true.shape)
         # A detection-only model's parts output is untrained: the detector uses the nominal positions instead.
-        parts[key] = part_errors(pred if det.contract.parts else nominal, true)
+        trained = det.verifier.contract.parts if det.verifier is not None else det.contract.parts
+        parts[key] = part_errors(pred if trained else nominal, true)
         parts[key + " (nominal)"] = part_errors(nominal, true)
     return {
         "model": det.name,
@@ -155,9 +168,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=2015)
     ap.add_argument("--threads", type=int, default=None)
     ap.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    add_verifier_args(ap)
     args = ap.parse_args(argv)
     try:
-        rep = run(args.model, args.data, args.negatives, args.seed, args.threads)
+        rep = run(args.model, args.data, args.negatives, args.seed, args.threads, verifier_choice(args))
     except PedlogError as err:
         print(f"pedlog.evaluation.windows: {err}", file=sys.stderr)
         return err.exit_code

@@ -66,8 +66,13 @@ def _parse_keypoints(path: Path) -> dict[str, tuple[list[int], list[int]]]:
     return out
 
 
-def load_market(root: Path, split: str) -> list[PartCrop]:
-    """Load Market-1501 crops that have a head point and both ankles, for one split."""
+def load_market(root: Path, split: str, feet_order: str = "anatomical") -> list[PartCrop]:
+    """Load Market-1501 crops that have a head point and both ankles, for one split.
+
+    feet_order "image" makes left_foot the ankle with the smaller x (the foot on the image's left): anatomical left
+    and right swap with the walking direction, which a 40 px wide window barely shows, so a network asked for them
+    regresses both feet towards their midpoint; the image order is unambiguous.
+    """
     folder = "test" if split == "test" else "train"
     kp = _parse_keypoints(root / "market1501" / f"keypoints-{folder}.csv")
     crops: list[PartCrop] = []
@@ -83,6 +88,8 @@ def load_market(root: Path, split: str) -> list[PartCrop]:
         hp = np.mean(np.array(head, dtype=np.float32), axis=0)
         lf = np.array([xs[LEFT_ANKLE], ys[LEFT_ANKLE]], dtype=np.float32)
         rf = np.array([xs[RIGHT_ANKLE], ys[RIGHT_ANKLE]], dtype=np.float32)
+        if feet_order == "image" and lf[0] > rf[0]:
+            lf, rf = rf, lf
         span = (lf[1] + rf[1]) / 2 - hp[1]
         if span < 60:  # sitting, bent or mis-detected: not a standing pedestrian's geometry
             continue

@@ -37,8 +37,13 @@ def export_onnx(
     args: dict[str, Any],
     temperature: float = 1.0,
     name: str | None = None,
+    feet_order: str = "anatomical",
+    verifier_threshold: float | None = None,
 ) -> None:
-    """Write `out` (ONNX, opset 17, dynamic N/H/W) and fail if onnxruntime disagrees with torch."""
+    """Write `out` (ONNX, opset 17, dynamic N/H/W) and fail if onnxruntime disagrees with torch.
+
+    `verifier_threshold`: the model is a second stage trained on first-stage proposals at or above this score.
+    """
     net.eval()
     reference = ExportNet(net, temperature).eval()
     folded = copy.deepcopy(net)
@@ -67,9 +72,13 @@ def export_onnx(
         "pedlog.center_x": str(CENTER_X),
         "pedlog.parts": "1" if parts else "0",
         "pedlog.temperature": f"{temperature:.4f}",
+        "pedlog.feet_order": feet_order,
         "pedlog.name": name or out.stem,
         "pedlog.training": json.dumps({"args": {k: str(v) for k, v in args.items()}, "last": history[-1] if history else {}}),
     }
+    if verifier_threshold is not None:
+        meta["pedlog.role"] = "verifier"
+        meta["pedlog.proposal_threshold"] = f"{verifier_threshold:g}"
     del m.metadata_props[:]
     for k, v in meta.items():
         m.metadata_props.add(key=k, value=v)
@@ -135,7 +144,12 @@ def main(argv: list[str] | None = None) -> None:
         print(f"validation: score {thr:.4f} lets {fppw:g} of negative windows through, "
               f"missing {np.mean(score[val.y == 1] <= thr):.3f} of positives", flush=True)
     no_parts = str(ck["args"].get("no_parts", False)) == "True"
-    export_onnx(net, a.out, parts=not no_parts, history=ck["history"], args=ck["args"], temperature=t, name=a.name)
+    proposals = ck["args"].get("proposals", "None")
+    export_onnx(
+        net, a.out, parts=not no_parts, history=ck["history"], args=ck["args"], temperature=t, name=a.name,
+        feet_order=ck["args"].get("feet_order", "anatomical"),
+        verifier_threshold=None if proposals == "None" else float(ck["args"]["proposal_threshold"]),
+    )
 
 
 if __name__ == "__main__":

@@ -7,6 +7,13 @@ Positives: Market-1501 crops with OpenPose head and ankle targets pasted over re
 positives (classification only). Negatives: grey in-car street frames, INRIA negatives and person-free CamVid windows,
 plus hard negatives mined with the network itself on those frames. The regression loss is applied on positives with
 part labels only; `--no-parts` trains the detection-only network of the paper's ablation the same way.
+
+The second stage (the verifier, a wider network that rescores only the windows the first stage proposes) is trained
+with the same loop, its hard negatives being exactly what the shipped first stage proposes on the negative frames:
+
+    python -m pedlog.training.train --proposals pedlog/models/pedlog-mtnet.onnx --width 2 --epochs 12 \
+        --neg 50000 --hard-max 60000 --hard-every 0 --hue 30 --feet-order image \
+        --out pedlog/models/pedlog-verifier.onnx
 """
 
 from __future__ import annotations
@@ -40,6 +47,53 @@ def photometric(x: torch.Tensor, g: torch.Generator) -> torch.Tensor:
     x[grey] = x[grey].mean(dim=1, keepdim=True).expand(-1, 3, -1, -1)
     x = x + torch.randn(x.shape, generator=g) * torch.empty(n, 1, 1, 1).uniform_(0, 6, generator=g)
     return x.clamp_(0, 255)
+
+
+def rotate_hue(x: torch.Tensor, g: torch.Generator, max_deg: float, frac: float = 0.5) -> torch.Tensor:
+    """Rotate the colours of a fraction of windows about the grey axis by up to +-max_deg: (N,3,H,W) in and out.
+
+    Autumn foliage, red kerbs and orange signs are what the first stage confuses with people on driving frames, and
+    the negative frames (grey, or CamVid's green English suburbs) hold few such colours: hue rotation supplies them.
+    """
+    n = x.shape[0]
+    ang = torch.empty(n).uniform_(-max_deg, max_deg, generator=g) * (torch.rand(n, generator=g) < frac)
+    a = torch.deg2rad(ang)
+    c, s = torch.cos(a), torch.sin(a)
+    k = 1.0 / np.sqrt(3.0)
+    # Rodrigues' rotation about the unit grey axis (1,1,1)/sqrt(3): R = cI + s[k]x + (1-c)kk^T.
+    eye = torch.eye(3).expand(n, 3, 3)
+    cross = torch.tensor([[0.0, -k, k], [k, 0.0, -k], [-k, k, 0.0]]).expand(n, 3, 3)
+    outer = torch.full((3, 3), k * k).expand(n, 3, 3)
+    r = c[:, None, None] * eye + s[:, None, None] * cross + (1 - c)[:, None, None] * outer
+    return torch.einsum("nij,njhw->nihw", r, x).clamp_(0, 255)
+
+
+def mine_proposals(
+    model: Path, frames: list[data.NegativeFrame], threshold: float, scales: tuple[float, ...], limit: int
+) -> np.ndarray:
+    """Return the windows a first-stage ONNX model proposes on person-free frames (what a verifier must reject)."""
+    from pedlog.detector import Detector
+
+    det = Detector(model, threshold=threshold)
+    found: list[np.ndarray] = []
+    for f in frames:
+        h, w = f.image.shape[:2]
+        for s in scales:
+            img = f.image if s == 1.0 else cv2.resize(f.image, (round(w * s), round(h * s)), interpolation=cv2.INTER_LINEAR)
+            cand = det.candidates(img, with_windows=True)
+            if cand.windows is None or not len(cand.score):
+                continue
+            keep = np.ones(len(cand.score), bool)
+            if f.forbidden is not None:  # CamVid: drop proposals that touch a (dilated) person or cyclist
+                ii = f.forbidden
+                b = np.clip(cand.xyxy / s, 0, [w - 1, h - 1, w - 1, h - 1]).astype(int)
+                inside = ii[b[:, 3] + 1, b[:, 2] + 1] - ii[b[:, 1], b[:, 2] + 1] - ii[b[:, 3] + 1, b[:, 0]] + ii[b[:, 1], b[:, 0]]
+                keep = inside == 0
+            found.append(cand.windows[keep])
+    pool = np.concatenate(found) if found else np.zeros((0, WIN_H, WIN_W, 3), np.uint8)
+    if len(pool) > limit:
+        pool = pool[np.random.default_rng(0).permutation(len(pool))[:limit]]
+    return pool
 
 
 def blur_some(ws: data.WindowSet, rng: np.random.Generator, frac: float = 0.2) -> None:
@@ -149,6 +203,12 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--lr", type=float, default=3e-3)
     ap.add_argument("--batch", type=int, default=256)
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--proposals", type=Path, default=None,
+                    help="train a verifier: the hard negatives are what this first-stage ONNX model proposes")
+    ap.add_argument("--proposal-threshold", type=float, default=0.3)
+    ap.add_argument("--hue", type=float, default=0.0, help="rotate the hue of half the windows by up to this (deg)")
+    ap.add_argument("--feet-order", choices=("anatomical", "image"), default="anatomical",
+                    help="image: the left-foot target is the foot on the image's left (unambiguous from behind)")
     ap.add_argument("--seed", type=int, default=1501)
     args = ap.parse_args(argv)
 
@@ -157,25 +217,37 @@ def main(argv: list[str] | None = None) -> None:
     rng = np.random.default_rng(args.seed)
     g = torch.Generator().manual_seed(args.seed)
     t0 = time.time()
-    market = data.load_market(args.data, "train")
+    order = args.feet_order
+    market = data.load_market(args.data, "train", feet_order=order)
     inria = data.load_inria(args.data, "train")
     negs = data.load_negatives(args.data, "train")
-    vm, vi, vn = data.load_market(args.data, "val"), data.load_inria(args.data, "val"), data.load_negatives(args.data, "val")
+    vm, vi = data.load_market(args.data, "val", feet_order=order), data.load_inria(args.data, "val")
+    vn = data.load_negatives(args.data, "val")
     print(f"train: {len(market)} market, {len(inria)} inria, {len(negs)} negative frames; "
           f"val: {len(vm)}, {len(vi)}, {len(vn)} ({time.time() - t0:.0f}s)", flush=True)
     val = data.make_windows(vm, vi, vn, 3000, 1000, 30000, np.random.default_rng(7), n_misaligned=5000)
+    hard = np.zeros((0, WIN_H, WIN_W, 3), np.uint8)
+    if args.proposals is not None:
+        scales = (1.0, 0.8, 1.25, 1.6)
+        hard = mine_proposals(args.proposals, negs, args.proposal_threshold, scales, args.hard_max)
+        vhard = mine_proposals(args.proposals, vn, args.proposal_threshold, scales, 20000)
+        k = len(vhard)
+        val = data.WindowSet.concat(
+            [val, data.WindowSet(vhard, np.zeros(k, np.int64), np.zeros((k, 6), np.float32), np.zeros(k, bool))]
+        )
+        print(f"first-stage proposals on negative frames: {len(hard)} train, {k} val ({time.time() - t0:.0f}s)",
+              flush=True)
 
     net = PedNet(width=args.width)
     opt = torch.optim.AdamW(net.parameters(), lr=args.lr, weight_decay=1e-4)
     steps_per_epoch = (args.market + args.inria + args.neg + args.hard_max) // args.batch
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=args.lr, total_steps=args.epochs * steps_per_epoch + 10)
     reg_w = 0.0 if args.no_parts else args.reg_weight
-    hard = np.zeros((0, WIN_H, WIN_W, 3), np.uint8)
     history = []
     step = 0
     for epoch in range(args.epochs):
         te = time.time()
-        if epoch > 0 and epoch % args.hard_every == 0:
+        if args.hard_every > 0 and epoch > 0 and epoch % args.hard_every == 0:
             new = mine_hard(net, negs, rng, limit=args.hard_max // 2)
             hard = np.concatenate([hard, new])[-args.hard_max :]
             print(f"  mined {len(new)} hard negatives, pool {len(hard)}", flush=True)
@@ -192,6 +264,8 @@ def main(argv: list[str] | None = None) -> None:
                 break
             idx = perm[i : i + args.batch]
             x = photometric(to_tensor(ws.x[idx]), g)
+            if args.hue > 0:
+                x = rotate_hue(x, g, args.hue)
             y = torch.from_numpy(ws.y[idx])
             logits, reg = net(x)
             loss_cls = F.cross_entropy(logits[:, :, 0, 0], y)
@@ -232,7 +306,10 @@ def main(argv: list[str] | None = None) -> None:
     net.eval()
     temperature = fit_temperature(predict_logits(net, val.x), val.y)
     print(f"score temperature fitted on the validation windows: {temperature:.3f}", flush=True)
-    export_onnx(net, args.out, parts=not args.no_parts, history=history, args=vars(args), temperature=temperature)
+    export_onnx(
+        net, args.out, parts=not args.no_parts, history=history, args=vars(args), temperature=temperature,
+        feet_order=order, verifier_threshold=args.proposal_threshold if args.proposals is not None else None,
+    )
     print(f"exported {args.out} after {time.time() - t0:.0f}s", flush=True)
 
 
