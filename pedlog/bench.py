@@ -1,7 +1,9 @@
 """`pedlog bench`: build logs of realistic frames with pedestrians and print speed, time per stage and peak memory.
 
 All figures of one table come from one run on one machine, so their ratios hold even on a shared, noisy machine:
-end-to-end frames per second, seconds per frame for each stage, the ratio of end-to-end time to only reading and decoding
+end-to-end frames per second (and, on the same log, with decoding inline instead of on the read-ahead thread, and with
+the first stage of the detector alone), seconds per frame for each stage (read and decode overlap the network when
+they run ahead, so the stages then add up to more than the wall time), the ratio of end-to-end time to only reading and decoding
 the same JPEGs (the floor), the extra cost of saving an .rrd, peak memory for a log and for one ten times longer, and how
 fast the non-camera channels are copied compared with reading them.
 
@@ -86,17 +88,21 @@ def decode_floor(path: Path) -> float:
     return time.perf_counter() - t0
 
 
-def _run_child(log: Path, out: Path, extra: list[str]) -> dict:
-    """Run the pipeline in a fresh process (so peak memory is its own) and return its summary plus peak RSS."""
+def _run_child(log: Path, out: Path, extra: list[str], **config: object) -> dict:
+    """Run the pipeline in a fresh process (so peak memory is its own) and return its summary plus peak RSS.
+
+    `config`: RunConfig's prefetch (frames decoded ahead, 0: inline) and verifier ("auto" or None).
+    """
     code = (
         "import json,resource,sys;from pathlib import Path;from pedlog.pipeline import RunConfig,run;"
         "a=json.loads(sys.argv[1]);"
         "s=run(RunConfig(input=Path(a['log']),output=Path(a['out']),force=True,"
-        "rerun_save=Path(a['rrd']) if a.get('rrd') else None,max_frames=a.get('max_frames')));"
+        "rerun_save=Path(a['rrd']) if a.get('rrd') else None,max_frames=a.get('max_frames'),"
+        "prefetch=a.get('prefetch',4),verifier=a.get('verifier','auto')));"
         "print(json.dumps({'seconds':s.seconds,'frames':sum(s.frames.values()),'stages':s.stage_seconds,"
         "'copied':s.messages_copied,'peak_rss_mb':resource.getrusage(resource.RUSAGE_SELF).ru_maxrss/1024}))"
     )
-    args = {"log": str(log), "out": str(out)}
+    args: dict[str, object] = {"log": str(log), "out": str(out), **config}
     if "--rerun-save" in extra:
         args["rrd"] = str(out.with_suffix(".rrd"))
     if "--max-frames" in extra:
@@ -115,6 +121,9 @@ def bench_size(tmp: Path, size: str, n: int, frames: list[np.ndarray], long_fact
     floor = decode_floor(log)
     plain = _run_child(log, tmp / f"{size}.out.mcap", [])
     rrd = _run_child(log, tmp / f"{size}.rrd.mcap", ["--rerun-save"])
+    # The same log decoded inline (no read-ahead thread) and detected by the first stage alone: what each costs.
+    inline = _run_child(log, tmp / f"{size}.inline.mcap", [], prefetch=0)
+    one_stage = _run_child(log, tmp / f"{size}.one.mcap", [], verifier=None)
     result = {
         "size": size,
         "frames": plain["frames"],
@@ -123,6 +132,9 @@ def bench_size(tmp: Path, size: str, n: int, frames: list[np.ndarray], long_fact
         "end_to_end_over_decode_floor": plain["seconds"] / floor,
         "decode_floor_fps": plain["frames"] / floor,
         "rrd_extra_cost": rrd["seconds"] / plain["seconds"] - 1.0,
+        "fps_decoding_inline": inline["frames"] / inline["seconds"],
+        "fps_first_stage_only": one_stage["frames"] / one_stage["seconds"],
+        "ms_per_frame_first_stage_only": {k: 1000 * v / one_stage["frames"] for k, v in sorted(one_stage["stages"].items())},
         "peak_rss_mb": plain["peak_rss_mb"],
     }
     if long_factor > 1:
@@ -174,12 +186,16 @@ def format_report(results: list[dict], machine: str) -> str:
     """Return a readable table of the figures."""
     lines = [f"machine: {machine}", ""]
     stages = sorted({k for r in results for k in r["ms_per_frame"]})
-    head = ["size", "frames", "fps", "x floor", "rrd +%", "peak MB", "long log", "long peak MB", "copy/read"] + [f"{s} ms" for s in stages]
+    head = [
+        "size", "frames", "fps", "fps inline decode", "fps 1st stage only", "x floor", "rrd +%", "peak MB",
+        "long log", "long peak MB", "copy/read",
+    ] + [f"{s} ms" for s in stages]
     lines.append(" | ".join(head))
     lines.append(" | ".join("---" for _ in head))
     for r in results:
         row = [
-            r["size"], str(r["frames"]), f"{r['fps']:.1f}", f"{r['end_to_end_over_decode_floor']:.2f}",
+            r["size"], str(r["frames"]), f"{r['fps']:.1f}", f"{r['fps_decoding_inline']:.1f}",
+            f"{r['fps_first_stage_only']:.1f}", f"{r['end_to_end_over_decode_floor']:.2f}",
             f"{100 * r['rrd_extra_cost']:.0f}", f"{r['peak_rss_mb']:.0f}", str(r.get("long_frames", "-")),
             f"{r.get('long_peak_rss_mb', float('nan')):.0f}",
             f"{r.get('copy_over_read', float('nan')):.2f}",

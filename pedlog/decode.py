@@ -10,6 +10,7 @@ import logging
 import os
 import re
 import struct
+import threading
 from collections.abc import Callable, Iterator
 from typing import Any
 
@@ -403,12 +404,18 @@ def compressed_kind(fmt: str) -> tuple[str, bool] | None:
     return kind, stored_as_rgb
 
 
+# Held while fd 2 points at /dev/null. fd 2 belongs to the whole process: two threads silencing it at once could
+# restore each other's /dev/null for good, and a line written to stderr meanwhile would vanish. Decoding may run on
+# pedlog.prefetch's worker thread, so whoever writes to stderr during a run (the pipeline's progress lines) takes it.
+STDERR_LOCK = threading.Lock()
+
+
 @contextlib.contextmanager
 def _fd2_silenced() -> Iterator[None]:
     """Point file descriptor 2 at /dev/null meanwhile: libjpeg and libpng print warnings there from C code.
 
     pedlog reports a damaged image as one DecodeError line in the run's summary; libjpeg's "Corrupt JPEG data: ..."
-    lines beside it would break the one-line rule. Three syscalls per image; decoding runs on the main thread only.
+    lines beside it would break the one-line rule. Three syscalls per image; the caller holds STDERR_LOCK.
     """
     try:
         saved = os.dup(2)
@@ -433,13 +440,14 @@ def _imdecode_quietly(data: bytes | memoryview) -> np.ndarray | None:
     A damaged image makes these libraries print on stderr beside pedlog's one-line report; the DecodeError says it.
     """
     log = cv2.utils.logging
-    level = log.getLogLevel()
-    log.setLogLevel(log.LOG_LEVEL_SILENT)
-    try:
-        with _fd2_silenced():
-            return cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
-    finally:
-        log.setLogLevel(level)
+    with STDERR_LOCK:  # OpenCV's log level is process-wide too
+        level = log.getLogLevel()
+        log.setLogLevel(log.LOG_LEVEL_SILENT)
+        try:
+            with _fd2_silenced():
+                return cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
+        finally:
+            log.setLogLevel(level)
 
 
 def decode_compressed(data: bytes | memoryview, fmt: str, *, topic: str = "") -> tuple[np.ndarray, str]:

@@ -402,7 +402,8 @@ def estimate_range(
     The height estimate alone is used where the feet are within edge_margin_px of the image's bottom edge or the
     ground ray misses (at/above the horizon, beyond max_range_m); elsewhere the two are fused by inverse variance.
     image_size is (width, height) of the image the parts are in (default: the camera's). Extra arrays (n,):
-    range_ground_m, range_height_m, range_source (0 none, 1 ground, 2 height, 3 fused), lateral_sigma_m.
+    range_ground_m, range_height_m, range_source (0 none, 1 ground, 2 height, 3 fused), lateral_sigma_m,
+    range_ground_sigma_m, range_height_noise_sigma_m (the height estimate's error less the prior's).
     """
     n = len(dets)
     problem = camera.problem()
@@ -415,7 +416,7 @@ def estimate_range(
     if n == 0:
         z = np.zeros(0)
         extra = {**dets.extra, "range_ground_m": z, "range_height_m": z, "range_source": np.zeros(0, np.int8)}
-        extra["lateral_sigma_m"] = z
+        extra.update(lateral_sigma_m=z, range_ground_sigma_m=z, range_height_noise_sigma_m=z)
         return dets.with_fields(range_m=z, range_sigma_m=z, position_m=np.zeros((0, 2)), extra=extra)
     img_h = float(image_size[1] if image_size is not None else camera.height)
 
@@ -492,6 +493,10 @@ def estimate_range(
         "range_height_m": np.where(height_ok, r_hgt, np.nan),
         "range_source": src,
         "lateral_sigma_m": rng * sigma_u,  # bearing error times range
+        # The two estimates' own errors, for a tracker that learns each person's height (pedlog.smoothing): the
+        # ground one's, and the height one's without the prior's (the part a per-person height removes).
+        "range_ground_sigma_m": np.where(ground_ok, np.sqrt(var_g), np.nan),
+        "range_height_noise_sigma_m": np.where(height_ok, np.sqrt((r_hgt**2 / span) ** 2 * 2 * sigma_v**2), np.nan),
     }
     return dets.with_fields(range_m=rng, range_sigma_m=np.sqrt(var), position_m=position, extra=extra)
 

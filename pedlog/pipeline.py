@@ -7,6 +7,7 @@ which camera, what to count when a frame is skipped, and the order in which reco
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import functools
 import json
 import shlex
@@ -20,6 +21,7 @@ from typing import TypeVar
 
 from pedlog import __version__, annotate, decode, geometry
 from pedlog.detector import Detector
+from pedlog.prefetch import Prefetcher
 from pedlog.errors import CalibrationError, DecodeError, InputError, UsageError
 from pedlog.sink import OutputLog
 from pedlog.smoothing import RangeSmoother
@@ -93,6 +95,7 @@ class RunConfig:
     rerun_web: bool = False
     rerun_web_host: str = "127.0.0.1"
     rerun_thin: int = 1
+    prefetch: int = 4  # frames read and decoded ahead on a worker thread while the network runs (0: inline)
     command_line: str = ""
     progress: Callable[[str], None] | None = None
 
@@ -211,14 +214,49 @@ def _register_outputs(out: OutputLog, cr: CameraRun) -> None:
     )
 
 
-def _decode_frame(decoder: decode.MessageDecoder, cr: CameraRun, schema, channel, message) -> Frame | None:
-    """Decode one image message, or count why it was skipped and return None."""
+def _try_decode(decoder: decode.MessageDecoder, kind: str, schema, channel, message) -> Frame | str:
+    """Decode one image message: the Frame, or why it cannot be decoded (a DecodeError's one line)."""
     try:
         obj = decoder.decode(schema, channel, message.data)
-        return decode.frame_from(cr.channel.kind, obj, channel.topic, message.log_time, message.publish_time, cr.frames)
+        return decode.frame_from(kind, obj, channel.topic, message.log_time, message.publish_time, 0)
     except DecodeError as err:
-        cr.skipped[str(err)] += 1
-        return None
+        return str(err)
+
+
+def _messages_with_frames(
+    cfg: RunConfig, src: LogSource, decoder: decode.MessageDecoder, runs: dict[int, CameraRun], clock: StageClock
+) -> Iterator[tuple[object, object, object, Frame | str | None]]:
+    """Yield every message of the log with its decoded frame (or why not), None for messages not decoded.
+
+    With cfg.prefetch, reading and decoding run ahead on a worker thread (pedlog.prefetch); the decoder is then used
+    only there. A camera message past --max-frames is not decoded (the caller decodes it inline if it still needs a
+    frame, which happens only when frames were skipped for their timestamps).
+    """
+    kinds = {cid: cr.channel.kind for cid, cr in runs.items()}
+    attempts: Counter[int] = Counter()
+
+    def work(item: tuple[object, object, object]) -> Frame | str | None:
+        schema, channel, message = item
+        kind = kinds.get(channel.id)  # type: ignore[attr-defined]
+        if kind is None or (cfg.max_frames is not None and attempts[channel.id] >= cfg.max_frames):  # type: ignore[attr-defined]
+            return None
+        attempts[channel.id] += 1  # type: ignore[attr-defined]
+        return _try_decode(decoder, kind, schema, channel, message)
+
+    if cfg.prefetch <= 0:
+        for item in clock.iterate("read", src.messages()):
+            with clock("decode"):
+                result = work(item)
+            yield (*item, result)
+        return
+    with Prefetcher(src.messages(), work, depth=cfg.prefetch) as pre:
+        try:
+            for item, result in pre:
+                yield (*item, result)
+        finally:
+            # Worker time, overlapping the network's: charged to read and decode as the inline path charges it.
+            clock.totals["read"] = clock.totals.get("read", 0.0) + pre.read_seconds
+            clock.totals["decode"] = clock.totals.get("decode", 0.0) + pre.work_seconds
 
 
 def _process(frame: Frame, cr: CameraRun, detector: Detector, clock: StageClock, t: int) -> Detections:
@@ -241,7 +279,12 @@ def run(cfg: RunConfig) -> RunSummary:
         msg = f"--time-source must be one of {', '.join(TIME_SOURCES)}, not {cfg.time_source!r}"
         raise UsageError(msg)
     t_start = time.perf_counter()
-    say = cfg.progress or (lambda _s: None)
+    user_say = cfg.progress or (lambda _s: None)
+
+    def say(line: str) -> None:
+        with decode.STDERR_LOCK:  # not while the decoding thread has pointed fd 2 at /dev/null
+            user_say(line)
+
     decoder = decode.MessageDecoder()
     with LogSource(cfg.input) as src:
         cams = src.cameras(cfg.topics)
@@ -269,6 +312,7 @@ def run(cfg: RunConfig) -> RunSummary:
         )
         viz = _open_viz(cfg)
         clock = StageClock()
+        inline_decoder = decode.MessageDecoder()  # the main thread's own: `decoder` may be busy on the worker
         copied = 0
         try:
             with OutputLog(
@@ -281,17 +325,20 @@ def run(cfg: RunConfig) -> RunSummary:
                 events_id = out.add_channel(
                     annotate.EVENTS_TOPIC, "json", annotate.EVENT, "jsonschema", annotate.load_schema(annotate.EVENT)
                 )
-                for schema, channel, message in clock.iterate("read", src.messages()):
+                for schema, channel, message, decoded in _messages_with_frames(cfg, src, decoder, runs, clock):
                     with clock("write"):
                         out.copy_message(channel, message, schema)
                     copied += 1
                     cr = runs.get(channel.id)
                     if cr is None or (cfg.max_frames is not None and cr.frames >= cfg.max_frames):
                         continue
-                    with clock("decode"):
-                        frame = _decode_frame(decoder, cr, schema, channel, message)
-                    if frame is None:
+                    if decoded is None:  # past the worker's --max-frames count: decode here (see the generator)
+                        with clock("decode"):
+                            decoded = _try_decode(inline_decoder, cr.channel.kind, schema, channel, message)
+                    if isinstance(decoded, str):
+                        cr.skipped[decoded] += 1
                         continue
+                    frame = dataclasses.replace(decoded, index=cr.frames)
                     t = frame.time(cfg.time_source)
                     if cr.last_time is not None and t <= cr.last_time:
                         cr.skipped[f"{channel.topic}: {cfg.time_source} time did not advance (went backwards or repeated)"] += 1

@@ -68,7 +68,7 @@ class Scenario:
     name: str
     walkers: tuple[Walker, ...]
     crossing: bool  # whether some walkers cross in the image (id switches are then possible)
-    height_bias: bool = False  # walkers far from the 1.70 m prior: a per-person range bias no smoother removes
+    height_bias: bool = False  # walkers far from the 1.70 m prior: a per-person bias each track must learn
     duration_s: float = 12.0
     fps: float = 15.0
     jitter_s: float = 0.008  # sigma of each frame's time around its nominal slot

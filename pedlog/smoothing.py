@@ -3,6 +3,13 @@
 State x = [x, z, vx, vz] (lateral right and forward position in m, their rates in m/s) in the camera's level frame.
 Each frame every filter is predicted over the real dt since its last step (F and Q rebuilt from dt), then updated with
 the track's position (R from the detection's radial and lateral sigmas) or with None when the track was not seen.
+
+Each track also learns its person's height. The height-based range rests on a prior (1.70 +- 0.10 m): a 1.55 m
+walker is ranged 10% too far in every frame, a bias no filter averages away. Where a frame has both estimates (feet
+in view, below the horizon), log(ground range / height range) measures that person's height against the prior; the
+track keeps their inverse-variance weighted mean (shrunk towards the prior), rescales its height-based ranges by it,
+and re-fuses them with the ground ones before they reach the filter. The ground estimate's error is noise from frame
+to frame (pitch bounce, pixel error), so it averages out of the mean where the prior's bias would not.
 """
 
 from __future__ import annotations
@@ -13,7 +20,11 @@ import numpy as np
 from filterpy.common import Q_discrete_white_noise
 from filterpy.kalman import KalmanFilter
 
+from pedlog.geometry import ANKLE_HEIGHT_M, HEAD_POINT_BELOW_TOP_M, PERSON_HEIGHT_M, PERSON_HEIGHT_SIGMA_M, SOURCE_FUSED, SOURCE_GROUND, SOURCE_HEIGHT
 from pedlog.types import Detections
+
+# The height prior's relative error, in the log units a track learns its person's height in.
+PRIOR_LOG_SIGMA = PERSON_HEIGHT_SIGMA_M / (PERSON_HEIGHT_M - HEAD_POINT_BELOW_TOP_M - ANKLE_HEIGHT_M)
 
 # Measurement function H (2, 4): the detection measures position only, z = H x = [x, z].
 _H = np.array([[1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0]])
@@ -25,6 +36,24 @@ class _TrackFilter:
     t_ns: int  # time the filter state refers to
     last_seen_ns: int  # time of its last accepted or rejected measurement
     rejected: int = 0  # measurements rejected in a row by the innovation gate
+
+
+@dataclass
+class _Stature:
+    """What a track's frames say about its person's height: sums over log(ground range / height-prior range)."""
+
+    sum_w: float = 0.0
+    sum_wl: float = 0.0
+
+    def correction(self, prior_var: float) -> tuple[float, float]:
+        """Return the log factor for the height-prior range and its variance (the prior: 0 +- PRIOR_LOG_SIGMA)."""
+        w = self.sum_w + 1.0 / prior_var
+        return self.sum_wl / w, 1.0 / w
+
+    def add(self, log_ratio: float, var: float) -> None:
+        """Add one frame's log(ground / height-prior range) with its variance."""
+        self.sum_w += 1.0 / var
+        self.sum_wl += log_ratio / var
 
 
 def transition(dt: float) -> np.ndarray:
@@ -65,10 +94,12 @@ class RangeSmoother:
         gate_nis: float = 25.0,
         max_rejected: int = 3,
         min_closing_speed_mps: float = 0.1,
+        learn_stature: bool = True,
     ) -> None:
         """Set the process noise, the start-up velocity sigma, the lateral error used when dets carry none, the
         innovation gate (NIS above gate_nis is skipped, max_rejected in a row restarts the filter), how long a
-        filter outlives its last measurement, and the closing speed below which ttc_s is NaN."""
+        filter outlives its last measurement, the closing speed below which ttc_s is NaN, and whether each track
+        learns its person's height (see the module docstring)."""
         self.accel_sigma_mps2 = float(accel_sigma_mps2)
         self.init_velocity_sigma_mps = float(init_velocity_sigma_mps)
         self.bearing_sigma_rad = float(bearing_sigma_rad)
@@ -77,7 +108,9 @@ class RangeSmoother:
         self.gate_nis = float(gate_nis)
         self.max_rejected = int(max_rejected)
         self.min_closing_speed_mps = float(min_closing_speed_mps)
+        self.learn_stature = bool(learn_stature)
         self._filters: dict[int, _TrackFilter] = {}
+        self._stature: dict[int, _Stature] = {}
 
     @property
     def track_ids(self) -> list[int]:
@@ -88,6 +121,47 @@ class RangeSmoother:
         """Forget the filters of these tracks (e.g. Tracker.removed_ids)."""
         for tid in track_ids:
             self._filters.pop(int(tid), None)
+            self._stature.pop(int(tid), None)
+
+    def stature_m(self, track_id: int) -> float:
+        """Return the person height a track has learnt (the prior, 1.70 m, until it has seen both estimates)."""
+        st = self._stature.get(int(track_id))
+        if st is None:
+            return PERSON_HEIGHT_M
+        k, _ = st.correction(PRIOR_LOG_SIGMA**2)
+        span = PERSON_HEIGHT_M - HEAD_POINT_BELOW_TOP_M - ANKLE_HEIGHT_M
+        return span * float(np.exp(k)) + HEAD_POINT_BELOW_TOP_M + ANKLE_HEIGHT_M
+
+    def _calibrated(self, tid: int, dets: Detections, i: int) -> tuple[float, float] | None:
+        """Return detection i's range and sigma re-derived with its track's learnt height, or None to keep its own.
+
+        Then add its own evidence about the height (after use: a frame does not vouch for itself).
+        """
+        ex = dets.extra
+        need = ("range_ground_m", "range_height_m", "range_source", "range_ground_sigma_m", "range_height_noise_sigma_m")
+        if not self.learn_stature or any(k not in ex for k in need):
+            return None
+        r_g, r_h = float(ex["range_ground_m"][i]), float(ex["range_height_m"][i])
+        s_g, s_hn = float(ex["range_ground_sigma_m"][i]), float(ex["range_height_noise_sigma_m"][i])
+        src = int(ex["range_source"][i])
+        st = self._stature.setdefault(tid, _Stature())
+        k, var_k = st.correction(PRIOR_LOG_SIGMA**2)
+        out: tuple[float, float] | None = None
+        if src in (SOURCE_HEIGHT, SOURCE_FUSED) and np.isfinite(r_h) and np.isfinite(s_hn) and r_h > 0:
+            r_hc = r_h * float(np.exp(k))
+            var_hc = r_hc**2 * (var_k + (s_hn / r_h) ** 2)
+            if src == SOURCE_FUSED and np.isfinite(r_g) and np.isfinite(s_g) and s_g > 0:
+                w_g, w_h = 1.0 / s_g**2, 1.0 / var_hc
+                out = ((r_g * w_g + r_hc * w_h) / (w_g + w_h), float(np.sqrt(1.0 / (w_g + w_h))))
+            else:
+                out = (r_hc, float(np.sqrt(var_hc)))
+        elif src == SOURCE_GROUND and np.isfinite(r_g) and np.isfinite(s_g):
+            out = (r_g, s_g)
+        if src == SOURCE_FUSED and r_g > 0 and r_h > 0 and np.all(np.isfinite([r_g, r_h, s_g, s_hn])):
+            var_l = (s_g / r_g) ** 2 + (s_hn / r_h) ** 2
+            if var_l > 0:
+                st.add(float(np.log(r_g / r_h)), var_l)
+        return out
 
     def _new_filter(self, z: np.ndarray, r: np.ndarray, t_ns: int) -> _TrackFilter:
         kf = KalmanFilter(dim_x=4, dim_z=2)
@@ -123,10 +197,17 @@ class RangeSmoother:
             if tid < 0:
                 continue
             rows.setdefault(tid, []).append(i)
+            if tid in measured:
+                continue  # a second detection of one track: keep the first
             z = np.asarray(pos[i], dtype=np.float64)
             s_r, s_l = float(sig[i]), float(lat[i])
-            if not (np.all(np.isfinite(z)) and np.isfinite(s_r) and np.isfinite(s_l)) or tid in measured:
-                continue  # no usable position (or a second detection of one track: keep the first)
+            cal = self._calibrated(tid, dets, i)
+            if cal is not None and np.isfinite(cal[0]) and np.isfinite(cal[1]) and np.all(np.isfinite(z)):
+                r_now = float(np.hypot(z[0], z[1]))
+                if r_now > 1e-9:
+                    z, s_r = z * (cal[0] / r_now), cal[1]  # the same bearing, the track-calibrated range
+            if not (np.all(np.isfinite(z)) and np.isfinite(s_r) and np.isfinite(s_l)):
+                continue  # no usable position
             s_r, s_l = max(s_r, self.min_sigma_m), max(s_l, self.min_sigma_m)
             measured[tid] = (z, measurement_noise(z, s_r, s_l))
 
@@ -162,6 +243,9 @@ class RangeSmoother:
         # 4. Drop filters of tracks not seen for max_age_s (dead in the tracker, or never coming back).
         for tid in [k for k, tf in self._filters.items() if (t_ns - tf.last_seen_ns) * 1e-9 > self.max_age_s]:
             del self._filters[tid]
+            self._stature.pop(tid, None)
+        for tid in [k for k in self._stature if k not in self._filters and k not in measured]:
+            del self._stature[tid]  # never got a filter (no usable position): nothing to keep
 
         # 5. Report range r = |(x, z)|, its sigma sqrt(J P J^T) with J = (x/r, z/r, 0, 0), rate dr/dt = (x vx + z vz)/r.
         for tid, idx in rows.items():

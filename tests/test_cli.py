@@ -300,3 +300,16 @@ def test_sample_exports(sample_run: dict, tmp_path: Path, fmt: str) -> None:
     out = tmp_path / f"tracks.{fmt}"
     assert main(["export", str(sample_run["out"]), "--format", fmt, "-o", str(out)]) == 0
     assert out.stat().st_size > 0
+
+
+def test_decoding_ahead_on_a_thread_gives_the_same_output_as_decoding_inline(tmp_path: Path) -> None:
+    from pedlog.pipeline import RunConfig, run
+
+    outs = {}
+    for depth in (0, 4):
+        out = tmp_path / f"prefetch{depth}.mcap"
+        s = run(RunConfig(input=SAMPLE_LOG, output=out, max_frames=8, prefetch=depth))
+        assert sum(s.frames.values()) == 8
+        outs[depth] = _records(out)
+    assert outs[0]["messages"] == outs[4]["messages"]  # every copied and every pedlog message, byte for byte
+

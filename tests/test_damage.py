@@ -287,6 +287,18 @@ def test_times_that_go_backwards_or_repeat_are_skipped(tmp_path: Path, capsys: p
     assert summary["frames"] == {IMAGE: 3} and sum(summary["skipped"][IMAGE].values()) == 1
 
 
+def test_max_frames_still_counts_processed_frames_when_some_are_skipped(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """--max-frames N with repeated stamps: N frames are processed (the frames after the read-ahead's N are decoded too)."""
+    stamps = [T0 + DT, T0 + DT, T0 + 2 * DT, T0 + 2 * DT, T0 + 3 * DT, T0 + 4 * DT, T0 + 5 * DT]
+    log = write_log(tmp_path / "in.mcap", [{"stamp": s} for s in stamps])
+    rc, err, summary = run_log(log, tmp_path / "out.mcap", capsys, "--time-source", "header", "--max-frames", "4")
+    assert rc == 0, err
+    assert summary["frames"] == {IMAGE: 4}
+    assert sum(summary["skipped"][IMAGE].values()) == 2
+
+
 # ---------------------------------------------------------------------------------------------------------------------
 # Errors: calibration, bombs
 

@@ -15,17 +15,21 @@ def results() -> dict[str, SimResult]:
     return {name: run_scenario(sc) for name, sc in SCENARIOS.items()}
 
 
-@pytest.mark.parametrize("name", [n for n, sc in SCENARIOS.items() if not sc.height_bias])
+@pytest.mark.parametrize("name", list(SCENARIOS))
 def test_smoothed_rmse_at_most_0_6_of_raw(results: dict[str, SimResult], name: str) -> None:
+    # separate-heights included: walkers far from the 1.70 m prior bias each frame's range, and the tracks learn
+    # their persons' heights to remove it (pedlog.smoothing).
     res = results[name]
     assert res.detections > 200
     assert res.smoothed_rmse_m <= 0.6 * res.raw_rmse_m, res
 
 
-def test_height_bias_is_not_made_worse(results: dict[str, SimResult]) -> None:
-    # Walkers far from the 1.70 m prior bias their fused range per person; the smoother cannot remove a bias.
-    res = results["separate-heights"]
-    assert res.smoothed_rmse_m < res.raw_rmse_m
+def test_learning_each_persons_height_is_what_removes_the_bias() -> None:
+    from pedlog.smoothing import RangeSmoother
+
+    sc = SCENARIOS["separate-heights"]
+    without = run_scenario(sc, smoother=RangeSmoother(learn_stature=False))
+    assert without.smoothed_rmse_m > 0.75 * without.raw_rmse_m  # a bias the filter alone cannot average away
 
 
 @pytest.mark.parametrize("name", [n for n, sc in SCENARIOS.items() if not sc.crossing])

@@ -99,3 +99,33 @@ def test_outlier_is_gated_then_a_persistent_change_restarts() -> None:
 def test_empty() -> None:
     out = RangeSmoother().update(Detections.empty(), 0)
     assert len(out) == 0 and out.ttc_s.shape == (0,)
+
+
+def test_a_track_learns_its_persons_height_and_the_prior_bias_goes() -> None:
+    """A 1.55 m walker: the height prior (1.70 m) ranges them ~10% too far; the track learns 1.55 m from its frames."""
+    from pedlog.geometry import estimate_range
+    from pedlog.simulate import SIM_CAMERA, SIM_MOUNTING, Walker, render
+
+    walker = Walker((0.0, 30.0), (0.0, -1.2), height_m=1.55)
+    rng = np.random.default_rng(0)
+    learn, fixed = RangeSmoother(), RangeSmoother(learn_stature=False)
+    err_learn, err_fixed = [], []
+    for k in range(150):
+        t = k / 15.0
+        bounce = SIM_MOUNTING.pitch_rad + math.radians(rng.normal(0.0, 0.15))
+        actual = type(SIM_MOUNTING)(SIM_MOUNTING.height_m, bounce, SIM_MOUNTING.roll_rad)
+        boxes, parts, truth, _ = render((walker,), t, actual, SIM_CAMERA)
+        parts = parts + rng.normal(0.0, 1.0, parts.shape)
+        dets = estimate_range(Detections(boxes, np.ones(1), parts), SIM_CAMERA, SIM_MOUNTING)
+        dets = dets.with_fields(track_id=np.array([7]), confirmed=np.array([True]))
+        t_ns = round(t * 1e9)
+        a, b = learn.update(dets, t_ns), fixed.update(dets, t_ns)
+        if k >= 75:  # the second half: both filters have settled
+            err_learn.append(float(a.track_range_m[0]) - truth[0])
+            err_fixed.append(float(b.track_range_m[0]) - truth[0])
+    assert learn.stature_m(7) == pytest.approx(1.55, abs=0.04)
+    assert fixed.stature_m(7) == pytest.approx(1.70)  # learns nothing
+    rms = lambda e: float(np.sqrt(np.mean(np.square(e))))  # noqa: E731
+    assert rms(err_learn) < 0.6 * rms(err_fixed)
+    learn.drop([7])
+    assert learn.stature_m(7) == pytest.approx(1.70)

@@ -100,3 +100,42 @@ def test_misplacements_stay_clear_of_the_positive_jitter() -> None:
         off_y = abs(shift[1]) >= 16
         assert off_scale or off_x or off_y
         assert abs(log_s) > jit.log_scale or max(abs(shift)) > jit.shift
+
+
+def test_hue_rotation_keeps_grey_pixels_and_brightness_of_unclipped_colours() -> None:
+    from pedlog.training.train import rotate_hue
+
+    g = torch.Generator().manual_seed(0)
+    x = torch.full((6, 3, 4, 4), 100.0)
+    x[:, 0, 0, 0], x[:, 1, 0, 0] = 140.0, 80.0  # one coloured pixel, far from 0 and 255
+    y = rotate_hue(x, g, 40.0, frac=1.0)
+    assert y.dtype == torch.float32
+    assert torch.allclose(y[:, :, 1:, :], x[:, :, 1:, :], atol=1e-3)  # grey stays grey
+    assert torch.allclose(y.mean(dim=1), x.mean(dim=1), atol=1e-3)  # rotation about the grey axis keeps the mean
+    assert not torch.allclose(y[:, :, 0, 0], x[:, :, 0, 0], atol=1.0)  # the colour moved
+    assert torch.equal(rotate_hue(x, g, 40.0, frac=0.0), x)
+
+
+def test_verifier_export_carries_its_role_and_the_detector_uses_it(tmp_path: Path) -> None:
+    first, second = tmp_path / "first.onnx", tmp_path / "verifier.onnx"
+    export_onnx(_net(4), first, parts=True, history=[], args={}, name="first")
+    export_onnx(
+        _net(5), second, parts=True, history=[], args={}, name="second", feet_order="image", verifier_threshold=0.3
+    )
+    det = Detector(first, threshold=0.0, verifier=second)
+    assert det.verifier is not None and det.verifier.contract.proposal_threshold == pytest.approx(0.3)
+    assert det.verifier.contract.feet_order == "image" and det.name == "first+second"
+    img = (np.random.default_rng(2).random((150, 120, 3)) * 255).astype(np.uint8)
+    cand = det.candidates(img, with_windows=True, threshold=0.3)
+    got = det.verified(img)
+    assert cand.windows is not None
+    want, _ = det.verifier.score_windows(cand.windows)
+    np.testing.assert_allclose(np.sort(got.score), np.sort(want), atol=1e-6)
+
+
+def test_image_feet_order_puts_the_left_foot_on_the_left() -> None:
+    root = data.default_data_root()
+    if not (root / "market1501" / "keypoints-train.csv").exists():
+        pytest.skip("needs the shared Market-1501 data")
+    crops = data.load_market(root, "val", feet_order="image")[:200]
+    assert crops and all(c.left_foot[0] <= c.right_foot[0] for c in crops)

@@ -59,10 +59,10 @@ def rotate_hue(x: torch.Tensor, g: torch.Generator, max_deg: float, frac: float 
     ang = torch.empty(n).uniform_(-max_deg, max_deg, generator=g) * (torch.rand(n, generator=g) < frac)
     a = torch.deg2rad(ang)
     c, s = torch.cos(a), torch.sin(a)
-    k = 1.0 / np.sqrt(3.0)
+    k = float(1.0 / np.sqrt(3.0))
     # Rodrigues' rotation about the unit grey axis (1,1,1)/sqrt(3): R = cI + s[k]x + (1-c)kk^T.
     eye = torch.eye(3).expand(n, 3, 3)
-    cross = torch.tensor([[0.0, -k, k], [k, 0.0, -k], [-k, k, 0.0]]).expand(n, 3, 3)
+    cross = torch.tensor([[0.0, -k, k], [k, 0.0, -k], [-k, k, 0.0]], dtype=torch.float32).expand(n, 3, 3)
     outer = torch.full((3, 3), k * k).expand(n, 3, 3)
     r = c[:, None, None] * eye + s[:, None, None] * cross + (1 - c)[:, None, None] * outer
     return torch.einsum("nij,njhw->nihw", r, x).clamp_(0, 255)
