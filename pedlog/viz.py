@@ -58,6 +58,38 @@ class _Series:
     time: list[int] = field(default_factory=list)
     values: list[float] = field(default_factory=list)
 
+    def indexes(self) -> list[object]:
+        """Return the three timelines of the buffered rows as rerun time columns."""
+        return [
+            rr.TimeColumn("log_time", timestamp=np.array(self.log_time, dtype="datetime64[ns]")),
+            rr.TimeColumn("frame", sequence=np.array(self.frame, dtype=np.int64)),
+            rr.TimeColumn("time", timestamp=np.array(self.time, dtype="datetime64[ns]")),
+        ]
+
+    def add_time(self, frame: Frame, time_ns: int) -> None:
+        """Append one row's times."""
+        self.log_time.append(int(frame.log_time))
+        self.frame.append(int(frame.index))
+        self.time.append(int(time_ns))
+
+
+@dataclass
+class _FrameRows(_Series):
+    """Buffered per-frame rows of one camera: encoded images, and boxes + keypoints (any number per row).
+
+    Sent with one send_columns call per entity per flush: building rerun's arrow batches a frame at a time was most
+    of what saving an .rrd cost (about 4 ms a frame at 1280x720 against about 1 ms in columns).
+    """
+
+    blobs: list[bytes] = field(default_factory=list)
+    media: list[str] = field(default_factory=list)
+    image_rows: _Series = field(default_factory=_Series)
+    counts: list[int] = field(default_factory=list)
+    xyxy: list[np.ndarray] = field(default_factory=list)
+    colors: list[np.ndarray] = field(default_factory=list)
+    labels: list[str] = field(default_factory=list)
+    parts: list[np.ndarray] = field(default_factory=list)
+
 
 class RerunSink:
     """Log camera frames, pedestrians (boxes, head/feet keypoints) and per-track range and TTC series to rerun.
@@ -110,6 +142,7 @@ class RerunSink:
         self._images_seen: dict[str, int] = {}
         self._context_key: dict[str, tuple] = {}  # per camera: the (track, colour) slots of the last context logged
         self._series: dict[str, _Series] = {}
+        self._rows: dict[str, _FrameRows] = {}  # per camera: frames buffered until the next flush
         self._styled: set[str] = set()
         self._frames_since_flush = 0
         self._closed = False
@@ -252,31 +285,39 @@ class RerunSink:
         self._rec.send_blueprint(rrb.Blueprint(layout, collapse_panels=False))
 
     def log_frame(self, frame: Frame, dets: Detections, time_ns: int) -> None:
-        """Log one processed frame: its image (every `thin`th), boxes, keypoints and range samples per track."""
-        cam = self._camera(frame)
-        rec = self._rec
-        rec.set_time("log_time", timestamp=np.datetime64(int(frame.log_time), "ns"))
-        rec.set_time("frame", sequence=int(frame.index))
-        rec.set_time("time", timestamp=np.datetime64(int(time_ns), "ns"))
+        """Log one processed frame: its image (every `thin`th), boxes, keypoints and range samples per track.
 
+        Encoded images, boxes and keypoints are buffered and sent in columns every `flush_every` frames (and at
+        close); raw images and annotation contexts are logged at once.
+        """
+        cam = self._camera(frame)
+        rows = self._rows.setdefault(cam, _FrameRows())
         seen = self._images_seen.get(cam, 0)
         self._images_seen[cam] = seen + 1
         if seen % self.thin == 0:
             if frame.compressed is not None:
                 # Passed through undecoded: the viewer decodes JPEG / PNG itself, and the .rrd stays small.
-                media = "image/png" if frame.compressed[:4] == b"\x89PNG" else "image/jpeg"
-                rec.log(f"{cam}/image", rr.EncodedImage(contents=frame.compressed, media_type=media))
+                rows.blobs.append(frame.compressed)
+                rows.media.append("image/png" if frame.compressed[:4] == b"\x89PNG" else "image/jpeg")
+                rows.image_rows.add_time(frame, time_ns)
             else:
-                rec.log(f"{cam}/image", rr.Image(frame.image, color_model="RGB"))
+                self._set_time(frame, time_ns)
+                self._rec.log(f"{cam}/image", rr.Image(frame.image, color_model="RGB"))
 
-        rec.log(f"{cam}/pedestrians", *self._pedestrians(cam, dets))
+        self._buffer_pedestrians(cam, rows, frame, dets, time_ns)
         self._buffer_series(cam, frame, dets, time_ns)
         self._frames_since_flush += 1
         if self._frames_since_flush >= self.flush_every:
             self.flush()
 
-    def _pedestrians(self, cam: str, dets: Detections) -> tuple[object, ...]:
-        """Return boxes, keypoints and, when it changed, the annotation context of one frame, for one entity."""
+    def _set_time(self, frame: Frame, time_ns: int) -> None:
+        rec = self._rec
+        rec.set_time("log_time", timestamp=np.datetime64(int(frame.log_time), "ns"))
+        rec.set_time("frame", sequence=int(frame.index))
+        rec.set_time("time", timestamp=np.datetime64(int(time_ns), "ns"))
+
+    def _buffer_pedestrians(self, cam: str, rows: _FrameRows, frame: Frame, dets: Detections, time_ns: int) -> None:
+        """Buffer one frame's boxes and keypoints; log the annotation context now when the frame's tracks changed."""
         n = len(dets)
         if n and dets.track_id is not None:
             # Tracked pedestrians first, by id: the same tracks then keep the same slots, and the context its key.
@@ -293,15 +334,13 @@ class RerunSink:
                     break
             ranges.append(None if math.isnan(r) else r)
         colors = np.array([_rgb8(tids[i], conf[i]) for i in range(n)], dtype=np.uint8).reshape(n, 3)
-        # rerun joins keypoints per (entity, class id), so each pedestrian of this frame gets its own class id; the
-        # context gives that class the track's colour and the head-to-feet connections. The context is latest-at in
-        # the viewer: it is logged only when the slots' tracks or colours change. Tracks persist, so most frames reuse
-        # the last one; building it every frame was most of the cost of logging a frame.
-        slots = np.arange(n, dtype=np.uint16)
+        # rerun joins keypoints per (entity, class id), so each pedestrian of this frame gets its own class id (its
+        # slot); the context gives that class the track's colour and the head-to-feet connections. The context is
+        # latest-at in the viewer: it is logged only when the slots' tracks or colours change.
         key = tuple((tids[i], tuple(int(c) for c in colors[i])) for i in range(n))
-        context = None
         if key != self._context_key.get(cam):
             self._context_key[cam] = key
+            self._set_time(frame, time_ns)
             context = rr.AnnotationContext(
                 [
                     rr.ClassDescription(
@@ -312,21 +351,43 @@ class RerunSink:
                     for i in range(n)
                 ]
             )
-        boxes = rr.Boxes2D(
-            array=dets.xyxy,
-            array_format=rr.Box2DFormat.XYXY,
-            colors=colors,
-            labels=[label(tids[i], ranges[i]) for i in range(n)],
-            class_ids=slots,
-        )
-        points = rr.Points2D(
-            dets.parts.reshape(n * 3, 2),
-            colors=np.repeat(colors, 3, axis=0),
-            radii=3.0,
-            class_ids=np.repeat(slots, 3),
-            keypoint_ids=np.tile(np.arange(3, dtype=np.uint16), n),
-        )
-        return (boxes, points) if context is None else (boxes, points, context)
+            self._rec.log(f"{cam}/pedestrians", context)
+        rows.add_time(frame, time_ns)
+        rows.counts.append(n)
+        rows.xyxy.append(np.asarray(dets.xyxy, np.float32).reshape(n, 4))
+        rows.colors.append(colors)
+        rows.labels.extend(label(tids[i], ranges[i]) for i in range(n))
+        rows.parts.append(np.asarray(dets.parts, np.float32).reshape(n * 3, 2))
+
+    def _send_rows(self, cam: str, rows: _FrameRows) -> None:
+        """Send a camera's buffered images and pedestrians in columns (one call per entity)."""
+        if rows.blobs:
+            self._rec.send_columns(
+                f"{cam}/image",
+                indexes=rows.image_rows.indexes(),
+                columns=rr.EncodedImage.columns(blob=rows.blobs, media_type=rows.media),
+            )
+        if rows.counts:
+            counts = np.array(rows.counts, dtype=np.int64)
+            xyxy = np.concatenate(rows.xyxy)
+            colors = np.concatenate(rows.colors)
+            slots = np.concatenate([np.arange(k, dtype=np.uint16) for k in rows.counts])
+            boxes = rr.Boxes2D.columns(
+                centers=(xyxy[:, :2] + xyxy[:, 2:]) / 2,
+                half_sizes=(xyxy[:, 2:] - xyxy[:, :2]) / 2,
+                colors=colors,
+                labels=rows.labels,
+                class_ids=slots,
+            ).partition(counts)
+            points = rr.Points2D.columns(
+                positions=np.concatenate(rows.parts),
+                colors=np.repeat(colors, 3, axis=0),
+                radii=np.full(3 * len(slots), 3.0, np.float32),
+                class_ids=np.repeat(slots, 3),
+                keypoint_ids=np.tile(np.arange(3, dtype=np.uint16), len(slots)),
+            ).partition(3 * counts)
+            self._rec.send_columns(f"{cam}/pedestrians", indexes=rows.indexes(), columns=[*boxes, *points])
+        self._rows[cam] = _FrameRows()
 
     def _buffer_series(self, cam: str, frame: Frame, dets: Detections, time_ns: int) -> None:
         if dets.track_id is None:
@@ -351,9 +412,7 @@ class RerunSink:
                 if path not in self._styled:
                     self._style(path, tid, confirmed)
                 s = self._series.setdefault(path, _Series())
-                s.log_time.append(int(frame.log_time))
-                s.frame.append(int(frame.index))
-                s.time.append(int(time_ns))
+                s.add_time(frame, time_ns)
                 s.values.append(value)
 
     def _style(self, path: str, tid: int, confirmed: bool) -> None:
@@ -370,18 +429,14 @@ class RerunSink:
         self._rec.log(path, style, static=True)
 
     def flush(self) -> None:
-        """Send the buffered range samples (one send_columns call per series) and flush the stream."""
+        """Send the buffered frames and range samples (one send_columns call per entity) and flush the stream."""
+        for cam, rows in list(self._rows.items()):
+            self._send_rows(cam, rows)
         for path, s in self._series.items():
             if not s.values:
                 continue
             self._rec.send_columns(
-                path,
-                indexes=[
-                    rr.TimeColumn("log_time", timestamp=np.array(s.log_time, dtype="datetime64[ns]")),
-                    rr.TimeColumn("frame", sequence=np.array(s.frame, dtype=np.int64)),
-                    rr.TimeColumn("time", timestamp=np.array(s.time, dtype="datetime64[ns]")),
-                ],
-                columns=rr.Scalars.columns(scalars=np.array(s.values, dtype=np.float64)),
+                path, indexes=s.indexes(), columns=rr.Scalars.columns(scalars=np.array(s.values, dtype=np.float64))
             )
             self._series[path] = _Series()
         self._frames_since_flush = 0

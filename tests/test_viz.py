@@ -84,7 +84,9 @@ def test_saved_rrd_verifies_and_holds_the_entities(tmp_path: Path) -> None:
     assert sum(rows for rows, _, _ in images) == 3  # thin=2: frames 0, 2, 4
     assert all("EncodedImage:blob" in cols and "EncodedImage:media_type" in cols for _, _, cols in images)
     peds = [c for c in listed if c[1] == f"{cam}/pedestrians"]
-    assert sum(rows for rows, _, _ in peds) == 5  # detections every frame, also the empty ones
+    # Boxes and keypoints every frame, also the empty ones (sent in columns); contexts in rows of their own.
+    assert sum(rows for rows, _, cols in peds if "Boxes2D:half_sizes" in cols) == 5
+    assert all("Points2D:positions" in cols for _, _, cols in peds if "Boxes2D:half_sizes" in cols)
     cols = " ".join(c for _, _, c in peds)
     for needed in ("Boxes2D:labels", "Points2D:keypoint_ids", "Points2D:class_ids", "AnnotationContext:context"):
         assert needed in cols
