@@ -69,6 +69,8 @@ DEFAULT_VERIFIER_NAME = "pedlog-verifier.onnx"
 BOX_ASPECT = 0.41  # width / height of a pedestrian box, as in the Caltech protocol (Dollar et al.)
 # The nominal pedestrian's head point and ankles sit 3/52 of its height inside the box (rows 13 and 59 of 10..62).
 PART_INSET = 3.0 / 52.0
+# Box heights, relative to a detection's, that Detector.refine scores around it (the pyramid's step is 1.25).
+REFINE_SCALES = (0.85, 0.92, 1.0, 1.08, 1.17, 1.27)
 _REQUIRED_META = ("window_h", "window_w", "stride", "person_top", "person_bottom", "center_x")
 
 FeetRows = Callable[[float], tuple[float, float]]
@@ -303,6 +305,7 @@ class Detector:
         nms_iou: float = 0.4,
         nms_contained: float | None = 0.65,
         verifier: Path | str | None = "auto",
+        refine_steps: int = 1,
     ) -> None:
         """Load a model (default: the shipped one) and, with `verifier`, a second stage that rescores its proposals.
 
@@ -323,6 +326,7 @@ class Detector:
         self.scale_step = float(scale_step)
         self.nms_iou = float(nms_iou)
         self.nms_contained = None if nms_contained is None else float(nms_contained)
+        self.refine_steps = int(refine_steps)
         self._session = self._open(self.path, threads)
         self._contract = _read_contract(self.path, self._session.get_modelmeta().custom_metadata_map)
         self._check_shapes()
@@ -629,7 +633,89 @@ class Detector:
         if len(cand.score) == 0:
             return Detections.empty()
         keep = nms(cand.xyxy, cand.score, self.nms_iou, self.nms_contained)
-        return Detections(cand.xyxy[keep], cand.score[keep], image_order_feet(cand.parts[keep]))
+        xyxy, score, parts = cand.xyxy[keep], cand.score[keep], cand.parts[keep]
+        if self.refine_steps > 0 and (self.verifier or self).contract.parts:
+            xyxy, parts = self.refine(image, xyxy, parts)
+            again = nms(xyxy, score, self.nms_iou, self.nms_contained)  # refined boxes of one person now coincide
+            xyxy, score, parts = xyxy[again], score[again], parts[again]
+        return Detections(xyxy, score, image_order_feet(parts))
+
+    def refine(
+        self, image: np.ndarray, xyxy: np.ndarray, parts: np.ndarray, steps: int | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Search scales around each detection for the window that scores highest; take that window's head and feet.
+
+        The winning window of a pedestrian is seldom the aligned one: the pyramid steps by 1.25 and the grid by 8 px,
+        and a window on a person up to a third larger than the nominal one still scores high. Its parts regression
+        barely responds to scale (it reports the nominal span of the window it sees), so such a detection's box is
+        10-25% short (KITTI, Penn-Fudan). The score does peak at the aligned window, so windows of REFINE_SCALES times
+        the box's height, kept on the same feet or the same centre, are scored and the best one's parts are taken.
+        The detection's score is kept (the decision is made); only its geometry changes. `steps` repeats the search
+        around the new box. Uses the verifier where there is one.
+        """
+        model = self.verifier or self
+        steps = self.refine_steps if steps is None else int(steps)
+        if len(xyxy) == 0 or steps <= 0:
+            return xyxy, parts
+        octaves = [image]
+        xyxy, parts = np.array(xyxy, np.float32), np.array(parts, np.float32)
+        n, k = len(xyxy), len(REFINE_SCALES)
+        for _ in range(steps):
+            h = xyxy[:, 3] - xyxy[:, 1]
+            cx = (xyxy[:, 0] + xyxy[:, 2]) / 2
+            cands = []
+            for anchor in ("feet", "centre"):
+                for f in REFINE_SCALES:
+                    nh = h * f
+                    bottom = xyxy[:, 3] if anchor == "feet" else (xyxy[:, 1] + xyxy[:, 3]) / 2 + nh / 2
+                    half = BOX_ASPECT * nh / 2
+                    cands.append(np.stack([cx - half, bottom - nh, cx + half, bottom], axis=1))
+            boxes = np.stack(cands, axis=1).reshape(-1, 4)  # (n * 2k, 4), detection-major
+            windows, maps = self._aligned_windows(octaves, boxes)
+            score, win_parts = model.score_windows(windows)
+            best = np.argmax(score.reshape(n, 2 * k), axis=1) + np.arange(n) * 2 * k
+            new = np.empty_like(parts)
+            for i, b in enumerate(best):  # window px -> image px: x = (u - ox) / sc
+                sc, ox, oy = maps[b]
+                new[i, :, 0] = (win_parts[b, :, 0] - ox) / sc
+                new[i, :, 1] = (win_parts[b, :, 1] - oy) / sc
+            fitted = boxes_from_parts(new)
+            ok = np.isfinite(fitted).all(axis=1) & (fitted[:, 3] > fitted[:, 1])
+            parts[ok], xyxy[ok] = new[ok], fitted[ok]
+        return xyxy, parts
+
+    def _aligned_windows(
+        self, octaves: list[np.ndarray], xyxy: np.ndarray
+    ) -> tuple[np.ndarray, list[tuple[float, float, float]]]:
+        """Cut the window that puts each box where the nominal pedestrian stands; also return each map (scale, ox, oy).
+
+        Image px map to window px as u = sc * x + ox, v = sc * y + oy, sc = person_height / box height, sampled
+        from the image halved by box filtering as often as keeps the rest of the scale in (0.5, 1], as the pyramid is.
+        """
+        c = self._contract
+        out = np.empty((len(xyxy), c.window_h, c.window_w, 3), np.uint8)
+        maps = []
+        for i, (x1, y1, x2, y2) in enumerate(np.asarray(xyxy, np.float64)):
+            sc = c.person_height / max(y2 - y1, 1.0)
+            k = 0
+            while sc * 2 ** (k + 1) <= 1.0 and min(octaves[-1].shape[:2]) >= 4 and k < 8:
+                k += 1
+                if len(octaves) <= k:
+                    src = octaves[-1]
+                    h2, w2 = src.shape[0] // 2, src.shape[1] // 2
+                    octaves.append(cv2.resize(src[: 2 * h2, : 2 * w2], (w2, h2), interpolation=cv2.INTER_AREA))
+            sk = sc * 2**k  # scale from the k-times-halved image, whose pixel centres sit at (x + 0.5) / 2^k - 0.5
+            cx = (x1 + x2) / 2
+            ox = c.center_x - sc * cx
+            oy = c.person_top - sc * y1
+            # u = sc * x + ox with x = (xk + 0.5) * 2^k - 0.5  =>  u = sk * xk + (sc * (2^k - 1) / 2 ... ) + ox
+            shift = sc * (2**k - 1) / 2.0
+            m = np.array([[sk, 0.0, ox + shift], [0.0, sk, oy + shift]])
+            out[i] = cv2.warpAffine(
+                octaves[k], m, (c.window_w, c.window_h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE
+            )
+            maps.append((sc, ox, oy))
+        return out, maps
 
     def verified(self, image: np.ndarray, feet_rows: FeetRows | None = None) -> Candidates:
         """Return the first stage's proposals rescored by the verifier, those at or above threshold, before NMS."""

@@ -328,3 +328,18 @@ def test_a_verifier_needs_a_numeric_proposal_threshold(tmp_path: Path, model: Pa
 
 def test_custom_model_gets_no_shipped_verifier_by_default(model: Path) -> None:
     assert Detector(model, threads=1).verifier is None
+
+
+def test_refine_moves_a_short_box_to_the_scale_that_scores_best(model: Path) -> None:
+    # The toy model's score peaks when the bar fills the nominal pedestrian's box; its parts are always nominal, as
+    # a regression that ignores scale would report them.
+    img = scene([(150, 60, 130)])
+    d = Detector(model, threads=1, verifier=None)
+    short = np.array([[150 - 0.41 * 110 / 2, 80, 150 + 0.41 * 110 / 2, 190]], np.float32)  # same feet, 110 px tall
+    parts = np.array([[[150, 86], [150, 184], [150, 184]]], np.float32)
+    boxes, new_parts = d.refine(img, short, parts)
+    h = boxes[0, 3] - boxes[0, 1]
+    assert abs(h - 130) < abs(110 - 130) / 2
+    assert new_parts.shape == (1, 3, 2) and new_parts[0, 0, 1] < parts[0, 0, 1]  # the head moved up
+    same, _ = d.refine(img, short, parts, steps=0)
+    np.testing.assert_array_equal(same, short)

@@ -139,3 +139,19 @@ def test_image_feet_order_puts_the_left_foot_on_the_left() -> None:
         pytest.skip("needs the shared Market-1501 data")
     crops = data.load_market(root, "val", feet_order="image")[:200]
     assert crops and all(c.left_foot[0] <= c.right_foot[0] for c in crops)
+
+
+def test_regression_only_windows_carry_parts_but_no_class() -> None:
+    rng = np.random.default_rng(0)
+    img = np.zeros((128, 64, 3), np.uint8)
+    img[20:120, 20:44] = 200
+    crop = data.PartCrop(img, np.array([32.0, 22.0]), np.array([28.0, 115.0]), np.array([36.0, 115.0]))
+    bg = data.NegativeFrame(np.full((200, 200, 3), 60, np.uint8), None)
+    ws = data.regression_windows([crop], [bg], 200, rng)
+    assert ws.x.shape == (200, WIN_H, WIN_W, 3) and np.all(ws.y == data.IGNORE) and ws.has_parts.all()
+    span = ws.parts[:, 3] - ws.parts[:, 1]  # left ankle y - head y, window px
+    assert span.min() < 46 * 0.8 and span.max() > 46 * 1.25  # well beyond the positives' +-12%
+    logits = torch.zeros(4, 2)
+    y = torch.tensor([1, data.IGNORE, 0, data.IGNORE])
+    full = torch.nn.functional.cross_entropy(logits, y)
+    assert torch.isfinite(full)  # torch skips the ignored labels

@@ -308,6 +308,38 @@ class WindowSet:
         )
 
 
+IGNORE = -100  # a window's class label that the classification loss skips (torch's default ignore_index)
+
+
+def regression_windows(
+    market: list[PartCrop],
+    negatives: list[NegativeFrame],
+    n: int,
+    rng: np.random.Generator,
+    max_log_scale: float = 0.35,
+    max_shift: float = 10.0,
+) -> WindowSet:
+    """Draw Market pedestrians placed anywhere within +-max_log_scale and +-max_shift px: parts targets, no class.
+
+    The positives' jitter (+-12%, +-4.5 px) is what a window must hold to count as a pedestrian; trained on those
+    alone, the part regression reports about the nominal span of whatever window it sees, so a detection won by a
+    window on a person a quarter larger than nominal gets a box a quarter short. These windows teach the regression
+    to follow the person out to where the misaligned negatives begin, without saying what their class is.
+    """
+    xs, parts = [], []
+    for i in rng.integers(len(market), size=n):
+        placement = (rng.uniform(-max_log_scale, max_log_scale), rng.uniform(-max_shift, max_shift, 2))
+        w, pts = market_positive(market[i], random_background(negatives, rng), rng, Jitter(), placement)
+        xs.append(w)
+        parts.append(pts)
+    if not xs:
+        return WindowSet(
+            np.zeros((0, WIN_H, WIN_W, 3), np.uint8), np.zeros(0, np.int64), np.zeros((0, 6), np.float32),
+            np.zeros(0, bool),
+        )
+    return WindowSet(np.stack(xs), np.full(n, IGNORE, np.int64), np.stack(parts), np.ones(n, bool))
+
+
 def flip(ws: WindowSet, which: np.ndarray) -> None:
     """Mirror the chosen windows in place, swapping the left and right foot."""
     ws.x[which] = ws.x[which][:, :, ::-1]

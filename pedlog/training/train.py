@@ -207,6 +207,8 @@ def main(argv: list[str] | None = None) -> None:
                     help="train a verifier: the hard negatives are what this first-stage ONNX model proposes")
     ap.add_argument("--proposal-threshold", type=float, default=0.3)
     ap.add_argument("--hue", type=float, default=0.0, help="rotate the hue of half the windows by up to this (deg)")
+    ap.add_argument("--reg-only", type=int, default=0,
+                    help="Market windows per epoch placed within +-35%% scale / +-10 px with part targets only (no class)")
     ap.add_argument("--feet-order", choices=("anatomical", "image"), default="anatomical",
                     help="image: the left-foot target is the foot on the image's left (unambiguous from behind)")
     ap.add_argument("--seed", type=int, default=1501)
@@ -240,7 +242,10 @@ def main(argv: list[str] | None = None) -> None:
 
     net = PedNet(width=args.width)
     opt = torch.optim.AdamW(net.parameters(), lr=args.lr, weight_decay=1e-4)
-    steps_per_epoch = (args.market + args.inria + args.neg + args.hard_max) // args.batch
+    # The one-cycle schedule must end with the last batch. Self-mining fills its pool towards --hard-max; a verifier's
+    # pool of proposals is fixed (and counted as it is).
+    pool = len(hard) if args.proposals is not None else args.hard_max
+    steps_per_epoch = (args.market + args.inria + args.neg + pool + args.reg_only) // args.batch
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=args.lr, total_steps=args.epochs * steps_per_epoch + 10)
     reg_w = 0.0 if args.no_parts else args.reg_weight
     history = []
@@ -254,6 +259,10 @@ def main(argv: list[str] | None = None) -> None:
         ws = data.make_windows(
             market, inria, negs, args.market, args.inria, args.neg, rng, hard=hard, n_misaligned=args.misaligned
         )
+        if args.reg_only > 0:
+            extra = data.regression_windows(market, negs, args.reg_only, rng)
+            data.flip(extra, rng.random(len(extra.y)) < 0.5)
+            ws = data.WindowSet.concat([ws, extra])
         blur_some(ws, rng)
         tgen = time.time() - te
         net.train()
@@ -268,7 +277,9 @@ def main(argv: list[str] | None = None) -> None:
                 x = rotate_hue(x, g, args.hue)
             y = torch.from_numpy(ws.y[idx])
             logits, reg = net(x)
-            loss_cls = F.cross_entropy(logits[:, :, 0, 0], y)
+            labelled = y != data.IGNORE
+            # Regression-only windows (--reg-only) carry no class: the classification loss skips them.
+            loss_cls = F.cross_entropy(logits[:, :, 0, 0], y) if bool(labelled.any()) else torch.zeros(())
             has = torch.from_numpy(ws.has_parts[idx])
             if has.any():
                 loss_reg = F.mse_loss(reg[has, :, 0, 0], norm_parts(ws.parts[idx][has.numpy()]))
