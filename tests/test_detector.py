@@ -343,3 +343,16 @@ def test_refine_moves_a_short_box_to_the_scale_that_scores_best(model: Path) -> 
     assert new_parts.shape == (1, 3, 2) and new_parts[0, 0, 1] < parts[0, 0, 1]  # the head moved up
     same, _ = d.refine(img, short, parts, steps=0)
     np.testing.assert_array_equal(same, short)
+
+
+def test_threshold_defaults_to_the_models_operating_point(tmp_path: Path, model: Path) -> None:
+    assert Detector(model, threads=1).threshold == pytest.approx(0.5)  # no operating point recorded
+    path = build_test_model(tmp_path / "op.onnx", meta=dict(META, **{"pedlog.operating_threshold": "0.93"}))
+    assert Detector(path, threads=1).threshold == pytest.approx(0.93)
+    assert Detector(path, threshold=0.2, threads=1).threshold == pytest.approx(0.2)
+    vmeta = dict(META, **{"pedlog.role": "verifier", "pedlog.proposal_threshold": "0.3", "pedlog.operating_threshold": "0.97"})
+    vpath = build_test_model(tmp_path / "v.onnx", meta=vmeta)
+    assert Detector(path, threads=1, verifier=vpath).threshold == pytest.approx(0.97)  # the final stage's
+    bad = build_test_model(tmp_path / "bad.onnx", meta=dict(META, **{"pedlog.operating_threshold": "1.5"}))
+    with pytest.raises(ModelError, match=r"operating_threshold='1.5' must lie in \[0, 1\]"):
+        Detector(bad)

@@ -29,6 +29,17 @@ def fit_temperature(logits: np.ndarray, y: np.ndarray) -> float:
     return best_t
 
 
+OPERATING_FPPW = 3e-4  # the validation false-positive rate per window the default threshold is chosen at
+
+
+def operating_threshold(logits: np.ndarray, y: np.ndarray, temperature: float, fppw: float = OPERATING_FPPW) -> float:
+    """Return the temperature-scaled score that lets `fppw` of the validation negatives through."""
+    z = logits / temperature
+    score = 1.0 / (1.0 + np.exp(-(z[:, 1] - z[:, 0])))
+    neg = np.sort(score[y == 0])[::-1]
+    return float(neg[min(int(fppw * len(neg)), len(neg) - 1)]) if len(neg) else 0.5
+
+
 def export_onnx(
     net: PedNet,
     out: Path,
@@ -39,10 +50,12 @@ def export_onnx(
     name: str | None = None,
     feet_order: str = "anatomical",
     verifier_threshold: float | None = None,
+    operating: float | None = None,
 ) -> None:
     """Write `out` (ONNX, opset 17, dynamic N/H/W) and fail if onnxruntime disagrees with torch.
 
     `verifier_threshold`: the model is a second stage trained on first-stage proposals at or above this score.
+    `operating`: the score threshold pedlog uses when none is given (pedlog.operating_threshold).
     """
     net.eval()
     reference = ExportNet(net, temperature).eval()
@@ -76,6 +89,8 @@ def export_onnx(
         "pedlog.name": name or out.stem,
         "pedlog.training": json.dumps({"args": {k: str(v) for k, v in args.items()}, "last": history[-1] if history else {}}),
     }
+    if operating is not None:
+        meta["pedlog.operating_threshold"] = f"{operating:.6f}"
     if verifier_threshold is not None:
         meta["pedlog.role"] = "verifier"
         meta["pedlog.proposal_threshold"] = f"{verifier_threshold:g}"
@@ -128,27 +143,38 @@ def main(argv: list[str] | None = None) -> None:
     net = PedNet(width=ck["width"])
     net.load_state_dict(ck["state"])
     net.eval()
+    order = ck["args"].get("feet_order", "anatomical")
     val = data.make_windows(
-        data.load_market(a.data, "val"), data.load_inria(a.data, "val"), data.load_negatives(a.data, "val"),
+        data.load_market(a.data, "val", feet_order=order), data.load_inria(a.data, "val"), data.load_negatives(a.data, "val"),
         3000, 1000, 30000, np.random.default_rng(7), n_misaligned=5000,
     )
+    proposals = ck["args"].get("proposals", "None")
+    verifier_threshold = None if proposals == "None" else float(ck["args"]["proposal_threshold"])
+    if verifier_threshold is not None:
+        # A verifier is validated on what it will see: the first stage's proposals on the validation frames too.
+        from pedlog.training.train import mine_proposals
+
+        vhard = mine_proposals(Path(proposals), data.load_negatives(a.data, "val"), verifier_threshold,
+                               (1.0, 0.8, 1.25, 1.6), 20000)
+        k = len(vhard)
+        val = data.WindowSet.concat(
+            [val, data.WindowSet(vhard, np.zeros(k, np.int64), np.zeros((k, 6), np.float32), np.zeros(k, bool))]
+        )
     logits = predict_logits(net, val.x)
     t = fit_temperature(logits, val.y)
     print(f"temperature fitted on {len(val.y)} validation windows: {t:.3f}", flush=True)
-    # An operating point chosen on validation windows, not on the frames the evaluation commands score.
+    # Operating points chosen on validation windows, not on the frames the evaluation commands score.
     z = logits / t
     score = 1.0 / (1.0 + np.exp(-(z[:, 1] - z[:, 0])))
-    for fppw in (1e-3, 1e-4):
-        neg = np.sort(score[val.y == 0])[::-1]
-        thr = float(neg[int(fppw * len(neg))])
+    for fppw in (1e-3, OPERATING_FPPW, 1e-4):
+        thr = operating_threshold(logits, val.y, t, fppw)
         print(f"validation: score {thr:.4f} lets {fppw:g} of negative windows through, "
               f"missing {np.mean(score[val.y == 1] <= thr):.3f} of positives", flush=True)
     no_parts = str(ck["args"].get("no_parts", False)) == "True"
-    proposals = ck["args"].get("proposals", "None")
     export_onnx(
         net, a.out, parts=not no_parts, history=ck["history"], args=ck["args"], temperature=t, name=a.name,
-        feet_order=ck["args"].get("feet_order", "anatomical"),
-        verifier_threshold=None if proposals == "None" else float(ck["args"]["proposal_threshold"]),
+        feet_order=order, verifier_threshold=verifier_threshold,
+        operating=operating_threshold(logits, val.y, t),
     )
 
 

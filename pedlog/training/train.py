@@ -29,7 +29,7 @@ import torch
 import torch.nn.functional as F
 
 from pedlog.training import data
-from pedlog.training.export import export_onnx, fit_temperature
+from pedlog.training.export import export_onnx, fit_temperature, operating_threshold
 from pedlog.training.model import PedNet
 from pedlog.training.window import STRIDE, WIN_H, WIN_W
 
@@ -315,11 +315,13 @@ def main(argv: list[str] | None = None) -> None:
         ckpt.parent.mkdir(parents=True, exist_ok=True)
         torch.save({"state": net.state_dict(), "width": args.width, "history": history, "args": {k: str(v) for k, v in vars(args).items()}}, ckpt)
     net.eval()
-    temperature = fit_temperature(predict_logits(net, val.x), val.y)
+    val_logits = predict_logits(net, val.x)
+    temperature = fit_temperature(val_logits, val.y)
     print(f"score temperature fitted on the validation windows: {temperature:.3f}", flush=True)
     export_onnx(
         net, args.out, parts=not args.no_parts, history=history, args=vars(args), temperature=temperature,
         feet_order=order, verifier_threshold=args.proposal_threshold if args.proposals is not None else None,
+        operating=operating_threshold(val_logits, val.y, temperature),
     )
     print(f"exported {args.out} after {time.time() - t0:.0f}s", flush=True)
 
