@@ -6,17 +6,28 @@ finished without error, so a crash, Ctrl-C or full disk never leaves a half-writ
 
 from __future__ import annotations
 
+import io
 import os
 import struct
+import zlib
 from pathlib import Path
 from types import TracebackType
 from typing import IO
 
 from mcap.opcode import Opcode
-from mcap.records import Attachment, Channel, Message, MessageIndex, Schema
+from mcap.records import Attachment, Channel, ChunkIndex, Message, MessageIndex, Schema
 from mcap.writer import CompressionType, IndexType, Writer
 
 from pedlog.errors import OutputError
+
+try:  # the compressors mcap's writer uses; it imports them the same way
+    import lz4.frame
+except ImportError:  # pragma: no cover - mcap then refuses lz4 itself
+    lz4 = None
+try:
+    import zstandard
+except ImportError:  # pragma: no cover
+    zstandard = None
 
 COMPRESSIONS = ("auto", "none", "lz4", "zstd")
 _COMPRESSION_TYPES = {"none": CompressionType.NONE, "lz4": CompressionType.LZ4, "zstd": CompressionType.ZSTD}
@@ -40,6 +51,7 @@ def resolve_compression(compression: str, image_payload: str | None) -> str:
 
 
 _MESSAGE_HEAD = struct.Struct("<BQHIQQ")  # opcode, record length, channel id, sequence, log time, publish time
+_CHUNK_HEAD = struct.Struct("<BQQQQI")  # opcode, record length, start time, end time, uncompressed size, its CRC
 
 
 class _FastWriter(Writer):
@@ -56,6 +68,78 @@ class _FastWriter(Writer):
         self._fast = all(
             hasattr(self, a) for a in ("_Writer__statistics", "_Writer__chunk_builder", "_Writer__chunk_size", "_Writer__finalize_chunk")
         )
+        self._fast_chunks = self._fast and all(
+            hasattr(self, a)
+            for a in (
+                "_Writer__stream", "_Writer__record_builder", "_Writer__compression", "_Writer__enable_crcs",
+                "_Writer__enable_data_crcs", "_Writer__index_types", "_Writer__chunk_indices", "_Writer__flush",
+            )
+        ) and not self._Writer__enable_data_crcs  # pedlog never asks for the data-section CRC
+
+    def _Writer__finalize_chunk(self) -> None:  # noqa: N802 - overrides mcap's name-mangled private method
+        """Write the open chunk straight from its buffer: the same records as mcap's, three fewer copies of the data.
+
+        mcap copies a chunk's bytes out of its buffer, into a record builder, out of that and into the file; for a log
+        of camera images that copying cost about as much as reading the log. Here the file gets the buffer's memory.
+        """
+        cb = self._Writer__chunk_builder
+        buf = getattr(getattr(cb, "record_writer", None), "_buffer", None)
+        if not self._fast_chunks or buf is None:
+            Writer._Writer__finalize_chunk(self)  # type: ignore[attr-defined]
+            return
+        if cb.num_messages == 0:
+            return
+        self._Writer__statistics.chunk_count += 1
+        usize = buf.tell()
+        view = buf.getbuffer()
+        try:
+            raw = view[:usize]
+            kind = self._Writer__compression
+            if kind == CompressionType.LZ4:
+                name, data = "lz4", lz4.frame.compress(raw)
+            elif kind == CompressionType.ZSTD:
+                name, data = "zstd", zstandard.compress(raw)
+            else:
+                name, data = "", raw
+            crc = zlib.crc32(raw) if self._Writer__enable_crcs else 0
+            self._Writer__flush()  # records queued outside the chunk go first
+            stream = self._Writer__stream
+            start = stream.tell()
+            cname = name.encode()
+            body_len = 8 + 8 + 8 + 4 + 4 + len(cname) + 8 + len(data)
+            head = _CHUNK_HEAD.pack(Opcode.CHUNK, body_len, cb.message_start_time, cb.message_end_time, usize, crc)
+            stream.write(head + struct.pack("<I", len(cname)) + cname + struct.pack("<Q", len(data)))
+            stream.write(data)
+            data_len = len(data)
+            raw.release()
+        finally:
+            view.release()  # before the buffer is dropped: a BytesIO with exported memory cannot be resized
+        index = ChunkIndex(
+            message_start_time=cb.message_start_time,
+            message_end_time=cb.message_end_time,
+            chunk_start_offset=start,
+            chunk_length=9 + body_len,
+            message_index_offsets={},
+            message_index_length=0,
+            compression=name,
+            compressed_size=data_len,
+            uncompressed_size=usize,
+        )
+        rb = self._Writer__record_builder
+        index_start = stream.tell()
+        if self._Writer__index_types & IndexType.MESSAGE:
+            for cid, mi in cb.message_indices.items():
+                index.message_index_offsets[cid] = index_start + rb.count
+                mi.write(rb)
+        index.message_index_length = rb.count
+        self._Writer__flush()
+        self._Writer__chunk_indices.append(index)
+        # ChunkBuilder.reset() would copy the whole buffer out once more (getvalue) only to drop it.
+        cb.message_end_time = 0
+        cb.message_indices.clear()
+        cb.message_start_time = 0
+        cb.record_writer._buffer = io.BytesIO()
+        cb.num_messages = 0
 
     def add_message(self, channel_id: int, log_time: int, data: bytes, publish_time: int, sequence: int = 0) -> None:
         chunk = self._Writer__chunk_builder if self._fast else None
