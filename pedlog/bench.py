@@ -128,7 +128,11 @@ def bench_size(tmp: Path, size: str, n: int, frames: list[np.ndarray], long_fact
         "size": size,
         "frames": plain["frames"],
         "fps": plain["frames"] / plain["seconds"],
-        "ms_per_frame": {k: 1000 * v / plain["frames"] for k, v in sorted(plain["stages"].items())},
+        # Stages of the plain run, and the rerun stage of the run that saved an .rrd.
+        "ms_per_frame": {
+            **{k: 1000 * v / plain["frames"] for k, v in sorted(plain["stages"].items())},
+            "rerun": 1000 * rrd["stages"].get("rerun", 0.0) / max(rrd["frames"], 1),
+        },
         "end_to_end_over_decode_floor": plain["seconds"] / floor,
         "decode_floor_fps": plain["frames"] / floor,
         "rrd_extra_cost": rrd["seconds"] / plain["seconds"] - 1.0,

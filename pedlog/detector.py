@@ -42,7 +42,10 @@ leaves that side unconstrained. The bands are cached per constraint (equal ``fun
 arguments count as one) and image size, so the constraint is evaluated once per camera, not once per frame.
 Windows above ``threshold`` are decoded: the parts to image pixels, the box from the parts (top = head_y - 3/46 span,
 bottom = ankle_y + 3/46 span, width 0.41 x height; for detection-only models the window's nominal box), then greedy
-NMS at ``nms_iou``, which also drops detections mostly (``nms_contained``) inside a better one.
+NMS at ``nms_iou``, which also drops detections mostly (``nms_contained``) inside a better one. With a verifier, the
+windows above its proposal threshold are rescored (and their parts regressed) by it before NMS. Each kept detection is
+then refined (``refine_steps``): windows at six scales around it are scored and the best one's head and feet taken,
+and a second NMS merges detections that now coincide.
 
 Sessions run sequentially with ``threads`` intra-op threads (default: all cores) and without busy-waiting.
 """
@@ -634,7 +637,7 @@ class Detector:
             return Detections.empty()
         keep = nms(cand.xyxy, cand.score, self.nms_iou, self.nms_contained)
         xyxy, score, parts = cand.xyxy[keep], cand.score[keep], cand.parts[keep]
-        if self.refine_steps > 0 and (self.verifier or self).contract.parts:
+        if self.refine_steps > 0:
             xyxy, parts = self.refine(image, xyxy, parts)
             again = nms(xyxy, score, self.nms_iou, self.nms_contained)  # refined boxes of one person now coincide
             xyxy, score, parts = xyxy[again], score[again], parts[again]
@@ -651,7 +654,8 @@ class Detector:
         10-25% short (KITTI, Penn-Fudan). The score does peak at the aligned window, so windows of REFINE_SCALES times
         the box's height, kept on the same feet or the same centre, are scored and the best one's parts are taken.
         The detection's score is kept (the decision is made); only its geometry changes. `steps` repeats the search
-        around the new box. Uses the verifier where there is one.
+        around the new box. Uses the verifier where there is one; a detection-only model's chosen window gives its
+        nominal head and feet.
         """
         model = self.verifier or self
         steps = self.refine_steps if steps is None else int(steps)
@@ -673,6 +677,8 @@ class Detector:
             boxes = np.stack(cands, axis=1).reshape(-1, 4)  # (n * 2k, 4), detection-major
             windows, maps = self._aligned_windows(octaves, boxes)
             score, win_parts = model.score_windows(windows)
+            if not model.contract.parts:  # a detection-only model: the chosen window's nominal head and feet
+                win_parts = np.broadcast_to(self._contract.nominal_parts, win_parts.shape)
             best = np.argmax(score.reshape(n, 2 * k), axis=1) + np.arange(n) * 2 * k
             new = np.empty_like(parts)
             for i, b in enumerate(best):  # window px -> image px: x = (u - ox) / sc
