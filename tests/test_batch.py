@@ -154,7 +154,7 @@ def test_local_engine_two_jobs_failure_isolated_rerun_skips_force_redoes(logs: P
     assert "broken.mcap: not an MCAP file" in by["broken.mcap"].reason and "\n" not in by["broken.mcap"].reason
     for name in ("drive_01", "drive_02", "drive_03"):
         r = by[f"{name}.mcap"]
-        assert r.status == "done" and r.frames == N_FRAMES and r.seconds > 0
+        assert r.status == "done" and r.frames == N_FRAMES and r.seconds > 0, r.reason
         assert r.output == str(out / f"{name}.annotated.mcap")
         assert batch.output_complete(out / f"{name}.annotated.mcap")
     assert not (out / "broken.annotated.mcap").exists()
@@ -179,7 +179,7 @@ def test_local_engine_two_jobs_failure_isolated_rerun_skips_force_redoes(logs: P
 
     # --force redoes every log.
     forced = _by_name(batch.run_batch(_cfgs(logs, out, force=True), engine="local", jobs=2))
-    assert [forced[f"drive_0{k}.mcap"].status for k in (1, 2, 3)] == ["done"] * 3
+    assert [forced[f"drive_0{k}.mcap"].status for k in (1, 2, 3)] == ["done"] * 3, [r.reason for r in forced.values()]
     assert (out / "drive_01.annotated.mcap").stat().st_mtime_ns > mtime
 
 
@@ -202,7 +202,7 @@ def test_local_engine_pins_a_dying_worker_on_its_log(tmp_path: Path) -> None:
     )
     cfgs[1] = replace(cfgs[1], camera_file=_KillsWorker())
     by = _by_name(batch.run_batch(cfgs, engine="local", jobs=2))
-    assert by["good.mcap"].status == "done"
+    assert by["good.mcap"].status == "done", by["good.mcap"].reason
     assert by["dies.mcap"].status == "failed"
     assert by["dies.mcap"].reason.endswith(
         "its worker process died (crashed, or killed for lack of memory); the log was "
@@ -234,7 +234,9 @@ def test_ray_engine_runs_each_log_as_a_task_and_skips_on_rerun(local_ray, logs: 
     by = _by_name(results)
     assert by["dies.mcap"].status == "failed" and "its Ray task failed" in by["dies.mcap"].reason
     assert by["broken.mcap"].status == "failed" and "not an MCAP file" in by["broken.mcap"].reason
-    assert all(by[f"drive_0{k}.mcap"].status == "done" and by[f"drive_0{k}.mcap"].frames == N_FRAMES for k in (1, 2, 3))
+    assert all(by[f"drive_0{k}.mcap"].status == "done" and by[f"drive_0{k}.mcap"].frames == N_FRAMES for k in (1, 2, 3)), [
+        r.reason for r in by.values()
+    ]
     assert all(batch.output_complete(out / f"drive_0{k}.annotated.mcap") for k in (1, 2, 3))
     assert sorted(line.split()[0] for line in lines) == [f"[{k}/5]" for k in range(1, 6)]
     # The batch joined the running instance and left it running for its owner.
