@@ -21,8 +21,8 @@ from typing import TypeVar
 
 from pedlog import __version__, annotate, decode, geometry
 from pedlog.detector import Detector
-from pedlog.prefetch import Prefetcher
 from pedlog.errors import CalibrationError, DecodeError, InputError, UsageError
+from pedlog.prefetch import Prefetcher
 from pedlog.sink import OutputLog
 from pedlog.smoothing import RangeSmoother
 from pedlog.source import CameraChannel, LogSource
@@ -315,7 +315,7 @@ def run(cfg: RunConfig) -> RunSummary:
         inline_decoder = decode.MessageDecoder()  # the main thread's own: `decoder` may be busy on the worker
         copied = 0
         try:
-            with OutputLog(
+            with contextlib.ExitStack() as stack, OutputLog(
                 cfg.output, force=cfg.force, input_path=cfg.input, chunk_size=cfg.chunk_size,
                 compression=cfg.compression, image_payload=_payload_kind(cams), profile=src.profile,
             ) as out:
@@ -325,7 +325,9 @@ def run(cfg: RunConfig) -> RunSummary:
                 events_id = out.add_channel(
                     annotate.EVENTS_TOPIC, "json", annotate.EVENT, "jsonschema", annotate.load_schema(annotate.EVENT)
                 )
-                for schema, channel, message, decoded in _messages_with_frames(cfg, src, decoder, runs, clock):
+                # closing(): an error in this loop stops the read-ahead thread at once, not when garbage is collected.
+                stream = contextlib.closing(_messages_with_frames(cfg, src, decoder, runs, clock))
+                for schema, channel, message, decoded in stack.enter_context(stream):
                     with clock("write"):
                         out.copy_message(channel, message, schema)
                     copied += 1
