@@ -99,7 +99,7 @@ def _run_child(log: Path, out: Path, extra: list[str], **config: object) -> dict
         "s=run(RunConfig(input=Path(a['log']),output=Path(a['out']),force=True,"
         "rerun_save=Path(a['rrd']) if a.get('rrd') else None,max_frames=a.get('max_frames'),"
         "prefetch=a.get('prefetch',4),verifier=a.get('verifier','auto')));"
-        "print(json.dumps({'seconds':s.seconds,'frames':sum(s.frames.values()),'stages':s.stage_seconds,"
+        "print(json.dumps({'seconds':s.seconds,'loop':s.loop_seconds,'frames':sum(s.frames.values()),'stages':s.stage_seconds,"
         "'copied':s.messages_copied,'peak_rss_mb':resource.getrusage(resource.RUSAGE_SELF).ru_maxrss/1024}))"
     )
     args: dict[str, object] = {"log": str(log), "out": str(out), **config}
@@ -148,14 +148,17 @@ def bench_size(tmp: Path, size: str, n: int, frames: list[np.ndarray], long_fact
         result["long_frames"] = long["frames"]
         result["long_fps"] = long["frames"] / long["seconds"]
         result["long_peak_rss_mb"] = long["peak_rss_mb"]
+        # The .rrd's cost on the long log too: start-up costs (rerun's imports, the blueprint) weigh less there.
+        long_rrd = _run_child(long_log, tmp / f"{size}-long.rrd.mcap", ["--rerun-save"])
+        result["long_rrd_extra_cost"] = long_rrd["seconds"] / long["seconds"] - 1.0
         # Copying without processing: every message read and written, no frame processed.
         copy = _run_child(long_log, tmp / f"{size}-copy.mcap", ["--max-frames", "0"])
         t0 = time.perf_counter()
         with LogSource(long_log) as src:
             nread = sum(1 for _ in src.messages())
         read_s = time.perf_counter() - t0
-        # Only the copying itself: reading plus writing, without start-up (imports, model load).
-        result["copy_over_read"] = (copy["stages"].get("read", 0.0) + copy["stages"].get("write", 0.0)) / read_s
+        # Only the copying itself: the message loop's wall time, without start-up (imports, model load) and finishing.
+        result["copy_over_read"] = copy["loop"] / read_s
         result["copy_messages"] = nread
     return result
 
@@ -192,7 +195,7 @@ def format_report(results: list[dict], machine: str) -> str:
     stages = sorted({k for r in results for k in r["ms_per_frame"]})
     head = [
         "size", "frames", "fps", "fps inline decode", "fps 1st stage only", "x floor", "rrd +%", "peak MB",
-        "long log", "long peak MB", "copy/read",
+        "long log", "long peak MB", "long rrd +%", "copy/read",
     ] + [f"{s} ms" for s in stages]
     lines.append(" | ".join(head))
     lines.append(" | ".join("---" for _ in head))
@@ -201,7 +204,7 @@ def format_report(results: list[dict], machine: str) -> str:
             r["size"], str(r["frames"]), f"{r['fps']:.1f}", f"{r['fps_decoding_inline']:.1f}",
             f"{r['fps_first_stage_only']:.1f}", f"{r['end_to_end_over_decode_floor']:.2f}",
             f"{100 * r['rrd_extra_cost']:.0f}", f"{r['peak_rss_mb']:.0f}", str(r.get("long_frames", "-")),
-            f"{r.get('long_peak_rss_mb', float('nan')):.0f}",
+            f"{r.get('long_peak_rss_mb', float('nan')):.0f}", f"{100 * r.get('long_rrd_extra_cost', float('nan')):.0f}",
             f"{r.get('copy_over_read', float('nan')):.2f}",
         ] + [f"{r['ms_per_frame'].get(s, 0.0):.2f}" for s in stages]
         lines.append(" | ".join(row))

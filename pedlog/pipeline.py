@@ -137,7 +137,8 @@ class RunSummary:
     events: list[dict]
     damage: str | None
     seconds: float
-    stage_seconds: dict[str, float] = field(default_factory=dict)
+    stage_seconds: dict[str, float] = field(default_factory=dict)  # read and decode overlap the rest when read ahead
+    loop_seconds: float = 0.0  # wall time of the message loop: the run without start-up and finishing
     removed_stale_temp: str | None = None  # a temporary file left by a killed run, removed by this one
 
     def to_json(self) -> str:
@@ -243,7 +244,8 @@ def _messages_with_frames(
         attempts[channel.id] += 1  # type: ignore[attr-defined]
         return _try_decode(decoder, kind, schema, channel, message)
 
-    if cfg.prefetch <= 0:
+    # Reading ahead pays only where there is decoding to overlap; otherwise the thread hand-off is pure overhead.
+    if cfg.prefetch <= 0 or not kinds or cfg.max_frames == 0:
         for item in clock.iterate("read", src.messages()):
             with clock("decode"):
                 result = work(item)
@@ -327,6 +329,7 @@ def run(cfg: RunConfig) -> RunSummary:
                 )
                 # closing(): an error in this loop stops the read-ahead thread at once, not when garbage is collected.
                 stream = contextlib.closing(_messages_with_frames(cfg, src, decoder, runs, clock))
+                t_loop = time.perf_counter()
                 for schema, channel, message, decoded in stack.enter_context(stream):
                     with clock("write"):
                         out.copy_message(channel, message, schema)
@@ -372,6 +375,7 @@ def run(cfg: RunConfig) -> RunSummary:
                     damage=src.damage,
                     seconds=time.perf_counter() - t_start,
                     stage_seconds=clock.totals,
+                    loop_seconds=time.perf_counter() - t_loop,
                     removed_stale_temp=stale,
                 )
                 # Attachments and metadata records are copied after the messages; readers find them by index.

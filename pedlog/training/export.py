@@ -152,10 +152,10 @@ def main(argv: list[str] | None = None) -> None:
     verifier_threshold = None if proposals == "None" else float(ck["args"]["proposal_threshold"])
     if verifier_threshold is not None:
         # A verifier is validated on what it will see: the first stage's proposals on the validation frames too.
-        from pedlog.training.train import mine_proposals
+        from pedlog.training.train import VAL_PROPOSAL_SCALES, mine_proposals
 
         vhard = mine_proposals(Path(proposals), data.load_negatives(a.data, "val"), verifier_threshold,
-                               (1.0, 0.8, 1.25, 1.6), 20000)
+                               VAL_PROPOSAL_SCALES, 20000)
         k = len(vhard)
         val = data.WindowSet.concat(
             [val, data.WindowSet(vhard, np.zeros(k, np.int64), np.zeros((k, 6), np.float32), np.zeros(k, bool))]

@@ -12,7 +12,7 @@ The second stage (the verifier, a wider network that rescores only the windows t
 with the same loop, its hard negatives being exactly what the shipped first stage proposes on the negative frames:
 
     python -m pedlog.training.train --proposals pedlog/models/pedlog-mtnet.onnx --width 2 --epochs 12 \
-        --neg 50000 --hard-max 60000 --hard-every 0 --hue 30 --feet-order image \
+        --neg 50000 --hard-max 60000 --hard-every 0 --hue 30 --feet-order image --reg-only 15000 \
         --out pedlog/models/pedlog-verifier.onnx
 """
 
@@ -47,6 +47,9 @@ def photometric(x: torch.Tensor, g: torch.Generator) -> torch.Tensor:
     x[grey] = x[grey].mean(dim=1, keepdim=True).expand(-1, 3, -1, -1)
     x = x + torch.randn(x.shape, generator=g) * torch.empty(n, 1, 1, 1).uniform_(0, 6, generator=g)
     return x.clamp_(0, 255)
+
+
+VAL_PROPOSAL_SCALES = (1.0, 0.8, 1.25, 1.6)  # the validation proposals, whatever the training ones
 
 
 def rotate_hue(x: torch.Tensor, g: torch.Generator, max_deg: float, frac: float = 0.5) -> torch.Tensor:
@@ -206,6 +209,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--proposals", type=Path, default=None,
                     help="train a verifier: the hard negatives are what this first-stage ONNX model proposes")
     ap.add_argument("--proposal-threshold", type=float, default=0.3)
+    ap.add_argument("--proposal-scales", type=float, nargs="+", default=list(VAL_PROPOSAL_SCALES),
+                    help="the negative frames are resized by these factors before the first stage proposes on them")
     ap.add_argument("--hue", type=float, default=0.0, help="rotate the hue of half the windows by up to this (deg)")
     ap.add_argument("--reg-only", type=int, default=0,
                     help="Market windows per epoch placed within +-35%% scale / +-10 px with part targets only (no class)")
@@ -230,9 +235,9 @@ def main(argv: list[str] | None = None) -> None:
     val = data.make_windows(vm, vi, vn, 3000, 1000, 30000, np.random.default_rng(7), n_misaligned=5000)
     hard = np.zeros((0, WIN_H, WIN_W, 3), np.uint8)
     if args.proposals is not None:
-        scales = (1.0, 0.8, 1.25, 1.6)
+        scales = tuple(args.proposal_scales)
         hard = mine_proposals(args.proposals, negs, args.proposal_threshold, scales, args.hard_max)
-        vhard = mine_proposals(args.proposals, vn, args.proposal_threshold, scales, 20000)
+        vhard = mine_proposals(args.proposals, vn, args.proposal_threshold, VAL_PROPOSAL_SCALES, 20000)
         k = len(vhard)
         val = data.WindowSet.concat(
             [val, data.WindowSet(vhard, np.zeros(k, np.int64), np.zeros((k, 6), np.float32), np.zeros(k, bool))]
