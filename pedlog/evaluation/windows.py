@@ -116,6 +116,7 @@ def run(
     return {
         "model": det.name,
         "sha256": det.sha256,
+        "verifier_sha256": det.verifier.sha256 if det.verifier is not None else None,
         "model_parts_trained": det.contract.parts,
         "positives": {"market": int(is_market.sum()), "inria": int(is_inria.sum())},
         "negatives": int((ws.y == 0).sum()),
@@ -130,7 +131,9 @@ def run(
 def format_table(rep: dict[str, object]) -> str:
     """Format the report as text tables."""
     lines = [
-        f"model {rep['model']} (sha256 {str(rep['sha256'])[:12]}), parts trained: {rep['model_parts_trained']}",
+        f"model {rep['model']} (sha256 {str(rep['sha256'])[:12]}"
+        + (f", verifier {str(rep['verifier_sha256'])[:12]}" if rep.get("verifier_sha256") else "")
+        + f"), parts trained: {rep['model_parts_trained']}",
         (
             f"test windows: {rep['positives']['market']} Market + {rep['positives']['inria']} INRIA positives, "  # type: ignore[index]
             f"{rep['negatives']} negatives (seed {rep['seed']})"
