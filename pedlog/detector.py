@@ -21,8 +21,8 @@ Optional keys: ``pedlog.feet_order`` ("image": the left-foot output is the foot 
 the person's own left foot) and, for a second-stage model, ``pedlog.role`` ("verifier") with
 ``pedlog.proposal_threshold``, the first-stage score its training proposals were drawn at; and
 ``pedlog.operating_threshold``, the score threshold chosen on the model's validation windows, used when no threshold
-is given (that of the verifier when there is one). Whatever a model's order,
-pedlog reports ``left_foot`` as the foot on the image's left.
+is given (that of the verifier when there is one). Whatever a model's order, pedlog reports ``left_foot`` as the foot
+on the image's left.
 
 A verifier follows the same contract and the same window geometry as the first stage. It is not slid over the frame:
 it rescores only the windows the first stage proposes (score >= its proposal threshold), and its score and parts

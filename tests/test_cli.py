@@ -313,3 +313,22 @@ def test_decoding_ahead_on_a_thread_gives_the_same_output_as_decoding_inline(tmp
         outs[depth] = _records(out)
     assert outs[0]["messages"] == outs[4]["messages"]  # every copied and every pedlog message, byte for byte
 
+
+
+def test_the_shipped_verifier_is_on_by_default_and_can_be_turned_off(tmp_path: Path) -> None:
+    names = {}
+    for flag in ([], ["--no-verifier"]):
+        out = tmp_path / f"out{len(flag)}.mcap"
+        assert main(["run", str(SAMPLE_LOG), "-o", str(out), "--quiet", "--max-frames", "2", *flag]) == 0
+        meta = _records(out)["metadata"]["pedlog"]
+        names[bool(flag)] = (meta["model_name"], meta["verifier_sha256"], float(meta["detector_threshold"]))
+    assert "+pedlog-verifier" in names[False][0] and names[False][1]
+    assert "+" not in names[True][0] and names[True][1] == ""
+    assert names[True][2] == pytest.approx(0.99)  # the first stage's own operating point
+
+
+def test_a_missing_verifier_is_one_line(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    rc = main(["run", str(SAMPLE_LOG), "-o", str(tmp_path / "o.mcap"), "--verifier", str(tmp_path / "nope.onnx")])
+    err = capsys.readouterr().err
+    assert rc == 1 and "nope.onnx does not exist" in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "o.mcap").exists()
