@@ -20,7 +20,15 @@ import numpy as np
 from filterpy.common import Q_discrete_white_noise
 from filterpy.kalman import KalmanFilter
 
-from pedlog.geometry import ANKLE_HEIGHT_M, HEAD_POINT_BELOW_TOP_M, PERSON_HEIGHT_M, PERSON_HEIGHT_SIGMA_M, SOURCE_FUSED, SOURCE_GROUND, SOURCE_HEIGHT
+from pedlog.geometry import (
+    ANKLE_HEIGHT_M,
+    HEAD_POINT_BELOW_TOP_M,
+    PERSON_HEIGHT_M,
+    PERSON_HEIGHT_SIGMA_M,
+    SOURCE_FUSED,
+    SOURCE_GROUND,
+    SOURCE_HEIGHT,
+)
 from pedlog.types import Detections
 
 # The height prior's relative error, in the log units a track learns its person's height in.
@@ -138,7 +146,9 @@ class RangeSmoother:
         Then add its own evidence about the height (after use: a frame does not vouch for itself).
         """
         ex = dets.extra
-        need = ("range_ground_m", "range_height_m", "range_source", "range_ground_sigma_m", "range_height_noise_sigma_m")
+        need = (
+            "range_ground_m", "range_height_m", "range_source", "range_ground_sigma_m", "range_height_noise_sigma_m"
+        )
         if not self.learn_stature or any(k not in ex for k in need):
             return None
         r_g, r_h = float(ex["range_ground_m"][i]), float(ex["range_height_m"][i])

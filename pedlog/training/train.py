@@ -82,7 +82,8 @@ def mine_proposals(
     for f in frames:
         h, w = f.image.shape[:2]
         for s in scales:
-            img = f.image if s == 1.0 else cv2.resize(f.image, (round(w * s), round(h * s)), interpolation=cv2.INTER_LINEAR)
+            size = (round(w * s), round(h * s))
+            img = f.image if s == 1.0 else cv2.resize(f.image, size, interpolation=cv2.INTER_LINEAR)
             cand = det.candidates(img, with_windows=True)
             if cand.windows is None or not len(cand.score):
                 continue
@@ -90,7 +91,8 @@ def mine_proposals(
             if f.forbidden is not None:  # CamVid: drop proposals that touch a (dilated) person or cyclist
                 ii = f.forbidden
                 b = np.clip(cand.xyxy / s, 0, [w - 1, h - 1, w - 1, h - 1]).astype(int)
-                inside = ii[b[:, 3] + 1, b[:, 2] + 1] - ii[b[:, 1], b[:, 2] + 1] - ii[b[:, 3] + 1, b[:, 0]] + ii[b[:, 1], b[:, 0]]
+                x0, y0, x1, y1 = b[:, 0], b[:, 1], b[:, 2] + 1, b[:, 3] + 1
+                inside = ii[y1, x1] - ii[y0, x1] - ii[y1, x0] + ii[y0, x0]
                 keep = inside == 0
             found.append(cand.windows[keep])
     pool = np.concatenate(found) if found else np.zeros((0, WIN_H, WIN_W, 3), np.uint8)
