@@ -147,6 +147,15 @@ class Candidates:
     cell: np.ndarray  # (n, 2) int: output row, column in the full (uncropped) level
     windows: np.ndarray | None = None  # (n, window_h, window_w, 3) uint8: the pixels each score was computed on
 
+    @staticmethod
+    def empty(window_shape: tuple[int, int] | None = None) -> Candidates:
+        """Return no candidates (with an empty (0, h, w, 3) windows array when window_shape is given)."""
+        windows = None if window_shape is None else np.zeros((0, *window_shape, 3), np.uint8)
+        return Candidates(
+            np.zeros(0, np.float32), np.zeros((0, 3, 2), np.float32), np.zeros((0, 4), np.float32),
+            np.zeros(0, np.int64), np.zeros((0, 2), np.int64), windows,
+        )
+
 
 def _read_contract(path: Path, meta: dict[str, str]) -> ModelContract:
     vals: dict[str, float] = {}
@@ -271,6 +280,18 @@ def boxes_from_parts(parts: np.ndarray) -> np.ndarray:
     cx = (head[:, 0] + ankle[:, 0]) / 2
     half = BOX_ASPECT * (bottom - top) / 2
     return np.stack([cx - half, top, cx + half, bottom], axis=1)
+
+
+def _octave(octaves: list[np.ndarray], k: int) -> np.ndarray:
+    """Return the image halved k times by exact 2x2 box filtering (octaves[0] is the image), adding what is missing.
+
+    Cheap and anti-aliased: the source of every pyramid level and of refinement's windows.
+    """
+    while len(octaves) <= k:
+        src = octaves[-1]
+        h2, w2 = src.shape[0] // 2, src.shape[1] // 2
+        octaves.append(cv2.resize(src[: 2 * h2, : 2 * w2], (w2, h2), interpolation=cv2.INTER_AREA))
+    return octaves[k]
 
 
 def _crop_windows(band: np.ndarray, ys: np.ndarray, xs: np.ndarray, wh: int, ww: int) -> np.ndarray:
@@ -457,14 +478,17 @@ class Detector:
         """Score window crops through both stages: what detect() would report for each window (see score_windows).
 
         A window the first stage does not propose scores 0; the others get the verifier's score and parts. Without a
-        verifier this is score_windows. The feet come in image order (left foot = the image-left one).
+        verifier this is score_windows. The feet come in image order (left foot = the image-left one), and a
+        detection-only final stage gives the window's nominal head and feet.
         """
         score, parts = self.score_windows(windows, batch)
+        final = self.verifier or self
         if self.verifier is not None and len(score):
-            proposed = score >= float(self.verifier.contract.proposal_threshold or 0.0)
-            vs, vp = self.verifier.score_windows(windows, batch)
+            proposed = score >= float(self.verifier.contract.proposal_threshold)
+            vs, parts = self.verifier.score_windows(windows, batch)
             score = np.where(proposed, vs, 0.0).astype(np.float32)
-            parts = vp if self.verifier.contract.parts else np.broadcast_to(self._contract.nominal_parts, vp.shape)
+        if not final.contract.parts:  # untrained parts: the nominal ones, as detect() reports them
+            parts = np.broadcast_to(self._contract.nominal_parts, parts.shape)
         return score, image_order_feet(parts)
 
     # -- frames --------------------------------------------------------------------------------------------------
@@ -577,13 +601,7 @@ class Detector:
             if with_windows:
                 res["win"].append(_crop_windows(band, ii * c.stride, jj * c.stride, c.window_h, c.window_w))
         if not res["score"]:
-            z = np.zeros(0, np.float32)
-            e = np.zeros(0, np.int64)
-            empty_win = np.zeros((0, c.window_h, c.window_w, 3), np.uint8) if with_windows else None
-            return Candidates(
-                z, np.zeros((0, 3, 2), np.float32), np.zeros((0, 4), np.float32), e, np.zeros((0, 2), np.int64),
-                empty_win,
-            )
+            return Candidates.empty((c.window_h, c.window_w) if with_windows else None)
         parts = np.concatenate(res["parts"]).astype(np.float32)
         boxes = boxes_from_parts(parts)
         # A trained model can still put the head below the feet on an odd window: use the window's box there.
@@ -602,11 +620,7 @@ class Detector:
     def _band_pixels(self, octaves: list[np.ndarray], lv: Level) -> np.ndarray:
         """Return the padded level's rows that hold the windows of lv.rows (edge-replicated beyond the image)."""
         c = self._contract
-        while len(octaves) <= lv.octave:  # octaves[k]: the image halved k times by exact 2x2 box filtering
-            src = octaves[-1]
-            h2, w2 = src.shape[0] // 2, src.shape[1] // 2
-            octaves.append(cv2.resize(src[: 2 * h2, : 2 * w2], (w2, h2), interpolation=cv2.INTER_AREA))
-        src = octaves[lv.octave]
+        src = _octave(octaves, lv.octave)
         # (A single cv2.warpAffine onto the band was measured slower than resize + crop + pad here.)
         img = src if src.shape[:2] == (lv.height, lv.width) else cv2.resize(src, (lv.width, lv.height))
         # Rows r0..r1 of the padded level, i.e. r0 - pad_top .. r1 - pad_top of the level; pad only what lies outside.
@@ -704,21 +718,19 @@ class Detector:
         for i, (x1, y1, x2, y2) in enumerate(np.asarray(xyxy, np.float64)):
             sc = c.person_height / max(y2 - y1, 1.0)
             k = 0
-            while sc * 2 ** (k + 1) <= 1.0 and min(octaves[-1].shape[:2]) >= 4 and k < 8:
+            while sc * 2 ** (k + 1) <= 1.0 and min(_octave(octaves, k).shape[:2]) >= 4 and k < 8:
                 k += 1
-                if len(octaves) <= k:
-                    src = octaves[-1]
-                    h2, w2 = src.shape[0] // 2, src.shape[1] // 2
-                    octaves.append(cv2.resize(src[: 2 * h2, : 2 * w2], (w2, h2), interpolation=cv2.INTER_AREA))
-            sk = sc * 2**k  # scale from the k-times-halved image, whose pixel centres sit at (x + 0.5) / 2^k - 0.5
+            sk = sc * 2**k  # scale from the k-times-halved image
             cx = (x1 + x2) / 2
             ox = c.center_x - sc * cx
             oy = c.person_top - sc * y1
-            # u = sc * x + ox with x = (xk + 0.5) * 2^k - 0.5  =>  u = sk * xk + (sc * (2^k - 1) / 2 ... ) + ox
+            # Pixel xk of the k-times-halved image is centred on x = 2^k xk + (2^k - 1) / 2 of the image, so
+            # u = sc * x + ox = sk * xk + sc * (2^k - 1) / 2 + ox.
             shift = sc * (2**k - 1) / 2.0
             m = np.array([[sk, 0.0, ox + shift], [0.0, sk, oy + shift]])
             out[i] = cv2.warpAffine(
-                octaves[k], m, (c.window_w, c.window_h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE
+                _octave(octaves, k), m, (c.window_w, c.window_h), flags=cv2.INTER_LINEAR,
+                borderMode=cv2.BORDER_REPLICATE,
             )
             maps.append((sc, ox, oy))
         return out, maps
@@ -735,10 +747,7 @@ class Detector:
         score, parts_px = v.score_windows(cand.windows)
         ok = score >= self.threshold
         if not ok.any():
-            return Candidates(
-                np.zeros(0, np.float32), np.zeros((0, 3, 2), np.float32), np.zeros((0, 4), np.float32),
-                np.zeros(0, np.int64), np.zeros((0, 2), np.int64),
-            )
+            return Candidates.empty()
         c = self._contract
         levels = self.levels(*image.shape[:2], feet_rows)
         frac = (parts_px / np.array([c.window_w, c.window_h], np.float32))[ok]

@@ -109,9 +109,8 @@ def run(
         _, pred = det.score_cascade(pw.x)
         true = image_order_feet(pw.parts.reshape(-1, 3, 2))
         nominal = np.broadcast_to(det.contract.nominal_parts, true.shape)
-        # A detection-only model's parts output is untrained: the detector uses the nominal positions instead.
-        trained = det.verifier.contract.parts if det.verifier is not None else det.contract.parts
-        parts[key] = part_errors(pred if trained else nominal, true)
+        # (A detection-only model's parts output is untrained: score_cascade gives the nominal positions instead.)
+        parts[key] = part_errors(pred, true)
         parts[key + " (nominal)"] = part_errors(nominal, true)
     return {
         "model": det.name,
