@@ -72,10 +72,7 @@ def _add_run_options(p: argparse.ArgumentParser) -> None:
                    help="final pedestrian score a detection needs (default: the model's validated operating point, "
                         "recorded in its metadata; see pedlog/models/MODEL_CARD.md)")
     d.add_argument("--model", type=Path, help="an ONNX model following pedlog's model contract (default: shipped)")
-    v = d.add_mutually_exclusive_group()
-    v.add_argument("--verifier", type=Path, metavar="ONNX",
-                   help="second-stage model that rescores the proposals (default: the shipped one with the shipped model)")
-    v.add_argument("--no-verifier", action="store_true", help="one stage: report the first model's scores")
+    add_verifier_options(d)
     d.add_argument("--min-height", type=_positive_float, default=50.0, metavar="PX",
                    help="smallest pedestrian height searched for (px)")
     d.add_argument("--max-frames", type=int, metavar="N", help="process at most N frames per camera (all messages are still copied)")
@@ -94,6 +91,15 @@ def _add_run_options(p: argparse.ArgumentParser) -> None:
     r.add_argument("--rerun-web", action="store_true", help="serve the web viewer")
     r.add_argument("--rerun-web-host", default="127.0.0.1", help="address the web viewer binds to (default localhost)")
     r.add_argument("--rerun-thin", type=int, default=1, metavar="N", help="send every Nth image to rerun (long logs)")
+
+
+def add_verifier_options(parser: argparse.ArgumentParser | argparse._ArgumentGroup, evaluation: bool = False) -> None:
+    """Add --verifier ONNX / --no-verifier (read back with verifier_choice); run, batch and the evaluations share them."""
+    v = parser.add_mutually_exclusive_group()
+    v.add_argument("--verifier", type=Path, metavar="ONNX",
+                   help="second-stage model that rescores the proposals (default: the shipped one with the shipped model)")
+    v.add_argument("--no-verifier", action="store_true",
+                   help="evaluate the first stage alone" if evaluation else "one stage: report the first model's scores")
 
 
 def verifier_choice(args: argparse.Namespace) -> Path | str | None:

@@ -11,8 +11,6 @@ annotators' arm and stride widths do not decide a match.
 
 from __future__ import annotations
 
-import argparse
-
 import re
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -320,9 +318,3 @@ def curve(matches: list[FrameMatch]) -> Curve:
     mr = 1.0 - tp / n_truth if n_truth else np.zeros(len(tp))
     return Curve(thr, fp / max(n_img, 1), mr, n_img, n_truth)
 
-
-def add_verifier_args(ap: argparse.ArgumentParser) -> None:
-    """Add --verifier PATH / --no-verifier (as `pedlog run` has them) to an evaluation command."""
-    g = ap.add_mutually_exclusive_group()
-    g.add_argument("--verifier", type=Path, help="second-stage ONNX model (default: the shipped one with the shipped model)")
-    g.add_argument("--no-verifier", action="store_true", help="evaluate the first stage alone")

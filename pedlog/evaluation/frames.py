@@ -22,11 +22,10 @@ import cv2
 import numpy as np
 
 from pedlog.detector import Detector, nms
-from pedlog.cli import verifier_choice
+from pedlog.cli import add_verifier_options, verifier_choice
 from pedlog.errors import PedlogError
 from pedlog.evaluation.common import (
     FrameMatch,
-    add_verifier_args,
     FrameTruth,
     curve,
     level_camera_feet_rows,
@@ -169,7 +168,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--threads", type=int, default=None)
     ap.add_argument("--limit", type=int, default=None, help="evaluate only the first N images of each set")
     ap.add_argument("--json", action="store_true", help="print JSON instead of a table")
-    add_verifier_args(ap)
+    add_verifier_options(ap, evaluation=True)
     args = ap.parse_args(argv)
     if args.kitti is None and args.pennfudan is None:
         ap.error("give --kitti DIR and/or --pennfudan DIR")
@@ -193,16 +192,14 @@ def main(argv: list[str] | None = None) -> int:
 
 def run(args: argparse.Namespace) -> list[Result]:
     """Run every requested evaluation."""
-    det = Detector(
-        args.model, threshold=args.threshold, min_height_px=args.min_height, threads=args.threads,
-        verifier=verifier_choice(args),
-    )
+    def make(verifier: Path | str | None) -> Detector:
+        return Detector(
+            args.model, threshold=args.threshold, min_height_px=args.min_height, threads=args.threads, verifier=verifier
+        )
+
+    det = make(verifier_choice(args))
     # With a verifier, the first stage alone is scored too: the verifier's effect on the same frames.
-    first = (
-        Detector(args.model, threshold=args.threshold, min_height_px=args.min_height, threads=args.threads, verifier=None)
-        if det.verifier is not None
-        else None
-    )
+    detectors = [make(None), det] if det.verifier is not None else [det]
     hog = HogBaseline(args.min_height) if args.hog else None
     sets: list[tuple[str, list[FrameTruth]]] = []
     if args.kitti is not None:
@@ -211,13 +208,12 @@ def run(args: argparse.Namespace) -> list[Result]:
         sets.append(("pennfudan", load_pennfudan(args.pennfudan, args.min_height)))
     h = args.camera_height
 
-    def plain(img: np.ndarray, fr: FrameTruth) -> tuple[np.ndarray, np.ndarray]:
-        d = det.detect(img)
-        return d.xyxy, d.score
+    def with_detector(d: Detector, ground: bool) -> Callable[[np.ndarray, FrameTruth], tuple[np.ndarray, np.ndarray]]:
+        def run_one(img: np.ndarray, fr: FrameTruth) -> tuple[np.ndarray, np.ndarray]:
+            found = d.detect(img, feet_rows_for(fr, h) if ground else None)
+            return found.xyxy, found.score
 
-    def ground(img: np.ndarray, fr: FrameTruth) -> tuple[np.ndarray, np.ndarray]:
-        d = det.detect(img, feet_rows_for(fr, h))
-        return d.xyxy, d.score
+        return run_one
 
     hog_seen: dict[Path, tuple[np.ndarray, np.ndarray]] = {}
 
@@ -233,27 +229,14 @@ def run(args: argparse.Namespace) -> list[Result]:
         ok = ground_filter(b, feet_rows_for(fr, h))
         return b[ok], s[ok]
 
-    def first_plain(img: np.ndarray, fr: FrameTruth) -> tuple[np.ndarray, np.ndarray]:
-        assert first is not None
-        d = first.detect(img)
-        return d.xyxy, d.score
-
-    def first_ground(img: np.ndarray, fr: FrameTruth) -> tuple[np.ndarray, np.ndarray]:
-        assert first is not None
-        d = first.detect(img, feet_rows_for(fr, h))
-        return d.xyxy, d.score
-
     out: list[Result] = []
     for dataset, frames in sets:
         frames = frames[: args.limit] if args.limit else frames
         has_geometry = any(fr.calib is not None for fr in frames)
-        if first is not None:
-            out.append(evaluate(first.name, frames, first_plain, dataset, args.min_height))
+        for d in detectors:
+            out.append(evaluate(d.name, frames, with_detector(d, ground=False), dataset, args.min_height))
             if has_geometry:
-                out.append(evaluate(first.name + " +ground", frames, first_ground, dataset, args.min_height))
-        out.append(evaluate(det.name, frames, plain, dataset, args.min_height))
-        if has_geometry:
-            out.append(evaluate(det.name + " +ground", frames, ground, dataset, args.min_height))
+                out.append(evaluate(d.name + " +ground", frames, with_detector(d, ground=True), dataset, args.min_height))
         if hog is not None:
             out.append(evaluate("opencv-hog", frames, hog_plain, dataset, args.min_height))
             if has_geometry:

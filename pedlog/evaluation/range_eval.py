@@ -28,9 +28,9 @@ import cv2
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-from pedlog.cli import verifier_choice
+from pedlog.cli import add_verifier_options, verifier_choice
 from pedlog.errors import InputError, PedlogError
-from pedlog.evaluation.common import add_verifier_args, kitti_label_lines, read_kitti_calib
+from pedlog.evaluation.common import kitti_label_lines, read_kitti_calib
 from pedlog.geometry import ANKLE_HEIGHT_M, HEAD_POINT_BELOW_TOP_M, estimate_range
 from pedlog.tracker import iou_matrix
 from pedlog.types import CameraModel, Detections, Mounting
@@ -255,7 +255,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", action="store_true", help="print JSON instead of tables")
     ap.add_argument("--model", type=Path, help="ONNX model for the detector (default: the shipped one)")
     ap.add_argument("--threshold", type=float, default=0.5, help="detector score threshold (matched boxes only count)")
-    add_verifier_args(ap)
+    add_verifier_options(ap, evaluation=True)
     args = ap.parse_args(argv)
     try:
         frames = load_frames(args.kitti)

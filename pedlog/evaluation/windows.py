@@ -24,9 +24,8 @@ from pathlib import Path
 import numpy as np
 
 from pedlog.detector import Detector, image_order_feet
-from pedlog.cli import verifier_choice
+from pedlog.cli import add_verifier_options, verifier_choice
 from pedlog.errors import InputError, PedlogError
-from pedlog.evaluation.common import add_verifier_args
 
 FPPW_REFS = (1e-4, 1e-3, 1e-2)
 PART_NAMES = ("head", "left_foot", "right_foot", "feet_mid")
@@ -170,7 +169,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=2015)
     ap.add_argument("--threads", type=int, default=None)
     ap.add_argument("--json", action="store_true", help="print JSON instead of a table")
-    add_verifier_args(ap)
+    add_verifier_options(ap, evaluation=True)
     args = ap.parse_args(argv)
     try:
         rep = run(args.model, args.data, args.negatives, args.seed, args.threads, verifier_choice(args))
