@@ -298,6 +298,12 @@ class WindowSet:
     has_parts: np.ndarray
 
     @staticmethod
+    def negatives(x: np.ndarray) -> WindowSet:
+        """Return background windows (n, 72, 40, 3): class 0, no part targets."""
+        k = len(x)
+        return WindowSet(x, np.zeros(k, np.int64), np.zeros((k, 6), np.float32), np.zeros(k, bool))
+
+    @staticmethod
     def concat(sets: list[WindowSet]) -> WindowSet:
         """Join several sets."""
         return WindowSet(
@@ -396,9 +402,6 @@ def make_windows(
     has = np.r_[np.ones(n_market, bool), np.zeros(n_inria + n_all_neg, bool)]
     ws = WindowSet(np.stack(xs), y, np.stack(parts), has)
     if hard is not None and len(hard):
-        k = len(hard)
-        ws = WindowSet.concat(
-            [ws, WindowSet(hard, np.zeros(k, np.int64), np.zeros((k, 6), np.float32), np.zeros(k, bool))]
-        )
+        ws = WindowSet.concat([ws, WindowSet.negatives(hard)])
     flip(ws, rng.random(len(ws.y)) < 0.5)
     return ws

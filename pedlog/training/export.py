@@ -32,10 +32,15 @@ def fit_temperature(logits: np.ndarray, y: np.ndarray) -> float:
 OPERATING_FPPW = 3e-4  # the validation false-positive rate per window the default threshold is chosen at
 
 
+def calibrated_scores(logits: np.ndarray, temperature: float) -> np.ndarray:
+    """Return the pedestrian probability of (n, 2) logits after temperature scaling, as the shipped graph gives it."""
+    z = logits / temperature
+    return 1.0 / (1.0 + np.exp(-(z[:, 1] - z[:, 0])))
+
+
 def operating_threshold(logits: np.ndarray, y: np.ndarray, temperature: float, fppw: float = OPERATING_FPPW) -> float:
     """Return the temperature-scaled score that lets `fppw` of the validation negatives through."""
-    z = logits / temperature
-    score = 1.0 / (1.0 + np.exp(-(z[:, 1] - z[:, 0])))
+    score = calibrated_scores(logits, temperature)
     neg = np.sort(score[y == 0])[::-1]
     return float(neg[min(int(fppw * len(neg)), len(neg) - 1)]) if len(neg) else 0.5
 
@@ -127,7 +132,7 @@ def main(argv: list[str] | None = None) -> None:
     import argparse
 
     from pedlog.training import data
-    from pedlog.training.train import predict_logits
+    from pedlog.training.train import predict_logits, validation_windows
 
     ap = argparse.ArgumentParser(description=main.__doc__)
     ap.add_argument("checkpoint", type=Path)
@@ -144,28 +149,18 @@ def main(argv: list[str] | None = None) -> None:
     net.load_state_dict(ck["state"])
     net.eval()
     order = ck["args"].get("feet_order", "anatomical")
-    val = data.make_windows(
-        data.load_market(a.data, "val", feet_order=order), data.load_inria(a.data, "val"), data.load_negatives(a.data, "val"),
-        3000, 1000, 30000, np.random.default_rng(7), n_misaligned=5000,
-    )
     proposals = ck["args"].get("proposals", "None")
     verifier_threshold = None if proposals == "None" else float(ck["args"]["proposal_threshold"])
-    if verifier_threshold is not None:
-        # A verifier is validated on what it will see: the first stage's proposals on the validation frames too.
-        from pedlog.training.train import VAL_PROPOSAL_SCALES, mine_proposals
-
-        vhard = mine_proposals(Path(proposals), data.load_negatives(a.data, "val"), verifier_threshold,
-                               VAL_PROPOSAL_SCALES, 20000)
-        k = len(vhard)
-        val = data.WindowSet.concat(
-            [val, data.WindowSet(vhard, np.zeros(k, np.int64), np.zeros((k, 6), np.float32), np.zeros(k, bool))]
-        )
+    val = validation_windows(
+        data.load_market(a.data, "val", feet_order=order), data.load_inria(a.data, "val"),
+        data.load_negatives(a.data, "val"), None if verifier_threshold is None else Path(proposals),
+        verifier_threshold or 0.0,
+    )
     logits = predict_logits(net, val.x)
     t = fit_temperature(logits, val.y)
     print(f"temperature fitted on {len(val.y)} validation windows: {t:.3f}", flush=True)
     # Operating points chosen on validation windows, not on the frames the evaluation commands score.
-    z = logits / t
-    score = 1.0 / (1.0 + np.exp(-(z[:, 1] - z[:, 0])))
+    score = calibrated_scores(logits, t)
     for fppw in (1e-3, OPERATING_FPPW, 1e-4):
         thr = operating_threshold(logits, val.y, t, fppw)
         print(f"validation: score {thr:.4f} lets {fppw:g} of negative windows through, "

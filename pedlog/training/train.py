@@ -101,6 +101,26 @@ def mine_proposals(
     return pool
 
 
+def validation_windows(
+    market: list[data.PartCrop],
+    inria: list[np.ndarray],
+    negatives: list[data.NegativeFrame],
+    proposals: Path | None = None,
+    proposal_threshold: float = 0.3,
+) -> data.WindowSet:
+    """Return the fixed validation windows (seed 7) that training reports on and export calibrates on.
+
+    A verifier (`proposals`: its first-stage model) is validated on what it will see: the first stage's proposals on
+    the validation frames too.
+    """
+    val = data.make_windows(market, inria, negatives, 3000, 1000, 30000, np.random.default_rng(7), n_misaligned=5000)
+    if proposals is None:
+        return val
+    vhard = mine_proposals(proposals, negatives, proposal_threshold, VAL_PROPOSAL_SCALES, 20000)
+    print(f"first-stage proposals on validation frames: {len(vhard)}", flush=True)
+    return data.WindowSet.concat([val, data.WindowSet.negatives(vhard)])
+
+
 def blur_some(ws: data.WindowSet, rng: np.random.Generator, frac: float = 0.2) -> None:
     """Blur a fraction of windows in place (defocus and motion blur of real cameras)."""
     for i in np.flatnonzero(rng.random(len(ws.y)) < frac):
@@ -234,18 +254,12 @@ def main(argv: list[str] | None = None) -> None:
     vn = data.load_negatives(args.data, "val")
     print(f"train: {len(market)} market, {len(inria)} inria, {len(negs)} negative frames; "
           f"val: {len(vm)}, {len(vi)}, {len(vn)} ({time.time() - t0:.0f}s)", flush=True)
-    val = data.make_windows(vm, vi, vn, 3000, 1000, 30000, np.random.default_rng(7), n_misaligned=5000)
+    val = validation_windows(vm, vi, vn, args.proposals, args.proposal_threshold)
     hard = np.zeros((0, WIN_H, WIN_W, 3), np.uint8)
     if args.proposals is not None:
         scales = tuple(args.proposal_scales)
         hard = mine_proposals(args.proposals, negs, args.proposal_threshold, scales, args.hard_max)
-        vhard = mine_proposals(args.proposals, vn, args.proposal_threshold, VAL_PROPOSAL_SCALES, 20000)
-        k = len(vhard)
-        val = data.WindowSet.concat(
-            [val, data.WindowSet(vhard, np.zeros(k, np.int64), np.zeros((k, 6), np.float32), np.zeros(k, bool))]
-        )
-        print(f"first-stage proposals on negative frames: {len(hard)} train, {k} val ({time.time() - t0:.0f}s)",
-              flush=True)
+        print(f"first-stage proposals on negative frames: {len(hard)} train ({time.time() - t0:.0f}s)", flush=True)
 
     net = PedNet(width=args.width)
     opt = torch.optim.AdamW(net.parameters(), lr=args.lr, weight_decay=1e-4)
