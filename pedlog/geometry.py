@@ -382,6 +382,14 @@ def _range_derivative(d: np.ndarray, e: np.ndarray, drop: float) -> np.ndarray:
     return drop * (drho * d[:, 1] - rho * e[:, 1]) / d[:, 1] ** 2
 
 
+def fuse_estimates(
+    r_a: np.ndarray | float, var_a: np.ndarray | float, r_b: np.ndarray | float, var_b: np.ndarray | float
+) -> tuple[np.ndarray | float, np.ndarray | float]:
+    """Fuse two estimates by inverse variance: (r_a / v_a + r_b / v_b) / (1 / v_a + 1 / v_b), and its variance."""
+    w_a, w_b = 1.0 / var_a, 1.0 / var_b
+    return (r_a * w_a + r_b * w_b) / (w_a + w_b), 1.0 / (w_a + w_b)
+
+
 def estimate_range(
     dets: Detections,
     camera: CameraModel,
@@ -465,7 +473,8 @@ def estimate_range(
         dtan = d_f[:, 1] / rho_f - d_h[:, 1] / rho_h
         r_hgt = span / dtan
         # dD/D = dS/S (the person's height) and dD = D^2/S * d(dtan), d(dtan) ~ sqrt(2) sigma_v (two points)
-        var_hgt = (r_hgt * person_height_sigma_m / span) ** 2 + (r_hgt**2 / span) ** 2 * 2 * sigma_v**2
+        var_hgt_noise = (r_hgt**2 / span) ** 2 * 2 * sigma_v**2  # the pixels' part, without the prior's
+        var_hgt = (r_hgt * person_height_sigma_m / span) ** 2 + var_hgt_noise
     height_ok = np.isfinite(r_hgt) & (dtan > 0) & (r_hgt > 0) & (r_hgt <= max_range_m) & np.isfinite(var_hgt)
 
     # 5. Choose or fuse: inverse variance, r = (r_g / s_g^2 + r_h / s_h^2) / (1 / s_g^2 + 1 / s_h^2).
@@ -479,9 +488,7 @@ def estimate_range(
     rng[only_g], var[only_g], src[only_g] = r_g[only_g], var_g[only_g], SOURCE_GROUND
     only_h = use_h & ~fuse
     rng[only_h], var[only_h], src[only_h] = r_hgt[only_h], var_hgt[only_h], SOURCE_HEIGHT
-    w_g, w_h = 1.0 / var_g[fuse], 1.0 / var_hgt[fuse]
-    rng[fuse] = (r_g[fuse] * w_g + r_hgt[fuse] * w_h) / (w_g + w_h)
-    var[fuse] = 1.0 / (w_g + w_h)
+    rng[fuse], var[fuse] = fuse_estimates(r_g[fuse], var_g[fuse], r_hgt[fuse], var_hgt[fuse])
     src[fuse] = SOURCE_FUSED
 
     # 6. Position along the horizontal bearing of the foot ray (the head's where the feet are cut off).
@@ -496,7 +503,7 @@ def estimate_range(
         # The two estimates' own errors, for a tracker that learns each person's height (pedlog.smoothing): the
         # ground one's, and the height one's without the prior's (the part a per-person height removes).
         "range_ground_sigma_m": np.where(ground_ok, np.sqrt(var_g), np.nan),
-        "range_height_noise_sigma_m": np.where(height_ok, np.sqrt((r_hgt**2 / span) ** 2 * 2 * sigma_v**2), np.nan),
+        "range_height_noise_sigma_m": np.where(height_ok, np.sqrt(var_hgt_noise), np.nan),
     }
     return dets.with_fields(range_m=rng, range_sigma_m=np.sqrt(var), position_m=position, extra=extra)
 

@@ -28,11 +28,14 @@ from pedlog.geometry import (
     SOURCE_FUSED,
     SOURCE_GROUND,
     SOURCE_HEIGHT,
+    fuse_estimates,
 )
 from pedlog.types import Detections
 
-# The height prior's relative error, in the log units a track learns its person's height in.
-PRIOR_LOG_SIGMA = PERSON_HEIGHT_SIGMA_M / (PERSON_HEIGHT_M - HEAD_POINT_BELOW_TOP_M - ANKLE_HEIGHT_M)
+# The head-point-to-ankle span of the prior's person, and its relative error: the log units a track learns its
+# person's height in.
+PRIOR_SPAN_M = PERSON_HEIGHT_M - HEAD_POINT_BELOW_TOP_M - ANKLE_HEIGHT_M
+PRIOR_LOG_SIGMA = PERSON_HEIGHT_SIGMA_M / PRIOR_SPAN_M
 
 # Measurement function H (2, 4): the detection measures position only, z = H x = [x, z].
 _H = np.array([[1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0]])
@@ -137,8 +140,7 @@ class RangeSmoother:
         if st is None:
             return PERSON_HEIGHT_M
         k, _ = st.correction(PRIOR_LOG_SIGMA**2)
-        span = PERSON_HEIGHT_M - HEAD_POINT_BELOW_TOP_M - ANKLE_HEIGHT_M
-        return span * float(np.exp(k)) + HEAD_POINT_BELOW_TOP_M + ANKLE_HEIGHT_M
+        return PRIOR_SPAN_M * float(np.exp(k)) + HEAD_POINT_BELOW_TOP_M + ANKLE_HEIGHT_M
 
     def _calibrated(self, tid: int, dets: Detections, i: int) -> tuple[float, float] | None:
         """Return detection i's range and sigma re-derived with its track's learnt height, or None to keep its own.
@@ -161,8 +163,8 @@ class RangeSmoother:
             r_hc = r_h * float(np.exp(k))
             var_hc = r_hc**2 * (var_k + (s_hn / r_h) ** 2)
             if src == SOURCE_FUSED and np.isfinite(r_g) and np.isfinite(s_g) and s_g > 0:
-                w_g, w_h = 1.0 / s_g**2, 1.0 / var_hc
-                out = ((r_g * w_g + r_hc * w_h) / (w_g + w_h), float(np.sqrt(1.0 / (w_g + w_h))))
+                r, var = fuse_estimates(r_g, s_g**2, r_hc, var_hc)
+                out = (float(r), float(np.sqrt(var)))
             else:
                 out = (r_hc, float(np.sqrt(var_hc)))
         elif src == SOURCE_GROUND and np.isfinite(r_g) and np.isfinite(s_g):
