@@ -39,13 +39,17 @@ class StageClock:
     def __init__(self) -> None:
         self.totals: dict[str, float] = {}
 
+    def add(self, stage: str, seconds: float) -> None:
+        """Charge `seconds` to `stage`."""
+        self.totals[stage] = self.totals.get(stage, 0.0) + seconds
+
     @contextlib.contextmanager
     def __call__(self, stage: str) -> Iterator[None]:
         t0 = time.perf_counter()
         try:
             yield
         finally:
-            self.totals[stage] = self.totals.get(stage, 0.0) + time.perf_counter() - t0
+            self.add(stage, time.perf_counter() - t0)
 
     def iterate(self, stage: str, items: Iterable[T]) -> Iterator[T]:
         """Yield from `items`, charging the time spent producing each one to `stage`."""
@@ -57,7 +61,7 @@ class StageClock:
             except StopIteration:
                 return
             finally:
-                self.totals[stage] = self.totals.get(stage, 0.0) + time.perf_counter() - t0
+                self.add(stage, time.perf_counter() - t0)
             yield item
 
 
@@ -257,8 +261,8 @@ def _messages_with_frames(
                 yield (*item, result)
         finally:
             # Worker time, overlapping the network's: charged to read and decode as the inline path charges it.
-            clock.totals["read"] = clock.totals.get("read", 0.0) + pre.read_seconds
-            clock.totals["decode"] = clock.totals.get("decode", 0.0) + pre.work_seconds
+            clock.add("read", pre.read_seconds)
+            clock.add("decode", pre.work_seconds)
 
 
 def _process(frame: Frame, cr: CameraRun, detector: Detector, clock: StageClock, t: int) -> Detections:

@@ -50,13 +50,12 @@ def _rgb8(track_id: int | None, confirmed: bool) -> tuple[int, int, int]:
 
 
 @dataclass
-class _Series:
-    """Buffered scalar samples of one entity, sent with one send_columns call per flush."""
+class _Times:
+    """The three timelines of buffered rows, sent as rerun time columns."""
 
     log_time: list[int] = field(default_factory=list)
     frame: list[int] = field(default_factory=list)
     time: list[int] = field(default_factory=list)
-    values: list[float] = field(default_factory=list)
 
     def indexes(self) -> list[object]:
         """Return the three timelines of the buffered rows as rerun time columns."""
@@ -74,7 +73,14 @@ class _Series:
 
 
 @dataclass
-class _FrameRows(_Series):
+class _Series(_Times):
+    """Buffered scalar samples of one entity, sent with one send_columns call per flush."""
+
+    values: list[float] = field(default_factory=list)
+
+
+@dataclass
+class _FrameRows:
     """Buffered per-frame rows of one camera: encoded images, and boxes + keypoints (any number per row).
 
     Sent with one send_columns call per entity per flush: building rerun's arrow batches a frame at a time was most
@@ -83,7 +89,8 @@ class _FrameRows(_Series):
 
     blobs: list[bytes] = field(default_factory=list)
     media: list[str] = field(default_factory=list)
-    image_rows: _Series = field(default_factory=_Series)
+    image_times: _Times = field(default_factory=_Times)
+    pedestrian_times: _Times = field(default_factory=_Times)
     counts: list[int] = field(default_factory=list)
     xyxy: list[np.ndarray] = field(default_factory=list)
     colors: list[np.ndarray] = field(default_factory=list)
@@ -299,7 +306,7 @@ class RerunSink:
                 # Passed through undecoded: the viewer decodes JPEG / PNG itself, and the .rrd stays small.
                 rows.blobs.append(frame.compressed)
                 rows.media.append("image/png" if frame.compressed[:4] == b"\x89PNG" else "image/jpeg")
-                rows.image_rows.add_time(frame, time_ns)
+                rows.image_times.add_time(frame, time_ns)
             else:
                 self._set_time(frame, time_ns)
                 self._rec.log(f"{cam}/image", rr.Image(frame.image, color_model="RGB"))
@@ -352,7 +359,7 @@ class RerunSink:
                 ]
             )
             self._rec.log(f"{cam}/pedestrians", context)
-        rows.add_time(frame, time_ns)
+        rows.pedestrian_times.add_time(frame, time_ns)
         rows.counts.append(n)
         rows.xyxy.append(np.asarray(dets.xyxy, np.float32).reshape(n, 4))
         rows.colors.append(colors)
@@ -364,7 +371,7 @@ class RerunSink:
         if rows.blobs:
             self._rec.send_columns(
                 f"{cam}/image",
-                indexes=rows.image_rows.indexes(),
+                indexes=rows.image_times.indexes(),
                 columns=rr.EncodedImage.columns(blob=rows.blobs, media_type=rows.media),
             )
         if rows.counts:
@@ -386,7 +393,9 @@ class RerunSink:
                 class_ids=np.repeat(slots, 3),
                 keypoint_ids=np.tile(np.arange(3, dtype=np.uint16), len(slots)),
             ).partition(3 * counts)
-            self._rec.send_columns(f"{cam}/pedestrians", indexes=rows.indexes(), columns=[*boxes, *points])
+            self._rec.send_columns(
+                f"{cam}/pedestrians", indexes=rows.pedestrian_times.indexes(), columns=[*boxes, *points]
+            )
         self._rows[cam] = _FrameRows()
 
     def _buffer_series(self, cam: str, frame: Frame, dets: Detections, time_ns: int) -> None:
