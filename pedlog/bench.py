@@ -88,25 +88,34 @@ def decode_floor(path: Path) -> float:
     return time.perf_counter() - t0
 
 
-def _run_child(log: Path, out: Path, extra: list[str], **config: object) -> dict:
+def _run_child(
+    log: Path,
+    out: Path,
+    *,
+    rrd: bool = False,
+    max_frames: int | None = None,
+    prefetch: int = 4,
+    verifier: str | None = "auto",
+) -> dict:
     """Run the pipeline in a fresh process (so peak memory is its own) and return its summary plus peak RSS.
 
-    `config`: RunConfig's prefetch (frames decoded ahead, 0: inline) and verifier ("auto" or None).
+    The options are RunConfig's: save an .rrd beside `out`, process at most max_frames, decode `prefetch` frames
+    ahead (0: inline), and the verifier ("auto" or None: the first stage alone).
     """
     code = (
         "import json,resource,sys;from pathlib import Path;from pedlog.pipeline import RunConfig,run;"
         "a=json.loads(sys.argv[1]);"
         "s=run(RunConfig(input=Path(a['log']),output=Path(a['out']),force=True,"
-        "rerun_save=Path(a['rrd']) if a.get('rrd') else None,max_frames=a.get('max_frames'),"
-        "prefetch=a.get('prefetch',4),verifier=a.get('verifier','auto')));"
-        "print(json.dumps({'seconds':s.seconds,'loop':s.loop_seconds,'frames':sum(s.frames.values()),'stages':s.stage_seconds,"
-        "'copied':s.messages_copied,'peak_rss_mb':resource.getrusage(resource.RUSAGE_SELF).ru_maxrss/1024}))"
+        "rerun_save=Path(a['rrd']) if a['rrd'] else None,max_frames=a['max_frames'],"
+        "prefetch=a['prefetch'],verifier=a['verifier']));"
+        "print(json.dumps({'seconds':s.seconds,'loop':s.loop_seconds,'frames':sum(s.frames.values()),"
+        "'stages':s.stage_seconds,'copied':s.messages_copied,"
+        "'peak_rss_mb':resource.getrusage(resource.RUSAGE_SELF).ru_maxrss/1024}))"
     )
-    args: dict[str, object] = {"log": str(log), "out": str(out), **config}
-    if "--rerun-save" in extra:
-        args["rrd"] = str(out.with_suffix(".rrd"))
-    if "--max-frames" in extra:
-        args["max_frames"] = int(extra[extra.index("--max-frames") + 1])
+    args = {
+        "log": str(log), "out": str(out), "rrd": str(out.with_suffix(".rrd")) if rrd else None,
+        "max_frames": max_frames, "prefetch": prefetch, "verifier": verifier,
+    }
     res = subprocess.run([sys.executable, "-c", code, json.dumps(args)], capture_output=True, text=True, check=False)
     if res.returncode != 0:
         msg = f"benchmark run failed: {res.stderr.strip().splitlines()[-1] if res.stderr.strip() else res.returncode}"
@@ -119,11 +128,11 @@ def bench_size(tmp: Path, size: str, n: int, frames: list[np.ndarray], long_fact
     log = tmp / f"{size}.mcap"
     build_log(log, size, n, frames)
     floor = decode_floor(log)
-    plain = _run_child(log, tmp / f"{size}.out.mcap", [])
-    rrd = _run_child(log, tmp / f"{size}.rrd.mcap", ["--rerun-save"])
+    plain = _run_child(log, tmp / f"{size}.out.mcap")
+    rrd = _run_child(log, tmp / f"{size}.rrd.mcap", rrd=True)
     # The same log decoded inline (no read-ahead thread) and detected by the first stage alone: what each costs.
-    inline = _run_child(log, tmp / f"{size}.inline.mcap", [], prefetch=0)
-    one_stage = _run_child(log, tmp / f"{size}.one.mcap", [], verifier=None)
+    inline = _run_child(log, tmp / f"{size}.inline.mcap", prefetch=0)
+    one_stage = _run_child(log, tmp / f"{size}.one.mcap", verifier=None)
     result = {
         "size": size,
         "frames": plain["frames"],
@@ -144,15 +153,15 @@ def bench_size(tmp: Path, size: str, n: int, frames: list[np.ndarray], long_fact
     if long_factor > 1:
         long_log = tmp / f"{size}-long.mcap"
         build_log(long_log, size, n * long_factor, frames)
-        long = _run_child(long_log, tmp / f"{size}-long.out.mcap", [])
+        long = _run_child(long_log, tmp / f"{size}-long.out.mcap")
         result["long_frames"] = long["frames"]
         result["long_fps"] = long["frames"] / long["seconds"]
         result["long_peak_rss_mb"] = long["peak_rss_mb"]
         # The .rrd's cost on the long log too: start-up costs (rerun's imports, the blueprint) weigh less there.
-        long_rrd = _run_child(long_log, tmp / f"{size}-long.rrd.mcap", ["--rerun-save"])
+        long_rrd = _run_child(long_log, tmp / f"{size}-long.rrd.mcap", rrd=True)
         result["long_rrd_extra_cost"] = long_rrd["seconds"] / long["seconds"] - 1.0
         # Copying without processing: every message read and written, no frame processed.
-        copy = _run_child(long_log, tmp / f"{size}-copy.mcap", ["--max-frames", "0"])
+        copy = _run_child(long_log, tmp / f"{size}-copy.mcap", max_frames=0)
         t0 = time.perf_counter()
         with LogSource(long_log) as src:
             nread = sum(1 for _ in src.messages())
