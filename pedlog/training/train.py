@@ -28,6 +28,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from pedlog.evaluation.windows import miss_rate_at_fppw
 from pedlog.training import data
 from pedlog.training.export import export_onnx, fit_temperature, operating_threshold
 from pedlog.training.model import PedNet
@@ -160,14 +161,6 @@ def predict_logits(net: PedNet, x: np.ndarray, batch: int = 2048) -> np.ndarray:
         for i in range(0, len(x), batch):
             out.append(net(to_tensor(x[i : i + batch]))[0][:, :, 0, 0].numpy())
     return np.concatenate(out)
-
-
-def miss_rate_at_fppw(scores: np.ndarray, y: np.ndarray, fppw: float) -> float:
-    """Miss rate at the threshold that lets through `fppw` of the negative windows."""
-    neg = np.sort(scores[y == 0])[::-1]
-    k = int(np.floor(fppw * len(neg)))
-    thr = neg[k] if k < len(neg) else -np.inf
-    return float(np.mean(scores[y == 1] <= thr))
 
 
 def mine_hard(
@@ -316,8 +309,8 @@ def main(argv: list[str] | None = None) -> None:
             tot["reg"] += loss_reg.item()
             tot["n"] += 1
         sv, pv = predict(net, val.x)
-        mr3 = miss_rate_at_fppw(sv, val.y, 1e-3)
-        mr2 = miss_rate_at_fppw(sv, val.y, 1e-2)
+        mr3, _ = miss_rate_at_fppw(sv, val.y, 1e-3)
+        mr2, _ = miss_rate_at_fppw(sv, val.y, 1e-2)
         perr = np.abs(pv[val.has_parts] - val.parts[val.has_parts]).reshape(-1, 3, 2)
         perr_px = float(np.mean(np.hypot(perr[..., 0], perr[..., 1])))
         rec = {
