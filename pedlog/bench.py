@@ -172,11 +172,16 @@ def bench_size(tmp: Path, size: str, n: int, frames: list[np.ndarray], long_fact
     return result
 
 
-def small_message_copy(tmp: Path, n: int = 100_000) -> float:
-    """Return copy time over read time for a log of n small JSON messages (an IMU-like channel), in-process."""
+def small_message_copy(tmp: Path, n: int = 100_000) -> tuple[float, float]:
+    """Return copy time over read time for a log of n small JSON messages (an IMU-like channel), in-process.
+
+    Two figures: copying its chunks verbatim (what `pedlog run` does with an indexed log) and message by message (what
+    it does with an unindexed one, or when asked for another compression).
+    """
     from mcap.writer import Writer
 
     from pedlog.sink import OutputLog
+    from pedlog.source import RawChunk
 
     src = tmp / "small.mcap"
     with src.open("wb") as f:
@@ -192,10 +197,17 @@ def small_message_copy(tmp: Path, n: int = 100_000) -> float:
             pass
     read_s = time.perf_counter() - t0
     t0 = time.perf_counter()
+    with LogSource(src) as s, OutputLog(tmp / "small.verbatim.mcap", force=True) as out:
+        out.declare_input(*s.declared_records())
+        for item in s.messages_and_chunks():
+            if isinstance(item, RawChunk):
+                out.copy_chunk(item)
+    verbatim_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
     with LogSource(src) as s, OutputLog(tmp / "small.out.mcap", force=True) as out:
         for schema, channel, message in s.messages():
             out.copy_message(channel, message, schema)
-    return (time.perf_counter() - t0) / read_s
+    return verbatim_s / read_s, (time.perf_counter() - t0) / read_s
 
 
 def format_report(results: list[dict], machine: str) -> str:
@@ -250,9 +262,13 @@ def run_bench_command(args: argparse.Namespace) -> int:
         small = small_message_copy(Path(tmp))
     report = format_report(results, machine_description())
     print(report)
-    print(f"\ncopying 100,000 small JSON messages takes {small:.2f}x the time of reading them")
+    print(
+        f"\ncopying 100,000 small JSON messages takes {small[0]:.2f}x the time of reading them "
+        f"({small[1]:.2f}x message by message)"
+    )
     if args.json:
         args.json.write_text(
-            json.dumps({"machine": machine_description(), "results": results, "small_copy_over_read": small}, indent=2)
+            json.dumps({"machine": machine_description(), "results": results, "small_copy_over_read": small[0],
+                        "small_copy_over_read_per_message": small[1]}, indent=2)
         )
     return 0

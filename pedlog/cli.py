@@ -83,7 +83,9 @@ def _add_run_options(p: argparse.ArgumentParser) -> None:
     o.add_argument("--force", action="store_true", help="overwrite an existing output")
     o.add_argument("--chunk-size", type=int, default=4 * 1024 * 1024, metavar="BYTES")
     o.add_argument("--compression", choices=("auto", "none", "lz4", "zstd"), default="auto",
-                   help="chunk compression (auto: none for JPEG/PNG logs, lz4 for raw images)")
+                   help="chunk compression (auto: an indexed input's chunks are copied as they are and pedlog's own "
+                        "channels get lz4; an unindexed input is rewritten, none for JPEG/PNG logs and lz4 for raw "
+                        "images; none/lz4/zstd rewrite every chunk)")
     r = p.add_argument_group("rerun")
     r.add_argument("--rerun-save", type=Path, metavar="PATH.rrd", help="save a rerun recording")
     r.add_argument("--rerun-spawn", action="store_true", help="spawn a rerun viewer")

@@ -23,9 +23,9 @@ from pedlog import __version__, annotate, decode, geometry
 from pedlog.detector import Detector
 from pedlog.errors import CalibrationError, DecodeError, InputError, UsageError
 from pedlog.prefetch import Prefetcher
-from pedlog.sink import OutputLog
+from pedlog.sink import OutputLog, chunk_copy_supported
 from pedlog.smoothing import RangeSmoother
-from pedlog.source import CameraChannel, LogSource
+from pedlog.source import CameraChannel, LogSource, RawChunk
 from pedlog.tracker import Tracker
 from pedlog.types import CameraModel, Detections, Frame, Mounting, Transform
 
@@ -229,18 +229,23 @@ def _try_decode(decoder: decode.MessageDecoder, kind: str, schema, channel, mess
 
 
 def _messages_with_frames(
-    cfg: RunConfig, src: LogSource, decoder: decode.MessageDecoder, runs: dict[int, CameraRun], clock: StageClock
-) -> Iterator[tuple[object, object, object, Frame | str | None]]:
+    cfg: RunConfig, src: LogSource, decoder: decode.MessageDecoder, runs: dict[int, CameraRun], clock: StageClock,
+    chunks: bool,
+) -> Iterator[tuple[RawChunk | tuple[object, object, object], Frame | str | None]]:
     """Yield every message of the log with its decoded frame (or why not), None for messages not decoded.
 
+    With `chunks`, each input chunk comes first as a RawChunk (with None), for the output to copy verbatim.
     With cfg.prefetch, reading and decoding run ahead on a worker thread (pedlog.prefetch); the decoder is then used
     only there. A camera message past --max-frames is not decoded (the caller decodes it inline if it still needs a
     frame, which happens only when frames were skipped for their timestamps).
     """
     kinds = {cid: cr.channel.kind for cid, cr in runs.items()}
     attempts: Counter[int] = Counter()
+    items = src.messages_and_chunks() if chunks else src.messages()
 
-    def work(item: tuple[object, object, object]) -> Frame | str | None:
+    def work(item: RawChunk | tuple[object, object, object]) -> Frame | str | None:
+        if isinstance(item, RawChunk):
+            return None
         schema, channel, message = item
         kind = kinds.get(channel.id)  # type: ignore[attr-defined]
         if kind is None or (cfg.max_frames is not None and attempts[channel.id] >= cfg.max_frames):  # type: ignore[attr-defined]
@@ -250,15 +255,14 @@ def _messages_with_frames(
 
     # Reading ahead pays only where there is decoding to overlap; otherwise the thread hand-off is pure overhead.
     if cfg.prefetch <= 0 or not kinds or cfg.max_frames == 0:
-        for item in clock.iterate("read", src.messages()):
+        for item in clock.iterate("read", items):
             with clock("decode"):
                 result = work(item)
-            yield (*item, result)
+            yield item, result
         return
-    with Prefetcher(src.messages(), work, depth=cfg.prefetch) as pre:
+    with Prefetcher(items, work, depth=cfg.prefetch) as pre:
         try:
-            for item, result in pre:
-                yield (*item, result)
+            yield from pre
         finally:
             # Worker time, overlapping the network's: charged to read and decode as the inline path charges it.
             clock.add("read", pre.read_seconds)
@@ -320,24 +324,37 @@ def run(cfg: RunConfig) -> RunSummary:
         clock = StageClock()
         inline_decoder = decode.MessageDecoder()  # the main thread's own: `decoder` may be busy on the worker
         copied = 0
+        # An indexed input's chunks are copied verbatim (compression "auto": as they are); pedlog's own JSON and
+        # protobuf channels then go into lz4 chunks of their own. Otherwise every message is copied one by one.
+        verbatim = src.indexed and cfg.compression == "auto" and chunk_copy_supported()
         try:
             with contextlib.ExitStack() as stack, OutputLog(
                 cfg.output, force=cfg.force, input_path=cfg.input, chunk_size=cfg.chunk_size,
-                compression=cfg.compression, image_payload=_payload_kind(cams), profile=src.profile,
+                compression="lz4" if verbatim else cfg.compression, image_payload=_payload_kind(cams),
+                profile=src.profile,
             ) as out:
                 stale = str(out.stale_temp) if out.stale_temp is not None else None
+                if verbatim:
+                    out.declare_input(*src.declared_records())
                 for cr in runs.values():
                     _register_outputs(out, cr)
                 events_id = out.add_channel(
                     annotate.EVENTS_TOPIC, "json", annotate.EVENT, "jsonschema", annotate.load_schema(annotate.EVENT)
                 )
                 # closing(): an error in this loop stops the read-ahead thread at once, not when garbage is collected.
-                stream = contextlib.closing(_messages_with_frames(cfg, src, decoder, runs, clock))
+                stream = contextlib.closing(_messages_with_frames(cfg, src, decoder, runs, clock, verbatim))
                 t_loop = time.perf_counter()
-                for schema, channel, message, decoded in stack.enter_context(stream):
-                    with clock("write"):
-                        out.copy_message(channel, message, schema)
-                    copied += 1
+                for item, decoded in stack.enter_context(stream):
+                    if isinstance(item, RawChunk):
+                        with clock("write"):
+                            out.copy_chunk(item)
+                        copied += item.message_count
+                        continue
+                    schema, channel, message = item
+                    if not verbatim:
+                        with clock("write"):
+                            out.copy_message(channel, message, schema)
+                        copied += 1
                     cr = runs.get(channel.id)
                     if cr is None or (cfg.max_frames is not None and cr.frames >= cfg.max_frames):
                         continue

@@ -6,6 +6,7 @@ finished without error, so a crash, Ctrl-C or full disk never leaves a half-writ
 
 from __future__ import annotations
 
+import functools
 import io
 import os
 import struct
@@ -19,6 +20,7 @@ from mcap.records import Attachment, Channel, ChunkIndex, Message, MessageIndex,
 from mcap.writer import CompressionType, IndexType, Writer
 
 from pedlog.errors import OutputError
+from pedlog.source import RawChunk
 
 try:  # the compressors mcap's writer uses; it imports them the same way
     import lz4.frame
@@ -52,6 +54,8 @@ def resolve_compression(compression: str, image_payload: str | None) -> str:
 
 _MESSAGE_HEAD = struct.Struct("<BQHIQQ")  # opcode, record length, channel id, sequence, log time, publish time
 _CHUNK_HEAD = struct.Struct("<BQQQQI")  # opcode, record length, start time, end time, uncompressed size, its CRC
+_RECORD_HEAD = struct.Struct("<BQ")  # opcode, record length
+_MAX_ID = 0xFFFF  # schema and channel ids are uint16
 
 
 class _FastWriter(Writer):
@@ -59,8 +63,10 @@ class _FastWriter(Writer):
 
     mcap builds each Message record field by field (six small writes and a length patch: about 29 us a message);
     copying a log is mostly that. This packs the record header in one struct call and does the chunk builder's and the
-    statistics' bookkeeping inline. It reaches into mcap's private state, so it checks that state exists once and
-    otherwise falls back to mcap's own path; the copy tests compare every record with the input.
+    statistics' bookkeeping inline. It also writes an input's chunks verbatim (add_raw_chunk), which is what makes
+    copying a log about as fast as reading it. It reaches into mcap's private state, so it checks that state exists
+    once and otherwise falls back to mcap's own path (and no verbatim chunks); the copy tests compare every record
+    with the input.
     """
 
     def __init__(self, *args: object, **kwargs: object) -> None:
@@ -73,6 +79,7 @@ class _FastWriter(Writer):
             for a in (
                 "_Writer__stream", "_Writer__record_builder", "_Writer__compression", "_Writer__enable_crcs",
                 "_Writer__enable_data_crcs", "_Writer__index_types", "_Writer__chunk_indices", "_Writer__flush",
+                "_Writer__schemas", "_Writer__channels",
             )
         ) and not self._Writer__enable_data_crcs  # pedlog never asks for the data-section CRC
 
@@ -141,6 +148,90 @@ class _FastWriter(Writer):
         cb.record_writer._buffer = io.BytesIO()
         cb.num_messages = 0
 
+    # -- input records under their own ids, and verbatim chunks ---------------------------------------------------
+    # A copied chunk's messages name the input's channel ids, and its schema and channel records the input's schema
+    # ids, so the output keeps those ids and gives its own channels and schemas ids above them.
+
+    def _next_id(self, taken: dict[int, object], what: str) -> int:
+        new = max(taken, default=0) + 1
+        if new > _MAX_ID:
+            msg = f"the input log uses {what} id {_MAX_ID}; pedlog cannot add its own {what}s beside it"
+            raise OutputError(msg)
+        return new
+
+    def register_schema(self, name: str, encoding: str, data: bytes) -> int:
+        if not self._fast_chunks:
+            return super().register_schema(name, encoding, data)
+        schemas = self._Writer__schemas
+        schema = Schema(id=self._next_id(schemas, "schema"), data=data, encoding=encoding, name=name)
+        schemas[schema.id] = schema
+        self._Writer__statistics.schema_count += 1
+        self._Writer__chunk_builder.add_schema(schema)
+        return schema.id
+
+    def register_channel(self, topic: str, message_encoding: str, schema_id: int, metadata: dict[str, str] | None = None) -> int:
+        if not self._fast_chunks:
+            return super().register_channel(topic, message_encoding, schema_id, dict(metadata or {}))
+        channels = self._Writer__channels
+        channel = Channel(
+            id=self._next_id(channels, "channel"), topic=topic, message_encoding=message_encoding, schema_id=schema_id,
+            metadata=dict(metadata or {}),
+        )
+        channels[channel.id] = channel
+        self._Writer__statistics.channel_count += 1
+        self._Writer__chunk_builder.add_channel(channel)
+        return channel.id
+
+    def declare_schema(self, schema: Schema) -> None:
+        """Write an input schema under its own id, outside any chunk (so it precedes every chunk that uses it)."""
+        self._Writer__schemas[schema.id] = schema
+        self._Writer__statistics.schema_count += 1
+        schema.write(self._Writer__record_builder)
+        self._Writer__flush()
+
+    def declare_channel(self, channel: Channel) -> None:
+        """Write an input channel under its own id, outside any chunk."""
+        self._Writer__channels[channel.id] = channel
+        self._Writer__statistics.channel_count += 1
+        channel.write(self._Writer__record_builder)
+        self._Writer__flush()
+
+    def add_raw_chunk(self, chunk: RawChunk) -> None:
+        """Write an input chunk verbatim, then its message indexes; index it and count its messages."""
+        self._Writer__flush()
+        stream = self._Writer__stream
+        start = stream.tell()
+        stream.write(_RECORD_HEAD.pack(Opcode.CHUNK, len(chunk.body)))
+        stream.write(chunk.body)
+        index = ChunkIndex(
+            message_start_time=chunk.start_time,
+            message_end_time=chunk.end_time,
+            chunk_start_offset=start,
+            chunk_length=9 + len(chunk.body),
+            message_index_offsets={},
+            message_index_length=0,
+            compression=chunk.compression,
+            compressed_size=chunk.compressed_size,
+            uncompressed_size=chunk.uncompressed_size,
+        )
+        rb = self._Writer__record_builder
+        index_start = stream.tell()
+        stats = self._Writer__statistics
+        for cid, entries in chunk.message_index.items():
+            if self._Writer__index_types & IndexType.MESSAGE:
+                index.message_index_offsets[cid] = index_start + rb.count
+                MessageIndex(channel_id=cid, records=entries).write(rb)
+            stats.channel_message_counts[cid] += len(entries)
+            first, last = min(t for t, _ in entries), max(t for t, _ in entries)
+            if stats.message_count == 0 or first < stats.message_start_time:
+                stats.message_start_time = first
+            stats.message_end_time = max(stats.message_end_time, last)
+            stats.message_count += len(entries)
+        index.message_index_length = rb.count
+        self._Writer__flush()
+        self._Writer__chunk_indices.append(index)
+        stats.chunk_count += 1
+
     def add_message(self, channel_id: int, log_time: int, data: bytes, publish_time: int, sequence: int = 0) -> None:
         chunk = self._Writer__chunk_builder if self._fast else None
         buf = getattr(getattr(chunk, "record_writer", None), "_buffer", None)
@@ -167,6 +258,12 @@ class _FastWriter(Writer):
         buf.write(data)
         if buf.tell() > self._Writer__chunk_size:
             self._Writer__finalize_chunk()
+
+
+@functools.cache
+def chunk_copy_supported() -> bool:
+    """Say whether this mcap version's writer has the state that verbatim chunk copying relies on."""
+    return _FastWriter(io.BytesIO())._fast_chunks
 
 
 class OutputLog:
@@ -305,6 +402,38 @@ class OutputLog:
 
     # -- copying input records --------------------------------------------------------------------------------------
 
+    def declare_input(self, schemas: list[Schema], channels: list[Channel]) -> None:
+        """Write every schema and channel of an indexed input under its own id, before any copied chunk.
+
+        Call it before pedlog's own channels are added (they take the next free ids), where `chunk_copy_supported()`.
+        """
+        w = self._w()
+        if not isinstance(w, _FastWriter) or not w._fast_chunks:
+            msg = f"{self.path}: this mcap version's writer cannot copy chunks verbatim; copy the messages instead"
+            raise OutputError(msg)
+        try:
+            for schema in sorted(schemas, key=lambda s: s.id):
+                if schema.id == 0:
+                    continue  # id 0 means "no schema"; no record carries it
+                w.declare_schema(schema)
+                self._schema_ids[schema.id] = schema.id
+                self._schema_by_content.setdefault((schema.name, schema.encoding, bytes(schema.data)), schema.id)
+            for channel in sorted(channels, key=lambda c: c.id):
+                w.declare_channel(channel)
+                self._channel_ids[channel.id] = channel.id
+        except OSError as err:
+            self._fail(err)
+
+    def copy_chunk(self, chunk: RawChunk) -> None:
+        """Write an input chunk verbatim (its channels must have come through declare_input)."""
+        w = self._w()
+        assert isinstance(w, _FastWriter)
+        try:
+            w.add_raw_chunk(chunk)
+        except OSError as err:
+            self._fail(err)
+        self.messages_written += chunk.message_count
+
     def copy_schema(self, schema: Schema | None) -> int:
         """Register an input schema once (name, encoding and data unchanged) and return its output id; None -> 0."""
         if schema is None:
@@ -419,4 +548,4 @@ def _fsync_dir(folder: Path) -> None:
         os.close(fd)
 
 
-__all__ = ["COMPRESSIONS", "TEMP_SUFFIX", "OutputLog", "resolve_compression", "temp_path_for"]
+__all__ = ["COMPRESSIONS", "TEMP_SUFFIX", "OutputLog", "chunk_copy_supported", "resolve_compression", "temp_path_for"]

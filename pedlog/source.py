@@ -82,6 +82,29 @@ class CameraChannel:
     frame_id: str = ""
 
 
+@dataclass
+class RawChunk:
+    """One chunk of an indexed log as it lies in the file, checked, for the output to copy verbatim.
+
+    `body` is the Chunk record after its opcode and length (header fields, compression name, data); `message_index`
+    holds, per channel, the (log time, offset in the uncompressed data) of each message, from parsing the chunk, so the
+    output indexes it whether or not the input's message indexes were there or right.
+    """
+
+    body: bytes
+    start_time: int
+    end_time: int
+    compression: str
+    compressed_size: int
+    uncompressed_size: int
+    message_index: dict[int, list[tuple[int, int]]]
+
+    @property
+    def message_count(self) -> int:
+        """Return how many messages the chunk holds."""
+        return sum(len(v) for v in self.message_index.values())
+
+
 class _Damage(Exception):
     """Internal: the byte stream stops making sense here (offset and what is wrong)."""
 
@@ -448,6 +471,23 @@ class LogSource:
         """Yield every message (or those of `topics`) as (schema, channel, message), in log-time order when indexed."""
         return self._messages(topics)
 
+    def messages_and_chunks(self) -> Iterator[RawChunk | tuple[Schema | None, Channel, Message]]:
+        """Yield every message as `messages()` does, each chunk's RawChunk first, when the chunk is opened.
+
+        For an indexed log only (`indexed`): the output copies the chunks verbatim and does not copy their messages
+        one by one. A chunk is yielded only once all of it has parsed, so a damaged chunk is never copied.
+        """
+        if self._summary is None:
+            msg = f"{self.path}: messages_and_chunks() needs an indexed log; this one is read by a scan"
+            raise ValueError(msg)
+        return self._indexed_messages(self._summary, None, raw_chunks=True)
+
+    def declared_records(self) -> tuple[list[Schema], list[Channel]]:
+        """Return the summary's schemas and channels (ids as in the log), for an output that keeps those ids."""
+        if self._summary is None:
+            return [], []
+        return list(self._summary.schemas.values()), list(self._summary.channels.values())
+
     def _messages(self, topics: list[str] | None) -> Iterator[tuple[Schema | None, Channel, Message]]:
         """Yield messages through the index, or by a scan; stop at damage and describe it."""
         if self._summary is None:
@@ -456,8 +496,8 @@ class LogSource:
         yield from self._indexed_messages(self._summary, topics)
 
     def _indexed_messages(
-        self, summary: Summary, topics: list[str] | None
-    ) -> Iterator[tuple[Schema | None, Channel, Message]]:
+        self, summary: Summary, topics: list[str] | None, *, raw_chunks: bool = False
+    ) -> Iterator[Any]:
         """Yield the messages of the indexed chunks in log-time order, one chunk in memory at a time.
 
         The chunks are read through `_scan_chunk`, not mcap's SeekingReader: mcap decompresses with
@@ -492,7 +532,15 @@ class LogSource:
                         yield item
                         continue
                     f.seek(off + 9)
-                    for i, rec in enumerate(self._scan_chunk(f, off, item.chunk_length - 9, size - off - 9)):
+                    records: Iterator[Schema | Channel | Message] | list[Schema | Channel | Message]
+                    if raw_chunks:
+                        raw: list[RawChunk] = []
+                        # Parse the whole chunk before it is copied: a record that does not parse is damage.
+                        records = list(self._scan_chunk(f, off, item.chunk_length - 9, size - off - 9, raw=raw))
+                        yield raw[0]
+                    else:
+                        records = self._scan_chunk(f, off, item.chunk_length - 9, size - off - 9)
+                    for i, rec in enumerate(records):
                         if not isinstance(rec, Message):
                             continue
                         ch = summary.channels.get(rec.channel_id)
@@ -632,15 +680,20 @@ class LogSource:
             raise _Damage(pos, f"a message refers to channel {rec.channel_id}, which was never defined")
         return keep is None or ch.topic in keep
 
-    def _scan_chunk(self, f: IO[bytes], pos: int, length: int, left: int) -> Iterator[Schema | Channel | Message]:
-        """Yield the records of the chunk at pos; recover the complete records of a cut-off chunk, then stop."""
+    def _scan_chunk(
+        self, f: IO[bytes], pos: int, length: int, left: int, raw: list[RawChunk] | None = None
+    ) -> Iterator[Schema | Channel | Message]:
+        """Yield the records of the chunk at pos; recover the complete records of a cut-off chunk, then stop.
+
+        With `raw`, a whole chunk's RawChunk is appended to it once all its records have been yielded.
+        """
         if length > self._limit + 1024:
             raise _Damage(pos, f"a chunk claims {length} bytes, more than pedlog accepts")
         cut = length > left
         body = f.read(min(length, left))
         if len(body) < 8 + 8 + 8 + 4 + 4:
             raise _Damage(pos, "the file ends inside a chunk header (the recording was cut off)")
-        _start, _end, usize, crc, clen = struct.unpack_from("<QQQII", body)
+        start, end, usize, crc, clen = struct.unpack_from("<QQQII", body)
         if usize > self._limit:
             raise _Damage(pos, f"a chunk claims {usize} uncompressed bytes, more than pedlog accepts")
         p = 32
@@ -675,7 +728,10 @@ class LogSource:
             raise _Damage(pos, f"a chunk decompressed to {len(buf)} bytes instead of {usize}")
         if crc and zlib.crc32(buf) != crc:
             raise _Damage(pos, "a chunk fails its CRC check (corrupted)")
-        yield from _chunk_records(buf, pos, partial=False)
+        index: dict[int, list[tuple[int, int]]] | None = {} if raw is not None else None
+        yield from _chunk_records(buf, pos, partial=False, index=index)
+        if raw is not None and index is not None:
+            raw.append(RawChunk(body, start, end, compression, dlen, usize, index))
 
 
 def sibling_calibration_topics(topic: str) -> list[str]:
@@ -729,8 +785,13 @@ def _decompress(compression: str, data: bytes, usize: int) -> bytes:
     return data
 
 
-def _chunk_records(buf: bytes, pos: int, *, partial: bool) -> Iterator[Schema | Channel | Message]:
-    """Yield the schema, channel and message records in a chunk's data; a record running past the end is damage."""
+def _chunk_records(
+    buf: bytes, pos: int, *, partial: bool, index: dict[int, list[tuple[int, int]]] | None = None
+) -> Iterator[Schema | Channel | Message]:
+    """Yield the schema, channel and message records in a chunk's data; a record running past the end is damage.
+
+    `index`, when given, gets each message's (log time, offset in `buf`) under its channel id.
+    """
     p, end = 0, len(buf)
     view = memoryview(buf)
     while p < end:
@@ -744,7 +805,10 @@ def _chunk_records(buf: bytes, pos: int, *, partial: bool) -> Iterator[Schema | 
                 return
             raise _Damage(pos, f"a record inside the chunk claims {length} bytes, more than the chunk holds (corrupted)")
         if opcode in (_OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE):
-            yield _parse(opcode, bytes(view[p + 9 : p + 9 + length]), pos)
+            rec = _parse(opcode, bytes(view[p + 9 : p + 9 + length]), pos)
+            if index is not None and opcode == _OP_MESSAGE:
+                index.setdefault(rec.channel_id, []).append((rec.log_time, p))
+            yield rec
         p += 9 + length
 
 
@@ -770,4 +834,4 @@ def _parse(opcode: int, body: bytes, pos: int) -> Schema | Channel | Message | A
         raise _Damage(pos, f"a {_OP_NAMES[opcode]} record does not parse ({err})") from err
 
 
-__all__ = ["MAX_RECORD_BYTES", "CameraChannel", "ChannelSummary", "LogSource", "sibling_calibration_topics"]
+__all__ = ["MAX_RECORD_BYTES", "CameraChannel", "ChannelSummary", "LogSource", "RawChunk", "sibling_calibration_topics"]

@@ -20,6 +20,7 @@ from pedlog import annotate
 from pedlog.cli import main
 from pedlog.logwriters import write_foxglove_json, write_foxglove_protobuf, write_ros1, write_ros2
 from pedlog.sample import SAMPLE_LOG
+from pedlog.source import LogSource
 from pedlog.types import CameraModel, Transform
 
 H, W = 120, 160
@@ -119,6 +120,28 @@ def test_run_copies_every_record_and_adds_pedlog_channels(tmp_path: Path, flavou
     ann = [m for m in b["messages"] if m[0] == annotate.output_topic(image_topic, "annotations")]
     assert len(ann) == len(image_times)
     _validate_json_channels(b["messages"])
+    # An indexed input's chunks are copied byte for byte (compression "auto").
+    with LogSource(src) as s:
+        assert s.indexed
+    assert set(_chunk_bytes(src)) < set(_chunk_bytes(out))
+
+
+def _chunk_bytes(path: Path) -> list[bytes]:
+    data = path.read_bytes()
+    with path.open("rb") as f:
+        cis = make_reader(f).get_summary().chunk_indexes
+    return [data[c.chunk_start_offset : c.chunk_start_offset + c.chunk_length] for c in cis]
+
+
+def test_an_explicit_compression_rewrites_the_copied_chunks(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    src = _write("ros2_jpeg", tmp_path / "in.mcap")
+    out = tmp_path / "out.mcap"
+    assert main(["run", str(src), "-o", str(out), "--quiet", "--compression", "zstd"]) == 0, capsys.readouterr().err
+    with out.open("rb") as f:
+        assert {ci.compression for ci in make_reader(f).get_summary().chunk_indexes} == {"zstd"}
+    assert not set(_chunk_bytes(src)) & set(_chunk_bytes(out))
+    a, b = _records(src), _records(out)
+    assert [m for m in b["messages"] if m[0] in {t for t, *_ in a["messages"]}] == a["messages"]
 
 
 def _validate_json_channels(messages: list) -> None:

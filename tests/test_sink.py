@@ -12,11 +12,13 @@ from pathlib import Path
 
 import pytest
 from mcap.reader import make_reader
+from mcap.records import Channel, Schema
+from mcap.writer import CompressionType, IndexType
 from test_source import T0, UNINDEXED, make_log
 
 from pedlog.errors import OutputError
-from pedlog.sink import OutputLog, temp_path_for
-from pedlog.source import LogSource
+from pedlog.sink import OutputLog, chunk_copy_supported, temp_path_for
+from pedlog.source import LogSource, RawChunk
 
 
 def _sha(p: Path) -> str:
@@ -33,6 +35,31 @@ def copy_log(src_path: Path, out_path: Path, **kw) -> OutputLog:
         for meta in src.metadata():
             out.add_metadata(meta.name, meta.metadata)
     return out
+
+
+def copy_log_verbatim(src_path: Path, out_path: Path, *, own: bool = False) -> OutputLog:
+    """Copy a log as `pedlog run` does an indexed one: its chunks verbatim; with `own`, one pedlog message per input one."""
+    with LogSource(src_path) as src, OutputLog(out_path, input_path=src_path, compression="lz4") as out:
+        out.declare_input(*src.declared_records())
+        own_id = out.add_channel("/pedlog/test", "json", "pedlog.Test", "jsonschema", "{}") if own else None
+        for item in src.messages_and_chunks():
+            if isinstance(item, RawChunk):
+                out.copy_chunk(item)
+            elif own_id is not None:
+                out.write(own_id, item[2].log_time, item[2].publish_time, b'{"own": true}')
+        for att in src.attachments():
+            out.add_attachment(att)
+        for meta in src.metadata():
+            out.add_metadata(meta.name, meta.metadata)
+    return out
+
+
+def _chunk_records(path: Path) -> list[bytes]:
+    """Return the bytes of every chunk record the summary indexes, in file order."""
+    data = path.read_bytes()
+    with open(path, "rb") as f:
+        cis = sorted(make_reader(f).get_summary().chunk_indexes, key=lambda c: c.chunk_start_offset)
+    return [data[c.chunk_start_offset : c.chunk_start_offset + c.chunk_length] for c in cis]
 
 
 def _records(path: Path) -> dict:
@@ -225,19 +252,24 @@ def _rerun_cmd() -> list[str] | None:
     return None
 
 
-def test_rerun_mcap_check_finds_no_issue(tmp_path: Path) -> None:
+@pytest.mark.parametrize("verbatim", [False, True])
+def test_rerun_mcap_check_finds_no_issue(tmp_path: Path, verbatim: bool) -> None:
     cmd = _rerun_cmd()
     if cmd is None:
         pytest.skip("the installed rerun-sdk has no `rerun mcap check` subcommand")
     src, out = tmp_path / "in.mcap", tmp_path / "out.mcap"
-    make_log(src, n=12)
-    copy_log(src, out, chunk_size=1024)  # several chunks per topic, so chunk ordering is checked
+    make_log(src, n=12, chunk_size=1024)
+    if verbatim:  # the input's chunks, plus pedlog's own in chunks that overlap them in time
+        copy_log_verbatim(src, out, own=True)
+    else:
+        copy_log(src, out, chunk_size=1024)  # several chunks per topic, so chunk ordering is checked
     res = subprocess.run([*cmd, "mcap", "check", "--full", str(out)], capture_output=True, text=True, timeout=120)
     text = res.stdout + res.stderr
     assert res.returncode == 0, text
     # `rerun mcap check` exits 0 either way; a bad topic's row reads PROBLEM, a good one's "ok".
     status = {line.split()[3]: line.split()[0] for line in text.splitlines() if line.split()[:1] in (["ok"], ["PROBLEM"])}
-    assert status == dict.fromkeys(["/cam/image_raw", "/cam/camera_info", "/imu", "/chatter"], "ok"), text
+    topics = ["/cam/image_raw", "/cam/camera_info", "/imu", "/chatter"] + (["/pedlog/test"] if verbatim else [])
+    assert status == dict.fromkeys(topics, "ok"), text
 
 
 @pytest.mark.parametrize(("maker", "encoding"), [("rosbag2", "rgb8"), ("rosbag2", "jpeg"), ("foxglove", "jpeg")])
@@ -256,3 +288,92 @@ def test_copy_of_recorder_logs(tmp_path: Path, maker: str, encoding: str, frames
     copy_log(src, out, image_payload="compressed" if cam.kind == "compressed_image" else "raw")
     got = [(m[0], m[6], m[7], m[8], m[9]) for m in _records(out)["messages"]]
     assert got == expected and len(got) == 2 * len(frames)
+
+
+# -- verbatim chunks ------------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("compression", [CompressionType.NONE, CompressionType.LZ4, CompressionType.ZSTD])
+def test_verbatim_copy_keeps_chunks_ids_and_every_message(tmp_path: Path, compression: CompressionType) -> None:
+    assert chunk_copy_supported()
+    src, dst = tmp_path / "in.mcap", tmp_path / "out.mcap"
+    make_log(src, n=8, chunk_size=1500, compression=compression)
+    before = _sha(src)
+    out = copy_log_verbatim(src, dst, own=True)
+    assert _sha(src) == before
+    a, b = _records(src), _records(dst)
+    theirs = [m for m in b["messages"] if m[0] != "/pedlog/test"]
+    assert theirs == a["messages"] and len(theirs) == 8 * 7
+    assert sum(m[0] == "/pedlog/test" for m in b["messages"]) == 8 * 7 and out.messages_written == 2 * 8 * 7
+    assert b["attachments"] == a["attachments"] and b["metadata"] == a["metadata"]
+    # The input's chunk records lie in the output byte for byte; pedlog's own messages are in chunks of their own.
+    ins, outs = _chunk_records(src), _chunk_records(dst)
+    assert len(ins) >= 4 and set(ins) <= set(outs) and len(outs) > len(ins)
+    sa, sb = a["summary"], b["summary"]
+    assert {i: (c.topic, c.schema_id) for i, c in sa.channels.items()} == {
+        i: (c.topic, c.schema_id) for i, c in sb.channels.items() if c.topic != "/pedlog/test"
+    }
+    (own_id,) = [i for i, c in sb.channels.items() if c.topic == "/pedlog/test"]
+    assert own_id == max(sa.channels) + 1 and sb.channels[own_id].schema_id == max(sa.schemas) + 1
+    st = sb.statistics
+    assert st.message_count == 2 * 8 * 7 and st.chunk_count == len(outs)
+    assert {i: n for i, n in st.channel_message_counts.items() if i != own_id} == dict(sa.statistics.channel_message_counts)
+    assert (st.message_start_time, st.message_end_time) == (sa.statistics.message_start_time, sa.statistics.message_end_time)
+    # Every copied chunk is indexed per channel, so readers can seek by topic and time.
+    assert all(ci.message_index_offsets for ci in sb.chunk_indexes)
+    with open(dst, "rb") as f:
+        got = [(c.topic, m.log_time) for _s, c, m in make_reader(f).iter_messages(topics=["/imu"], starting_at=T0 + 300_000_000)]
+    assert got == [(m[0], m[6]) for m in a["messages"] if m[0] == "/imu" and m[6] >= T0 + 300_000_000]
+
+
+def test_verbatim_copy_indexes_a_log_without_message_indexes(tmp_path: Path) -> None:
+    src, dst = tmp_path / "in.mcap", tmp_path / "out.mcap"
+    make_log(src, n=5, chunk_size=1500, index_types=IndexType.CHUNK | IndexType.ATTACHMENT | IndexType.METADATA)
+    with open(src, "rb") as f:
+        assert not any(ci.message_index_offsets for ci in make_reader(f).get_summary().chunk_indexes)
+    copy_log_verbatim(src, dst)
+    b = _records(dst)
+    assert b["messages"] == _records(src)["messages"]
+    assert all(ci.message_index_offsets for ci in b["summary"].chunk_indexes)
+
+
+def test_own_ids_go_above_the_inputs_however_sparse(tmp_path: Path) -> None:
+    dst = tmp_path / "out.mcap"
+    schemas = [Schema(id=5, name="a", encoding="jsonschema", data=b"{}")]
+    channels = [Channel(id=3, topic="/a", message_encoding="json", schema_id=5, metadata={}),
+                Channel(id=9, topic="/b", message_encoding="json", schema_id=0, metadata={})]
+    with OutputLog(dst, compression="lz4") as out:
+        out.declare_input(schemas, channels)
+        cid = out.add_channel("/own", "json", "own", "jsonschema", "{\"type\": \"object\"}")
+        same = out.add_channel("/own2", "json", "a", "jsonschema", b"{}")  # the input's schema is reused
+        out.write(cid, T0, T0, b"{}")
+    s = _records(dst)["summary"]
+    assert {i: c.topic for i, c in s.channels.items()} == {3: "/a", 9: "/b", 10: "/own", 11: "/own2"}
+    assert s.channels[10].schema_id == 6 and s.channels[11].schema_id == 5 and same == 11
+
+
+def test_a_damaged_chunk_is_never_copied(tmp_path: Path) -> None:
+    src, dst = tmp_path / "in.mcap", tmp_path / "out.mcap"
+    make_log(src, n=6, chunk_size=1500, compression=CompressionType.NONE)
+    ins = _chunk_records(src)
+    with open(src, "rb") as f:
+        offs = sorted(ci.chunk_start_offset for ci in make_reader(f).get_summary().chunk_indexes)
+    buf = bytearray(src.read_bytes())
+    buf[offs[1] + 9 + 60] ^= 0xFF  # a byte inside the second chunk's records: its CRC fails
+    src.write_bytes(bytes(buf))
+    with LogSource(src) as s, OutputLog(dst, compression="lz4") as out:
+        out.declare_input(*s.declared_records())
+        copied = [item for item in s.messages_and_chunks() if isinstance(item, RawChunk)]
+        for c in copied:
+            out.copy_chunk(c)
+        assert s.damage is not None and "damaged chunk" in s.damage
+    outs = _chunk_records(dst)
+    assert outs == [ins[0]] and len(copied) == 1  # the chunks are read in time order; the second stops the read
+    assert _records(dst)["summary"].statistics.message_count == copied[0].message_count > 0
+
+
+def test_messages_and_chunks_needs_an_index(tmp_path: Path) -> None:
+    src = tmp_path / "in.mcap"
+    make_log(src, n=2, **UNINDEXED)
+    with LogSource(src) as s, pytest.raises(ValueError, match="needs an indexed log"):
+        s.messages_and_chunks()
