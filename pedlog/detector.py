@@ -21,7 +21,9 @@ Optional keys: ``pedlog.feet_order`` ("image": the left-foot output is the foot 
 the person's own left foot) and, for a second-stage model, ``pedlog.role`` ("verifier") with
 ``pedlog.proposal_threshold``, the first-stage score its training proposals were drawn at; and
 ``pedlog.operating_threshold``, the score threshold chosen on the model's validation windows, used when no threshold
-is given (that of the verifier when there is one). Whatever a model's order, pedlog reports ``left_foot`` as the foot
+is given (that of the verifier when there is one); ``pedlog.part_gain`` and ``pedlog.part_shift``, a calibration of
+the reported head and feet rows fitted on held-out frames (``pedlog.training.calibrate_parts``; the final stage's
+applies). Whatever a model's order, pedlog reports ``left_foot`` as the foot
 on the image's left.
 
 A verifier follows the same contract and the same window geometry as the first stage. It is not slid over the frame:
@@ -102,6 +104,10 @@ class ModelContract:
     feet_order: str = "anatomical"
     proposal_threshold: float | None = None  # set for a second-stage (verifier) model
     operating_threshold: float | None = None  # the score threshold recommended by the model's validation
+    # Calibration of the final head and feet rows, fitted on held-out frames (pedlog.training.calibrate_parts):
+    # y' = mid + part_shift * span + part_gain * (y - mid), mid and span those of the head and the feet mid-point.
+    part_gain: float = 1.0
+    part_shift: float = 0.0
 
     @property
     def geometry(self) -> tuple[float, ...]:
@@ -157,6 +163,20 @@ class Candidates:
         )
 
 
+def _meta_number(path: Path, meta: dict[str, str], key: str, lo: float, hi: float) -> float:
+    """Return the optional metadata number pedlog.KEY, refusing one that is not a number in [lo, hi]."""
+    raw = meta[f"pedlog.{key}"]
+    try:
+        value = float(raw)
+    except ValueError as err:
+        msg = f"{path}: metadata pedlog.{key}={raw!r} is not a number"
+        raise ModelError(msg) from err
+    if not lo <= value <= hi:
+        msg = f"{path}: metadata pedlog.{key}={raw!r} must lie in [{lo:g}, {hi:g}]"
+        raise ModelError(msg)
+    return value
+
+
 def _read_contract(path: Path, meta: dict[str, str]) -> ModelContract:
     vals: dict[str, float] = {}
     for key in _REQUIRED_META:
@@ -181,16 +201,11 @@ def _read_contract(path: Path, meta: dict[str, str]) -> ModelContract:
         feet_order=meta.get("pedlog.feet_order", "anatomical").strip(),
     )
     if "pedlog.operating_threshold" in meta:
-        raw = meta["pedlog.operating_threshold"]
-        try:
-            op = float(raw)
-        except ValueError as err:
-            msg = f"{path}: metadata pedlog.operating_threshold={raw!r} is not a number"
-            raise ModelError(msg) from err
-        if not 0.0 <= op <= 1.0:
-            msg = f"{path}: metadata pedlog.operating_threshold={raw!r} must lie in [0, 1]"
-            raise ModelError(msg)
-        c = replace(c, operating_threshold=op)
+        c = replace(c, operating_threshold=_meta_number(path, meta, "operating_threshold", 0.0, 1.0))
+    if "pedlog.part_gain" in meta:
+        c = replace(c, part_gain=_meta_number(path, meta, "part_gain", 0.5, 2.0))
+    if "pedlog.part_shift" in meta:
+        c = replace(c, part_shift=_meta_number(path, meta, "part_shift", -0.5, 0.5))
     if meta.get("pedlog.role", "").strip() == "verifier":
         raw = meta.get("pedlog.proposal_threshold", "")
         try:
@@ -282,6 +297,22 @@ def boxes_from_parts(parts: np.ndarray) -> np.ndarray:
     return np.stack([cx - half, top, cx + half, bottom], axis=1)
 
 
+def calibrate_parts(parts: np.ndarray, gain: float, shift: float) -> np.ndarray:
+    """Return head and feet (n, 3, 2) with their rows stretched by `gain` about their middle and moved by `shift` spans.
+
+    The middle and the span are those of the head and the feet's mid-point; columns are kept.
+    """
+    if gain == 1.0 and shift == 0.0:
+        return parts
+    out = np.array(parts, np.float32)
+    head_y = out[:, 0, 1]
+    feet_y = out[:, 1:, 1].mean(axis=1)
+    mid = (head_y + feet_y) / 2
+    span = feet_y - head_y
+    out[:, :, 1] = mid[:, None] + shift * span[:, None] + gain * (out[:, :, 1] - mid[:, None])
+    return out
+
+
 def _octave(octaves: list[np.ndarray], k: int) -> np.ndarray:
     """Return the image halved k times by exact 2x2 box filtering (octaves[0] is the image), adding what is missing.
 
@@ -330,12 +361,15 @@ class Detector:
         nms_contained: float | None = 0.65,
         verifier: Path | str | None = "auto",
         refine_steps: int = 1,
+        part_calibration: bool = True,
     ) -> None:
         """Load a model (default: the shipped one) and, with `verifier`, a second stage that rescores its proposals.
 
         verifier "auto" means the shipped verifier when the shipped first stage is used (and installed), else none;
         None means one stage; a path names a verifier model. `threshold` applies to the final (verified) score;
         None takes the operating point in the final stage's metadata (``pedlog.operating_threshold``), else 0.5.
+        `part_calibration` applies the final stage's ``pedlog.part_gain`` / ``pedlog.part_shift`` to the head and
+        feet that detect() reports (off only to fit them).
         """
         if scale_step <= 1.0:
             msg = f"scale_step must be > 1 (got {scale_step:g})"
@@ -351,6 +385,7 @@ class Detector:
         self.nms_iou = float(nms_iou)
         self.nms_contained = None if nms_contained is None else float(nms_contained)
         self.refine_steps = int(refine_steps)
+        self.part_calibration = bool(part_calibration)
         self._session = self._open(self.path, threads)
         self._contract = _read_contract(self.path, self._session.get_modelmeta().custom_metadata_map)
         self._check_shapes()
@@ -372,10 +407,8 @@ class Detector:
                     "a verifier must rescore the first stage's own windows"
                 )
                 raise ModelError(msg)
-        if threshold is None:
-            final = self.verifier.contract if self.verifier is not None else self._contract
-            if final.operating_threshold is not None:
-                self.threshold = final.operating_threshold
+        if threshold is None and self.final_contract.operating_threshold is not None:
+            self.threshold = self.final_contract.operating_threshold
 
     # -- loading -------------------------------------------------------------------------------------------------
 
@@ -655,7 +688,18 @@ class Detector:
             xyxy, parts = self.refine(image, xyxy, parts)
             again = nms(xyxy, score, self.nms_iou, self.nms_contained)  # refined boxes of one person now coincide
             xyxy, score, parts = xyxy[again], score[again], parts[again]
+        final = self.final_contract
+        if self.part_calibration and (final.part_gain != 1.0 or final.part_shift != 0.0):
+            parts = calibrate_parts(parts, final.part_gain, final.part_shift)
+            fitted = boxes_from_parts(parts)
+            ok = np.isfinite(fitted).all(axis=1) & (fitted[:, 3] > fitted[:, 1])
+            xyxy = np.where(ok[:, None], fitted, xyxy).astype(np.float32)
         return Detections(xyxy, score, image_order_feet(parts))
+
+    @property
+    def final_contract(self) -> ModelContract:
+        """The contract of the stage whose score and parts detect() reports: the verifier's when there is one."""
+        return self.verifier.contract if self.verifier is not None else self._contract
 
     def refine(
         self, image: np.ndarray, xyxy: np.ndarray, parts: np.ndarray, steps: int | None = None

@@ -10,7 +10,7 @@ import onnx
 import pytest
 from onnx import TensorProto, helper, numpy_helper
 
-from pedlog.detector import Detector, boxes_from_parts, nms
+from pedlog.detector import Detector, boxes_from_parts, calibrate_parts, nms
 from pedlog.errors import ModelError
 from pedlog.types import Detections
 
@@ -356,3 +356,36 @@ def test_threshold_defaults_to_the_models_operating_point(tmp_path: Path, model:
     bad = build_test_model(tmp_path / "bad.onnx", meta=dict(META, **{"pedlog.operating_threshold": "1.5"}))
     with pytest.raises(ModelError, match=r"operating_threshold='1.5' must lie in \[0, 1\]"):
         Detector(bad)
+
+
+def test_calibrate_parts_stretches_and_moves_the_rows_only() -> None:
+    parts = np.array([[[10, 100], [8, 180], [14, 180]], [[50, 20], [48, 60], [52, 70]]], np.float32)
+    np.testing.assert_array_equal(calibrate_parts(parts, 1.0, 0.0), parts)
+    out = calibrate_parts(parts, 1.25, 0.1)
+    np.testing.assert_array_equal(out[:, :, 0], parts[:, :, 0])  # columns kept
+    # First person: mid 140, span 80 -> head 140 + 8 - 50 = 98, feet 140 + 8 + 50 = 198.
+    np.testing.assert_allclose(out[0, :, 1], [98, 198, 198])
+    # Second: head 20, feet mid 65 -> mid 42.5, span 45; each row moves by 4.5 and stretches about the middle.
+    np.testing.assert_allclose(out[1, :, 1], 42.5 + 4.5 + 1.25 * (parts[1, :, 1] - 42.5), rtol=1e-6)
+
+
+def test_the_final_stages_part_calibration_applies_to_detect(tmp_path: Path, model: Path) -> None:
+    img = scene([(150, 60, 130)])
+    cal = build_test_model(tmp_path / "cal.onnx", meta=dict(META, **{"pedlog.part_gain": "1.1", "pedlog.part_shift": "0.05"}))
+    raw = Detector(cal, threads=1, verifier=None, part_calibration=False).detect(img)
+    got = Detector(cal, threads=1, verifier=None).detect(img)
+    assert len(raw) == len(got) == 1
+    np.testing.assert_allclose(got.parts, calibrate_parts(raw.parts, 1.1, 0.05), atol=1e-4)
+    np.testing.assert_allclose(got.xyxy, boxes_from_parts(got.parts), atol=1e-4)  # the box follows the parts
+    assert got.xyxy[0, 3] > raw.xyxy[0, 3]
+    # A first stage's calibration does not apply under a verifier: the verifier's parts are reported, as they are.
+    vmeta = dict(META, **{"pedlog.role": "verifier", "pedlog.proposal_threshold": "0.3"})
+    v = build_test_model(tmp_path / "v.onnx", meta=vmeta)
+    np.testing.assert_allclose(
+        Detector(cal, threads=1, verifier=v).detect(img).parts,
+        Detector(model, threads=1, verifier=v).detect(img).parts, atol=1e-4,
+    )
+    for key, value in (("pedlog.part_gain", "3"), ("pedlog.part_shift", "x")):
+        bad = build_test_model(tmp_path / "bad.onnx", meta=dict(META, **{key: value}))
+        with pytest.raises(ModelError, match=key.replace(".", r"\.")):
+            Detector(bad)

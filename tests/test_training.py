@@ -155,3 +155,32 @@ def test_regression_only_windows_carry_parts_but_no_class() -> None:
     y = torch.tensor([1, data.IGNORE, 0, data.IGNORE])
     full = torch.nn.functional.cross_entropy(logits, y)
     assert torch.isfinite(full)  # torch skips the ignored labels
+
+
+def test_part_calibration_fit_recovers_a_known_distortion_and_is_written_to_the_model(tmp_path: Path) -> None:
+    import shutil
+
+    from pedlog.detector import calibrate_parts, default_model_path
+    from pedlog.training import calibrate_parts as cp
+
+    rng = np.random.default_rng(0)
+    n = 200
+    height = np.full(n, 96.0)
+    target_head, target_feet = np.full(n, 77.5), np.full(n, 162.5)
+    # Detections whose span is 0.9 of the target's and whose middle sits 8 px high, with noise.
+    mid, span = 120.0 - 8.0 + rng.normal(0, 1, n), 85.0 * 0.9 + rng.normal(0, 1, n)
+    rows = cp.PartRows(mid - span / 2, mid + span / 2, target_head, target_feet, height, n)
+    gain, shift = cp.fit(rows)
+    assert gain == pytest.approx(1 / 0.9, rel=0.02) and shift == pytest.approx(8.0 / 76.5, abs=0.01)
+    before, after = cp.errors(rows), cp.errors(rows, gain, shift)
+    assert abs(after["feet_median"]) < 0.005 < abs(before["feet_median"])
+    assert abs(after["head_median"]) < 0.005 < abs(before["head_median"])
+    parts = np.stack([np.stack([np.zeros(n), rows.head], 1), np.stack([np.zeros(n), rows.feet], 1)], 1)
+    np.testing.assert_allclose(
+        calibrate_parts(parts[:, [0, 1, 1]].astype(np.float32), gain, shift)[:, 1, 1], target_feet, atol=4
+    )
+    model = tmp_path / "m.onnx"
+    shutil.copy(default_model_path(), model)
+    cp.write_calibration(model, 1.0625, 0.0375)
+    c = Detector(model, threads=1, verifier=None).contract
+    assert (c.part_gain, c.part_shift) == (1.0625, 0.0375) and c.operating_threshold is not None  # the rest is kept
