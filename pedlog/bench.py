@@ -4,7 +4,7 @@ All figures of one table come from one run on one machine, so their ratios hold 
 end-to-end frames per second (and, on the same log, with decoding inline instead of on the read-ahead thread, and with
 the first stage of the detector alone), seconds per frame for each stage (read and decode overlap the network when
 they run ahead, so the stages then add up to more than the wall time), the ratio of end-to-end time to only reading and decoding
-the same JPEGs (the floor), the extra cost of saving an .rrd, peak memory for a log and for one ten times longer, and how
+the same JPEGs (the floor), the extra cost of saving an .rrd (medians of alternating runs), peak memory for a log and for one ten times longer, and how
 fast the non-camera channels are copied compared with reading them.
 
 The frames come from the bundled sample log (real pedestrians, elevated camera), resized to each benchmark size; the logs
@@ -123,13 +123,20 @@ def _run_child(
     return json.loads(res.stdout.strip().splitlines()[-1])
 
 
-def bench_size(tmp: Path, size: str, n: int, frames: list[np.ndarray], long_factor: int) -> dict:
-    """Measure one benchmark size; return its figures."""
+def bench_size(tmp: Path, size: str, n: int, frames: list[np.ndarray], long_factor: int, repeat: int = 3) -> dict:
+    """Measure one benchmark size; return its figures.
+
+    The plain run and the run that also saves an .rrd alternate `repeat` times: fps is the median plain run's, and the
+    .rrd's cost the median of the pairs' ratios (on a shared machine one pair can be off by tens of points).
+    """
     log = tmp / f"{size}.mcap"
     build_log(log, size, n, frames)
     floor = decode_floor(log)
-    plain = _run_child(log, tmp / f"{size}.out.mcap")
-    rrd = _run_child(log, tmp / f"{size}.rrd.mcap", rrd=True)
+    pairs = []
+    for _ in range(max(1, repeat)):
+        pairs.append((_run_child(log, tmp / f"{size}.out.mcap"), _run_child(log, tmp / f"{size}.rrd.mcap", rrd=True)))
+    ratios = [r["seconds"] / p["seconds"] - 1.0 for p, r in pairs]
+    plain, rrd = sorted(pairs, key=lambda pr: pr[0]["seconds"])[len(pairs) // 2]
     # The same log decoded inline (no read-ahead thread) and detected by the first stage alone: what each costs.
     inline = _run_child(log, tmp / f"{size}.inline.mcap", prefetch=0)
     one_stage = _run_child(log, tmp / f"{size}.one.mcap", verifier=None)
@@ -144,7 +151,9 @@ def bench_size(tmp: Path, size: str, n: int, frames: list[np.ndarray], long_fact
         },
         "end_to_end_over_decode_floor": plain["seconds"] / floor,
         "decode_floor_fps": plain["frames"] / floor,
-        "rrd_extra_cost": rrd["seconds"] / plain["seconds"] - 1.0,
+        "rrd_extra_cost": float(np.median(ratios)),
+        "rrd_extra_cost_runs": ratios,
+        "fps_runs": [p["frames"] / p["seconds"] for p, _ in pairs],
         "fps_decoding_inline": inline["frames"] / inline["seconds"],
         "fps_first_stage_only": one_stage["frames"] / one_stage["seconds"],
         "ms_per_frame_first_stage_only": {k: 1000 * v / one_stage["frames"] for k, v in sorted(one_stage["stages"].items())},
@@ -251,6 +260,8 @@ def add_bench_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--frames", type=int, default=200, help="frames per log (default 200)")
     p.add_argument("--sizes", nargs="+", choices=sorted(SIZES), default=sorted(SIZES))
     p.add_argument("--long-factor", type=int, default=10, help="also run a log this many times longer (1: skip)")
+    p.add_argument("--repeat", type=int, default=3,
+                   help="alternate the plain and the .rrd runs this many times; report medians (default 3)")
     p.add_argument("--json", type=Path, metavar="PATH", help="also write the figures as JSON")
 
 
@@ -258,10 +269,14 @@ def run_bench_command(args: argparse.Namespace) -> int:
     """Run the benchmark and print the report."""
     frames = sample_frames()
     with tempfile.TemporaryDirectory(prefix="pedlog-bench-") as tmp:
-        results = [bench_size(Path(tmp), s, args.frames, frames, args.long_factor) for s in args.sizes]
+        results = [bench_size(Path(tmp), s, args.frames, frames, args.long_factor, args.repeat) for s in args.sizes]
         small = small_message_copy(Path(tmp))
     report = format_report(results, machine_description())
     print(report)
+    for r in results:
+        runs = ", ".join(f"{100 * x:+.0f}%" for x in r["rrd_extra_cost_runs"])
+        fps = ", ".join(f"{x:.1f}" for x in r["fps_runs"])
+        print(f"{r['size']}: fps of the plain runs {fps}; .rrd cost per pair {runs}")
     print(
         f"\ncopying 100,000 small JSON messages takes {small[0]:.2f}x the time of reading them "
         f"({small[1]:.2f}x message by message)"
