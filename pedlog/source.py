@@ -248,6 +248,10 @@ class LogSource:
         if summary is None or not summary.chunk_indexes:
             # Without chunk indexes mcap would sort every message in memory; the scan streams them instead.
             return None, "the log has no chunk index"
+        # Repeating schemas and channels in the summary is optional; without them only a scan can name the channels.
+        indexed_ids = {cid for ci in summary.chunk_indexes for cid in ci.message_index_offsets}
+        if not summary.channels or not indexed_ids <= set(summary.channels):
+            return None, "its summary does not list every channel (they are not repeated there)"
         problem = self._check_chunk_indexes(summary)
         if problem:
             return None, problem
@@ -537,6 +541,9 @@ class LogSource:
                         raw: list[RawChunk] = []
                         # Parse the whole chunk before it is copied: a record that does not parse is damage.
                         records = list(self._scan_chunk(f, off, item.chunk_length - 9, size - off - 9, raw=raw))
+                        unknown = sorted(set(raw[0].message_index) - set(summary.channels))
+                        if unknown:  # checked before the copy: an output must not hold a message of no channel
+                            raise _Damage(off, f"a message refers to channel {unknown[0]}, which the summary lacks")
                         yield raw[0]
                     else:
                         records = self._scan_chunk(f, off, item.chunk_length - 9, size - off - 9)

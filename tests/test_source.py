@@ -282,6 +282,16 @@ def test_unindexed_log_is_read_by_linear_scan(tmp_path: Path) -> None:
         assert [(m.name, m.metadata) for m in src.metadata()] == w.metadata
 
 
+def test_a_summary_without_channels_is_read_by_linear_scan(tmp_path: Path) -> None:
+    # Repeating channels in the summary is optional in MCAP; such a log is whole, and every message must come out.
+    p = tmp_path / "norepeat.mcap"
+    w = make_log(p, n=4, repeat_channels=False)
+    with LogSource(p) as src:
+        assert not src.indexed and "does not list every channel" in src.scan_reason
+        assert rows(src) == w.messages and src.damage is None
+        assert {c.topic for c in src.channels()} == {"/cam/image_raw", "/cam/camera_info", "/imu", "/chatter"}
+
+
 def test_unchunked_log_is_read_by_linear_scan(tmp_path: Path) -> None:
     p = tmp_path / "unchunked.mcap"
     w = make_log(p, n=4, use_chunking=False)
