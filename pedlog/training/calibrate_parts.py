@@ -38,6 +38,7 @@ from pedlog.training import data
 
 PAD = 40  # px of reflected border around each crop, so the person stands away from the image edge as in a scene
 INRIA_TOP, INRIA_HEIGHT, INRIA_CX = 32.0, 96.0, 48.0  # the person in an INRIA 96x160 positive
+MIN_PEOPLE = 20  # fewer detected people than this fit nothing
 
 
 @dataclass
@@ -110,6 +111,34 @@ def write_calibration(path: Path, gain: float, shift: float) -> None:
     onnx.save(m, str(path))
 
 
+def calibrate(
+    root: Path, model: Path | None, verifier: Path | str | None, threshold: float = 0.5, write: bool = False
+) -> list[str]:
+    """Fit the calibration of a model (with its verifier) on INRIA validation; return the report lines.
+
+    With `write`, record it in the final stage's ONNX file (the verifier's when there is one).
+    """
+    det = Detector(model, threshold=threshold, verifier=verifier, part_calibration=False)
+    final = det.verifier if det.verifier is not None else det
+    val = inria_part_rows(det, data.load_inria(root, "val"))
+    test = inria_part_rows(det, data.load_inria(root, "test"))
+    if len(val.head) < MIN_PEOPLE:
+        return [f"{det.name}: only {len(val.head)} of {val.people} INRIA validation people detected; no calibration fitted"]
+    gain, shift = fit(val)
+    lines = [
+        f"{det.name}: INRIA validation {len(val.head)} of {val.people} people detected, test {len(test.head)} of {test.people}",
+        "row error (detected - training target) / height, median; feet = the feet's mid-point",
+        _line("validation, uncalibrated", errors(val)),
+        _line("test, uncalibrated", errors(test)),
+        f"fitted on validation: gain {gain:.4f}, shift {shift:+.4f}",
+        _line("test, calibrated", errors(test, gain, shift)),
+    ]
+    if write:
+        write_calibration(final.path, gain, shift)
+        lines.append(f"written to {final.path} (pedlog.part_gain, pedlog.part_shift)")
+    return lines
+
+
 def _line(name: str, e: dict[str, float]) -> str:
     return (
         f"{name:<28} head {e['head_median']:+.3f} (mean |e| {e['head_mean_abs']:.3f})   "
@@ -126,20 +155,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--threshold", type=float, default=0.5, help="detection threshold while fitting (default 0.5)")
     ap.add_argument("--write", action="store_true", help="record the fit in the final stage's ONNX metadata")
     args = ap.parse_args(argv)
-    det = Detector(args.model, threshold=args.threshold, verifier=verifier_choice(args), part_calibration=False)
-    final = det.verifier if det.verifier is not None else det
-    val = inria_part_rows(det, data.load_inria(args.data, "val"))
-    test = inria_part_rows(det, data.load_inria(args.data, "test"))
-    gain, shift = fit(val)
-    print(f"{det.name}: INRIA validation {len(val.head)} of {val.people} people detected, test {len(test.head)} of {test.people}")
-    print("row error (detected - training target) / height, median; feet = the feet's mid-point")
-    print(_line("validation, uncalibrated", errors(val)))
-    print(_line("test, uncalibrated", errors(test)))
-    print(f"fitted on validation: gain {gain:.4f}, shift {shift:+.4f}")
-    print(_line("test, calibrated", errors(test, gain, shift)))
-    if args.write:
-        write_calibration(final.path, gain, shift)
-        print(f"written to {final.path} (pedlog.part_gain, pedlog.part_shift)")
+    for line in calibrate(args.data, args.model, verifier_choice(args), args.threshold, args.write):
+        print(line)
     return 0
 
 

@@ -11,9 +11,12 @@ part labels only; `--no-parts` trains the detection-only network of the paper's 
 The second stage (the verifier, a wider network that rescores only the windows the first stage proposes) is trained
 with the same loop, its hard negatives being exactly what the shipped first stage proposes on the negative frames:
 
-    python -m pedlog.training.train --proposals pedlog/models/pedlog-mtnet.onnx --width 2 --epochs 12 \
-        --neg 50000 --hard-max 60000 --hard-every 0 --hue 30 --feet-order image --reg-only 15000 \
-        --out pedlog/models/pedlog-verifier.onnx
+    python -m pedlog.training.train --proposals pedlog/models/pedlog-mtnet.onnx --width 2 --epochs 16 \
+        --neg 50000 --hard-max 80000 --hard-every 0 --hue 30 --feet-order image --reg-only 25000 \
+        --proposal-scales 0.7 0.85 1.0 1.2 1.45 1.75 2.1 --out pedlog/models/pedlog-verifier.onnx
+
+Either ends by fitting the head and feet calibration on INRIA validation positives (pedlog.training.calibrate_parts)
+and recording it in the exported model.
 """
 
 from __future__ import annotations
@@ -338,6 +341,14 @@ def main(argv: list[str] | None = None) -> None:
         operating=operating_threshold(val_logits, val.y, temperature),
     )
     print(f"exported {args.out} after {time.time() - t0:.0f}s", flush=True)
+    # The head and feet calibration belongs to the whole detector (a verifier's: with its first stage), fitted on
+    # INRIA validation positives and recorded in the exported file (pedlog.training.calibrate_parts).
+    if args.out.suffix == ".onnx":
+        from pedlog.training.calibrate_parts import calibrate
+
+        first, second = (args.proposals, args.out) if args.proposals is not None else (args.out, None)
+        for line in calibrate(args.data, first, second, write=True):
+            print(line, flush=True)
 
 
 if __name__ == "__main__":
