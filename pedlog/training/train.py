@@ -12,8 +12,9 @@ The second stage (the verifier, a wider network that rescores only the windows t
 with the same loop, its hard negatives being exactly what the shipped first stage proposes on the negative frames:
 
     python -m pedlog.training.train --proposals pedlog/models/pedlog-mtnet.onnx --width 2 --epochs 16 \
-        --neg 50000 --hard-max 80000 --hard-every 0 --hue 30 --feet-order image --reg-only 25000 \
-        --proposal-scales 0.7 0.85 1.0 1.2 1.45 1.75 2.1 --out pedlog/models/pedlog-verifier.onnx
+        --neg 50000 --hard-max 100000 --hard-every 0 --hue 30 --feet-order image --reg-only 25000 \
+        --proposal-scales 0.7 0.78 0.85 0.92 1.0 1.1 1.2 1.32 1.45 1.6 1.75 1.92 2.1 2.3 \
+        --out pedlog/models/pedlog-verifier.onnx
 
 Either ends by fitting the head and feet calibration on INRIA validation positives (pedlog.training.calibrate_parts)
 and recording it in the exported model.
