@@ -169,14 +169,17 @@ def bench_size(tmp: Path, size: str, n: int, frames: list[np.ndarray], long_fact
         # The .rrd's cost on the long log too: start-up costs (rerun's imports, the blueprint) weigh less there.
         long_rrd = _run_child(long_log, tmp / f"{size}-long.rrd.mcap", rrd=True)
         result["long_rrd_extra_cost"] = long_rrd["seconds"] / long["seconds"] - 1.0
-        # Copying without processing: every message read and written, no frame processed.
-        copy = _run_child(long_log, tmp / f"{size}-copy.mcap", max_frames=0)
-        t0 = time.perf_counter()
-        with LogSource(long_log) as src:
-            nread = sum(1 for _ in src.messages())
-        read_s = time.perf_counter() - t0
-        # Only the copying itself: the message loop's wall time, without start-up (imports, model load) and finishing.
-        result["copy_over_read"] = copy["loop"] / read_s
+        # Copying without processing: every message read and written, no frame processed. Only the copying itself:
+        # the message loop's wall time, without start-up (imports, model load) and finishing. Both are short (a
+        # fraction of a second), so each is the fastest of three tries.
+        loops, reads = [], []
+        for _ in range(3):
+            loops.append(_run_child(long_log, tmp / f"{size}-copy.mcap", max_frames=0)["loop"])
+            t0 = time.perf_counter()
+            with LogSource(long_log) as src:
+                nread = sum(1 for _ in src.messages())
+            reads.append(time.perf_counter() - t0)
+        result["copy_over_read"] = min(loops) / min(reads)
         result["copy_messages"] = nread
     return result
 
@@ -200,23 +203,31 @@ def small_message_copy(tmp: Path, n: int = 100_000) -> tuple[float, float]:
         for i in range(n):
             w.add_message(cid, i * 1000, json.dumps({"seq": i, "accel": [0.1, 0.2, 9.8]}).encode(), i * 1000, i)
         w.finish()
-    t0 = time.perf_counter()
-    with LogSource(src) as s:
-        for _ in s.messages():
-            pass
-    read_s = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    with LogSource(src) as s, OutputLog(tmp / "small.verbatim.mcap", force=True) as out:
-        out.declare_input(*s.declared_records())
-        for item in s.messages_and_chunks():
-            if isinstance(item, RawChunk):
-                out.copy_chunk(item)
-    verbatim_s = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    with LogSource(src) as s, OutputLog(tmp / "small.out.mcap", force=True) as out:
-        for schema, channel, message in s.messages():
-            out.copy_message(channel, message, schema)
-    return verbatim_s / read_s, (time.perf_counter() - t0) / read_s
+
+    def read() -> None:
+        with LogSource(src) as s:
+            for _ in s.messages():
+                pass
+
+    def verbatim() -> None:
+        with LogSource(src) as s, OutputLog(tmp / "small.verbatim.mcap", force=True) as out:
+            out.declare_input(*s.declared_records())
+            for item in s.messages_and_chunks():
+                if isinstance(item, RawChunk):
+                    out.copy_chunk(item)
+
+    def per_message() -> None:
+        with LogSource(src) as s, OutputLog(tmp / "small.out.mcap", force=True) as out:
+            for schema, channel, message in s.messages():
+                out.copy_message(channel, message, schema)
+
+    best: dict[str, float] = {}
+    for _ in range(3):  # interleaved, fastest of three each
+        for name, fn in (("read", read), ("verbatim", verbatim), ("per_message", per_message)):
+            t0 = time.perf_counter()
+            fn()
+            best[name] = min(best.get(name, float("inf")), time.perf_counter() - t0)
+    return best["verbatim"] / best["read"], best["per_message"] / best["read"]
 
 
 def format_report(results: list[dict], machine: str) -> str:
