@@ -108,7 +108,7 @@ def _run_child(
         "s=run(RunConfig(input=Path(a['log']),output=Path(a['out']),force=True,"
         "rerun_save=Path(a['rrd']) if a['rrd'] else None,max_frames=a['max_frames'],"
         "prefetch=a['prefetch'],verifier=a['verifier']));"
-        "print(json.dumps({'seconds':s.seconds,'loop':s.loop_seconds,'frames':sum(s.frames.values()),"
+        "print(json.dumps({'seconds':s.seconds,'loop':s.loop_seconds,'loop_cpu':s.loop_cpu_seconds,'frames':sum(s.frames.values()),"
         "'stages':s.stage_seconds,'copied':s.messages_copied,"
         "'peak_rss_mb':resource.getrusage(resource.RUSAGE_SELF).ru_maxrss/1024}))"
     )
@@ -172,14 +172,20 @@ def bench_size(tmp: Path, size: str, n: int, frames: list[np.ndarray], long_fact
         # Copying without processing: every message read and written, no frame processed. Only the copying itself:
         # the message loop's wall time, without start-up (imports, model load) and finishing. Both are short (a
         # fraction of a second), so each is the fastest of three tries.
-        loops, reads = [], []
+        # Writing can wait on the disk while reading comes from the page cache, so the CPU time is given too: what
+        # the copying itself costs, whatever the disk does.
+        loops, cpus, reads, read_cpus = [], [], [], []
         for _ in range(3):
-            loops.append(_run_child(long_log, tmp / f"{size}-copy.mcap", max_frames=0)["loop"])
-            t0 = time.perf_counter()
+            copy = _run_child(long_log, tmp / f"{size}-copy.mcap", max_frames=0)
+            loops.append(copy["loop"])
+            cpus.append(copy["loop_cpu"])
+            t0, c0 = time.perf_counter(), time.process_time()
             with LogSource(long_log) as src:
                 nread = sum(1 for _ in src.messages())
             reads.append(time.perf_counter() - t0)
+            read_cpus.append(time.process_time() - c0)
         result["copy_over_read"] = min(loops) / min(reads)
+        result["copy_over_read_cpu"] = min(cpus) / min(read_cpus)
         result["copy_messages"] = nread
     return result
 
@@ -236,7 +242,7 @@ def format_report(results: list[dict], machine: str) -> str:
     stages = sorted({k for r in results for k in r["ms_per_frame"]})
     head = [
         "size", "frames", "fps", "fps inline decode", "fps 1st stage only", "x floor", "rrd +%", "peak MB",
-        "long log", "long peak MB", "long rrd +%", "copy/read",
+        "long log", "long peak MB", "long rrd +%", "copy/read", "copy/read CPU",
     ] + [f"{s} ms" for s in stages]
     lines.append(" | ".join(head))
     lines.append(" | ".join("---" for _ in head))
@@ -246,7 +252,7 @@ def format_report(results: list[dict], machine: str) -> str:
             f"{r['fps_first_stage_only']:.1f}", f"{r['end_to_end_over_decode_floor']:.2f}",
             f"{100 * r['rrd_extra_cost']:.0f}", f"{r['peak_rss_mb']:.0f}", str(r.get("long_frames", "-")),
             f"{r.get('long_peak_rss_mb', float('nan')):.0f}", f"{100 * r.get('long_rrd_extra_cost', float('nan')):.0f}",
-            f"{r.get('copy_over_read', float('nan')):.2f}",
+            f"{r.get('copy_over_read', float('nan')):.2f}", f"{r.get('copy_over_read_cpu', float('nan')):.2f}",
         ] + [f"{r['ms_per_frame'].get(s, 0.0):.2f}" for s in stages]
         lines.append(" | ".join(row))
     return "\n".join(lines)

@@ -143,6 +143,7 @@ class RunSummary:
     seconds: float
     stage_seconds: dict[str, float] = field(default_factory=dict)  # read and decode overlap the rest when read ahead
     loop_seconds: float = 0.0  # wall time of the message loop: the run without start-up and finishing
+    loop_cpu_seconds: float = 0.0  # CPU time of the process (all its threads) during the message loop
     removed_stale_temp: str | None = None  # a temporary file left by a killed run, removed by this one
 
     def to_json(self) -> str:
@@ -343,7 +344,7 @@ def run(cfg: RunConfig) -> RunSummary:
                 )
                 # closing(): an error in this loop stops the read-ahead thread at once, not when garbage is collected.
                 stream = contextlib.closing(_messages_with_frames(cfg, src, decoder, runs, clock, verbatim))
-                t_loop = time.perf_counter()
+                t_loop, cpu_loop = time.perf_counter(), time.process_time()
                 for item, decoded in stack.enter_context(stream):
                     if isinstance(item, RawChunk):
                         with clock("write"):
@@ -397,6 +398,7 @@ def run(cfg: RunConfig) -> RunSummary:
                     seconds=time.perf_counter() - t_start,
                     stage_seconds=clock.totals,
                     loop_seconds=time.perf_counter() - t_loop,
+                    loop_cpu_seconds=time.process_time() - cpu_loop,
                     removed_stale_temp=stale,
                 )
                 # Attachments and metadata records are copied after the messages; readers find them by index.

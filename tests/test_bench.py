@@ -22,6 +22,7 @@ def test_bench_prints_fps_stages_memory_and_ratios(tmp_path: Path, capsys: pytes
     assert r["fps"] > 0 and r["end_to_end_over_decode_floor"] > 1.0
     assert {"read", "decode", "detect", "geometry", "track", "write"} <= set(r["ms_per_frame"])
     assert 0 < r["peak_rss_mb"] < 4096 and r["copy_over_read"] > 0 and figures["small_copy_over_read"] > 0
+    assert r["copy_over_read_cpu"] > 0
     assert len(r["rrd_extra_cost_runs"]) == len(r["fps_runs"]) == 2
     assert r["rrd_extra_cost"] == pytest.approx(sum(r["rrd_extra_cost_runs"]) / 2)  # the median of two
     assert "fps of the plain runs" in text and "small_copy_over_read_per_message" in figures
