@@ -297,6 +297,12 @@ def boxes_from_parts(parts: np.ndarray) -> np.ndarray:
     return np.stack([cx - half, top, cx + half, bottom], axis=1)
 
 
+def _fitted_boxes(parts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Return the boxes of new head and feet (n, 3, 2), and which of them are usable (finite, head above the feet)."""
+    fitted = boxes_from_parts(parts)
+    return fitted, np.isfinite(fitted).all(axis=1) & (fitted[:, 3] > fitted[:, 1])
+
+
 def calibrate_parts(parts: np.ndarray, gain: float, shift: float) -> np.ndarray:
     """Return head and feet (n, 3, 2) with their rows stretched by `gain` about their middle and moved by `shift` spans.
 
@@ -691,8 +697,7 @@ class Detector:
         final = self.final_contract
         if self.part_calibration and (final.part_gain != 1.0 or final.part_shift != 0.0):
             parts = calibrate_parts(parts, final.part_gain, final.part_shift)
-            fitted = boxes_from_parts(parts)
-            ok = np.isfinite(fitted).all(axis=1) & (fitted[:, 3] > fitted[:, 1])
+            fitted, ok = _fitted_boxes(parts)
             xyxy = np.where(ok[:, None], fitted, xyxy).astype(np.float32)
         return Detections(xyxy, score, image_order_feet(parts))
 
@@ -743,8 +748,7 @@ class Detector:
                 sc, ox, oy = maps[b]
                 new[i, :, 0] = (win_parts[b, :, 0] - ox) / sc
                 new[i, :, 1] = (win_parts[b, :, 1] - oy) / sc
-            fitted = boxes_from_parts(new)
-            ok = np.isfinite(fitted).all(axis=1) & (fitted[:, 3] > fitted[:, 1])
+            fitted, ok = _fitted_boxes(new)
             parts[ok], xyxy[ok] = new[ok], fitted[ok]
         return xyxy, parts
 

@@ -408,7 +408,7 @@ class OutputLog:
         Call it before pedlog's own channels are added (they take the next free ids), where `chunk_copy_supported()`.
         """
         w = self._w()
-        if not isinstance(w, _FastWriter) or not w._fast_chunks:
+        if not isinstance(w, _FastWriter) or not chunk_copy_supported():
             msg = f"{self.path}: this mcap version's writer cannot copy chunks verbatim; copy the messages instead"
             raise OutputError(msg)
         try:
