@@ -303,6 +303,17 @@ def _fitted_boxes(parts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return fitted, np.isfinite(fitted).all(axis=1) & (fitted[:, 3] > fitted[:, 1])
 
 
+def _odds_weights(score: np.ndarray) -> np.ndarray:
+    """Row-normalised weights in proportion to each score's odds s / (1 - s) (n, k); scores are clipped off 0 and 1.
+
+    Computed as exp(logit - max logit), so one window scoring 1 - 1e-7 does not overflow the rest to nothing.
+    """
+    s = np.clip(np.asarray(score, np.float64), 1e-7, 1 - 1e-7)
+    logit = np.log(s) - np.log1p(-s)
+    w = np.exp(logit - logit.max(axis=1, keepdims=True))
+    return w / w.sum(axis=1, keepdims=True)
+
+
 def calibrate_parts(parts: np.ndarray, gain: float, shift: float) -> np.ndarray:
     """Return head and feet (n, 3, 2) with their rows stretched by `gain` about their middle and moved by `shift` spans.
 
@@ -709,13 +720,16 @@ class Detector:
     def refine(
         self, image: np.ndarray, xyxy: np.ndarray, parts: np.ndarray, steps: int | None = None
     ) -> tuple[np.ndarray, np.ndarray]:
-        """Search scales around each detection for the window that scores highest; take that window's head and feet.
+        """Search scales around each detection for the windows that score highest; take their head and feet.
 
         The winning window of a pedestrian is seldom the aligned one: the pyramid steps by 1.25 and the grid by 8 px,
         and a window on a person up to a third larger than the nominal one still scores high. Its parts regression
         barely responds to scale (it reports the nominal span of the window it sees), so such a detection's box is
         10-25% short (KITTI, Penn-Fudan). The score does peak at the aligned window, so windows of REFINE_SCALES times
         the box's height, kept on the same feet or the same centre, are scored and the best one's parts are taken.
+        The windows' head and feet are averaged with weights in proportion to their odds s / (1 - s): near the peak
+        several windows score alike, and their mean is steadier than the single best one's (on held-out INRIA and
+        CamVid people it cut the mean head and feet error by about a tenth; BENCHMARKS.md, session 4).
         The detection's score is kept (the decision is made); only its geometry changes. `steps` repeats the search
         around the new box. Uses the verifier where there is one; a detection-only model's chosen window gives its
         nominal head and feet.
@@ -742,12 +756,12 @@ class Detector:
             score, win_parts = model.score_windows(windows)
             if not model.contract.parts:  # a detection-only model: the chosen window's nominal head and feet
                 win_parts = np.broadcast_to(self._contract.nominal_parts, win_parts.shape)
-            best = np.argmax(score.reshape(n, 2 * k), axis=1) + np.arange(n) * 2 * k
-            new = np.empty_like(parts)
-            for i, b in enumerate(best):  # window px -> image px: x = (u - ox) / sc
-                sc, ox, oy = maps[b]
-                new[i, :, 0] = (win_parts[b, :, 0] - ox) / sc
-                new[i, :, 1] = (win_parts[b, :, 1] - oy) / sc
+            img_parts = np.empty((len(boxes), 3, 2), np.float32)
+            for b, (sc, ox, oy) in enumerate(maps):  # window px -> image px: x = (u - ox) / sc
+                img_parts[b, :, 0] = (win_parts[b, :, 0] - ox) / sc
+                img_parts[b, :, 1] = (win_parts[b, :, 1] - oy) / sc
+            weights = _odds_weights(score.reshape(n, 2 * k))
+            new = np.einsum("nw,nwpc->npc", weights, img_parts.reshape(n, 2 * k, 3, 2)).astype(np.float32)
             fitted, ok = _fitted_boxes(new)
             parts[ok], xyxy[ok] = new[ok], fitted[ok]
         return xyxy, parts

@@ -10,7 +10,7 @@ import onnx
 import pytest
 from onnx import TensorProto, helper, numpy_helper
 
-from pedlog.detector import Detector, boxes_from_parts, calibrate_parts, nms
+from pedlog.detector import Detector, _odds_weights, boxes_from_parts, calibrate_parts, nms
 from pedlog.errors import ModelError
 from pedlog.types import Detections
 
@@ -343,6 +343,13 @@ def test_refine_moves_a_short_box_to_the_scale_that_scores_best(model: Path) -> 
     assert new_parts.shape == (1, 3, 2) and new_parts[0, 0, 1] < parts[0, 0, 1]  # the head moved up
     same, _ = d.refine(img, short, parts, steps=0)
     np.testing.assert_array_equal(same, short)
+
+
+def test_refine_weights_windows_by_their_odds_without_overflow() -> None:
+    w = _odds_weights(np.array([[0.5, 0.8, 0.9], [1.0, 1.0 - 1e-12, 0.0]]))
+    np.testing.assert_allclose(w.sum(axis=1), 1.0)
+    np.testing.assert_allclose(w[0], np.array([1.0, 4.0, 9.0]) / 14.0)  # odds 1 : 4 : 9
+    assert np.isfinite(w).all() and w[1, 2] < 1e-12 and w[1, 0] == pytest.approx(w[1, 1])  # clipped alike
 
 
 def test_threshold_defaults_to_the_models_operating_point(tmp_path: Path, model: Path) -> None:

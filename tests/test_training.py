@@ -184,3 +184,25 @@ def test_part_calibration_fit_recovers_a_known_distortion_and_is_written_to_the_
     cp.write_calibration(model, 1.0625, 0.0375)
     c = Detector(model, threads=1, verifier=None).contract
     assert (c.part_gain, c.part_shift) == (1.0625, 0.0375) and c.operating_threshold is not None  # the rest is kept
+
+
+def test_camvid_people_keeps_whole_upright_people_and_fits_only_the_named_sequences(tmp_path: Path) -> None:
+    import cv2
+
+    from pedlog.training import calibrate_parts as cp
+
+    label = np.zeros((360, 480), np.uint8)
+    label[100:180, 50:80] = cp.CAMVID_PEDESTRIAN  # kept: 80 x 30 px
+    label[100:180, 200:300] = cp.CAMVID_PEDESTRIAN  # a group: too wide
+    label[0:90, 400:430] = cp.CAMVID_PEDESTRIAN  # head cut by the top edge
+    label[300:330, 120:132] = cp.CAMVID_PEDESTRIAN  # 30 px: too small
+    label[200:300, 350:385] = 10  # a cyclist
+    np.testing.assert_array_equal(cp._camvid_people(label), [[50, 100, 80, 180]])
+    for sub in ("images", "labels"):
+        (tmp_path / "camvid" / sub).mkdir(parents=True)
+    for seq in ("0016E5", "Seq05VD"):
+        cv2.imwrite(str(tmp_path / "camvid" / "labels" / f"{seq}_000001.png"), label)
+        cv2.imwrite(str(tmp_path / "camvid" / "images" / f"{seq}_000001.jpg"), np.full((360, 480, 3), 128, np.uint8))
+    rows = cp.camvid_part_rows(Detector(threads=1), tmp_path, ("0016E5",))
+    assert rows.people == len(cp.CAMVID_SCALES)  # one person, at each scale; one sequence only
+    assert len(rows.head) == 0  # a grey frame holds nobody to detect

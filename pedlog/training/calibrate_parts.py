@@ -39,6 +39,13 @@ from pedlog.training import data
 PAD = 40  # px of reflected border around each crop, so the person stands away from the image edge as in a scene
 INRIA_TOP, INRIA_HEIGHT, INRIA_CX = 32.0, 96.0, 48.0  # the person in an INRIA 96x160 positive
 MIN_PEOPLE = 20  # fewer detected people than this fit nothing
+CAMVID_PEDESTRIAN = 9  # CamVid's class id of pedestrians
+CAMVID_MIN_HEIGHT = 40  # px at the native 480x360
+CAMVID_SCALES = (1.0, 2.0)  # people 40-170 px at 1x; 2x covers the near ones of a 1242x375 or 720p frame
+# CamVid sequences: people of the sequences whose background trained the negatives (their own pixels, with a margin,
+# never did) fit the calibration; the validation and test sequences check it.
+CAMVID_FIT = ("0001TP", "0016E5")
+CAMVID_CHECK = ("0006R0", "Seq05VD")
 
 
 @dataclass
@@ -77,6 +84,63 @@ def inria_part_rows(detector: Detector, images: list[np.ndarray]) -> PartRows:
     )
 
 
+def _camvid_people(label: np.ndarray) -> np.ndarray:
+    """Return boxes (n, 4) of the labelled pedestrians (class 9) that stand alone, whole and at least 40 px tall.
+
+    A connected blob of pedestrian pixels is kept when it is 1.8-4.5 times as tall as it is wide (one upright person,
+    not a group or a fragment) and touches neither the top nor the bottom edge (head and soles both in view).
+    """
+    k, _, stats, _ = cv2.connectedComponentsWithStats((label == CAMVID_PEDESTRIAN).astype(np.uint8), connectivity=8)
+    boxes = []
+    for x, y, w, h, _area in stats[1:k]:
+        if h >= CAMVID_MIN_HEIGHT and 1.8 <= h / w <= 4.5 and y > 0 and y + h < label.shape[0] - 1:
+            boxes.append([x, y, x + w, y + h])
+    return np.array(boxes, np.float32).reshape(-1, 4)
+
+
+def camvid_part_rows(
+    detector: Detector, root: Path, sequences: tuple[str, ...], scales: tuple[float, ...] = CAMVID_SCALES
+) -> PartRows:
+    """Detect on CamVid frames of some sequences (each frame at each scale) and collect the rows on labelled people.
+
+    The targets are the training targets' places in the person's labelled extent: PART_INSET of its height inside the
+    top of the head and the soles. Driving frames, people 40-350 px tall: the domain the calibration serves.
+    """
+    head, feet, t_head, t_feet, height = [], [], [], [], []
+    people = 0
+    for lab_path in sorted((root / "camvid" / "labels").glob("*.png")):
+        if lab_path.stem.split("_")[0] not in sequences:
+            continue
+        label = cv2.imread(str(lab_path), cv2.IMREAD_GRAYSCALE)
+        found = _camvid_people(label) if label is not None else np.zeros((0, 4), np.float32)
+        if not len(found):
+            continue
+        bgr = cv2.imread(str(root / "camvid" / "images" / (lab_path.stem + ".jpg")))
+        if bgr is None:
+            continue
+        for s in scales:
+            img = bgr if s == 1.0 else cv2.resize(bgr, None, fx=s, fy=s, interpolation=cv2.INTER_LINEAR)
+            truth = found * s
+            people += len(truth)
+            dets = detector.detect(cv2.cvtColor(img, cv2.COLOR_BGR2RGB))
+            if not len(dets):
+                continue
+            iou = iou_matrix(dets.xyxy, truth)
+            for j, box in enumerate(truth):
+                best = int(np.argmax(iou[:, j]))
+                if iou[best, j] < 0.5:
+                    continue
+                h = float(box[3] - box[1])
+                p = dets.parts[best]
+                head.append(float(p[0, 1]))
+                feet.append(float(p[1:, 1].mean()))
+                t_head.append(float(box[1]) + PART_INSET * h)
+                t_feet.append(float(box[3]) - PART_INSET * h)
+                height.append(h)
+    a = [np.array(v, np.float64) for v in (head, feet, t_head, t_feet, height)]
+    return PartRows(*a, people)
+
+
 def fit(rows: PartRows) -> tuple[float, float]:
     """Return (gain, shift): medians of the target span over the detected one, and of the middle's offset in spans."""
     span = rows.feet - rows.head
@@ -112,27 +176,48 @@ def write_calibration(path: Path, gain: float, shift: float) -> None:
 
 
 def calibrate(
-    root: Path, model: Path | None, verifier: Path | str | None, threshold: float = 0.5, write: bool = False
+    root: Path,
+    model: Path | None,
+    verifier: Path | str | None,
+    threshold: float = 0.5,
+    write: bool = False,
+    source: str = "camvid",
 ) -> list[str]:
-    """Fit the calibration of a model (with its verifier) on INRIA validation; return the report lines.
+    """Fit the calibration of a model (with its verifier); return the report lines.
 
-    With `write`, record it in the final stage's ONNX file (the verifier's when there is one).
+    source "camvid" fits on the people of CamVid's training sequences, "inria" on INRIA validation positives. Both
+    held-out checks are reported before and after: INRIA test and CamVid's validation and test sequences. With
+    `write`, record the fit in the final stage's ONNX file (the verifier's when there is one).
     """
     det = Detector(model, threshold=threshold, verifier=verifier, part_calibration=False)
     final = det.verifier if det.verifier is not None else det
-    val = inria_part_rows(det, data.load_inria(root, "val"))
-    test = inria_part_rows(det, data.load_inria(root, "test"))
-    if len(val.head) < MIN_PEOPLE:
-        return [f"{det.name}: only {len(val.head)} of {val.people} INRIA validation people detected; no calibration fitted"]
-    gain, shift = fit(val)
+    if source == "camvid":
+        fit_rows, fit_name = camvid_part_rows(det, root, CAMVID_FIT), f"CamVid {'+'.join(CAMVID_FIT)}"
+    elif source == "inria":
+        fit_rows, fit_name = inria_part_rows(det, data.load_inria(root, "val")), "INRIA validation"
+    else:
+        msg = f"unknown calibration source {source!r}: use camvid or inria"
+        raise ValueError(msg)
+    checks = {
+        "INRIA test": inria_part_rows(det, data.load_inria(root, "test")),
+        f"CamVid {'+'.join(CAMVID_CHECK)}": camvid_part_rows(det, root, CAMVID_CHECK),
+    }
+    if len(fit_rows.head) < MIN_PEOPLE:
+        return [f"{det.name}: only {len(fit_rows.head)} of {fit_rows.people} people detected in {fit_name}; no fit"]
+    gain, shift = fit(fit_rows)
     lines = [
-        f"{det.name}: INRIA validation {len(val.head)} of {val.people} people detected, test {len(test.head)} of {test.people}",
+        f"{det.name}: fit on {fit_name}, {len(fit_rows.head)} of {fit_rows.people} people detected",
         "row error (detected - training target) / height, median; feet = the feet's mid-point",
-        _line("validation, uncalibrated", errors(val)),
-        _line("test, uncalibrated", errors(test)),
-        f"fitted on validation: gain {gain:.4f}, shift {shift:+.4f}",
-        _line("test, calibrated", errors(test, gain, shift)),
+        _line(f"{fit_name}, uncalibrated", errors(fit_rows)),
+        f"fitted: gain {gain:.4f}, shift {shift:+.4f}",
     ]
+    for name, rows in checks.items():
+        if len(rows.head) == 0:
+            lines.append(f"{name}: no people detected")
+            continue
+        lines.append(f"{name}: {len(rows.head)} of {rows.people} people detected")
+        lines.append(_line(f"  {name}, uncalibrated", errors(rows)))
+        lines.append(_line(f"  {name}, calibrated", errors(rows, gain, shift)))
     if write:
         write_calibration(final.path, gain, shift)
         lines.append(f"written to {final.path} (pedlog.part_gain, pedlog.part_shift)")
@@ -141,7 +226,7 @@ def calibrate(
 
 def _line(name: str, e: dict[str, float]) -> str:
     return (
-        f"{name:<28} head {e['head_median']:+.3f} (mean |e| {e['head_mean_abs']:.3f})   "
+        f"{name:<40} head {e['head_median']:+.3f} (mean |e| {e['head_mean_abs']:.3f})   "
         f"feet {e['feet_median']:+.3f} (mean |e| {e['feet_mean_abs']:.3f})"
     )
 
@@ -153,9 +238,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--model", type=Path, default=None, help="first stage (default: the shipped one)")
     add_verifier_options(ap)
     ap.add_argument("--threshold", type=float, default=0.5, help="detection threshold while fitting (default 0.5)")
+    ap.add_argument(
+        "--fit-on",
+        choices=("camvid", "inria"),
+        default="camvid",
+        help="people to fit on: CamVid's training sequences (driving frames, default) or INRIA validation crops",
+    )
     ap.add_argument("--write", action="store_true", help="record the fit in the final stage's ONNX metadata")
     args = ap.parse_args(argv)
-    for line in calibrate(args.data, args.model, verifier_choice(args), args.threshold, args.write):
+    for line in calibrate(args.data, args.model, verifier_choice(args), args.threshold, args.write, args.fit_on):
         print(line)
     return 0
 
