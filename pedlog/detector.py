@@ -46,8 +46,10 @@ Windows above ``threshold`` are decoded: the parts to image pixels, the box from
 bottom = ankle_y + 3/46 span, width 0.41 x height; for detection-only models the window's nominal box), then greedy
 NMS at ``nms_iou``, which also drops detections mostly (``nms_contained``) inside a better one. With a verifier, the
 windows above its proposal threshold are rescored (and their parts regressed) by it before NMS. Each kept detection is
-then refined (``refine_steps``): windows at six scales around it are scored and the best one's head and feet taken,
-and a second NMS merges detections that now coincide.
+then refined (``refine_steps``): windows at six scales around it (on its feet and on its centre) are scored, their
+head and feet are averaged with weights in proportion to each window's odds, and a second NMS merges detections that
+now coincide. Last, the final stage's part calibration (``pedlog.part_gain``, ``pedlog.part_shift``) is applied and
+the box rebuilt from the calibrated parts.
 
 Sessions run sequentially with ``threads`` intra-op threads (default: all cores) and without busy-waiting.
 """
@@ -726,12 +728,12 @@ class Detector:
         and a window on a person up to a third larger than the nominal one still scores high. Its parts regression
         barely responds to scale (it reports the nominal span of the window it sees), so such a detection's box is
         10-25% short (KITTI, Penn-Fudan). The score does peak at the aligned window, so windows of REFINE_SCALES times
-        the box's height, kept on the same feet or the same centre, are scored and the best one's parts are taken.
+        the box's height, kept on the same feet or the same centre, are scored.
         The windows' head and feet are averaged with weights in proportion to their odds s / (1 - s): near the peak
         several windows score alike, and their mean is steadier than the single best one's (on held-out INRIA and
-        CamVid people it cut the mean head and feet error by about a tenth; BENCHMARKS.md, session 4).
+        CamVid people it cut the mean head and feet error by about a tenth; pedlog/models/MODEL_CARD.md).
         The detection's score is kept (the decision is made); only its geometry changes. `steps` repeats the search
-        around the new box. Uses the verifier where there is one; a detection-only model's chosen window gives its
+        around the new box. Uses the verifier where there is one; a detection-only model's windows give their
         nominal head and feet.
         """
         model = self.verifier or self

@@ -24,8 +24,13 @@ from pedlog.types import CameraModel, Detections, Mounting, Transform
 # Human-body priors for the height estimate (metres).
 PERSON_HEIGHT_M = 1.70
 PERSON_HEIGHT_SIGMA_M = 0.10
-HEAD_POINT_BELOW_TOP_M = 0.10  # the head point (nose/eyes/ears) sits about this far below the top of the head
-ANKLE_HEIGHT_M = 0.08  # the foot points are ankles, about this far above the ground
+# Where the detector's points sit on the body: its training targets put the head point and the feet 3/52 of the
+# person's height inside the top of the head and the soles (pedlog.detector.PART_INSET; the part calibration fits
+# the reported points to that), which for the prior's 1.70 m is 0.098 m. An anatomical ankle (about 0.08 m up) would
+# make the ground range of a detection about 1% long, and the height prior's span 1% long too.
+PART_INSET_OF_HEIGHT = 3.0 / 52.0
+HEAD_POINT_BELOW_TOP_M = PART_INSET_OF_HEIGHT * PERSON_HEIGHT_M  # the head point below the top of the head
+ANKLE_HEIGHT_M = PART_INSET_OF_HEIGHT * PERSON_HEIGHT_M  # the foot points above the ground
 MAX_RANGE_M = 150.0  # beyond this a flat-ground range is not believable
 PIXEL_SIGMA_PX = 2.0  # part-point error: this many pixels ...
 PIXEL_SIGMA_BOX_FRACTION = 0.03  # ... plus this fraction of the box height

@@ -12,6 +12,8 @@ import pytest
 from pedlog.errors import CalibrationError
 from pedlog.evaluation import range_eval
 from pedlog.geometry import (
+    ANKLE_HEIGHT_M,
+    HEAD_POINT_BELOW_TOP_M,
     SOURCE_FUSED,
     SOURCE_GROUND,
     SOURCE_HEIGHT,
@@ -36,10 +38,10 @@ def person(
     x: float,
     z: float,
     height: float = 1.70,
-    foot_h: float = 0.08,
-    head_off: float = 0.10,
+    foot_h: float = ANKLE_HEIGHT_M,
+    head_off: float = HEAD_POINT_BELOW_TOP_M,
 ) -> Detections:
-    """Render one standing person at ground (x, z) to a detection with exact parts (ankles, head point)."""
+    """Render one standing person at ground (x, z) to a detection with exact parts (feet points, head point)."""
     h = mounting.height_m
     pts = np.array(
         [
@@ -118,7 +120,7 @@ def test_ray_above_horizon_falls_back_to_height() -> None:
     out = estimate_range(dets, CAM, LEVEL)
     assert np.isnan(out.extra["range_ground_m"][0])
     assert out.extra["range_source"][0] == SOURCE_HEIGHT
-    assert out.range_m[0] == pytest.approx(CAM.fy * 1.52 / 70.0, rel=1e-3)
+    assert out.range_m[0] == pytest.approx(CAM.fy * (1.70 - HEAD_POINT_BELOW_TOP_M - ANKLE_HEIGHT_M) / 70.0, rel=1e-3)
 
 
 def test_no_head_and_flat_ground_gives_ground_only() -> None:
@@ -289,3 +291,14 @@ def test_range_eval_on_a_generated_kitti_folder(tmp_path, capsys) -> None:
     assert total["n"] == 3 and total["ground"]["median"] < 1e-3 and total["fused"]["median"] < 1e-3
     assert range_eval.main(["--kitti", str(tmp_path / "missing")]) == 1
     assert "no image_2/ folder" in capsys.readouterr().err
+
+
+def test_part_offsets_follow_the_detectors_part_convention() -> None:
+    # The geometry must put the head point and the feet where the detector's training targets (and its part
+    # calibration) put them, or every range carries the difference as a bias.
+    detector = pytest.importorskip("pedlog.detector")
+    from pedlog import geometry
+
+    assert geometry.PART_INSET_OF_HEIGHT == pytest.approx(detector.PART_INSET)
+    inset_m = detector.PART_INSET * geometry.PERSON_HEIGHT_M
+    assert geometry.ANKLE_HEIGHT_M == pytest.approx(inset_m) and geometry.HEAD_POINT_BELOW_TOP_M == pytest.approx(inset_m)
