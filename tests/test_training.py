@@ -206,3 +206,27 @@ def test_camvid_people_keeps_whole_upright_people_and_fits_only_the_named_sequen
     rows = cp.camvid_part_rows(Detector(threads=1), tmp_path, ("0016E5",))
     assert rows.people == len(cp.CAMVID_SCALES)  # one person, at each scale; one sequence only
     assert len(rows.head) == 0  # a grey frame holds nobody to detect
+
+
+def test_quantize_in_place_keeps_the_metadata_and_the_scores(tmp_path: Path) -> None:
+    import cv2
+
+    from pedlog.training.quantize import quantize
+
+    rng = np.random.default_rng(3)
+    root = tmp_path / "data"
+    for sub in ("negatives/street_gray", "inria_pos"):
+        (root / sub).mkdir(parents=True)
+    for i in range(10):  # index 2.. of 10 are the training split of the street frames
+        cv2.imwrite(str(root / "negatives/street_gray" / f"{i:03d}.jpg"), (rng.random((120, 160)) * 255).astype(np.uint8))
+    for i in range(40):
+        cv2.imwrite(str(root / "inria_pos" / f"p{i:03d}.jpg"), (rng.random((160, 96, 3)) * 255).astype(np.uint8))
+    model = tmp_path / "m.onnx"
+    export_onnx(_net(6), model, parts=True, history=[], args={}, temperature=1.3, name="q-net")
+    windows = (rng.random((8, WIN_H, WIN_W, 3)) * 255).astype(np.uint8)
+    before, _ = Detector(model, threshold=0.0, verifier=None).score_windows(windows)
+    quantize(model, model, root)  # in place
+    det = Detector(model, threshold=0.0, verifier=None)
+    assert det.name == "q-net-int8" and det.contract.parts
+    after, _ = det.score_windows(windows)
+    assert np.abs(after - before).max() < 0.1  # int8, not a different network

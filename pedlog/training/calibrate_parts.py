@@ -1,21 +1,29 @@
-"""Fit the calibration of the detector's head and feet rows on held-out INRIA frames; record it in the model.
+"""Fit the calibration of the detector's head and feet rows on held-out labelled people; record it in the model.
 
 Why: the networks' parts regression barely follows scale, and the detection that wins is often a window somewhat
 smaller than the person, so the head and feet that `Detector.detect` reports sit inside the person's true extent. On
-INRIA validation positives the feet came out about 0.10 of the person's height above the soles, where the training
-targets put the ankles 3/52 (0.058) above them; on KITTI the range from the feet was 25% long for it.
+CamVid's driving frames the feet came out about 0.06 of the person's height above where the training targets put
+them (3/52, 0.058, above the soles); on KITTI the range from the feet was 25% long for it (session 3).
 
-What: each INRIA positive (a person 96 px tall from row 32 of a 96x160 crop, centred on column 48) is padded and run
-through the whole detector (cascade, refinement) without calibration. For the detection on the person (IoU >= 0.5),
-the rows of the head and the feet's mid-point are compared with where the training targets put them (3/52 of the
-height inside the top and the soles). Two numbers are fitted, the medians over the validation split of
+What: the whole detector (cascade, refinement) runs without calibration over people whose extent is known:
+
+- `--fit-on camvid` (the default): CamVid frames of the training sequences (0001TP, 0016E5), at 1x and 2x, and their
+  labelled pedestrians that stand alone and whole (a blob of class-9 pixels 1.8-4.5 times as tall as wide, >= 40 px,
+  off the top and bottom edges): the mask's top is the top of the head, its bottom the soles. Driving frames, as
+  pedlog's users have. The background of these sequences trained the negatives; their people never did.
+- `--fit-on inria`: INRIA validation positives (a person 96 px tall from row 32 of a 96x160 crop, centred on column
+  48), padded by reflection. Session 3's fit.
+
+For the detection on each person (IoU >= 0.5), the rows of the head and the feet's mid-point are compared with where
+the training targets put them (3/52 of the height inside the top and the soles). Two numbers are fitted, the medians of
 
     gain  = target span / detected span,
     shift = (target middle - detected middle) / detected span,
 
 and `Detector.detect` then reports y' = mid + shift * span + gain * (y - mid) (`pedlog.detector.calibrate_parts`). They
 are written into the final stage's ONNX metadata (`pedlog.part_gain`, `pedlog.part_shift`): the verifier's for the
-cascade, the first stage's for `--no-verifier`. The test split is reported before and after, as a check.
+cascade, the first stage's for `--no-verifier`. INRIA's test split and CamVid's validation and test sequences
+(0006R0, Seq05VD) are reported before and after, as checks.
 
     python -m pedlog.training.calibrate_parts                      # the shipped cascade: fit and print
     python -m pedlog.training.calibrate_parts --write              # ... and record it in pedlog-verifier.onnx

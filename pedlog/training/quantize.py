@@ -45,7 +45,8 @@ class _Frames(CalibrationDataReader):
 
 
 def quantize(src: Path, out: Path, root: Path) -> None:
-    """Write an int8 copy of `src` to `out`, keeping its pedlog metadata."""
+    """Write an int8 copy of `src` to `out`, keeping its pedlog metadata; `out` may be `src` itself."""
+    meta = [(p.key, p.value) for p in onnx.load(str(src)).metadata_props]  # read first: out may overwrite src
     with tempfile.TemporaryDirectory() as tmp:
         pre = Path(tmp) / "pre.onnx"
         quant_pre_process(str(src), str(pre), skip_symbolic_shape=True)
@@ -57,10 +58,10 @@ def quantize(src: Path, out: Path, root: Path) -> None:
             activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8, nodes_to_exclude=keep_float,
             extra_options={"ActivationSymmetric": False},
         )
-    m, q = onnx.load(str(src)), onnx.load(str(out))
+    q = onnx.load(str(out))
     del q.metadata_props[:]
-    for p in m.metadata_props:
-        q.metadata_props.add(key=p.key, value=p.value + ("-int8" if p.key == "pedlog.name" else ""))
+    for key, value in meta:
+        q.metadata_props.add(key=key, value=value + ("-int8" if key == "pedlog.name" else ""))
     onnx.save(q, str(out))
 
 

@@ -16,8 +16,13 @@ with the same loop, its hard negatives being exactly what the shipped first stag
         --proposal-scales 0.7 0.78 0.85 0.92 1.0 1.1 1.2 1.32 1.45 1.6 1.75 1.92 2.1 2.3 \
         --out pedlog/models/pedlog-verifier.onnx
 
-Either ends by fitting the head and feet calibration on INRIA validation positives (pedlog.training.calibrate_parts)
-and recording it in the exported model.
+Either ends by fitting the head and feet calibration on CamVid's labelled pedestrians of the training sequences
+(pedlog.training.calibrate_parts) and recording it in the exported model. The shipped first stage is then quantised
+to int8 and calibrated again, the verifier after it (the cascade's calibration runs through the first stage):
+
+    python -m pedlog.training.quantize pedlog/models/pedlog-mtnet.onnx --out pedlog/models/pedlog-mtnet.onnx
+    python -m pedlog.training.calibrate_parts --no-verifier --write
+    python -m pedlog.training.calibrate_parts --write
 """
 
 from __future__ import annotations
@@ -343,7 +348,7 @@ def main(argv: list[str] | None = None) -> None:
     )
     print(f"exported {args.out} after {time.time() - t0:.0f}s", flush=True)
     # The head and feet calibration belongs to the whole detector (a verifier's: with its first stage), fitted on
-    # INRIA validation positives and recorded in the exported file (pedlog.training.calibrate_parts).
+    # CamVid's training-sequence pedestrians and recorded in the exported file (pedlog.training.calibrate_parts).
     if args.out.suffix == ".onnx":
         from pedlog.training.calibrate_parts import calibrate
 
