@@ -756,7 +756,7 @@ class Detector:
             boxes = np.stack(cands, axis=1).reshape(-1, 4)  # (n * 2k, 4), detection-major
             windows, maps = self._aligned_windows(octaves, boxes)
             score, win_parts = model.score_windows(windows)
-            if not model.contract.parts:  # a detection-only model: the chosen window's nominal head and feet
+            if not model.contract.parts:  # a detection-only model: each window's nominal head and feet
                 win_parts = np.broadcast_to(self._contract.nominal_parts, win_parts.shape)
             img_parts = np.empty((len(boxes), 3, 2), np.float32)
             for b, (sc, ox, oy) in enumerate(maps):  # window px -> image px: x = (u - ox) / sc
