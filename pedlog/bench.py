@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import platform
 import subprocess
@@ -123,20 +124,49 @@ def _run_child(
     return json.loads(res.stdout.strip().splitlines()[-1])
 
 
-def bench_size(tmp: Path, size: str, n: int, frames: list[np.ndarray], long_factor: int, repeat: int = 3) -> dict:
+def _alternate(log: Path, tmp: Path, stem: str, repeat: int) -> tuple[list[tuple[dict, dict]], list[float]]:
+    """Run the plain and the .rrd-saving pipeline on `log` `repeat` times in turn; return the pairs and their ratios."""
+    pairs = []
+    for _ in range(max(1, repeat)):
+        pairs.append((_run_child(log, tmp / f"{stem}.out.mcap"), _run_child(log, tmp / f"{stem}.rrd.mcap", rrd=True)))
+    return pairs, [r["seconds"] / p["seconds"] - 1.0 for p, r in pairs]
+
+
+def _median_pair(pairs: list[tuple[dict, dict]]) -> tuple[dict, dict]:
+    """The pair whose plain run is the median one."""
+    return sorted(pairs, key=lambda pr: pr[0]["seconds"])[len(pairs) // 2]
+
+
+def rrd_cost_split(short: list[tuple[dict, dict]], long: list[tuple[dict, dict]]) -> tuple[float, float]:
+    """Split the .rrd's extra time into a fixed part (s) and a part per frame (s), from a short and a long log.
+
+    extra(n) = fixed + per_frame * n, solved from the median extra seconds of each log's pairs. Rerun's imports and
+    its first blueprint are paid once per process; a log ten times longer shows what is paid per frame.
+    """
+    n_s, n_l = short[0][0]["frames"], long[0][0]["frames"]
+    extra_s = float(np.median([r["seconds"] - p["seconds"] for p, r in short]))
+    extra_l = float(np.median([r["seconds"] - p["seconds"] for p, r in long]))
+    if n_l <= n_s:
+        return math.nan, math.nan
+    per_frame = (extra_l - extra_s) / (n_l - n_s)
+    return extra_s - per_frame * n_s, per_frame
+
+
+def bench_size(
+    tmp: Path, size: str, n: int, frames: list[np.ndarray], long_factor: int, repeat: int = 3, long_repeat: int = 1
+) -> dict:
     """Measure one benchmark size; return its figures.
 
     The plain run and the run that also saves an .rrd alternate `repeat` times: fps is the median plain run's, and the
-    .rrd's cost the median of the pairs' ratios (on a shared machine one pair can be off by tens of points).
+    .rrd's cost the median of the pairs' ratios (on a shared machine one pair can be off by tens of points). On the
+    log `long_factor` times longer they alternate `long_repeat` times, and the two logs split the .rrd's cost into
+    a fixed part and a part per frame.
     """
     log = tmp / f"{size}.mcap"
     build_log(log, size, n, frames)
     floor = decode_floor(log)
-    pairs = []
-    for _ in range(max(1, repeat)):
-        pairs.append((_run_child(log, tmp / f"{size}.out.mcap"), _run_child(log, tmp / f"{size}.rrd.mcap", rrd=True)))
-    ratios = [r["seconds"] / p["seconds"] - 1.0 for p, r in pairs]
-    plain, rrd = sorted(pairs, key=lambda pr: pr[0]["seconds"])[len(pairs) // 2]
+    pairs, ratios = _alternate(log, tmp, size, repeat)
+    plain, rrd = _median_pair(pairs)
     # The same log decoded inline (no read-ahead thread) and detected by the first stage alone: what each costs.
     inline = _run_child(log, tmp / f"{size}.inline.mcap", prefetch=0)
     one_stage = _run_child(log, tmp / f"{size}.one.mcap", verifier=None)
@@ -162,13 +192,18 @@ def bench_size(tmp: Path, size: str, n: int, frames: list[np.ndarray], long_fact
     if long_factor > 1:
         long_log = tmp / f"{size}-long.mcap"
         build_log(long_log, size, n * long_factor, frames)
-        long = _run_child(long_log, tmp / f"{size}-long.out.mcap")
+        # The .rrd's cost on the long log too: start-up costs (rerun's imports, the blueprint) weigh less there.
+        long_pairs, long_ratios = _alternate(long_log, tmp, f"{size}-long", long_repeat)
+        long, _ = _median_pair(long_pairs)
         result["long_frames"] = long["frames"]
         result["long_fps"] = long["frames"] / long["seconds"]
-        result["long_peak_rss_mb"] = long["peak_rss_mb"]
-        # The .rrd's cost on the long log too: start-up costs (rerun's imports, the blueprint) weigh less there.
-        long_rrd = _run_child(long_log, tmp / f"{size}-long.rrd.mcap", rrd=True)
-        result["long_rrd_extra_cost"] = long_rrd["seconds"] / long["seconds"] - 1.0
+        result["long_peak_rss_mb"] = max(p["peak_rss_mb"] for p, _ in long_pairs)
+        result["long_rrd_extra_cost"] = float(np.median(long_ratios))
+        result["long_rrd_extra_cost_runs"] = long_ratios
+        fixed, per_frame = rrd_cost_split(pairs, long_pairs)
+        result["rrd_fixed_s"] = fixed
+        result["rrd_ms_per_frame"] = 1000 * per_frame
+        result["rrd_per_frame_share"] = per_frame / (long["seconds"] / long["frames"])
         # Copying without processing: every message read and written, no frame processed. Only the copying itself:
         # the message loop's wall time, without start-up (imports, model load) and finishing. Both are short (a
         # fraction of a second), so each is the fastest of three tries.
@@ -279,6 +314,8 @@ def add_bench_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--long-factor", type=int, default=10, help="also run a log this many times longer (1: skip)")
     p.add_argument("--repeat", type=int, default=3,
                    help="alternate the plain and the .rrd runs this many times; report medians (default 3)")
+    p.add_argument("--long-repeat", type=int, default=1,
+                   help="alternate the plain and the .rrd runs of the long log this many times (default 1)")
     p.add_argument("--json", type=Path, metavar="PATH", help="also write the figures as JSON")
 
 
@@ -286,7 +323,10 @@ def run_bench_command(args: argparse.Namespace) -> int:
     """Run the benchmark and print the report."""
     frames = sample_frames()
     with tempfile.TemporaryDirectory(prefix="pedlog-bench-") as tmp:
-        results = [bench_size(Path(tmp), s, args.frames, frames, args.long_factor, args.repeat) for s in args.sizes]
+        results = [
+            bench_size(Path(tmp), s, args.frames, frames, args.long_factor, args.repeat, args.long_repeat)
+            for s in args.sizes
+        ]
         small = small_message_copy(Path(tmp))
     report = format_report(results, machine_description())
     print(report)
@@ -294,6 +334,13 @@ def run_bench_command(args: argparse.Namespace) -> int:
         runs = ", ".join(f"{100 * x:+.0f}%" for x in r["rrd_extra_cost_runs"])
         fps = ", ".join(f"{x:.1f}" for x in r["fps_runs"])
         print(f"{r['size']}: fps of the plain runs {fps}; .rrd cost per pair {runs}")
+        if "rrd_fixed_s" in r:
+            long_runs = ", ".join(f"{100 * x:+.0f}%" for x in r["long_rrd_extra_cost_runs"])
+            print(
+                f"{r['size']}: .rrd cost per pair on {r['long_frames']} frames {long_runs}; split over the two logs: "
+                f"{r['rrd_fixed_s']:.2f} s once + {r['rrd_ms_per_frame']:.2f} ms a frame "
+                f"({100 * r['rrd_per_frame_share']:.0f}% of a frame)"
+            )
     print(
         f"\ncopying 100,000 small JSON messages takes {small[0]:.2f}x the time of reading them "
         f"({small[1]:.2f}x message by message)"
