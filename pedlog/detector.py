@@ -758,10 +758,8 @@ class Detector:
             score, win_parts = model.score_windows(windows)
             if not model.contract.parts:  # a detection-only model: each window's nominal head and feet
                 win_parts = np.broadcast_to(self._contract.nominal_parts, win_parts.shape)
-            img_parts = np.empty((len(boxes), 3, 2), np.float32)
-            for b, (sc, ox, oy) in enumerate(maps):  # window px -> image px: x = (u - ox) / sc
-                img_parts[b, :, 0] = (win_parts[b, :, 0] - ox) / sc
-                img_parts[b, :, 1] = (win_parts[b, :, 1] - oy) / sc
+            m = np.asarray(maps, np.float64)  # (n * 2k, 3): sc, ox, oy per window
+            img_parts = ((win_parts - m[:, None, 1:]) / m[:, None, :1]).astype(np.float32)  # x = (u - ox) / sc
             weights = _odds_weights(score.reshape(n, 2 * k))
             new = np.einsum("nw,nwpc->npc", weights, img_parts.reshape(n, 2 * k, 3, 2)).astype(np.float32)
             fitted, ok = _fitted_boxes(new)

@@ -43,6 +43,7 @@ from pedlog.cli import add_verifier_options, verifier_choice
 from pedlog.detector import PART_INSET, Detector, calibrate_parts
 from pedlog.evaluation.common import iou_matrix
 from pedlog.training import data
+from pedlog.types import Detections
 
 PAD = 40  # px of reflected border around each crop, so the person stands away from the image edge as in a scene
 INRIA_TOP, INRIA_HEIGHT, INRIA_CX = 32.0, 96.0, 48.0  # the person in an INRIA 96x160 positive
@@ -77,19 +78,26 @@ def inria_part_rows(detector: Detector, images: list[np.ndarray]) -> PartRows:
     rows: list[tuple[float, float]] = []
     for img in images:
         dets = detector.detect(cv2.copyMakeBorder(img, PAD, PAD, PAD, PAD, cv2.BORDER_REFLECT_101))
-        if not len(dets):
-            continue
-        iou = iou_matrix(dets.xyxy, truth)[:, 0]
-        best = int(np.argmax(iou))
-        if iou[best] < 0.5:
-            continue
-        p = dets.parts[best]
-        rows.append((float(p[0, 1]), float(p[1:, 1].mean())))
+        rows.extend((head, feet) for _, head, feet in _rows_on_people(dets, truth))
     arr = np.array(rows, np.float64).reshape(-1, 2)
     n = len(arr)
     return PartRows(
         arr[:, 0], arr[:, 1], np.full(n, top + inset), np.full(n, bottom - inset), np.full(n, INRIA_HEIGHT), len(images)
     )
+
+
+def _rows_on_people(dets: Detections, truth: np.ndarray) -> list[tuple[int, float, float]]:
+    """For each true box (n, 4) with a detection on it (the best IoU, >= 0.5): (index, head row, feet mid-point row)."""
+    if not len(dets) or not len(truth):
+        return []
+    iou = iou_matrix(dets.xyxy, truth)
+    out = []
+    for j in range(len(truth)):
+        best = int(np.argmax(iou[:, j]))
+        if iou[best, j] >= 0.5:
+            p = dets.parts[best]
+            out.append((j, float(p[0, 1]), float(p[1:, 1].mean())))
+    return out
 
 
 def _camvid_people(label: np.ndarray) -> np.ndarray:
@@ -131,19 +139,13 @@ def camvid_part_rows(
             truth = found * s
             people += len(truth)
             dets = detector.detect(cv2.cvtColor(img, cv2.COLOR_BGR2RGB))
-            if not len(dets):
-                continue
-            iou = iou_matrix(dets.xyxy, truth)
-            for j, box in enumerate(truth):
-                best = int(np.argmax(iou[:, j]))
-                if iou[best, j] < 0.5:
-                    continue
-                h = float(box[3] - box[1])
-                p = dets.parts[best]
-                head.append(float(p[0, 1]))
-                feet.append(float(p[1:, 1].mean()))
-                t_head.append(float(box[1]) + PART_INSET * h)
-                t_feet.append(float(box[3]) - PART_INSET * h)
+            for j, head_y, feet_y in _rows_on_people(dets, truth):
+                top, bottom = float(truth[j, 1]), float(truth[j, 3])
+                h = bottom - top
+                head.append(head_y)
+                feet.append(feet_y)
+                t_head.append(top + PART_INSET * h)
+                t_feet.append(bottom - PART_INSET * h)
                 height.append(h)
     a = [np.array(v, np.float64) for v in (head, feet, t_head, t_feet, height)]
     return PartRows(*a, people)
@@ -206,12 +208,12 @@ def calibrate(
     else:
         msg = f"unknown calibration source {source!r}: use camvid or inria"
         raise ValueError(msg)
+    if len(fit_rows.head) < MIN_PEOPLE:
+        return [f"{det.name}: only {len(fit_rows.head)} of {fit_rows.people} people detected in {fit_name}; no fit"]
     checks = {
         "INRIA test": inria_part_rows(det, data.load_inria(root, "test")),
         f"CamVid {'+'.join(CAMVID_CHECK)}": camvid_part_rows(det, root, CAMVID_CHECK),
     }
-    if len(fit_rows.head) < MIN_PEOPLE:
-        return [f"{det.name}: only {len(fit_rows.head)} of {fit_rows.people} people detected in {fit_name}; no fit"]
     gain, shift = fit(fit_rows)
     lines = [
         f"{det.name}: fit on {fit_name}, {len(fit_rows.head)} of {fit_rows.people} people detected",
