@@ -294,8 +294,9 @@ def run_batch(
             results[i] = LogResult(str(cfg.input), str(cfg.output), "skipped", reason=f"output exists: {cfg.output}")
             say(_progress_line(len(results), total, shown[i], results[i]))
             continue
-        if cfg.output.exists() or cfg.output.is_symlink():
-            # Ours but unfinished (or lacking the recording asked for): redo it rather than stop at "output exists".
+        if cfg.output.exists() or cfg.output.is_symlink() or (cfg.rerun_save is not None and cfg.rerun_save.exists()):
+            # Ours but unfinished (or lacking the recording asked for, or only the recording there): redo it rather
+            # than stop at "output exists".
             cfg = replace(cfg, force=True)
         todo.append((i, cfg))
 

@@ -4,7 +4,8 @@ All figures of one table come from one run on one machine, so their ratios hold 
 end-to-end frames per second (and, on the same log, with decoding inline instead of on the read-ahead thread, and with
 the first stage of the detector alone), seconds per frame for each stage (read and decode overlap the network when
 they run ahead, so the stages then add up to more than the wall time), the ratio of end-to-end time to only reading and decoding
-the same JPEGs (the floor), the extra cost of saving an .rrd (medians of alternating runs), peak memory for a log and for one ten times longer, and how
+the same JPEGs (the floor), the extra cost of saving an .rrd (medians of alternating runs; rerun in its child process, and in the pipeline's
+own for comparison), peak memory for a log and for one ten times longer, and how
 fast the non-camera channels are copied compared with reading them.
 
 The frames come from the bundled sample log (real pedestrians, elevated camera), resized to each benchmark size; the logs
@@ -94,27 +95,35 @@ def _run_child(
     out: Path,
     *,
     rrd: bool = False,
+    rrd_in_process: bool = False,
     max_frames: int | None = None,
     prefetch: int = 4,
     verifier: str | None = "auto",
 ) -> dict:
     """Run the pipeline in a fresh process (so peak memory is its own) and return its summary plus peak RSS.
 
-    The options are RunConfig's: save an .rrd beside `out`, process at most max_frames, decode `prefetch` frames
-    ahead (0: inline), and the verifier ("auto" or None: the first stage alone).
+    'cpu' is the CPU seconds of that process and of its children (the rerun process, when it saved an .rrd): what the
+    run cost in CPU, which the hypervisor's stolen time disturbs less than the wall time.
+
+    The options are RunConfig's: save an .rrd beside `out` (from a child process, or from the pipeline's own with
+    rrd_in_process), process at most max_frames, decode `prefetch` frames ahead (0: inline), and the verifier
+    ("auto" or None: the first stage alone).
     """
     code = (
         "import json,resource,sys;from pathlib import Path;from pedlog.pipeline import RunConfig,run;"
         "a=json.loads(sys.argv[1]);"
         "s=run(RunConfig(input=Path(a['log']),output=Path(a['out']),force=True,"
-        "rerun_save=Path(a['rrd']) if a['rrd'] else None,max_frames=a['max_frames'],"
+        "rerun_save=Path(a['rrd']) if a['rrd'] else None,rerun_in_process=a['in_process'],max_frames=a['max_frames'],"
         "prefetch=a['prefetch'],verifier=a['verifier']));"
         "print(json.dumps({'seconds':s.seconds,'loop':s.loop_seconds,'loop_cpu':s.loop_cpu_seconds,'frames':sum(s.frames.values()),"
         "'stages':s.stage_seconds,'copied':s.messages_copied,"
-        "'peak_rss_mb':resource.getrusage(resource.RUSAGE_SELF).ru_maxrss/1024}))"
+        "'peak_rss_mb':resource.getrusage(resource.RUSAGE_SELF).ru_maxrss/1024,"
+        "'cpu':sum(r.ru_utime+r.ru_stime for r in map(resource.getrusage,"
+        "(resource.RUSAGE_SELF,resource.RUSAGE_CHILDREN)))}))"
     )
     args = {
-        "log": str(log), "out": str(out), "rrd": str(out.with_suffix(".rrd")) if rrd else None,
+        "log": str(log), "out": str(out), "rrd": str(out.with_suffix(".rrd")) if rrd or rrd_in_process else None,
+        "in_process": rrd_in_process,
         "max_frames": max_frames, "prefetch": prefetch, "verifier": verifier,
     }
     res = subprocess.run([sys.executable, "-c", code, json.dumps(args)], capture_output=True, text=True, check=False)
@@ -124,12 +133,27 @@ def _run_child(
     return json.loads(res.stdout.strip().splitlines()[-1])
 
 
-def _alternate(log: Path, tmp: Path, stem: str, repeat: int) -> tuple[list[tuple[dict, dict]], list[float]]:
-    """Run the plain and the .rrd-saving pipeline on `log` `repeat` times in turn; return the pairs and their ratios."""
-    pairs = []
+def _alternate(
+    log: Path, tmp: Path, stem: str, repeat: int, *, in_process: bool = False
+) -> tuple[list[tuple[dict, dict]], list[float], list[float]]:
+    """Run the plain and the .rrd-saving pipeline on `log` `repeat` times in turn; return the pairs and their ratios.
+
+    With in_process, each round also saves the .rrd from the pipeline's own process (the third list: its ratios to
+    the same round's plain run; empty otherwise).
+    """
+    pairs, in_process_ratios = [], []
     for _ in range(max(1, repeat)):
-        pairs.append((_run_child(log, tmp / f"{stem}.out.mcap"), _run_child(log, tmp / f"{stem}.rrd.mcap", rrd=True)))
-    return pairs, [r["seconds"] / p["seconds"] - 1.0 for p, r in pairs]
+        plain = _run_child(log, tmp / f"{stem}.out.mcap")
+        pairs.append((plain, _run_child(log, tmp / f"{stem}.rrd.mcap", rrd=True)))
+        if in_process:
+            same = _run_child(log, tmp / f"{stem}.rrd-in.mcap", rrd_in_process=True)
+            in_process_ratios.append(same["seconds"] / plain["seconds"] - 1.0)
+    return pairs, [r["seconds"] / p["seconds"] - 1.0 for p, r in pairs], in_process_ratios
+
+
+def _cpu_ratios(pairs: list[tuple[dict, dict]]) -> list[float]:
+    """The .rrd runs' extra CPU time (all processes of the run) over the plain runs', per pair."""
+    return [r["cpu"] / p["cpu"] - 1.0 for p, r in pairs]
 
 
 def _median_pair(pairs: list[tuple[dict, dict]]) -> tuple[dict, dict]:
@@ -165,7 +189,7 @@ def bench_size(
     log = tmp / f"{size}.mcap"
     build_log(log, size, n, frames)
     floor = decode_floor(log)
-    pairs, ratios = _alternate(log, tmp, size, repeat)
+    pairs, ratios, in_process_ratios = _alternate(log, tmp, size, repeat, in_process=True)
     plain, rrd = _median_pair(pairs)
     # The same log decoded inline (no read-ahead thread) and detected by the first stage alone: what each costs.
     inline = _run_child(log, tmp / f"{size}.inline.mcap", prefetch=0)
@@ -177,12 +201,17 @@ def bench_size(
         # Stages of the plain run, and the rerun stage of the run that saved an .rrd.
         "ms_per_frame": {
             **{k: 1000 * v / plain["frames"] for k, v in sorted(plain["stages"].items())},
-            "rerun": 1000 * rrd["stages"].get("rerun", 0.0) / max(rrd["frames"], 1),
+            **{k: 1000 * rrd["stages"].get(k, 0.0) / max(rrd["frames"], 1) for k in ("rerun", "rerun_close")},
         },
         "end_to_end_over_decode_floor": plain["seconds"] / floor,
         "decode_floor_fps": plain["frames"] / floor,
         "rrd_extra_cost": float(np.median(ratios)),
         "rrd_extra_cost_runs": ratios,
+        "rrd_extra_cpu": float(np.median(_cpu_ratios(pairs))),
+        "rrd_extra_cpu_runs": _cpu_ratios(pairs),
+        # The same, with rerun in the pipeline's own process (as before session 5): what the child process saves.
+        "rrd_in_process_extra_cost": float(np.median(in_process_ratios)),
+        "rrd_in_process_extra_cost_runs": in_process_ratios,
         "fps_runs": [p["frames"] / p["seconds"] for p, _ in pairs],
         "fps_decoding_inline": inline["frames"] / inline["seconds"],
         "fps_first_stage_only": one_stage["frames"] / one_stage["seconds"],
@@ -193,7 +222,7 @@ def bench_size(
         long_log = tmp / f"{size}-long.mcap"
         build_log(long_log, size, n * long_factor, frames)
         # The .rrd's cost on the long log too: start-up costs (rerun's imports, the blueprint) weigh less there.
-        long_pairs, long_ratios = _alternate(long_log, tmp, f"{size}-long", long_repeat)
+        long_pairs, long_ratios, _ = _alternate(long_log, tmp, f"{size}-long", long_repeat)
         long, _ = _median_pair(long_pairs)
         result["long_frames"] = long["frames"]
         result["long_fps"] = long["frames"] / long["seconds"]
@@ -276,7 +305,8 @@ def format_report(results: list[dict], machine: str) -> str:
     lines = [f"machine: {machine}", ""]
     stages = sorted({k for r in results for k in r["ms_per_frame"]})
     head = [
-        "size", "frames", "fps", "fps inline decode", "fps 1st stage only", "x floor", "rrd +%", "peak MB",
+        "size", "frames", "fps", "fps inline decode", "fps 1st stage only", "x floor", "rrd +%", "rrd in-process +%",
+        "peak MB",
         "long log", "long peak MB", "long rrd +%", "copy/read", "copy/read CPU",
     ] + [f"{s} ms" for s in stages]
     lines.append(" | ".join(head))
@@ -285,7 +315,8 @@ def format_report(results: list[dict], machine: str) -> str:
         row = [
             r["size"], str(r["frames"]), f"{r['fps']:.1f}", f"{r['fps_decoding_inline']:.1f}",
             f"{r['fps_first_stage_only']:.1f}", f"{r['end_to_end_over_decode_floor']:.2f}",
-            f"{100 * r['rrd_extra_cost']:.0f}", f"{r['peak_rss_mb']:.0f}", str(r.get("long_frames", "-")),
+            f"{100 * r['rrd_extra_cost']:.0f}", f"{100 * r['rrd_in_process_extra_cost']:.0f}",
+            f"{r['peak_rss_mb']:.0f}", str(r.get("long_frames", "-")),
             f"{r.get('long_peak_rss_mb', float('nan')):.0f}", f"{100 * r.get('long_rrd_extra_cost', float('nan')):.0f}",
             f"{r.get('copy_over_read', float('nan')):.2f}", f"{r.get('copy_over_read_cpu', float('nan')):.2f}",
         ] + [f"{r['ms_per_frame'].get(s, 0.0):.2f}" for s in stages]
@@ -333,7 +364,10 @@ def run_bench_command(args: argparse.Namespace) -> int:
     for r in results:
         runs = ", ".join(f"{100 * x:+.0f}%" for x in r["rrd_extra_cost_runs"])
         fps = ", ".join(f"{x:.1f}" for x in r["fps_runs"])
-        print(f"{r['size']}: fps of the plain runs {fps}; .rrd cost per pair {runs}")
+        in_process = ", ".join(f"{100 * x:+.0f}%" for x in r["rrd_in_process_extra_cost_runs"])
+        cpu = ", ".join(f"{100 * x:+.0f}%" for x in r["rrd_extra_cpu_runs"])
+        print(f"{r['size']}: fps of the plain runs {fps}; .rrd cost per pair {runs}; with rerun in process {in_process}")
+        print(f"{r['size']}: .rrd cost in CPU time (all processes) per pair {cpu}")
         if "rrd_fixed_s" in r:
             long_runs = ", ".join(f"{100 * x:+.0f}%" for x in r["long_rrd_extra_cost_runs"])
             print(

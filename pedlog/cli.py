@@ -93,6 +93,8 @@ def _add_run_options(p: argparse.ArgumentParser) -> None:
     r.add_argument("--rerun-web", action="store_true", help="serve the web viewer")
     r.add_argument("--rerun-web-host", default="127.0.0.1", help="address the web viewer binds to (default localhost)")
     r.add_argument("--rerun-thin", type=int, default=1, metavar="N", help="send every Nth image to rerun (long logs)")
+    r.add_argument("--rerun-in-process", action="store_true",
+                   help="run rerun in pedlog's own process (default: a child process beside the pipeline)")
 
 
 def add_verifier_options(parser: argparse.ArgumentParser | argparse._ArgumentGroup, evaluation: bool = False) -> None:
@@ -151,6 +153,7 @@ def _run(args: argparse.Namespace) -> int:
         compression=args.compression, range_event_m=args.range_event, ttc_event_s=args.ttc_event,
         rerun_save=args.rerun_save, rerun_spawn=args.rerun_spawn, rerun_connect=args.rerun_connect,
         rerun_web=args.rerun_web, rerun_web_host=args.rerun_web_host, rerun_thin=args.rerun_thin,
+        rerun_in_process=args.rerun_in_process,
         command_line=shlex.join(["pedlog", *sys.argv[1:]]), progress=progress,
     )
     summary = run(cfg)

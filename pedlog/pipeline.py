@@ -21,9 +21,9 @@ from typing import TypeVar
 
 from pedlog import __version__, annotate, decode, geometry
 from pedlog.detector import Detector
-from pedlog.errors import CalibrationError, DecodeError, InputError, UsageError
+from pedlog.errors import CalibrationError, DecodeError, InputError, OutputError, UsageError
 from pedlog.prefetch import Prefetcher
-from pedlog.sink import OutputLog, chunk_copy_supported
+from pedlog.sink import OutputLog, check_output_path, chunk_copy_supported, same_file
 from pedlog.smoothing import RangeSmoother
 from pedlog.source import CameraChannel, LogSource, RawChunk
 from pedlog.tracker import Tracker
@@ -99,6 +99,7 @@ class RunConfig:
     rerun_web: bool = False
     rerun_web_host: str = "127.0.0.1"
     rerun_thin: int = 1
+    rerun_in_process: bool = False  # run the rerun sink in this process, not in a child (pedlog.viz_process)
     prefetch: int = 4  # frames read and decoded ahead on a worker thread while the network runs (0: inline)
     command_line: str = ""
     progress: Callable[[str], None] | None = None
@@ -386,6 +387,10 @@ def run(cfg: RunConfig) -> RunSummary:
                             viz.log_frame(frame, dets, t)
                     if cr.frames % 50 == 0:
                         say(f"{channel.topic}: {cr.frames} frames")
+                if viz is not None and not cfg.rerun_web:
+                    # Before the output log is renamed into place: a recording that fails fails the run.
+                    with clock("rerun_close"):  # waiting for the rerun process to finish the recording
+                        viz.close()
                 summary = RunSummary(
                     input=str(cfg.input),
                     output=str(cfg.output),
@@ -409,9 +414,10 @@ def run(cfg: RunConfig) -> RunSummary:
                 out.add_metadata("pedlog", _metadata(cfg, detector, runs, summary))
             if viz is not None and cfg.rerun_web:
                 _serve_until_interrupted(viz, say)
+                viz.close()
         finally:
             if viz is not None:
-                viz.close()
+                viz.abort()  # after close(), nothing; otherwise the recording is discarded with the output log
     return summary
 
 
@@ -455,9 +461,20 @@ def _open_viz(cfg: RunConfig):
     """Open the rerun sinks the run asked for, or return None."""
     if not (cfg.rerun_save or cfg.rerun_spawn or cfg.rerun_connect or cfg.rerun_web):
         return None
-    from pedlog.viz import RerunSink
+    if cfg.rerun_save is not None:
+        check_output_path(cfg.rerun_save, force=cfg.force, input_path=cfg.input, what="rerun recording")
+        if same_file(cfg.rerun_save, cfg.output):
+            msg = f"{cfg.rerun_save}: is also the output log; give the rerun recording a path of its own"
+            raise OutputError(msg)
+    options = {
+        "save": cfg.rerun_save, "spawn": cfg.rerun_spawn, "connect": cfg.rerun_connect, "serve_web": cfg.rerun_web,
+        "web_host": cfg.rerun_web_host, "thin": cfg.rerun_thin,
+    }
+    if cfg.rerun_in_process:
+        from pedlog.viz import RerunSink
 
-    return RerunSink(
-        save=cfg.rerun_save, spawn=cfg.rerun_spawn, connect=cfg.rerun_connect, serve_web=cfg.rerun_web,
-        web_host=cfg.rerun_web_host, thin=cfg.rerun_thin,
-    )
+        return RerunSink(**options)
+    # rerun's import and its work per frame then run beside the pipeline, not in it (see pedlog.viz_process).
+    from pedlog.viz_process import RerunProcess
+
+    return RerunProcess(**options)

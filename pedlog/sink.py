@@ -42,6 +42,28 @@ def temp_path_for(path: str | os.PathLike[str]) -> Path:
     return p.with_name(f".{p.name}{TEMP_SUFFIX}")
 
 
+def check_output_path(
+    path: str | os.PathLike[str], *, force: bool, input_path: str | os.PathLike[str] | None = None, what: str
+) -> None:
+    """Raise OutputError for an output path that is the input, a folder, inside a missing folder, or exists unforced.
+
+    `what` names the output in the message ("output log", "rerun recording").
+    """
+    p = Path(path)
+    if p.is_dir():
+        msg = f"{p}: is a directory; give a file name for the {what}"
+        raise OutputError(msg)
+    if input_path is not None and same_file(p, Path(input_path)):
+        msg = f"{p}: is the input log itself; give a different path for the {what} (pedlog never modifies its input)"
+        raise OutputError(msg)
+    if not p.parent.is_dir():
+        msg = f"{p}: folder {p.parent} does not exist; create it or choose another path for the {what}"
+        raise OutputError(msg)
+    if (p.exists() or p.is_symlink()) and not force:
+        msg = f"{p}: {what} exists; pass --force to overwrite it"
+        raise OutputError(msg)
+
+
 def resolve_compression(compression: str, image_payload: str | None) -> str:
     """Return the chunk compression to use: "auto" means none for JPEG/PNG payloads (they do not shrink), else lz4."""
     if compression not in COMPRESSIONS:
@@ -83,7 +105,7 @@ class _FastWriter(Writer):
             )
         ) and not self._Writer__enable_data_crcs  # pedlog never asks for the data-section CRC
 
-    def _Writer__finalize_chunk(self) -> None:  # noqa: N802 - overrides mcap's name-mangled private method
+    def _Writer__finalize_chunk(self) -> None:
         """Write the open chunk straight from its buffer: the same records as mcap's, three fewer copies of the data.
 
         mcap copies a chunk's bytes out of its buffer, into a record builder, out of that and into the file; for a log
@@ -241,14 +263,12 @@ class _FastWriter(Writer):
         stats = self._Writer__statistics
         if stats.message_count == 0 or log_time < stats.message_start_time:
             stats.message_start_time = log_time
-        if log_time > stats.message_end_time:
-            stats.message_end_time = log_time
+        stats.message_end_time = max(stats.message_end_time, log_time)
         stats.channel_message_counts[channel_id] += 1
         stats.message_count += 1
         if chunk.num_messages == 0 or log_time < chunk.message_start_time:
             chunk.message_start_time = log_time
-        if log_time > chunk.message_end_time:
-            chunk.message_end_time = log_time
+        chunk.message_end_time = max(chunk.message_end_time, log_time)
         index = chunk.message_indices.get(channel_id)
         if index is None:
             index = chunk.message_indices[channel_id] = MessageIndex(channel_id=channel_id, records=[])
@@ -297,22 +317,10 @@ class OutputLog:
 
     def _check_paths(self, force: bool, input_path: str | os.PathLike[str] | None) -> None:
         """Refuse an output that is the input, a folder, inside a missing folder, or exists without force."""
-        p = self.path
         if self.chunk_size <= 0:
             msg = f"chunk size must be positive, not {self.chunk_size}"
             raise OutputError(msg)
-        if p.is_dir():
-            msg = f"{p}: is a directory; give a file name for the output log"
-            raise OutputError(msg)
-        if input_path is not None and _same_file(p, Path(input_path)):
-            msg = f"{p}: is the input log itself; give a different output path (pedlog never modifies its input)"
-            raise OutputError(msg)
-        if not p.parent.is_dir():
-            msg = f"{p}: folder {p.parent} does not exist; create it or choose another output path"
-            raise OutputError(msg)
-        if (p.exists() or p.is_symlink()) and not force:
-            msg = f"{p}: output exists; pass --force to overwrite it"
-            raise OutputError(msg)
+        check_output_path(self.path, force=force, input_path=input_path, what="output log")
 
     # -- lifecycle --------------------------------------------------------------------------------------------------
 
@@ -524,7 +532,7 @@ class OutputLog:
         return sid
 
 
-def _same_file(a: Path, b: Path) -> bool:
+def same_file(a: Path, b: Path) -> bool:
     """Say whether two paths name the same file (through symlinks and hard links too)."""
     try:
         if a.exists() and b.exists():

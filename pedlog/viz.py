@@ -22,6 +22,7 @@ import numpy as np
 
 from pedlog.annotate import label, track_color
 from pedlog.errors import OutputError, UsageError
+from pedlog.sink import check_output_path, temp_path_for
 from pedlog.types import Detections, Frame
 
 try:
@@ -106,7 +107,8 @@ class RerunSink:
     stops at close(), so a caller that wants people to keep watching waits before closing; `web_url` says where).
     `thin` logs only every Nth frame's image per camera; detections and ranges are logged for every frame.
     Timelines: 'log_time' (the image message's MCAP log time), 'frame' (its index in the channel) and 'time' (the time
-    pedlog's output messages carry, `time_ns`).
+    pedlog's output messages carry, `time_ns`). The .rrd appears under its name only at close(); abort() (or leaving
+    a `with` block by an exception) discards it. pedlog.viz_process runs this sink in a child process.
     """
 
     def __init__(
@@ -137,6 +139,10 @@ class RerunSink:
         self.web_url: str | None = None  # where the web viewer can be opened, when serve_web
         self._server: subprocess.Popen[bytes] | None = None  # the `rerun --serve-web` process, when serve_web
         self._server_log: IO[bytes] | None = None
+        # The .rrd is written under a temporary name beside it and renamed at close(): a failed run leaves no
+        # half-written recording under the name the user gave (abort() removes it).
+        self._save: Path | None = Path(save) if save is not None else None
+        self._partial: Path | None = None
         self._rec = rr.RecordingStream(application_id, recording_id=uuid.uuid4())
         # rerun would add its own wall-clock 'log_time' timeline; ours is the recording's log time.
         self._rec.set_log_time_enabled(False)
@@ -144,6 +150,7 @@ class RerunSink:
             self._rec.set_sinks(*self._make_sinks(save, spawn, connect, serve_web, web_host, grpc_port, web_port))
         except BaseException:
             self._stop_server()  # never leave a server of ours running behind a failed start
+            self._discard()
             raise
         self._cameras: list[str] = []  # entity roots in the order first seen, for the blueprint
         self._images_seen: dict[str, int] = {}
@@ -167,10 +174,10 @@ class RerunSink:
         sinks: list[object] = []
         if save is not None:
             save = Path(save)
-            if not save.parent.is_dir():
-                msg = f"{save}: folder {save.parent} does not exist; create it first"
-                raise OutputError(msg)
-            sinks.append(rr.FileSink(save))
+            check_output_path(save, force=True, what="rerun recording")  # a library caller may overwrite
+            self._partial = temp_path_for(save)
+            self._partial.unlink(missing_ok=True)  # one a killed run left behind
+            sinks.append(rr.FileSink(self._partial))
         urls = []
         if spawn:
             try:
@@ -455,10 +462,36 @@ class RerunSink:
         if self._closed:
             return
         self._closed = True
-        self.flush()
-        self._rec.flush()
-        self._rec.disconnect()
-        self._stop_server()
+        try:
+            self.flush()
+            self._rec.flush()
+            self._rec.disconnect()  # drops the file sink: the recording is complete on disk
+        finally:
+            self._stop_server()
+        if self._partial is not None and self._save is not None:
+            try:
+                os.replace(self._partial, self._save)
+            except OSError as err:
+                self._discard()
+                msg = f"{self._save}: cannot write the rerun recording ({err.strerror or err}); check the folder"
+                raise OutputError(msg) from err
+            self._partial = None
+
+    def abort(self) -> None:
+        """Stop without keeping the recording: the .rrd is not written (its partial file is removed)."""
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            self._rec.disconnect()
+        finally:
+            self._stop_server()
+            self._discard()
+
+    def _discard(self) -> None:
+        if self._partial is not None:
+            self._partial.unlink(missing_ok=True)
+            self._partial = None
 
     def __enter__(self) -> Self:
         return self
@@ -466,7 +499,10 @@ class RerunSink:
     def __exit__(
         self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
     ) -> None:
-        self.close()
+        if exc_type is None:
+            self.close()
+        else:
+            self.abort()
 
 
 def _at(arr: np.ndarray | None, i: int) -> float:

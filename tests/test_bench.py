@@ -26,6 +26,7 @@ def test_bench_prints_fps_stages_memory_and_ratios(tmp_path: Path, capsys: pytes
     assert r["copy_over_read_cpu"] > 0
     assert len(r["rrd_extra_cost_runs"]) == len(r["fps_runs"]) == 2
     assert r["rrd_extra_cost"] == pytest.approx(sum(r["rrd_extra_cost_runs"]) / 2)  # the median of two
+    assert len(r["rrd_in_process_extra_cost_runs"]) == 2 and "with rerun in process" in text
     assert "fps of the plain runs" in text and "small_copy_over_read_per_message" in figures
     assert len(r["long_rrd_extra_cost_runs"]) == 2 and "s once +" in text
     assert all(isinstance(r[k], float) for k in ("rrd_fixed_s", "rrd_ms_per_frame", "rrd_per_frame_share"))

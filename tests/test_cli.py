@@ -218,6 +218,25 @@ def test_existing_output_refused_without_force(tmp_path: Path, capsys: pytest.Ca
     assert main(["run", str(src), "-o", str(out), "--quiet", "--force"]) == 0
 
 
+def test_rerun_recording_path_is_checked_like_the_output(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    src = _write("ros2_jpeg", tmp_path / "in.mcap")
+    out, rrd = tmp_path / "out.mcap", tmp_path / "out.rrd"
+    rrd.write_bytes(b"keep me")
+    base = ["run", str(src), "-o", str(out), "--quiet", "--max-frames", "3"]
+    assert main([*base, "--rerun-save", str(rrd)]) == 1
+    assert "rerun recording exists; pass --force" in _err(capsys)
+    assert rrd.read_bytes() == b"keep me" and not out.exists()
+    digest = src.read_bytes()
+    assert main([*base, "--force", "--rerun-save", str(src)]) == 1
+    assert "is the input log itself" in _err(capsys) and src.read_bytes() == digest
+    assert main([*base, "--force", "--rerun-save", str(out)]) == 1
+    assert "is also the output log" in _err(capsys)
+    # Forced, both are written; in the pipeline's own process as well as in the default child process.
+    assert main([*base, "--force", "--rerun-save", str(rrd), "--rerun-in-process"]) == 0
+    assert rrd.read_bytes()[:4] != b"keep" and out.exists()
+    assert sorted(x.name for x in tmp_path.iterdir()) == ["in.mcap", "out.mcap", "out.rrd"]
+
+
 def test_missing_calibration_names_the_flags(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
     src = tmp_path / "nocal.mcap"
     write_ros2(src, _frames(), CAMERA, encoding="jpeg", camera_info_topic=None, tf_static=MOUNT)

@@ -48,11 +48,11 @@ def long_log(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return path
 
 
-def start(log: Path, out: Path) -> subprocess.Popen[str]:
+def start(log: Path, out: Path, *extra: str) -> subprocess.Popen[str]:
     """Start `python -m pedlog run` and wait until it has written frames (its first progress line)."""
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     p = subprocess.Popen(
-        [sys.executable, "-m", "pedlog", "run", str(log), "-o", str(out), *model_args()],
+        [sys.executable, "-m", "pedlog", "run", str(log), "-o", str(out), *model_args(), *extra],
         stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True, env=env,
     )
     assert p.stderr is not None
@@ -101,3 +101,27 @@ def test_sigkill_leaves_at_most_the_temp_file_and_the_next_run_cleans_it(long_lo
     assert sha(long_log) == digest
     if left:  # the next run names what it removed
         assert f"removed {temp_path_for(out)}" in r.stderr
+
+
+def test_sigint_with_a_recording_leaves_neither_log_nor_rrd(long_log: Path, tmp_path: Path) -> None:
+    """SIGINT mid-run while the rerun child process writes an .rrd: exit 130, nothing left behind."""
+    out, rrd = tmp_path / "out.mcap", tmp_path / "out.rrd"
+    p = start(long_log, out, "--rerun-save", str(rrd))
+    assert temp_path_for(rrd).exists()  # the recording, too, is written under a temporary name
+    p.send_signal(signal.SIGINT)
+    rest = p.communicate(timeout=60)[1]
+    assert p.returncode == 130, rest
+    assert "Traceback" not in rest
+    assert sorted(x.name for x in tmp_path.iterdir()) == []
+
+
+def test_sigkill_leaves_no_partial_rrd(long_log: Path, tmp_path: Path) -> None:
+    """SIGKILL of pedlog mid-run: its rerun child sees the pipe close and removes the partial recording itself."""
+    out, rrd = tmp_path / "out.mcap", tmp_path / "out.rrd"
+    p = start(long_log, out, "--rerun-save", str(rrd))
+    p.kill()
+    p.communicate(timeout=60)
+    deadline = time.monotonic() + 60
+    while temp_path_for(rrd).exists() and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert not rrd.exists() and not temp_path_for(rrd).exists()

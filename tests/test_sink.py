@@ -141,7 +141,7 @@ def test_existing_output_needs_force(tmp_path: Path) -> None:
     src, out = tmp_path / "in.mcap", tmp_path / "out.mcap"
     make_log(src, n=1)
     out.write_bytes(b"keep me")
-    with pytest.raises(OutputError, match=r"out\.mcap: output exists; pass --force to overwrite it"):
+    with pytest.raises(OutputError, match=r"out\.mcap: output log exists; pass --force to overwrite it"):
         OutputLog(out, input_path=src)
     assert out.read_bytes() == b"keep me"
     copy_log(src, out, force=True)

@@ -115,7 +115,7 @@ def test_bad_arguments() -> None:
         RerunSink(save=Path("x.rrd"), thin=0)
     with pytest.raises(UsageError, match="needs a destination"):
         RerunSink()
-    with pytest.raises(OutputError, match="does not exist; create it first"):
+    with pytest.raises(OutputError, match="does not exist; create it"):
         RerunSink(save=Path("/nonexistent-folder-for-pedlog/run.rrd"))
 
 

@@ -1,0 +1,256 @@
+"""Run the rerun sink (pedlog.viz.RerunSink) in a child process that the pipeline feeds through a pipe.
+
+Why a process: in the pipeline's own process, rerun-sdk's import (about 0.45 s, and pandas at the first string column
+when pyarrow finds it installed) and its work per frame (arrow batches, about 1 ms a frame, under the GIL that the
+network's glue needs) cost 13-22% of a 200-frame log's run (BENCHMARKS.md, sessions 3 and 4). In a child the import
+overlaps the pipeline's start-up, and the work per frame runs on whatever CPU the pipeline leaves idle.
+
+The protocol is pickled tuples over the child's stdin (parent -> child) and a private copy of its stdout (child ->
+parent; the child's own stdout goes to stderr so that nothing printed can corrupt it). The child starts in its own
+session and so never sees the terminal's Ctrl-C: the parent alone decides whether the recording is kept (close) or
+discarded (abort). A parent that dies closes the pipe, and the child then discards the recording too.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import pickle
+import queue
+import subprocess
+import sys
+import threading
+from pathlib import Path
+from types import TracebackType
+from typing import IO, Self
+
+import numpy as np
+
+from pedlog import errors
+from pedlog.errors import OutputError, PedlogError, UsageError
+from pedlog.sink import check_output_path
+from pedlog.types import Detections, Frame
+
+QUEUE_FRAMES = 32  # frames in flight to the child before log_frame waits (bounds the parent's memory)
+START_TIMEOUT_S = 60.0  # waiting for the child's sinks (a spawned viewer, a web server) to be up
+_NO_PIXELS = np.zeros((0, 0, 3), np.uint8)  # what replaces a decoded image the child will not look at
+_STOP = object()  # tells the writer thread to close the pipe
+
+
+def check_options(options: dict[str, object]) -> None:
+    """Raise the errors RerunSink would for these options, before a process is started for them."""
+    thin = options.get("thin", 1)
+    if not isinstance(thin, int) or thin < 1:
+        msg = f"thin must be a whole number >= 1 (log every Nth image), got {thin}"
+        raise UsageError(msg)
+    if not any(options.get(k) for k in ("save", "spawn", "connect", "serve_web")):
+        msg = "the rerun output needs a destination: save to an .rrd file, spawn a viewer, connect or serve_web"
+        raise UsageError(msg)
+    if options.get("save") is not None:
+        check_output_path(Path(options["save"]), force=True, what="rerun recording")  # type: ignore[arg-type]
+
+
+class RerunProcess:
+    """RerunSink's interface (log_frame, close, abort, web_url) with the sink itself running in a child process.
+
+    `options` are RerunSink's keyword arguments. log_frame queues the frame and returns (it waits only when
+    QUEUE_FRAMES frames are in flight); an error in the child surfaces as its PedlogError at the next call.
+    close() waits until the child has written everything and renamed the .rrd into place.
+    """
+
+    def __init__(self, **options: object) -> None:
+        check_options(options)
+        self._proc = subprocess.Popen(
+            [sys.executable, "-m", "pedlog.viz_process"],
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            start_new_session=os.name == "posix",
+        )
+        self._queue: queue.Queue[object] = queue.Queue(maxsize=QUEUE_FRAMES)
+        self._error: PedlogError | None = None
+        self._ready = threading.Event()
+        self._web_url: str | None = None
+        self._child_closed = False
+        self._finished = False
+        self._writer = threading.Thread(target=self._write, name="pedlog-rerun-writer", daemon=True)
+        self._reader = threading.Thread(target=self._read, name="pedlog-rerun-reader", daemon=True)
+        self._writer.start()
+        self._reader.start()
+        self._queue.put(("open", options))
+
+    # -- the two threads: pickling and writing frames, reading the child's replies --------------------------------
+
+    def _write(self) -> None:
+        pipe = self._proc.stdin
+        assert pipe is not None
+        broken = False
+        while True:
+            msg = self._queue.get()
+            if msg is _STOP:
+                break
+            if broken:
+                continue  # keep draining, so that a log_frame waiting on a full queue is released
+            try:
+                pickle.dump(msg, pipe, protocol=pickle.HIGHEST_PROTOCOL)
+                pipe.flush()
+            except (BrokenPipeError, OSError):
+                broken = True  # the child is gone; its reply or its exit code says why
+        try:
+            pipe.close()
+        except OSError:
+            pass
+
+    def _read(self) -> None:
+        out = self._proc.stdout
+        assert out is not None
+        while True:
+            try:
+                msg = pickle.load(out)
+            except (EOFError, OSError, pickle.UnpicklingError):
+                break
+            if msg[0] == "ready":
+                self._web_url = msg[1]
+                self._ready.set()
+            elif msg[0] == "error":
+                cls = getattr(errors, msg[1], OutputError)
+                self._error = cls(msg[2]) if isinstance(cls, type) and issubclass(cls, PedlogError) else OutputError(msg[2])
+            elif msg[0] == "closed":
+                self._child_closed = True
+        self._ready.set()  # the child is gone: nobody waits for it any longer
+
+    # -- RerunSink's interface ------------------------------------------------------------------------------------
+
+    def _check(self) -> None:
+        if self._error is not None:
+            raise self._error
+        code = self._proc.poll()
+        if code is not None:
+            self._reader.join(timeout=5.0)  # its last reply may still be on the way
+            if self._error is not None:
+                raise self._error
+            msg = f"the rerun output process stopped (exit code {code}); see its message above, or leave out the rerun options"
+            raise OutputError(msg)
+
+    @property
+    def web_url(self) -> str | None:
+        """Where the web viewer can be opened (serve_web); waits until the child's sinks are up."""
+        if not self._ready.wait(START_TIMEOUT_S):
+            msg = f"the rerun output process did not start within {START_TIMEOUT_S:.0f} s"
+            raise OutputError(msg)
+        self._check()
+        return self._web_url
+
+    def log_frame(self, frame: Frame, dets: Detections, time_ns: int) -> None:
+        """Queue one processed frame for the child (see RerunSink.log_frame)."""
+        if self._finished:
+            msg = "the rerun output is closed"
+            raise OutputError(msg)
+        self._check()
+        if frame.compressed is not None:
+            frame = dataclasses.replace(frame, image=_NO_PIXELS)  # the child passes the JPEG / PNG bytes through
+        self._queue.put(("frame", frame, dets, int(time_ns)))
+
+    def close(self) -> None:
+        """Send what is queued, wait until the child has written the recording, and raise what went wrong in it."""
+        if self._finished:
+            return
+        self._finished = True
+        self._queue.put(("close",))
+        self._queue.put(_STOP)
+        self._writer.join()
+        code = self._proc.wait()
+        self._reader.join()
+        if self._error is not None:
+            raise self._error
+        if code != 0 or not self._child_closed:
+            msg = f"the rerun output process stopped (exit code {code}) before the recording was complete"
+            raise OutputError(msg)
+
+    def abort(self) -> None:
+        """Stop the child without keeping the recording (its partial .rrd is removed)."""
+        if self._finished:
+            return
+        self._finished = True
+        self._queue.put(("abort",))
+        self._queue.put(_STOP)
+        self._writer.join(timeout=10.0)
+        try:
+            self._proc.wait(timeout=10.0)
+        except subprocess.TimeoutExpired:
+            self._proc.kill()
+            self._proc.wait()
+        self._reader.join(timeout=5.0)
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        if exc_type is None:
+            self.close()
+        else:
+            self.abort()
+
+
+# -- the child ------------------------------------------------------------------------------------------------------
+
+
+def _serve(inp: IO[bytes], replies: IO[bytes]) -> int:
+    """Run one RerunSink from the messages on `inp`; return the exit code."""
+    from pedlog.viz import RerunSink
+
+    def reply(*msg: object) -> None:
+        pickle.dump(msg, replies, protocol=pickle.HIGHEST_PROTOCOL)
+        replies.flush()
+
+    def failed(err: BaseException) -> int:
+        if isinstance(err, PedlogError):
+            reply("error", type(err).__name__, str(err))
+        else:  # a bug, not the user's mistake: still one line, with what it was
+            reply("error", "OutputError", f"the rerun output failed: {type(err).__name__}: {err}")
+        return 1
+
+    try:
+        _, options = pickle.load(inp)
+        sink = RerunSink(**options)
+    except EOFError:
+        return 0  # the parent stopped before it asked for anything
+    except Exception as err:  # noqa: BLE001 - reported to the parent, which raises it
+        return failed(err)
+    reply("ready", sink.web_url)
+    try:
+        while True:
+            try:
+                msg = pickle.load(inp)
+            except EOFError:
+                msg = ("abort",)  # the parent is gone without closing: nothing to keep
+            if msg[0] == "frame":
+                sink.log_frame(*msg[1:])
+            elif msg[0] == "close":
+                sink.close()
+                reply("closed")
+                return 0
+            else:
+                sink.abort()
+                return 0
+    except Exception as err:  # noqa: BLE001 - reported to the parent, which raises it
+        sink.abort()
+        return failed(err)
+
+
+def main() -> int:
+    """Entry point of the child (`python -m pedlog.viz_process`), started by RerunProcess."""
+    replies = os.fdopen(os.dup(sys.stdout.fileno()), "wb")
+    os.dup2(sys.stderr.fileno(), sys.stdout.fileno())  # anything printed goes to stderr, never into the replies
+    try:
+        return _serve(sys.stdin.buffer, replies)
+    finally:
+        try:
+            replies.close()
+        except OSError:
+            pass
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,89 @@
+"""viz_process: the rerun sink in a child process writes the same recording, reports its errors, keeps no partial file."""
+
+from __future__ import annotations
+
+import pickle
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from pedlog.errors import OutputError, UsageError
+from pedlog.sink import temp_path_for
+from pedlog.viz import RerunSink
+from pedlog.viz_process import RerunProcess
+from tests.test_viz import chunks, frames, run_cli
+
+
+def test_child_writes_the_recording_the_sink_writes_in_process(tmp_path: Path) -> None:
+    here, there = tmp_path / "here.rrd", tmp_path / "there.rrd"
+    with RerunSink(save=here, thin=2) as sink:
+        for fr, d in frames(7, jpeg=True):
+            sink.log_frame(fr, d, fr.header_stamp)
+    with RerunProcess(save=there, thin=2) as proc:
+        for fr, d in frames(7, jpeg=True):
+            proc.log_frame(fr, d, fr.header_stamp)
+    assert run_cli("rrd", "verify", str(there)).returncode == 0
+    # The recorded entities, chunk by chunk (the blueprint's containers have random ids, so they are left out).
+    rows = lambda rrd: sorted((e, cols, n) for n, e, cols in chunks(rrd) if e.startswith("/cam/"))
+    assert rows(there) == rows(here) and len(rows(here)) > 10
+    assert not temp_path_for(there).exists()
+
+
+def test_raw_images_cross_the_pipe(tmp_path: Path) -> None:
+    rrd = tmp_path / "raw.rrd"
+    proc = RerunProcess(save=rrd)
+    for fr, d in frames(2, jpeg=False):
+        proc.log_frame(fr, d, fr.log_time)
+    proc.close()
+    proc.close()  # twice is harmless
+    proc.abort()  # and so is abort after close: the recording stays
+    images = [c for c in chunks(rrd) if c[1].endswith("/image")]
+    assert sum(rows for rows, _, _ in images) == 2 and all("Image:buffer" in cols for _, _, cols in images)
+
+
+def test_abort_leaves_no_recording(tmp_path: Path) -> None:
+    rrd = tmp_path / "gone.rrd"
+    with pytest.raises(KeyboardInterrupt), RerunProcess(save=rrd) as proc:
+        for fr, d in frames(3, jpeg=True):
+            proc.log_frame(fr, d, fr.log_time)
+        raise KeyboardInterrupt
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_options_are_checked_before_a_process_starts(tmp_path: Path) -> None:
+    with pytest.raises(UsageError, match="thin must be a whole number >= 1"):
+        RerunProcess(save=tmp_path / "x.rrd", thin=0)
+    with pytest.raises(UsageError, match="needs a destination"):
+        RerunProcess()
+    with pytest.raises(OutputError, match="does not exist; create it"):
+        RerunProcess(save=tmp_path / "missing" / "x.rrd")
+    with pytest.raises(OutputError, match="is a directory"):
+        RerunProcess(save=tmp_path)
+
+
+def test_an_error_in_the_child_is_raised_in_the_parent_as_one_line(tmp_path: Path) -> None:
+    proc = RerunProcess(connect="not-a-url")
+    with pytest.raises(UsageError, match="cannot connect to rerun at 'not-a-url'"):
+        proc.web_url  # noqa: B018 - waits for the child's answer
+    with pytest.raises(UsageError, match="cannot connect to rerun"):
+        for fr, d in frames(2, jpeg=True):
+            proc.log_frame(fr, d, fr.log_time)
+    proc.abort()
+
+
+def test_child_discards_the_recording_when_its_parent_disappears(tmp_path: Path) -> None:
+    rrd = tmp_path / "orphan.rrd"
+    child = subprocess.Popen(
+        [sys.executable, "-m", "pedlog.viz_process"], stdin=subprocess.PIPE, stdout=subprocess.PIPE
+    )
+    assert child.stdin is not None and child.stdout is not None
+    pickle.dump(("open", {"save": rrd}), child.stdin)
+    for fr, d in frames(3, jpeg=True):
+        pickle.dump(("frame", fr, d, fr.log_time), child.stdin)
+    child.stdin.flush()
+    assert pickle.load(child.stdout)[0] == "ready"
+    child.stdin.close()  # what a parent killed mid-run leaves: the pipe closed, no "close"
+    assert child.wait(timeout=60) == 0
+    assert not rrd.exists() and not temp_path_for(rrd).exists()
