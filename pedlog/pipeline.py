@@ -23,7 +23,8 @@ from pedlog import __version__, annotate, decode, geometry
 from pedlog.detector import Detector
 from pedlog.errors import CalibrationError, DecodeError, InputError, OutputError, UsageError
 from pedlog.prefetch import Prefetcher
-from pedlog.sink import OutputLog, check_output_path, chunk_copy_supported, same_file
+from pedlog.paths import check_output_path, same_file
+from pedlog.sink import OutputLog, chunk_copy_supported
 from pedlog.smoothing import RangeSmoother
 from pedlog.source import CameraChannel, LogSource, RawChunk
 from pedlog.tracker import Tracker

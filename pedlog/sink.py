@@ -20,6 +20,7 @@ from mcap.records import Attachment, Channel, ChunkIndex, Message, MessageIndex,
 from mcap.writer import CompressionType, IndexType, Writer
 
 from pedlog.errors import OutputError
+from pedlog.paths import TEMP_SUFFIX, check_output_path, fsync_dir, temp_path_for
 from pedlog.source import RawChunk
 
 try:  # the compressors mcap's writer uses; it imports them the same way
@@ -33,37 +34,6 @@ except ImportError:  # pragma: no cover
 
 COMPRESSIONS = ("auto", "none", "lz4", "zstd")
 _COMPRESSION_TYPES = {"none": CompressionType.NONE, "lz4": CompressionType.LZ4, "zstd": CompressionType.ZSTD}
-TEMP_SUFFIX = ".pedlog-tmp"
-
-
-def temp_path_for(path: str | os.PathLike[str]) -> Path:
-    """Return the temporary file an output is written to before it is renamed: `.NAME.pedlog-tmp` beside it."""
-    p = Path(path)
-    return p.with_name(f".{p.name}{TEMP_SUFFIX}")
-
-
-def check_output_path(
-    path: str | os.PathLike[str], *, force: bool, input_path: str | os.PathLike[str] | None = None, what: str
-) -> None:
-    """Raise OutputError for an output path that is the input, a folder, inside a missing folder, or exists unforced.
-
-    `what` names the output in the message ("output log", "rerun recording").
-    """
-    p = Path(path)
-    if p.is_dir():
-        msg = f"{p}: is a directory; give a file name for the {what}"
-        raise OutputError(msg)
-    if input_path is not None and same_file(p, Path(input_path)):
-        msg = f"{p}: is the input log itself; give a different path for the {what} (pedlog never modifies its input)"
-        raise OutputError(msg)
-    if not p.parent.is_dir():
-        msg = f"{p}: folder {p.parent} does not exist; create it or choose another path for the {what}"
-        raise OutputError(msg)
-    if (p.exists() or p.is_symlink()) and not force:
-        msg = f"{p}: {what} exists; pass --force to overwrite it"
-        raise OutputError(msg)
-
-
 def resolve_compression(compression: str, image_payload: str | None) -> str:
     """Return the chunk compression to use: "auto" means none for JPEG/PNG payloads (they do not shrink), else lz4."""
     if compression not in COMPRESSIONS:
@@ -364,7 +334,7 @@ class OutputLog:
             self._file = None
             self._writer = None
             os.replace(self.temp_path, self.path)
-            _fsync_dir(self.path.parent)
+            fsync_dir(self.path.parent)
         except OSError as err:
             self._fail(err)
 
@@ -530,30 +500,6 @@ class OutputLog:
                 self._fail(err)
             self._schema_by_content[key] = sid
         return sid
-
-
-def same_file(a: Path, b: Path) -> bool:
-    """Say whether two paths name the same file (through symlinks and hard links too)."""
-    try:
-        if a.exists() and b.exists():
-            return os.path.samefile(a, b)
-    except OSError:
-        pass
-    return a.resolve() == b.resolve()
-
-
-def _fsync_dir(folder: Path) -> None:
-    """Make a rename durable (POSIX); ignored where folders cannot be opened."""
-    try:
-        fd = os.open(folder, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass  # some filesystems refuse fsync on a folder; the rename itself already happened
-    finally:
-        os.close(fd)
 
 
 __all__ = ["COMPRESSIONS", "TEMP_SUFFIX", "OutputLog", "chunk_copy_supported", "resolve_compression", "temp_path_for"]

@@ -22,13 +22,15 @@ import numpy as np
 
 from pedlog.annotate import label, track_color
 from pedlog.errors import OutputError, UsageError
-from pedlog.sink import check_output_path, temp_path_for
+from pedlog.paths import check_output_path, temp_path_for
 from pedlog.types import Detections, Frame
 
 try:
+    import pyarrow as pa  # rerun-sdk's own dependency
     import rerun as rr
     import rerun.blueprint as rrb
 except ImportError:  # rerun-sdk is a core dependency; a broken or stripped install still gets a one-line message
+    pa = None
     rr = None
     rrb = None
 
@@ -43,6 +45,22 @@ def _entity(topic: str) -> str:
     parts = [p for p in topic.split("/") if p]
     # rerun escapes odd characters itself, but plain names keep the viewer's tree readable.
     return "/".join("".join(c if c.isalnum() or c in "_-" else "_" for c in p) for p in parts) or "camera"
+
+
+def blob_column(blobs: list[bytes]) -> object:
+    """Return encoded images as rerun's blob column: one arrow list array over the joined bytes.
+
+    rerun's own conversion of a list of bytes makes a numpy array and an arrow array of each blob and concatenates
+    them, several times the cost of this one join (BENCHMARKS.md, session 5). rerun takes an arrow array of its exact
+    type as it is; where a rerun version changes that type, the list goes to rerun's conversion as before.
+    """
+    blob_type = getattr(getattr(rr.components, "BlobBatch", None), "_ARROW_DATATYPE", None)
+    if blob_type != pa.list_(pa.field("item", pa.uint8(), nullable=False)):
+        return blobs
+    offsets = np.zeros(len(blobs) + 1, np.int32)
+    np.cumsum([len(b) for b in blobs], out=offsets[1:])
+    values = pa.Array.from_buffers(pa.uint8(), int(offsets[-1]), [None, pa.py_buffer(b"".join(blobs))])
+    return pa.ListArray.from_arrays(pa.array(offsets, pa.int32()), values, type=blob_type)
 
 
 def _rgb8(track_id: int | None, confirmed: bool) -> tuple[int, int, int]:
@@ -379,7 +397,7 @@ class RerunSink:
             self._rec.send_columns(
                 f"{cam}/image",
                 indexes=rows.image_times.indexes(),
-                columns=rr.EncodedImage.columns(blob=rows.blobs, media_type=rows.media),
+                columns=rr.EncodedImage.columns(blob=blob_column(rows.blobs), media_type=rows.media),
             )
         if rows.counts:
             counts = np.array(rows.counts, dtype=np.int64)
@@ -466,6 +484,9 @@ class RerunSink:
             self.flush()
             self._rec.flush()
             self._rec.disconnect()  # drops the file sink: the recording is complete on disk
+        except BaseException:
+            self._discard()
+            raise
         finally:
             self._stop_server()
         if self._partial is not None and self._save is not None:

@@ -24,13 +24,19 @@ from pathlib import Path
 from types import TracebackType
 from typing import IO, Self
 
+try:
+    import fcntl
+except ImportError:  # not POSIX
+    fcntl = None
+
 import numpy as np
 
 from pedlog import errors
 from pedlog.errors import OutputError, PedlogError, UsageError
-from pedlog.sink import check_output_path
+from pedlog.paths import check_output_path
 from pedlog.types import Detections, Frame
 
+PIPE_BYTES = 1 << 20
 QUEUE_FRAMES = 32  # frames in flight to the child before log_frame waits (bounds the parent's memory)
 START_TIMEOUT_S = 60.0  # waiting for the child's sinks (a spawned viewer, a web server) to be up
 _NO_PIXELS = np.zeros((0, 0, 3), np.uint8)  # what replaces a decoded image the child will not look at
@@ -50,6 +56,17 @@ def check_options(options: dict[str, object]) -> None:
         check_output_path(Path(options["save"]), force=True, what="rerun recording")  # type: ignore[arg-type]
 
 
+def _widen_pipe(pipe: IO[bytes] | None) -> None:
+    """Give the pipe to the child 1 MiB of buffer where Linux allows (64 kB by default, less than one JPEG frame)."""
+    setpipe = getattr(fcntl, "F_SETPIPE_SZ", None) if fcntl is not None else None
+    if pipe is None or setpipe is None:
+        return
+    try:
+        fcntl.fcntl(pipe.fileno(), setpipe, PIPE_BYTES)
+    except OSError:
+        pass  # over /proc/sys/fs/pipe-max-size: the default buffer works, with more hand-offs
+
+
 class RerunProcess:
     """RerunSink's interface (log_frame, close, abort, web_url) with the sink itself running in a child process.
 
@@ -66,6 +83,7 @@ class RerunProcess:
             stdout=subprocess.PIPE,
             start_new_session=os.name == "posix",
         )
+        _widen_pipe(self._proc.stdin)
         self._queue: queue.Queue[object] = queue.Queue(maxsize=QUEUE_FRAMES)
         self._error: PedlogError | None = None
         self._ready = threading.Event()
@@ -148,7 +166,8 @@ class RerunProcess:
         self._check()
         if frame.compressed is not None:
             frame = dataclasses.replace(frame, image=_NO_PIXELS)  # the child passes the JPEG / PNG bytes through
-        self._queue.put(("frame", frame, dets, int(time_ns)))
+        # The sink reads none of the per-detection extras (the range estimates' parts): a third less to pickle.
+        self._queue.put(("frame", frame, dataclasses.replace(dets, extra={}), int(time_ns)))
 
     def close(self) -> None:
         """Send what is queued, wait until the child has written the recording, and raise what went wrong in it."""
@@ -198,11 +217,14 @@ class RerunProcess:
 
 def _serve(inp: IO[bytes], replies: IO[bytes]) -> int:
     """Run one RerunSink from the messages on `inp`; return the exit code."""
-    from pedlog.viz import RerunSink
+    from pedlog.viz import RerunSink  # noqa: PLC0415 - the import this process exists to take off the pipeline's
 
     def reply(*msg: object) -> None:
-        pickle.dump(msg, replies, protocol=pickle.HIGHEST_PROTOCOL)
-        replies.flush()
+        try:
+            pickle.dump(msg, replies, protocol=pickle.HIGHEST_PROTOCOL)
+            replies.flush()
+        except OSError:
+            pass  # the parent is gone; reading its next message says so (end of input), and the recording goes
 
     def failed(err: BaseException) -> int:
         if isinstance(err, PedlogError):
@@ -211,20 +233,23 @@ def _serve(inp: IO[bytes], replies: IO[bytes]) -> int:
             reply("error", "OutputError", f"the rerun output failed: {type(err).__name__}: {err}")
         return 1
 
-    try:
-        _, options = pickle.load(inp)
-        sink = RerunSink(**options)
-    except EOFError:
+    def receive() -> tuple:
+        try:
+            return pickle.load(inp)
+        except (EOFError, pickle.UnpicklingError):
+            return ("abort",)  # the parent is gone without closing (or died mid-message): nothing to keep
+
+    msg = receive()
+    if msg[0] != "open":
         return 0  # the parent stopped before it asked for anything
+    try:
+        sink = RerunSink(**msg[1])
     except Exception as err:  # noqa: BLE001 - reported to the parent, which raises it
         return failed(err)
-    reply("ready", sink.web_url)
     try:
+        reply("ready", sink.web_url)
         while True:
-            try:
-                msg = pickle.load(inp)
-            except EOFError:
-                msg = ("abort",)  # the parent is gone without closing: nothing to keep
+            msg = receive()
             if msg[0] == "frame":
                 sink.log_frame(*msg[1:])
             elif msg[0] == "close":
@@ -234,13 +259,31 @@ def _serve(inp: IO[bytes], replies: IO[bytes]) -> int:
             else:
                 sink.abort()
                 return 0
-    except Exception as err:  # noqa: BLE001 - reported to the parent, which raises it
-        sink.abort()
-        return failed(err)
+    except BaseException as err:
+        sink.abort()  # whatever stopped us, no partial recording stays behind
+        if isinstance(err, Exception):
+            return failed(err)
+        raise
+
+
+class _WithoutPandas:
+    """An import finder that reports pandas as not installed, in the rerun process only.
+
+    pyarrow imports pandas (where it is installed) at the first arrow array made from a Python list, only to ask
+    whether that list is a pandas object; nothing in this process ever is. That import was about a third of the
+    process's start-up CPU (0.3-0.35 s; BENCHMARKS.md, session 5). pyarrow treats a failed import as no pandas.
+    """
+
+    @staticmethod
+    def find_spec(name: str, path: object = None, target: object = None) -> None:
+        if name == "pandas" or name.startswith("pandas."):
+            msg = "pandas is not used by pedlog's rerun process"
+            raise ModuleNotFoundError(msg, name=name)
 
 
 def main() -> int:
     """Entry point of the child (`python -m pedlog.viz_process`), started by RerunProcess."""
+    sys.meta_path.insert(0, _WithoutPandas)
     replies = os.fdopen(os.dup(sys.stdout.fileno()), "wb")
     os.dup2(sys.stderr.fileno(), sys.stdout.fileno())  # anything printed goes to stderr, never into the replies
     try:

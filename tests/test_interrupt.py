@@ -107,6 +107,9 @@ def test_sigint_with_a_recording_leaves_neither_log_nor_rrd(long_log: Path, tmp_
     """SIGINT mid-run while the rerun child process writes an .rrd: exit 130, nothing left behind."""
     out, rrd = tmp_path / "out.mcap", tmp_path / "out.rrd"
     p = start(long_log, out, "--rerun-save", str(rrd))
+    deadline = time.monotonic() + 30  # the rerun process starts beside the pipeline, and may trail it
+    while not temp_path_for(rrd).exists() and p.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.05)
     assert temp_path_for(rrd).exists()  # the recording, too, is written under a temporary name
     p.send_signal(signal.SIGINT)
     rest = p.communicate(timeout=60)[1]

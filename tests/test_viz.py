@@ -147,3 +147,15 @@ def test_serve_web_binds_localhost_and_stops_on_close() -> None:
         sink.close()
     with pytest.raises(OSError):
         socket.create_connection(("127.0.0.1", grpc_port), timeout=0.5).close()
+
+
+def test_blob_column_is_one_arrow_array_rerun_takes_as_it_is() -> None:
+    import rerun as rr
+
+    from pedlog.viz import blob_column
+
+    blobs = [b"\xff\xd8jpeg-one", b"", b"\x89PNG-two"]
+    col = blob_column(blobs)
+    # The fast path: rerun keeps an array of its own type (a list of bytes would be converted blob by blob).
+    assert rr.components.BlobBatch(col).pa_array is col
+    assert [bytes(x.as_py()) for x in col] == blobs
