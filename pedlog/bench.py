@@ -209,7 +209,7 @@ def bench_size(
         "rrd_extra_cost_runs": ratios,
         "rrd_extra_cpu": float(np.median(_cpu_ratios(pairs))),
         "rrd_extra_cpu_runs": _cpu_ratios(pairs),
-        # The same, with rerun in the pipeline's own process (as before session 5): what the child process saves.
+        # The same, with the same sink in the pipeline's own process (--rerun-in-process): what the child saves.
         "rrd_in_process_extra_cost": float(np.median(in_process_ratios)),
         "rrd_in_process_extra_cost_runs": in_process_ratios,
         "fps_runs": [p["frames"] / p["seconds"] for p, _ in pairs],
