@@ -381,6 +381,7 @@ class Detector:
         verifier: Path | str | None = "auto",
         refine_steps: int = 1,
         part_calibration: bool = True,
+        refine_flip: bool = False,
     ) -> None:
         """Load a model (default: the shipped one) and, with `verifier`, a second stage that rescores its proposals.
 
@@ -388,7 +389,8 @@ class Detector:
         None means one stage; a path names a verifier model. `threshold` applies to the final (verified) score;
         None takes the operating point in the final stage's metadata (``pedlog.operating_threshold``), else 0.5.
         `part_calibration` applies the final stage's ``pedlog.part_gain`` / ``pedlog.part_shift`` to the head and
-        feet that detect() reports (off only to fit them).
+        feet that detect() reports (off only to fit them). `refine_flip` also scores the mirror image of each
+        refinement window (see refine()).
         """
         if scale_step <= 1.0:
             msg = f"scale_step must be > 1 (got {scale_step:g})"
@@ -405,6 +407,7 @@ class Detector:
         self.nms_contained = None if nms_contained is None else float(nms_contained)
         self.refine_steps = int(refine_steps)
         self.part_calibration = bool(part_calibration)
+        self.refine_flip = bool(refine_flip)
         self._session = self._open(self.path, threads)
         self._contract = _read_contract(self.path, self._session.get_modelmeta().custom_metadata_map)
         self._check_shapes()
@@ -760,8 +763,18 @@ class Detector:
                 win_parts = np.broadcast_to(self._contract.nominal_parts, win_parts.shape)
             m = np.asarray(maps, np.float64)  # (n * 2k, 3): sc, ox, oy per window
             img_parts = ((win_parts - m[:, None, 1:]) / m[:, None, :1]).astype(np.float32)  # x = (u - ox) / sc
-            weights = _odds_weights(score.reshape(n, 2 * k))
-            new = np.einsum("nw,nwpc->npc", weights, img_parts.reshape(n, 2 * k, 3, 2)).astype(np.float32)
+            score, img_parts = score.reshape(n, 2 * k), img_parts.reshape(n, 2 * k, 3, 2)
+            if self.refine_flip and model.contract.parts:
+                # The mirror image of each window (the networks trained on mirrored windows half the time): a
+                # second look whose head and feet errors are partly independent of the first's.
+                f_score, f_parts = model.score_windows(np.ascontiguousarray(windows[:, :, ::-1]))
+                f_parts = f_parts[:, [0, 2, 1]].copy()  # the mirror's left foot is the right one
+                f_parts[:, :, 0] = (self._contract.window_w - 1) - f_parts[:, :, 0]
+                f_img = ((f_parts - m[:, None, 1:]) / m[:, None, :1]).astype(np.float32)
+                score = np.concatenate([score, f_score.reshape(n, 2 * k)], axis=1)
+                img_parts = np.concatenate([img_parts, f_img.reshape(n, 2 * k, 3, 2)], axis=1)
+            weights = _odds_weights(score)
+            new = np.einsum("nw,nwpc->npc", weights, img_parts).astype(np.float32)
             fitted, ok = _fitted_boxes(new)
             parts[ok], xyxy[ok] = new[ok], fitted[ok]
         return xyxy, parts

@@ -345,6 +345,32 @@ def test_refine_moves_a_short_box_to_the_scale_that_scores_best(model: Path) -> 
     np.testing.assert_array_equal(same, short)
 
 
+def test_refine_maps_the_mirrored_windows_parts_back_onto_the_person(model: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    # A stand-in for the network whose head follows the brightness centroid of each window's columns, and whose left
+    # and right feet sit 5 px either side of it: a mirrored window then reports the mirrored places, and mapping them
+    # back (x -> W - 1 - x, feet swapped) must give exactly what the window itself gives.
+    img = scene([(140, 60, 130)])
+    img[:, 140:] //= 3  # the bar's right half darker: the windows are not their own mirror images
+    d = Detector(model, threads=1, verifier=None)
+    cols = np.arange(WIN_W, dtype=np.float64)
+
+    def fake(windows: np.ndarray, batch: int = 1024) -> tuple[np.ndarray, np.ndarray]:
+        mass = windows.astype(np.float64).sum(axis=(1, 3))  # (n, W)
+        c = (mass * cols).sum(axis=1) / np.maximum(mass.sum(axis=1), 1e-9)
+        parts = np.stack([np.stack([c, np.full_like(c, 20.0)], 1), np.stack([c - 5, np.full_like(c, 90.0)], 1),
+                          np.stack([c + 5, np.full_like(c, 90.0)], 1)], axis=1)
+        return np.full(len(windows), 0.9, np.float32), parts.astype(np.float32)
+
+    monkeypatch.setattr(d, "score_windows", fake)
+    box = np.array([[140 - 0.41 * 130 / 2, 60, 140 + 0.41 * 130 / 2, 190]], np.float32)
+    parts = np.array([[[140, 66], [137, 184], [143, 184]]], np.float32)
+    _, plain = d.refine(img, box, parts)
+    d.refine_flip = True
+    _, both = d.refine(img, box, parts)
+    np.testing.assert_allclose(both, plain, atol=1e-3)
+    assert plain[0, 1, 0] < plain[0, 0, 0] < plain[0, 2, 0]  # the left foot stays on the left
+
+
 def test_refine_weights_windows_by_their_odds_without_overflow() -> None:
     w = _odds_weights(np.array([[0.5, 0.8, 0.9], [1.0, 1.0 - 1e-12, 0.0]]))
     np.testing.assert_allclose(w.sum(axis=1), 1.0)
