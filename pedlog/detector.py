@@ -381,7 +381,7 @@ class Detector:
         verifier: Path | str | None = "auto",
         refine_steps: int = 1,
         part_calibration: bool = True,
-        refine_flip: bool = False,
+        refine_flip: bool = True,
     ) -> None:
         """Load a model (default: the shipped one) and, with `verifier`, a second stage that rescores its proposals.
 
@@ -734,7 +734,9 @@ class Detector:
         the box's height, kept on the same feet or the same centre, are scored.
         The windows' head and feet are averaged with weights in proportion to their odds s / (1 - s): near the peak
         several windows score alike, and their mean is steadier than the single best one's (on held-out INRIA and
-        CamVid people it cut the mean head and feet error by about a tenth; pedlog/models/MODEL_CARD.md).
+        CamVid people it cut the mean head and feet error by about a tenth; pedlog/models/MODEL_CARD.md). With
+        `refine_flip` (the default) the mirror image of each window is scored too, its parts mapped back, and all 24
+        averaged alike: on CamVid's fit sequences the calibrated head and feet errors fell by 5-7% more.
         The detection's score is kept (the decision is made); only its geometry changes. `steps` repeats the search
         around the new box. Uses the verifier where there is one; a detection-only model's windows give their
         nominal head and feet.

@@ -77,12 +77,16 @@ class RerunProcess:
 
     def __init__(self, **options: object) -> None:
         check_options(options)
-        self._proc = subprocess.Popen(
-            [sys.executable, "-m", "pedlog.viz_process"],
-            stdin=subprocess.PIPE,
-            stdout=subprocess.PIPE,
-            start_new_session=os.name == "posix",
-        )
+        try:
+            self._proc = subprocess.Popen(
+                [sys.executable, "-m", "pedlog.viz_process"],
+                stdin=subprocess.PIPE,
+                stdout=subprocess.PIPE,
+                start_new_session=os.name == "posix",
+            )
+        except OSError as err:
+            msg = f"cannot start the rerun output process ({err.strerror or err}); try --rerun-in-process"
+            raise OutputError(msg) from err
         _widen_pipe(self._proc.stdin)
         self._queue: queue.Queue[object] = queue.Queue(maxsize=QUEUE_FRAMES)
         self._error: PedlogError | None = None
