@@ -5,8 +5,10 @@ when pyarrow finds it installed) and its work per frame (arrow batches, about 1 
 network's glue needs) cost 13-22% of a 200-frame log's run (BENCHMARKS.md, sessions 3 and 4). In a child the import
 overlaps the pipeline's start-up, and the work per frame runs on whatever CPU the pipeline leaves idle.
 
-The protocol is pickled tuples over the child's stdin (parent -> child) and a private copy of its stdout (child ->
-parent; the child's own stdout goes to stderr so that nothing printed can corrupt it). The child starts in its own
+The protocol is framed messages over the child's stdin (parent -> child) and a private copy of its stdout (child ->
+parent; the child's own stdout goes to stderr so that nothing printed can corrupt it): a JSON header, then the raw
+bytes of the arrays and the image it lists. No pickle: pedlog never deserialises code-bearing formats, even from its
+own child. The child starts in its own
 session and so never sees the terminal's Ctrl-C: the parent alone decides whether the recording is kept (close) or
 discarded (abort). A parent that dies closes the pipe, and the child then discards the recording too.
 """
@@ -14,9 +16,10 @@ discarded (abort). A parent that dies closes the pipe, and the child then discar
 from __future__ import annotations
 
 import dataclasses
+import json
 import os
-import pickle
 import queue
+import struct
 import subprocess
 import sys
 import threading
@@ -41,6 +44,70 @@ QUEUE_FRAMES = 32  # frames in flight to the child before log_frame waits (bound
 START_TIMEOUT_S = 60.0  # waiting for the child's sinks (a spawned viewer, a web server) to be up
 _NO_PIXELS = np.zeros((0, 0, 3), np.uint8)  # what replaces a decoded image the child will not look at
 _STOP = object()  # tells the writer thread to close the pipe
+
+
+_HEADER = struct.Struct(">I")  # length of the JSON header that starts every message
+_DET_ARRAYS = tuple(f.name for f in dataclasses.fields(Detections) if f.name != "extra")  # what the sink reads
+
+
+def _array(arr: np.ndarray, buffers: list[bytes]) -> dict[str, object]:
+    arr = np.ascontiguousarray(arr)
+    buffers.append(arr.tobytes())
+    return {"dtype": arr.dtype.str, "shape": list(arr.shape)}
+
+
+def encode(kind: str, body: dict[str, object] | None = None, frame: Frame | None = None,
+           dets: Detections | None = None) -> bytes:
+    """Return one message: kind, a JSON body, and optionally a frame (its image only when not compressed) and
+    detections (their arrays, not their extras)."""
+    buffers: list[bytes] = []
+    head: dict[str, object] = {"kind": kind, "body": body or {}}
+    if frame is not None:
+        head["frame"] = {
+            "topic": frame.topic, "log_time": int(frame.log_time), "publish_time": int(frame.publish_time),
+            "header_stamp": None if frame.header_stamp is None else int(frame.header_stamp),
+            "frame_id": frame.frame_id, "encoding": frame.encoding, "index": int(frame.index),
+            # The sink passes JPEG / PNG bytes through and looks at the pixels only when there are none.
+            "image": None if frame.compressed is not None else _array(frame.image, buffers),
+            "compressed": None if frame.compressed is None else len(frame.compressed),
+        }
+        if frame.compressed is not None:
+            buffers.append(bytes(frame.compressed))
+    if dets is not None:
+        head["dets"] = {
+            name: _array(getattr(dets, name), buffers) for name in _DET_ARRAYS if getattr(dets, name) is not None
+        }
+    head["buffers"] = [len(b) for b in buffers]
+    raw = json.dumps(head).encode()
+    return b"".join([_HEADER.pack(len(raw)), raw, *buffers])
+
+
+def _read_exact(stream: IO[bytes], n: int) -> bytes:
+    data = stream.read(n)
+    if data is None or len(data) != n:
+        raise EOFError
+    return data
+
+
+def decode(stream: IO[bytes]) -> tuple[str, dict[str, object], Frame | None, Detections | None]:
+    """Read one message written by encode(); raise EOFError at the end of the stream (or inside a message)."""
+    (size,) = _HEADER.unpack(_read_exact(stream, _HEADER.size))
+    head = json.loads(_read_exact(stream, size))
+    buffers = iter([_read_exact(stream, n) for n in head["buffers"]])
+
+    def array(spec: dict[str, object]) -> np.ndarray:
+        return np.frombuffer(next(buffers), dtype=np.dtype(spec["dtype"])).reshape(spec["shape"])
+
+    frame = dets = None
+    if "frame" in head:
+        f = head["frame"]
+        image = array(f["image"]) if f["image"] is not None else _NO_PIXELS
+        compressed = next(buffers) if f["compressed"] is not None else None
+        frame = Frame(f["topic"], image, f["log_time"], f["publish_time"], f["header_stamp"], f["frame_id"],
+                      f["encoding"], compressed, f["index"])
+    if "dets" in head:
+        dets = Detections(**{name: array(spec).copy() for name, spec in head["dets"].items()})
+    return head["kind"], head["body"], frame, dets
 
 
 def check_options(options: dict[str, object]) -> None:
@@ -98,7 +165,7 @@ class RerunProcess:
         self._reader = threading.Thread(target=self._read, name="pedlog-rerun-reader", daemon=True)
         self._writer.start()
         self._reader.start()
-        self._queue.put(("open", options))
+        self._queue.put(("open", {k: str(v) if isinstance(v, Path) else v for k, v in options.items()}))
 
     # -- the two threads: pickling and writing frames, reading the child's replies --------------------------------
 
@@ -113,7 +180,7 @@ class RerunProcess:
             if broken:
                 continue  # keep draining, so that a log_frame waiting on a full queue is released
             try:
-                pickle.dump(msg, pipe, protocol=pickle.HIGHEST_PROTOCOL)
+                pipe.write(encode(*msg))  # type: ignore[misc]
                 pipe.flush()
             except (BrokenPipeError, OSError):
                 broken = True  # the child is gone; its reply or its exit code says why
@@ -127,16 +194,18 @@ class RerunProcess:
         assert out is not None
         while True:
             try:
-                msg = pickle.load(out)
-            except (EOFError, OSError, pickle.UnpicklingError):
+                kind, body, _, _ = decode(out)
+            except (EOFError, OSError, ValueError):
                 break
-            if msg[0] == "ready":
-                self._web_url = msg[1]
+            if kind == "ready":
+                self._web_url = body.get("web_url")  # type: ignore[assignment]
                 self._ready.set()
-            elif msg[0] == "error":
-                cls = getattr(errors, msg[1], OutputError)
-                self._error = cls(msg[2]) if isinstance(cls, type) and issubclass(cls, PedlogError) else OutputError(msg[2])
-            elif msg[0] == "closed":
+            elif kind == "error":
+                cls = getattr(errors, str(body.get("type")), OutputError)
+                if not (isinstance(cls, type) and issubclass(cls, PedlogError)):
+                    cls = OutputError
+                self._error = cls(str(body.get("message")))
+            elif kind == "closed":
                 self._child_closed = True
         self._ready.set()  # the child is gone: nobody waits for it any longer
 
@@ -168,17 +237,14 @@ class RerunProcess:
             msg = "the rerun output is closed"
             raise OutputError(msg)
         self._check()
-        if frame.compressed is not None:
-            frame = dataclasses.replace(frame, image=_NO_PIXELS)  # the child passes the JPEG / PNG bytes through
-        # The sink reads none of the per-detection extras (the range estimates' parts): a third less to pickle.
-        self._queue.put(("frame", frame, dataclasses.replace(dets, extra={}), int(time_ns)))
+        self._queue.put(("frame", {"time_ns": int(time_ns)}, frame, dets))
 
     def close(self) -> None:
         """Send what is queued, wait until the child has written the recording, and raise what went wrong in it."""
         if self._finished:
             return
         self._finished = True
-        self._queue.put(("close",))
+        self._queue.put(("close", None))
         self._queue.put(_STOP)
         self._writer.join()
         code = self._proc.wait()
@@ -194,7 +260,7 @@ class RerunProcess:
         if self._finished:
             return
         self._finished = True
-        self._queue.put(("abort",))
+        self._queue.put(("abort", None))
         self._queue.put(_STOP)
         self._writer.join(timeout=10.0)
         try:
@@ -221,42 +287,45 @@ class RerunProcess:
 
 def _serve(inp: IO[bytes], replies: IO[bytes]) -> int:
     """Run one RerunSink from the messages on `inp`; return the exit code."""
-    from pedlog.viz import RerunSink  # noqa: PLC0415 - the import this process exists to take off the pipeline's
+    from pedlog.viz import RerunSink  # the import this process exists to take off the pipeline's
 
-    def reply(*msg: object) -> None:
+    def reply(kind: str, **body: object) -> None:
         try:
-            pickle.dump(msg, replies, protocol=pickle.HIGHEST_PROTOCOL)
+            replies.write(encode(kind, body))
             replies.flush()
         except OSError:
             pass  # the parent is gone; reading its next message says so (end of input), and the recording goes
 
     def failed(err: BaseException) -> int:
         if isinstance(err, PedlogError):
-            reply("error", type(err).__name__, str(err))
+            reply("error", type=type(err).__name__, message=str(err))
         else:  # a bug, not the user's mistake: still one line, with what it was
-            reply("error", "OutputError", f"the rerun output failed: {type(err).__name__}: {err}")
+            reply("error", type="OutputError", message=f"the rerun output failed: {type(err).__name__}: {err}")
         return 1
 
-    def receive() -> tuple:
+    def receive() -> tuple[str, dict[str, object], Frame | None, Detections | None]:
         try:
-            return pickle.load(inp)
-        except (EOFError, pickle.UnpicklingError):
-            return ("abort",)  # the parent is gone without closing (or died mid-message): nothing to keep
+            return decode(inp)
+        except (EOFError, ValueError):
+            return "abort", {}, None, None  # the parent is gone without closing (or died mid-message)
 
-    msg = receive()
-    if msg[0] != "open":
+    kind, body, _, _ = receive()
+    if kind != "open":
         return 0  # the parent stopped before it asked for anything
     try:
-        sink = RerunSink(**msg[1])
+        options = dict(body)
+        if options.get("save") is not None:
+            options["save"] = Path(str(options["save"]))
+        sink = RerunSink(**options)  # type: ignore[arg-type]
     except Exception as err:  # noqa: BLE001 - reported to the parent, which raises it
         return failed(err)
     try:
-        reply("ready", sink.web_url)
+        reply("ready", web_url=sink.web_url)
         while True:
-            msg = receive()
-            if msg[0] == "frame":
-                sink.log_frame(*msg[1:])
-            elif msg[0] == "close":
+            kind, body, frame, dets = receive()
+            if kind == "frame" and frame is not None and dets is not None:
+                sink.log_frame(frame, dets, int(body["time_ns"]))  # type: ignore[arg-type]
+            elif kind == "close":
                 sink.close()
                 reply("closed")
                 return 0

@@ -2,17 +2,17 @@
 
 from __future__ import annotations
 
-import pickle
 import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from pedlog.errors import OutputError, UsageError
 from pedlog.sink import temp_path_for
 from pedlog.viz import RerunSink
-from pedlog.viz_process import RerunProcess
+from pedlog.viz_process import RerunProcess, decode, encode
 from tests.test_viz import chunks, frames, run_cli
 
 
@@ -79,11 +79,29 @@ def test_child_discards_the_recording_when_its_parent_disappears(tmp_path: Path)
         [sys.executable, "-m", "pedlog.viz_process"], stdin=subprocess.PIPE, stdout=subprocess.PIPE
     )
     assert child.stdin is not None and child.stdout is not None
-    pickle.dump(("open", {"save": rrd}), child.stdin)
+    child.stdin.write(encode("open", {"save": str(rrd)}))
     for fr, d in frames(3, jpeg=True):
-        pickle.dump(("frame", fr, d, fr.log_time), child.stdin)
+        child.stdin.write(encode("frame", {"time_ns": fr.log_time}, fr, d))
     child.stdin.flush()
-    assert pickle.load(child.stdout)[0] == "ready"
+    assert decode(child.stdout)[0] == "ready"
     child.stdin.close()  # what a parent killed mid-run leaves: the pipe closed, no "close"
     assert child.wait(timeout=60) == 0
     assert not rrd.exists() and not temp_path_for(rrd).exists()
+
+
+def test_the_wire_format_carries_frames_and_detections_exactly() -> None:
+    import io
+
+    for jpeg in (True, False):
+        for fr, d in frames(3, jpeg=jpeg):
+            kind, body, fr2, d2 = decode(io.BytesIO(encode("frame", {"time_ns": 7}, fr, d)))
+            assert (kind, body) == ("frame", {"time_ns": 7}) and fr2 is not None and d2 is not None
+            assert (fr2.topic, fr2.log_time, fr2.publish_time, fr2.header_stamp, fr2.index, fr2.compressed) == (
+                fr.topic, fr.log_time, fr.publish_time, fr.header_stamp, fr.index, fr.compressed)
+            if not jpeg:
+                np.testing.assert_array_equal(fr2.image, fr.image)
+            for name in ("xyxy", "score", "parts", "track_id", "confirmed", "range_m", "track_range_m", "ttc_s"):
+                np.testing.assert_array_equal(getattr(d2, name), getattr(d, name))
+                assert getattr(d2, name).dtype == getattr(d, name).dtype
+    with pytest.raises(EOFError):
+        decode(io.BytesIO(encode("close")[:-1]))  # a message cut short is the end of the stream
