@@ -34,6 +34,8 @@ except ImportError:  # pragma: no cover
 
 COMPRESSIONS = ("auto", "none", "lz4", "zstd")
 _COMPRESSION_TYPES = {"none": CompressionType.NONE, "lz4": CompressionType.LZ4, "zstd": CompressionType.ZSTD}
+
+
 def resolve_compression(compression: str, image_payload: str | None) -> str:
     """Return the chunk compression to use: "auto" means none for JPEG/PNG payloads (they do not shrink), else lz4."""
     if compression not in COMPRESSIONS:
@@ -75,7 +77,7 @@ class _FastWriter(Writer):
             )
         ) and not self._Writer__enable_data_crcs  # pedlog never asks for the data-section CRC
 
-    def _Writer__finalize_chunk(self) -> None:
+    def _Writer__finalize_chunk(self) -> None:  # noqa: N802 - overrides mcap's name-mangled private method
         """Write the open chunk straight from its buffer: the same records as mcap's, three fewer copies of the data.
 
         mcap copies a chunk's bytes out of its buffer, into a record builder, out of that and into the file; for a log
@@ -233,12 +235,14 @@ class _FastWriter(Writer):
         stats = self._Writer__statistics
         if stats.message_count == 0 or log_time < stats.message_start_time:
             stats.message_start_time = log_time
-        stats.message_end_time = max(stats.message_end_time, log_time)
+        if log_time > stats.message_end_time:
+            stats.message_end_time = log_time
         stats.channel_message_counts[channel_id] += 1
         stats.message_count += 1
         if chunk.num_messages == 0 or log_time < chunk.message_start_time:
             chunk.message_start_time = log_time
-        chunk.message_end_time = max(chunk.message_end_time, log_time)
+        if log_time > chunk.message_end_time:
+            chunk.message_end_time = log_time
         index = chunk.message_indices.get(channel_id)
         if index is None:
             index = chunk.message_indices[channel_id] = MessageIndex(channel_id=channel_id, records=[])
