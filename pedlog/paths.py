@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
+from types import TracebackType
+from typing import Self
 
 from pedlog.errors import OutputError
 
@@ -64,3 +66,28 @@ def fsync_dir(folder: Path) -> None:
         pass  # some filesystems refuse fsync on a folder; the rename itself already happened
     finally:
         os.close(fd)
+
+
+class KeptOnCleanExit:
+    """An output used in a `with` block: kept (close()) when the block ends cleanly, discarded (abort()) otherwise.
+
+    Any exception counts, KeyboardInterrupt included: no partial output is left behind under its name.
+    Subclasses define close() and abort(); OutputLog also opens itself on entry.
+    """
+
+    def close(self) -> None:
+        raise NotImplementedError
+
+    def abort(self) -> None:
+        raise NotImplementedError
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        if exc_type is None:
+            self.close()
+        else:
+            self.abort()

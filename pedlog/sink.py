@@ -12,7 +12,6 @@ import os
 import struct
 import zlib
 from pathlib import Path
-from types import TracebackType
 from typing import IO
 
 from mcap.opcode import Opcode
@@ -20,7 +19,7 @@ from mcap.records import Attachment, Channel, ChunkIndex, Message, MessageIndex,
 from mcap.writer import CompressionType, IndexType, Writer
 
 from pedlog.errors import OutputError
-from pedlog.paths import TEMP_SUFFIX, check_output_path, fsync_dir, temp_path_for
+from pedlog.paths import TEMP_SUFFIX, KeptOnCleanExit, check_output_path, fsync_dir, temp_path_for
 from pedlog.source import RawChunk
 
 try:  # the compressors mcap's writer uses; it imports them the same way
@@ -260,7 +259,7 @@ def chunk_copy_supported() -> bool:
     return _FastWriter(io.BytesIO())._fast_chunks
 
 
-class OutputLog:
+class OutputLog(KeptOnCleanExit):
     """An output MCAP being written; use as a context manager, the file appears under its name on a clean exit."""
 
     def __init__(
@@ -367,14 +366,6 @@ class OutputLog:
 
     def __enter__(self) -> OutputLog:
         return self.open()
-
-    def __exit__(
-        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
-    ) -> None:
-        if exc_type is None:
-            self.close()
-        else:  # any exception, KeyboardInterrupt included: never leave a partial log behind
-            self.abort()
 
     def _w(self) -> Writer:
         if self._writer is None:

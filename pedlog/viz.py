@@ -15,14 +15,13 @@ import urllib.parse
 import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
-from types import TracebackType
-from typing import IO, Self
+from typing import IO
 
 import numpy as np
 
 from pedlog.annotate import label, track_color
 from pedlog.errors import OutputError, UsageError
-from pedlog.paths import check_output_path, temp_path_for
+from pedlog.paths import KeptOnCleanExit, check_output_path, temp_path_for
 from pedlog.types import Detections, Frame
 
 try:
@@ -117,7 +116,7 @@ class _FrameRows:
     parts: list[np.ndarray] = field(default_factory=list)
 
 
-class RerunSink:
+class RerunSink(KeptOnCleanExit):
     """Log camera frames, pedestrians (boxes, head/feet keypoints) and per-track range and TTC series to rerun.
 
     Sinks (any combination, at least one): `save` an .rrd file, `spawn` a native viewer, `connect` to a viewer's gRPC
@@ -513,17 +512,6 @@ class RerunSink:
         if self._partial is not None:
             self._partial.unlink(missing_ok=True)
             self._partial = None
-
-    def __enter__(self) -> Self:
-        return self
-
-    def __exit__(
-        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
-    ) -> None:
-        if exc_type is None:
-            self.close()
-        else:
-            self.abort()
 
 
 def _at(arr: np.ndarray | None, i: int) -> float:

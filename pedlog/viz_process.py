@@ -24,8 +24,7 @@ import subprocess
 import sys
 import threading
 from pathlib import Path
-from types import TracebackType
-from typing import IO, Self
+from typing import IO
 
 try:
     import fcntl
@@ -36,7 +35,7 @@ import numpy as np
 
 from pedlog import errors
 from pedlog.errors import OutputError, PedlogError, UsageError
-from pedlog.paths import check_output_path
+from pedlog.paths import KeptOnCleanExit, check_output_path
 from pedlog.types import Detections, Frame
 
 PIPE_BYTES = 1 << 20
@@ -134,7 +133,7 @@ def _widen_pipe(pipe: IO[bytes] | None) -> None:
         pass  # over /proc/sys/fs/pipe-max-size: the default buffer works, with more hand-offs
 
 
-class RerunProcess:
+class RerunProcess(KeptOnCleanExit):
     """RerunSink's interface (log_frame, close, abort, web_url) with the sink itself running in a child process.
 
     `options` are RerunSink's keyword arguments. log_frame queues the frame and returns (it waits only when
@@ -269,17 +268,6 @@ class RerunProcess:
             self._proc.kill()
             self._proc.wait()
         self._reader.join(timeout=5.0)
-
-    def __enter__(self) -> Self:
-        return self
-
-    def __exit__(
-        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
-    ) -> None:
-        if exc_type is None:
-            self.close()
-        else:
-            self.abort()
 
 
 # -- the child ------------------------------------------------------------------------------------------------------
