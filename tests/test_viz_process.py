@@ -25,8 +25,15 @@ def test_child_writes_the_recording_the_sink_writes_in_process(tmp_path: Path) -
         for fr, d in frames(7, jpeg=True):
             proc.log_frame(fr, d, fr.header_stamp)
     assert run_cli("rrd", "verify", str(there)).returncode == 0
-    # The recorded entities, chunk by chunk (the blueprint's containers have random ids, so they are left out).
-    rows = lambda rrd: sorted((e, cols, n) for n, e, cols in chunks(rrd) if e.startswith("/cam/"))
+    # The rows recorded per entity and set of components (the blueprint's containers have random ids, so they are
+    # left out). Summed over chunks: how rerun cuts rows into chunks depends on its flush timer, not on the data.
+    def rows(rrd: Path) -> dict[tuple[str, str], int]:
+        out: dict[tuple[str, str], int] = {}
+        for n, e, cols in chunks(rrd):
+            if e.startswith("/cam/"):
+                out[(e, cols)] = out.get((e, cols), 0) + n
+        return out
+
     assert rows(there) == rows(here) and len(rows(here)) > 10
     assert not temp_path_for(there).exists()
 
