@@ -145,7 +145,7 @@ def output_names(logs: Sequence[Path]) -> dict[Path, str]:
 
 def output_complete(path: Path) -> bool:
     """Tell whether `path` is a finished pedlog output: an indexed, undamaged MCAP holding pedlog's metadata record."""
-    from pedlog.source import LogSource
+    from pedlog.io.source import LogSource
 
     if not path.is_file():
         return False
@@ -487,7 +487,8 @@ def format_table(results: Sequence[LogResult]) -> str:
 
 def add_batch_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     """Add the `batch` subcommand (with every per-log option of `pedlog run`) to cli's subparsers."""
-    from pedlog.cli import _add_run_options, positive_int
+    from pedlog.cli import _add_run_options
+    from pedlog.cmdline import positive_int
 
     p = sub.add_parser("batch", help="run over many logs in parallel (local processes or Ray)")
     p.add_argument("inputs", nargs="+", metavar="INPUT", help=".mcap files, folders (searched recursively) or globs")
@@ -517,7 +518,7 @@ def add_batch_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser
 
 def run_config_from_args(args: argparse.Namespace, command_line: str) -> RunConfig:
     """Return the per-log options of a parsed `batch` command as a RunConfig template (input/output unset)."""
-    from pedlog.cli import verifier_choice
+    from pedlog.cmdline import verifier_choice
     from pedlog.pipeline import RunConfig
 
     return RunConfig(

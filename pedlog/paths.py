@@ -1,7 +1,7 @@
 """Rules for the files pedlog writes: temporary names beside them, and which output paths are refused.
 
-Shared by the output log (pedlog.sink) and the rerun recording (pedlog.viz); stdlib only, so that the
-rerun process (pedlog.viz_process) can check and name its file without importing the MCAP machinery.
+Shared by the output log (pedlog.io.sink) and the rerun recording (pedlog.review.viz); stdlib only, so that the
+rerun process (pedlog.review.viz_process) can check and name its file without importing the MCAP machinery.
 """
 
 from __future__ import annotations

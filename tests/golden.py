@@ -146,3 +146,39 @@ CASE_OPTIONS: dict[str, dict[str, Any]] = {
     "foxglove_protobuf_raw": {"compression": "zstd"},
     "foxglove_json_png": {"time_source": "header"},
 }
+
+
+GOLDEN = Path(__file__).with_name("data") / "golden_outputs.json"
+
+
+def input_sha(path: Path) -> str:
+    """Return the sha256 of a whole input file."""
+    return _sha(Path(path).read_bytes())
+
+
+def write_golden() -> None:
+    """Regenerate tests/data/golden_outputs.json from the code as it is (only when a change is meant to alter outputs)."""
+    import tempfile
+
+    from pedlog.pipeline import RunConfig, run
+    from pedlog.sample import SAMPLE_LOG
+    from pedlog.testing.logwriters import write_foxglove_json, write_foxglove_protobuf, write_ros1
+    from pedlog.types import CameraModel, Transform
+
+    writers = {"ros1": write_ros1, "foxglove_protobuf": write_foxglove_protobuf, "foxglove_json": write_foxglove_json}
+    with tempfile.TemporaryDirectory() as tmp:
+        cases = build_cases(Path(tmp) / "in", Path(SAMPLE_LOG), writers, CameraModel, Transform)
+        out: dict[str, Any] = {}
+        for name, log in cases.items():
+            o = Path(tmp) / f"{name}.out.mcap"
+            run(RunConfig(input=log, output=o, command_line="golden", **CASE_OPTIONS[name]))
+            out[name] = {"input": input_sha(log), "output": fingerprint(o)}
+    GOLDEN.write_text(json.dumps(out, sort_keys=True, separators=(",", ":")) + "\n")
+
+
+if __name__ == "__main__":
+    import sys
+
+    if sys.argv[1:] != ["--write"]:
+        sys.exit("usage: python tests/golden.py --write")
+    write_golden()

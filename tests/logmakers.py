@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pedlog.logwriters import COMPRESSED_ENCODINGS, START_NS, encode_compressed, encode_raw, ros_compressed_format
+from pedlog.testing.logwriters import COMPRESSED_ENCODINGS, START_NS, encode_compressed, encode_raw, ros_compressed_format
 from pedlog.types import CameraModel, Transform
 
 

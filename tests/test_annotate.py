@@ -17,8 +17,8 @@ from mcap.writer import Writer
 from mcap_protobuf.decoder import DecoderFactory
 from mcap_protobuf.schema import build_file_descriptor_set
 
-from pedlog import annotate
-from pedlog.annotate import (
+from pedlog.review import annotate
+from pedlog.review.annotate import (
     EventDetector,
     encode_json,
     event_message,

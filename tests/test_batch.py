@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 
 from pedlog import batch
-from pedlog.detector import default_model_path
+from pedlog.perception.detector import default_model_path
 from pedlog.errors import InputError, OutputError, UsageError
-from pedlog.logwriters import write_ros2
+from pedlog.testing.logwriters import write_ros2
 from pedlog.pipeline import RunConfig
 from pedlog.types import CameraModel, Transform
 

@@ -33,7 +33,7 @@ def test_bench_prints_fps_stages_memory_and_ratios(tmp_path: Path, capsys: pytes
 
 
 def test_rrd_cost_split_recovers_a_fixed_and_a_per_frame_cost() -> None:
-    from pedlog.bench import rrd_cost_split
+    from pedlog.tools.bench import rrd_cost_split
 
     def pair(frames: int, plain_s: float) -> tuple[dict, dict]:
         return {"frames": frames, "seconds": plain_s}, {"frames": frames, "seconds": plain_s + 0.6 + 0.001 * frames}

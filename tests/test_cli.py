@@ -16,11 +16,11 @@ import pytest
 from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory as ProtobufDecoderFactory
 
-from pedlog import annotate
+from pedlog.review import annotate
 from pedlog.cli import main
-from pedlog.logwriters import write_foxglove_json, write_foxglove_protobuf, write_ros1, write_ros2
+from pedlog.testing.logwriters import write_foxglove_json, write_foxglove_protobuf, write_ros1, write_ros2
 from pedlog.sample import SAMPLE_LOG
-from pedlog.source import LogSource
+from pedlog.io.source import LogSource
 from pedlog.types import CameraModel, Transform
 
 H, W = 120, 160

@@ -21,10 +21,11 @@ from mcap.reader import make_reader
 from mcap.writer import Writer as McapWriter
 from mcap_ros2.writer import Writer as Ros2Writer
 
-from pedlog import cli, fuzz
-from pedlog.detector import default_model_path
-from pedlog.logwriters import ROS2_CAMERA_INFO, ROS2_COMPRESSED_IMAGE, ROS2_IMAGE, ROS2_TF_MESSAGE, encode_compressed
-from pedlog.sink import temp_path_for
+from pedlog import cli
+from pedlog.testing import fuzz
+from pedlog.perception.detector import default_model_path
+from pedlog.testing.logwriters import ROS2_CAMERA_INFO, ROS2_COMPRESSED_IMAGE, ROS2_IMAGE, ROS2_TF_MESSAGE, encode_compressed
+from pedlog.io.sink import temp_path_for
 from pedlog.types import CameraModel
 
 W, H = 64, 48

@@ -17,8 +17,8 @@ from conftest import pattern
 from logmakers import write_foxglove_sdk, write_rosbag2_mcap
 from mcap.reader import make_reader
 
-from pedlog import logwriters as lw
-from pedlog.decode import (
+from pedlog.testing import logwriters as lw
+from pedlog.io.decode import (
     MessageDecoder,
     camera_from,
     classify,
@@ -641,7 +641,7 @@ def test_decoders_write_nothing_to_stderr_in_a_plain_process(tmp_path: Path) -> 
     code = (
         "import struct\n"
         "from mcap.records import Channel, Schema\n"
-        "from pedlog.decode import MessageDecoder\n"
+        "from pedlog.io.decode import MessageDecoder\n"
         "from pedlog.errors import DecodeError\n"
         "s = Schema(id=1, name='pkg/msg/T', encoding='ros2msg', data=b'bogus\\n')\n"
         "c = Channel(id=1, topic='/t', message_encoding='cdr', schema_id=1, metadata={})\n"

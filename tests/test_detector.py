@@ -1,4 +1,4 @@
-"""Tests of pedlog.detector with small ONNX models built here with onnx's helper API (no trained weights needed)."""
+"""Tests of pedlog.perception.detector with small ONNX models built here with onnx's helper API (no trained weights needed)."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import onnx
 import pytest
 from onnx import TensorProto, helper, numpy_helper
 
-from pedlog.detector import Detector, _odds_weights, boxes_from_parts, calibrate_parts, nms
+from pedlog.perception.detector import Detector, _odds_weights, boxes_from_parts, calibrate_parts, nms
 from pedlog.errors import ModelError
 from pedlog.types import Detections
 
@@ -197,7 +197,7 @@ def test_unbounded_feet_rows_search_everything(model: Path) -> None:
     img = scene([(60, 30, 60), (200, 80, 100)])
     d = Detector(model, threshold=0.2, threads=1)
     full = d.candidates(img)
-    # pedlog.geometry.feet_rows answers (-inf, inf) where no standing person fits: nothing may be skipped then.
+    # pedlog.perception.geometry.feet_rows answers (-inf, inf) where no standing person fits: nothing may be skipped then.
     free = d.candidates(img, lambda p: (-np.inf, np.inf))
     np.testing.assert_array_equal(free.score, full.score)
     half = d.candidates(img, lambda p: (-np.inf, 100.0))

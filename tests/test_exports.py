@@ -14,10 +14,10 @@ import numpy as np
 import pytest
 from mcap.writer import Writer
 
-from pedlog import annotate
+from pedlog.review import annotate
 from pedlog.errors import InputError, OutputError, UsageError
-from pedlog.exports import FORMATS, export
-from pedlog.reader import TABLE_COLUMNS, read_events, read_pedestrians, read_ranges, track_series, tracks_table
+from pedlog.review.exports import FORMATS, export
+from pedlog.io.reader import TABLE_COLUMNS, read_events, read_pedestrians, read_ranges, track_series, tracks_table
 from pedlog.types import Detections, Frame
 
 T0 = 1_700_000_000_000_000_000

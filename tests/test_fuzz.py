@@ -1,6 +1,6 @@
 """Fuzz the input side with hypothesis: damaged logs, image payloads and calibrations raise only PedlogError.
 
-The generators live in pedlog.fuzz (shared with `python -m pedlog.fuzz --seconds N` for longer runs). Example counts
+The generators live in pedlog.testing.fuzz (shared with `python -m pedlog.testing.fuzz --seconds N` for longer runs). Example counts
 are bounded so that the module stays under a minute on two busy cores; the number of cases run is printed in the
 terminal summary and a minimum is asserted, so a run that silently generated nothing cannot pass.
 """
@@ -14,8 +14,8 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from pedlog import fuzz
-from pedlog.decode import RAW_ENCODINGS
+from pedlog.testing import fuzz
+from pedlog.io.decode import RAW_ENCODINGS
 
 COUNTS = {"logs": 0, "images": 0, "calibration": 0}
 LOG_EXAMPLES = 100
@@ -193,7 +193,7 @@ def test_mutated_calibration_is_refused_by_problem() -> None:
 
 
 def test_fuzz_driver_runs_for_its_budget(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    """Check `python -m pedlog.fuzz` counts and reports cases (image and calibration targets, one second)."""
+    """Check `python -m pedlog.testing.fuzz` counts and reports cases (image and calibration targets, one second)."""
     rc = fuzz.main(["--seconds", "1", "--seed", "7", "--target", "calibration"])
     out = capsys.readouterr().out
     assert "cases (calibration:" in out and "seed 7" in out

@@ -1,4 +1,4 @@
-"""Tests of pedlog.geometry: undistortion, ground and height ranges, feet rows, mounting from tf and camera files."""
+"""Tests of pedlog.perception.geometry: undistortion, ground and height ranges, feet rows, mounting from tf and camera files."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ import pytest
 
 from pedlog.errors import CalibrationError
 from pedlog.evaluation import range_eval
-from pedlog.geometry import (
+from pedlog.perception.geometry import (
     ANKLE_HEIGHT_M,
     HEAD_POINT_BELOW_TOP_M,
     SOURCE_FUSED,
@@ -296,8 +296,8 @@ def test_range_eval_on_a_generated_kitti_folder(tmp_path, capsys) -> None:
 def test_part_offsets_follow_the_detectors_part_convention() -> None:
     # The geometry must put the head point and the feet where the detector's training targets (and its part
     # calibration) put them, or every range carries the difference as a bias.
-    detector = pytest.importorskip("pedlog.detector")
-    from pedlog import geometry
+    detector = pytest.importorskip("pedlog.perception.detector")
+    from pedlog.perception import geometry
 
     assert geometry.PART_INSET_OF_HEIGHT == pytest.approx(detector.PART_INSET)
     inset_m = detector.PART_INSET * geometry.PERSON_HEIGHT_M

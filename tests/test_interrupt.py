@@ -13,9 +13,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pedlog.detector import default_model_path
-from pedlog.logwriters import write_ros2
-from pedlog.sink import temp_path_for
+from pedlog.perception.detector import default_model_path
+from pedlog.testing.logwriters import write_ros2
+from pedlog.io.sink import temp_path_for
 from pedlog.types import CameraModel, Transform
 
 W, H, N = 320, 240, 200

@@ -1,4 +1,4 @@
-"""pedlog.prefetch: order, bounded look-ahead, errors raised where they happened, clean stop."""
+"""pedlog.pipeline.prefetch: order, bounded look-ahead, errors raised where they happened, clean stop."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import time
 
 import pytest
 
-from pedlog.prefetch import Prefetcher
+from pedlog.pipeline.prefetch import Prefetcher
 
 
 def test_items_come_in_order_with_their_results() -> None:

@@ -1,11 +1,11 @@
-"""Tests of pedlog.simulate: smoothing beats raw range, no id switches where walkers do not cross."""
+"""Tests of pedlog.evaluation.simulate: smoothing beats raw range, no id switches where walkers do not cross."""
 
 from __future__ import annotations
 
 import pytest
 
-from pedlog import simulate
-from pedlog.simulate import SimResult, default_scenarios, run_scenario
+from pedlog.evaluation import simulate
+from pedlog.evaluation.simulate import SimResult, default_scenarios, run_scenario
 
 SCENARIOS = {sc.name: sc for sc in default_scenarios()}
 
@@ -18,14 +18,14 @@ def results() -> dict[str, SimResult]:
 @pytest.mark.parametrize("name", list(SCENARIOS))
 def test_smoothed_rmse_at_most_0_6_of_raw(results: dict[str, SimResult], name: str) -> None:
     # separate-heights included: walkers far from the 1.70 m prior bias each frame's range, and the tracks learn
-    # their persons' heights to remove it (pedlog.smoothing).
+    # their persons' heights to remove it (pedlog.tracking.smoothing).
     res = results[name]
     assert res.detections > 200
     assert res.smoothed_rmse_m <= 0.6 * res.raw_rmse_m, res
 
 
 def test_learning_each_persons_height_is_what_removes_the_bias() -> None:
-    from pedlog.smoothing import RangeSmoother
+    from pedlog.tracking.smoothing import RangeSmoother
 
     sc = SCENARIOS["separate-heights"]
     without = run_scenario(sc, smoother=RangeSmoother(learn_stature=False))

@@ -17,8 +17,8 @@ from mcap.writer import CompressionType, IndexType
 from test_source import T0, UNINDEXED, make_log
 
 from pedlog.errors import OutputError
-from pedlog.sink import OutputLog, chunk_copy_supported, temp_path_for
-from pedlog.source import LogSource, RawChunk
+from pedlog.io.sink import OutputLog, chunk_copy_supported, temp_path_for
+from pedlog.io.source import LogSource, RawChunk
 
 
 def _sha(p: Path) -> str:
@@ -206,7 +206,7 @@ def test_write_error_is_an_output_error_and_leaves_nothing(tmp_path: Path) -> No
     script = textwrap.dedent(f"""
         import os, resource, signal, sys
         from pedlog.errors import OutputError
-        from pedlog.sink import OutputLog
+        from pedlog.io.sink import OutputLog
         signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
         resource.setrlimit(resource.RLIMIT_FSIZE, (64 * 1024, resource.RLIM_INFINITY))
         try:

@@ -1,4 +1,4 @@
-"""Tests of pedlog.smoothing: noise reduction, range rate and time to contact, missed frames, dead tracks."""
+"""Tests of pedlog.tracking.smoothing: noise reduction, range rate and time to contact, missed frames, dead tracks."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from pedlog.smoothing import RangeSmoother, measurement_noise, process_noise, transition
+from pedlog.tracking.smoothing import RangeSmoother, measurement_noise, process_noise, transition
 from pedlog.types import Detections
 
 
@@ -103,8 +103,8 @@ def test_empty() -> None:
 
 def test_a_track_learns_its_persons_height_and_the_prior_bias_goes() -> None:
     """A 1.55 m walker: the height prior (1.70 m) ranges them ~10% too far; the track learns 1.55 m from its frames."""
-    from pedlog.geometry import estimate_range
-    from pedlog.simulate import SIM_CAMERA, SIM_MOUNTING, Walker, render
+    from pedlog.perception.geometry import estimate_range
+    from pedlog.evaluation.simulate import SIM_CAMERA, SIM_MOUNTING, Walker, render
 
     walker = Walker((0.0, 30.0), (0.0, -1.2), height_m=1.55)
     rng = np.random.default_rng(0)

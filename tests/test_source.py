@@ -19,7 +19,7 @@ from mcap.writer import CompressionType, IndexType, Writer
 from rosbags.typesys import Stores, get_typestore
 
 from pedlog.errors import InputError
-from pedlog.source import LogSource, sibling_calibration_topics
+from pedlog.io.source import LogSource, sibling_calibration_topics
 
 TS = get_typestore(Stores.ROS2_HUMBLE)
 T0 = 1_700_000_000_000_000_000

@@ -1,10 +1,10 @@
-"""Tests of pedlog.tracker: ids, confirmation, time-based death, the low-score round, crossing boxes."""
+"""Tests of pedlog.tracking.tracker: ids, confirmation, time-based death, the low-score round, crossing boxes."""
 
 from __future__ import annotations
 
 import numpy as np
 
-from pedlog.tracker import Tracker, iou_matrix
+from pedlog.tracking.tracker import Tracker, iou_matrix
 from pedlog.types import Detections
 
 FRAME_NS = 66_666_667  # 15 fps

@@ -9,7 +9,7 @@ import pytest
 
 torch = pytest.importorskip("torch", reason="training needs the train extra (pip install -e '.[train]')")
 
-from pedlog.detector import Detector  # noqa: E402
+from pedlog.perception.detector import Detector  # noqa: E402
 from pedlog.training import data  # noqa: E402
 from pedlog.training.export import export_onnx, fit_temperature  # noqa: E402
 from pedlog.training.model import ExportNet, PedNet  # noqa: E402
@@ -160,7 +160,7 @@ def test_regression_only_windows_carry_parts_but_no_class() -> None:
 def test_part_calibration_fit_recovers_a_known_distortion_and_is_written_to_the_model(tmp_path: Path) -> None:
     import shutil
 
-    from pedlog.detector import calibrate_parts, default_model_path
+    from pedlog.perception.detector import calibrate_parts, default_model_path
     from pedlog.training import calibrate_parts as cp
 
     rng = np.random.default_rng(0)

@@ -16,7 +16,7 @@ import pytest
 
 from pedlog.errors import OutputError, UsageError
 from pedlog.types import Detections, Frame
-from pedlog.viz import RerunSink, _entity
+from pedlog.review.viz import RerunSink, _entity
 
 T0 = 1_700_000_000_000_000_000
 TOPIC = "/cam/front/image/compressed"
@@ -152,7 +152,7 @@ def test_serve_web_binds_localhost_and_stops_on_close() -> None:
 def test_blob_column_is_one_arrow_array_rerun_takes_as_it_is() -> None:
     import rerun as rr
 
-    from pedlog.viz import blob_column
+    from pedlog.review.viz import blob_column
 
     blobs = [b"\xff\xd8jpeg-one", b"", b"\x89PNG-two"]
     col = blob_column(blobs)

@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 
 from pedlog.errors import OutputError, UsageError
-from pedlog.sink import temp_path_for
-from pedlog.viz import RerunSink
-from pedlog.viz_process import RerunProcess, decode, encode
+from pedlog.io.sink import temp_path_for
+from pedlog.review.viz import RerunSink
+from pedlog.review.viz_process import RerunProcess, decode, encode
 from tests.test_viz import chunks, frames, run_cli
 
 
@@ -83,7 +83,7 @@ def test_an_error_in_the_child_is_raised_in_the_parent_as_one_line(tmp_path: Pat
 def test_child_discards_the_recording_when_its_parent_disappears(tmp_path: Path) -> None:
     rrd = tmp_path / "orphan.rrd"
     child = subprocess.Popen(
-        [sys.executable, "-m", "pedlog.viz_process"], stdin=subprocess.PIPE, stdout=subprocess.PIPE
+        [sys.executable, "-m", "pedlog.review.viz_process"], stdin=subprocess.PIPE, stdout=subprocess.PIPE
     )
     assert child.stdin is not None and child.stdout is not None
     child.stdin.write(encode("open", {"save": str(rrd)}))

@@ -21,8 +21,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from pedlog.detector import Detector, nms
-from pedlog.cli import add_verifier_options, verifier_choice
+from pedlog.perception.detector import Detector, nms
+from pedlog.cmdline import add_verifier_options, verifier_choice
 from pedlog.errors import PedlogError
 from pedlog.evaluation.common import (
     FrameMatch,

@@ -8,7 +8,7 @@ nominal rig). Pedestrians with a true range of 5-30 m are scored, by distance ba
 
 - Label boxes: the feet are the bottom centre of the 2D box (the soles), the head is the top centre (the top of the
   head), so the ankle and head-point offsets are 0.
-- Detector boxes (when pedlog.detector and its model are available, or from --detections): matched one to one to the
+- Detector boxes (when pedlog.perception.detector and its model are available, or from --detections): matched one to one to the
   pedestrian labels at IoU >= 0.5 (Hungarian), with the detector's head point and ankles and their usual offsets.
   --detections FILE is JSON: {"000000": [{"xyxy": [x1, y1, x2, y2], "score": s, "parts": [[hx, hy], [lx, ly],
   [rx, ry]]}, ...], ...} keyed by image stem. --use-labels scores the label boxes only.
@@ -28,11 +28,11 @@ import cv2
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-from pedlog.cli import add_verifier_options, verifier_choice
+from pedlog.cmdline import add_verifier_options, verifier_choice
 from pedlog.errors import InputError, PedlogError
 from pedlog.evaluation.common import kitti_label_lines, read_kitti_calib
-from pedlog.geometry import ANKLE_HEIGHT_M, HEAD_POINT_BELOW_TOP_M, estimate_range
-from pedlog.tracker import iou_matrix
+from pedlog.perception.geometry import ANKLE_HEIGHT_M, HEAD_POINT_BELOW_TOP_M, estimate_range
+from pedlog.tracking.tracker import iou_matrix
 from pedlog.types import CameraModel, Detections, Mounting
 
 KITTI_HEIGHT_M = 1.65
@@ -186,9 +186,9 @@ def run_detector(
 ) -> tuple[dict[str, Detections] | None, str]:
     """Run pedlog's detector on every frame; return (None, why) when it is not available."""
     try:
-        from pedlog.detector import Detector  # optional: another stage, maybe without its model here
+        from pedlog.perception.detector import Detector  # optional: another stage, maybe without its model here
     except ImportError as err:
-        return None, f"pedlog.detector not importable ({err})"
+        return None, f"pedlog.perception.detector not importable ({err})"
     try:
         detector = Detector(model_path=model, threshold=threshold, verifier=verifier)
     except (PedlogError, OSError) as err:
@@ -197,7 +197,7 @@ def run_detector(
     for fr in frames:
         bgr = cv2.imread(str(fr.image), cv2.IMREAD_COLOR)
         out[fr.stem] = detector.detect(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB))
-    return out, f"pedlog.detector {detector.name}"
+    return out, f"pedlog.perception.detector {detector.name}"
 
 
 def evaluate_detections(frames: list[KittiFrame], found: dict[str, Detections]) -> tuple[list[dict[str, object]], int]:

@@ -23,8 +23,8 @@ from pathlib import Path
 
 import numpy as np
 
-from pedlog.detector import Detector, image_order_feet
-from pedlog.cli import add_verifier_options, verifier_choice
+from pedlog.perception.detector import Detector, image_order_feet
+from pedlog.cmdline import add_verifier_options, verifier_choice
 from pedlog.errors import InputError, PedlogError
 
 FPPW_REFS = (1e-4, 1e-3, 1e-2)

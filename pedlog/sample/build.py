@@ -15,7 +15,7 @@ import cv2
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from pedlog.logwriters import write_ros2
+from pedlog.testing.logwriters import write_ros2
 from pedlog.sample import SAMPLE_LOG
 from pedlog.types import CameraModel, Transform
 

@@ -85,7 +85,7 @@ def mine_proposals(
     model: Path, frames: list[data.NegativeFrame], threshold: float, scales: tuple[float, ...], limit: int
 ) -> np.ndarray:
     """Return the windows a first-stage ONNX model proposes on person-free frames (what a verifier must reject)."""
-    from pedlog.detector import Detector
+    from pedlog.perception.detector import Detector
 
     det = Detector(model, threshold=threshold)
     found: list[np.ndarray] = []

@@ -1,6 +1,6 @@
 """Synthetic walkers with known truth, rendered to Detections, run through range + Tracker + RangeSmoother.
 
-`python -m pedlog.simulate` prints, per scenario, the raw and smoothed range RMSE against the truth and the id
+`python -m pedlog.evaluation.simulate` prints, per scenario, the raw and smoothed range RMSE against the truth and the id
 switches. Scenarios cover several walking speeds, crossing paths with occlusion, missed detections, dropped frames,
 frame-rate jitter and pitch bounce of the vehicle (which the range estimate does not know about).
 """
@@ -13,15 +13,15 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from pedlog.geometry import (
+from pedlog.perception.geometry import (
     ANKLE_HEIGHT_M,
     HEAD_POINT_BELOW_TOP_M,
     distort_points,
     estimate_range,
     level_from_camera,
 )
-from pedlog.smoothing import RangeSmoother
-from pedlog.tracker import Tracker, iou_matrix
+from pedlog.tracking.smoothing import RangeSmoother
+from pedlog.tracking.tracker import Tracker, iou_matrix
 from pedlog.types import CameraModel, Detections, Mounting
 
 SIM_CAMERA = CameraModel(
@@ -34,7 +34,7 @@ SIM_CAMERA = CameraModel(
     distortion_model="plumb_bob",
     distortion=(-0.05, 0.01, 0.0, 0.0, 0.0),
     frame_id="sim_camera_optical_frame",
-    source="pedlog.simulate",
+    source="pedlog.evaluation.simulate",
 )
 SIM_MOUNTING = Mounting(
     height_m=1.4,
@@ -42,7 +42,7 @@ SIM_MOUNTING = Mounting(
     roll_rad=math.radians(0.5),
     pitch_sigma_rad=math.radians(0.15),  # what the estimate is told: the bounce below
     height_sigma_m=0.02,
-    source="pedlog.simulate",
+    source="pedlog.evaluation.simulate",
 )
 
 
@@ -102,7 +102,7 @@ class SimResult:
 
 
 def default_scenarios() -> list[Scenario]:
-    """Return the scenarios the tests and `python -m pedlog.simulate` run."""
+    """Return the scenarios the tests and `python -m pedlog.evaluation.simulate` run."""
     separate = (
         Walker((-3.0, 30.0), (0.0, -1.5)),  # approaching at 1.5 m/s
         Walker((4.0, 8.0), (0.0, 1.0)),  # receding slowly
@@ -270,7 +270,7 @@ def run_scenario(
 
 def main(argv: list[str] | None = None) -> int:
     """Print the simulation figures for every default scenario."""
-    parser = argparse.ArgumentParser(prog="python -m pedlog.simulate", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="python -m pedlog.evaluation.simulate", description=__doc__.splitlines()[0])
     parser.add_argument("--seed", type=int, default=None, help="override every scenario's seed")
     parser.add_argument("--duration", type=float, default=None, help="override every scenario's length (s)")
     args = parser.parse_args(argv)

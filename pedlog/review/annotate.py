@@ -64,7 +64,7 @@ def load_schema(name: str) -> bytes:
         return resources.files("pedlog.schemas").joinpath(filename).read_bytes()
     except (ModuleNotFoundError, FileNotFoundError):
         # A plain checkout (tests, editable install without the package-dir mapping): schemas/ sits beside pedlog/.
-        return (Path(__file__).resolve().parent.parent / "schemas" / filename).read_bytes()
+        return (Path(__file__).resolve().parents[2] / "schemas" / filename).read_bytes()
 
 
 def encode_json(obj: Any) -> bytes:

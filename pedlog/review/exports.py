@@ -8,7 +8,7 @@ from pathlib import Path
 from typing import Any
 
 from pedlog.errors import InputError, OutputError, UsageError
-from pedlog.reader import TABLE_COLUMNS, pedestrian_topics, tracks_table
+from pedlog.io.reader import TABLE_COLUMNS, pedestrian_topics, tracks_table
 
 FORMATS = ("csv", "parquet", "mot", "kitti")
 

@@ -19,15 +19,18 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import TypeVar
 
-from pedlog import __version__, annotate, decode, geometry
-from pedlog.detector import Detector
+from pedlog import __version__
+from pedlog.io import decode
+from pedlog.perception import geometry
+from pedlog.review import annotate
+from pedlog.perception.detector import Detector
 from pedlog.errors import CalibrationError, DecodeError, InputError, OutputError, UsageError
-from pedlog.prefetch import Prefetcher
+from pedlog.pipeline.prefetch import Prefetcher
 from pedlog.paths import check_output_path, same_file
-from pedlog.sink import OutputLog, chunk_copy_supported
-from pedlog.smoothing import RangeSmoother
-from pedlog.source import CameraChannel, LogSource, RawChunk
-from pedlog.tracker import Tracker
+from pedlog.io.sink import OutputLog, chunk_copy_supported
+from pedlog.tracking.smoothing import RangeSmoother
+from pedlog.io.source import CameraChannel, LogSource, RawChunk
+from pedlog.tracking.tracker import Tracker
 from pedlog.types import CameraModel, Detections, Frame, Mounting, Transform
 
 TIME_SOURCES = ("log", "publish", "header")
@@ -100,7 +103,7 @@ class RunConfig:
     rerun_web: bool = False
     rerun_web_host: str = "127.0.0.1"
     rerun_thin: int = 1
-    rerun_in_process: bool = False  # run the rerun sink in this process, not in a child (pedlog.viz_process)
+    rerun_in_process: bool = False  # run the rerun sink in this process, not in a child (pedlog.review.viz_process)
     prefetch: int = 4  # frames read and decoded ahead on a worker thread while the network runs (0: inline)
     command_line: str = ""
     progress: Callable[[str], None] | None = None
@@ -238,7 +241,7 @@ def _messages_with_frames(
     """Yield every message of the log with its decoded frame (or why not), None for messages not decoded.
 
     With `chunks`, each input chunk comes first as a RawChunk (with None), for the output to copy verbatim.
-    With cfg.prefetch, reading and decoding run ahead on a worker thread (pedlog.prefetch); the decoder is then used
+    With cfg.prefetch, reading and decoding run ahead on a worker thread (pedlog.pipeline.prefetch); the decoder is then used
     only there. A camera message past --max-frames is not decoded (the caller decodes it inline if it still needs a
     frame, which happens only when frames were skipped for their timestamps).
     """
@@ -472,10 +475,10 @@ def _open_viz(cfg: RunConfig):
         "web_host": cfg.rerun_web_host, "thin": cfg.rerun_thin,
     }
     if cfg.rerun_in_process:
-        from pedlog.viz import RerunSink
+        from pedlog.review.viz import RerunSink
 
         return RerunSink(**options)
-    # rerun's import and its work per frame then run beside the pipeline, not in it (see pedlog.viz_process).
-    from pedlog.viz_process import RerunProcess
+    # rerun's import and its work per frame then run beside the pipeline, not in it (see pedlog.review.viz_process).
+    from pedlog.review.viz_process import RerunProcess
 
     return RerunProcess(**options)

@@ -4,9 +4,9 @@ from __future__ import annotations
 
 from typing import Any
 
-from pedlog import decode
+from pedlog.io import decode
 from pedlog.errors import DecodeError
-from pedlog.source import CameraChannel, LogSource
+from pedlog.io.source import CameraChannel, LogSource
 
 
 def summarize(source: LogSource) -> dict[str, Any]:

@@ -39,7 +39,7 @@ person_bottom - person_top (52) px tall, edge-replicated so that people at the b
 fit a window, and the whole level is scored in one fully convolutional pass. With ``feet_rows`` (the ground-plane
 constraint: person height in px -> the image rows where that person's feet can be) only the band of rows that windows
 with their feet in that range can occupy is scored. ``feet_rows`` must be a pure function of the height; it may
-also take an array of heights and return two arrays (as ``pedlog.geometry.feet_rows`` does), and an infinite limit
+also take an array of heights and return two arrays (as ``pedlog.perception.geometry.feet_rows`` does), and an infinite limit
 leaves that side unconstrained. The bands are cached per constraint (equal ``functools.partial`` objects of hashable
 arguments count as one) and image size, so the constraint is evaluated once per camera, not once per frame.
 Windows above ``threshold`` are decoded: the parts to image pixels, the box from the parts (top = head_y - 3/46 span,
@@ -88,7 +88,7 @@ def default_model_path(name: str = DEFAULT_MODEL_NAME) -> Path:
     try:
         return Path(str(resources.files("pedlog") / "models" / name))
     except (ModuleNotFoundError, TypeError):  # unusual loaders: fall back to the source tree
-        return Path(__file__).parent / "models" / name
+        return Path(__file__).resolve().parents[1] / "models" / name
 
 
 @dataclass(frozen=True)
@@ -184,7 +184,7 @@ def _read_contract(path: Path, meta: dict[str, str]) -> ModelContract:
     for key in _REQUIRED_META:
         raw = meta.get(f"pedlog.{key}")
         if raw is None:
-            msg = f"{path}: metadata key pedlog.{key} is missing; pedlog models carry the window geometry (see pedlog.detector)"
+            msg = f"{path}: metadata key pedlog.{key} is missing; pedlog models carry the window geometry (see pedlog.perception.detector)"
             raise ModelError(msg)
         try:
             vals[key] = float(raw)

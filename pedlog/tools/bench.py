@@ -9,7 +9,7 @@ own for comparison), peak memory for a log and for one ten times longer, and how
 fast the non-camera channels are copied compared with reading them.
 
 The frames come from the bundled sample log (real pedestrians, elevated camera), resized to each benchmark size; the logs
-are written with pedlog.logwriters (mcap_ros2) as JPEG CompressedImage + CameraInfo + /tf_static.
+are written with pedlog.testing.logwriters (mcap_ros2) as JPEG CompressedImage + CameraInfo + /tf_static.
 """
 
 from __future__ import annotations
@@ -29,10 +29,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from pedlog import decode
-from pedlog.logwriters import write_ros2
+from pedlog.io import decode
+from pedlog.testing.logwriters import write_ros2
 from pedlog.sample import SAMPLE_LOG
-from pedlog.source import LogSource
+from pedlog.io.source import LogSource
 from pedlog.types import CameraModel, Transform
 
 # Level cameras like a car's: KITTI's colour camera, and a 1280x720 camera with a 90 degree field of view.
@@ -262,8 +262,8 @@ def small_message_copy(tmp: Path, n: int = 100_000) -> tuple[float, float]:
     """
     from mcap.writer import Writer
 
-    from pedlog.sink import OutputLog
-    from pedlog.source import RawChunk
+    from pedlog.io.sink import OutputLog
+    from pedlog.io.source import RawChunk
 
     src = tmp / "small.mcap"
     with src.open("wb") as f:

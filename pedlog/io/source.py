@@ -26,7 +26,7 @@ from mcap.reader import make_reader
 from mcap.records import Attachment, Channel, Message, Metadata, Schema, Statistics
 from mcap.summary import Summary
 
-from pedlog.decode import MessageDecoder, classify
+from pedlog.io.decode import MessageDecoder, classify
 from pedlog.errors import InputError
 
 MAGIC = b"\x89MCAP0\r\n"

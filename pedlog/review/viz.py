@@ -19,7 +19,7 @@ from typing import IO
 
 import numpy as np
 
-from pedlog.annotate import label, track_color
+from pedlog.review.annotate import label, track_color
 from pedlog.errors import OutputError, UsageError
 from pedlog.paths import KeptOnCleanExit, check_output_path, temp_path_for
 from pedlog.types import Detections, Frame
@@ -125,7 +125,7 @@ class RerunSink(KeptOnCleanExit):
     `thin` logs only every Nth frame's image per camera; detections and ranges are logged for every frame.
     Timelines: 'log_time' (the image message's MCAP log time), 'frame' (its index in the channel) and 'time' (the time
     pedlog's output messages carry, `time_ns`). The .rrd appears under its name only at close(); abort() (or leaving
-    a `with` block by an exception) discards it. pedlog.viz_process runs this sink in a child process.
+    a `with` block by an exception) discards it. pedlog.review.viz_process runs this sink in a child process.
     """
 
     def __init__(

@@ -1,4 +1,4 @@
-"""Run the rerun sink (pedlog.viz.RerunSink) in a child process that the pipeline feeds through a pipe.
+"""Run the rerun sink (pedlog.review.viz.RerunSink) in a child process that the pipeline feeds through a pipe.
 
 Why a process: in the pipeline's own process, rerun-sdk's import (about 0.45 s, and pandas at the first string column
 when pyarrow finds it installed) and its work per frame (arrow batches, about 1 ms a frame, under the GIL that the
@@ -145,7 +145,7 @@ class RerunProcess(KeptOnCleanExit):
         check_options(options)
         try:
             self._proc = subprocess.Popen(
-                [sys.executable, "-m", "pedlog.viz_process"],
+                [sys.executable, "-m", "pedlog.review.viz_process"],
                 stdin=subprocess.PIPE,
                 stdout=subprocess.PIPE,
                 start_new_session=os.name == "posix",
@@ -275,7 +275,7 @@ class RerunProcess(KeptOnCleanExit):
 
 def _serve(inp: IO[bytes], replies: IO[bytes]) -> int:
     """Run one RerunSink from the messages on `inp`; return the exit code."""
-    from pedlog.viz import RerunSink  # the import this process exists to take off the pipeline's
+    from pedlog.review.viz import RerunSink  # the import this process exists to take off the pipeline's
 
     def reply(kind: str, **body: object) -> None:
         try:
@@ -343,7 +343,7 @@ class _WithoutPandas:
 
 
 def main() -> int:
-    """Entry point of the child (`python -m pedlog.viz_process`), started by RerunProcess."""
+    """Entry point of the child (`python -m pedlog.review.viz_process`), started by RerunProcess."""
     sys.meta_path.insert(0, _WithoutPandas)
     replies = os.fdopen(os.dup(sys.stdout.fileno()), "wb")
     os.dup2(sys.stderr.fileno(), sys.stdout.fileno())  # anything printed goes to stderr, never into the replies

@@ -20,7 +20,7 @@ import numpy as np
 from filterpy.common import Q_discrete_white_noise
 from filterpy.kalman import KalmanFilter
 
-from pedlog.geometry import (
+from pedlog.perception.geometry import (
     ANKLE_HEIGHT_M,
     HEAD_POINT_BELOW_TOP_M,
     PERSON_HEIGHT_M,

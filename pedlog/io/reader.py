@@ -10,9 +10,9 @@ from typing import Any
 
 import numpy as np
 
-from pedlog.annotate import EVENT, PEDESTRIAN_ARRAY, SCHEMA_VERSION, TRACK_RANGES
+from pedlog.review.annotate import EVENT, PEDESTRIAN_ARRAY, SCHEMA_VERSION, TRACK_RANGES
 from pedlog.errors import InputError
-from pedlog.source import LogSource
+from pedlog.io.source import LogSource
 
 # Columns of tracks_table(), in order; exports write them in this order too.
 TABLE_COLUMNS = (

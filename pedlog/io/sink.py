@@ -20,7 +20,7 @@ from mcap.writer import CompressionType, IndexType, Writer
 
 from pedlog.errors import OutputError
 from pedlog.paths import TEMP_SUFFIX, KeptOnCleanExit, check_output_path, fsync_dir, temp_path_for
-from pedlog.source import RawChunk
+from pedlog.io.source import RawChunk
 
 try:  # the compressors mcap's writer uses; it imports them the same way
     import lz4.frame

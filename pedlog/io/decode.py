@@ -406,7 +406,7 @@ def compressed_kind(fmt: str) -> tuple[str, bool] | None:
 
 # Held while fd 2 points at /dev/null. fd 2 belongs to the whole process: two threads silencing it at once could
 # restore each other's /dev/null for good, and a line written to stderr meanwhile would vanish. Decoding may run on
-# pedlog.prefetch's worker thread, so whoever writes to stderr during a run (the pipeline's progress lines) takes it.
+# pedlog.pipeline.prefetch's worker thread, so whoever writes to stderr during a run (the pipeline's progress lines) takes it.
 STDERR_LOCK = threading.Lock()
 
 

@@ -1,6 +1,6 @@
 """Fuzz pedlog's input side for a time budget: damaged MCAP logs, image payloads and calibrations.
 
-    python -m pedlog.fuzz --seconds 60 [--seed N] [--target all|logs|images|calibration] [--save DIR]
+    python -m pedlog.testing.fuzz --seconds 60 [--seed N] [--target all|logs|images|calibration] [--save DIR]
 
 The rule checked: whatever bytes come in, reading them (LogSource channels / cameras / messages / attachments /
 metadata, then decode.frame_from / camera_from / transforms_from on every camera, calibration and tf message) either
@@ -30,7 +30,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from pedlog.decode import (
+from pedlog.io.decode import (
     RAW_ENCODINGS,
     MessageDecoder,
     camera_from,
@@ -39,8 +39,8 @@ from pedlog.decode import (
     transforms_from,
 )
 from pedlog.errors import DecodeError, PedlogError
-from pedlog.logwriters import write_foxglove_json, write_foxglove_protobuf, write_ros1, write_ros2
-from pedlog.source import LogSource
+from pedlog.testing.logwriters import write_foxglove_json, write_foxglove_protobuf, write_ros1, write_ros2
+from pedlog.io.source import LogSource
 from pedlog.types import CameraModel, Transform
 
 MAGIC = b"\x89MCAP0\r\n"
@@ -51,7 +51,7 @@ _OP_CHUNK, _OP_CHUNK_INDEX, _OP_FOOTER, _OP_SCHEMA, _OP_CHANNEL = 0x06, 0x08, 0x
 HUGE_VALUES = (0, 1, 7, 2**16 - 1, 2**31 - 1, 2**32 - 1, 2**32, 1 << 30, (1 << 30) + 1, 2**40, 2**63 - 1, 2**64 - 1)
 
 # ---------------------------------------------------------------------------------------------------------------------
-# Seed logs: small, real logs of every flavour pedlog reads, written by pedlog.logwriters
+# Seed logs: small, real logs of every flavour pedlog reads, written by pedlog.testing.logwriters
 
 
 W, H = 16, 12
@@ -454,7 +454,7 @@ class Failure:
         """Return the failure as text: what ran, what it raised, and how to run it again."""
         lines = [f"pedlog fuzz: {self.target} case raised {self.error}", f"  reproducer: {self.reproducer}"]
         if self.saved is not None:
-            lines.append(f"  damaged input saved as {self.saved} (python -c \"from pedlog.fuzz import consume_log; "
+            lines.append(f"  damaged input saved as {self.saved} (python -c \"from pedlog.testing.fuzz import consume_log; "
                          f"consume_log('{self.saved}')\")")
         lines.append(self.trace.rstrip())
         return "\n".join(lines)
@@ -581,7 +581,7 @@ def _short(obj: dict[str, Any]) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     """Run the fuzz driver; exit 1 when any case failed."""
-    p = argparse.ArgumentParser(prog="python -m pedlog.fuzz", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(prog="python -m pedlog.testing.fuzz", description=__doc__.split("\n\n")[0])
     p.add_argument("--seconds", type=float, default=60.0, help="time budget (default 60)")
     p.add_argument("--seed", type=int, default=None, help="random seed (default: from the clock, printed)")
     p.add_argument("--target", choices=("all", "logs", "images", "calibration"), default="all")

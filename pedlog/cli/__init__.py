@@ -17,7 +17,8 @@ from typing import TypeVar
 
 from pedlog import __version__
 from pedlog.batch import add_batch_parser, run_batch_command
-from pedlog.bench import add_bench_parser, run_bench_command
+from pedlog.tools.bench import add_bench_parser, run_bench_command
+from pedlog.cmdline import add_verifier_options, positive_float, positive_int, probability, verifier_choice
 from pedlog.errors import PedlogError, UsageError
 
 EXIT_DAMAGED = 3
@@ -33,32 +34,10 @@ class _Parser(argparse.ArgumentParser):
         raise UsageError(msg)
 
 
-def number_type(convert: Callable[[str], T], ok: Callable[[T], bool], expected: str) -> Callable[[str], T]:
-    """Return an argparse type that converts the text and checks it; its errors say what was `expected`."""
-
-    def parse(text: str) -> T:
-        try:
-            value = convert(text)
-        except ValueError:
-            msg = f"expected {expected}, got {text!r}"
-            raise argparse.ArgumentTypeError(msg) from None
-        if not ok(value):
-            msg = f"expected {expected}, got {text}"
-            raise argparse.ArgumentTypeError(msg)
-        return value
-
-    return parse
-
-
-_positive_float = number_type(float, lambda v: v > 0, "a positive number")
-_probability = number_type(float, lambda v: 0.0 <= v <= 1.0, "a probability between 0 and 1")
-positive_int = number_type(int, lambda v: v >= 1, "a whole number of at least 1")
-
-
 def _add_run_options(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("camera")
     g.add_argument("--topics", nargs="+", metavar="T", help="camera topics to process (default: every camera channel)")
-    g.add_argument("--camera-height", type=_positive_float, metavar="M", help="camera height above the ground (m)")
+    g.add_argument("--camera-height", type=positive_float, metavar="M", help="camera height above the ground (m)")
     g.add_argument("--camera-pitch", type=float, metavar="DEG", help="camera pitch, positive looking down (degrees)")
     g.add_argument("--camera-roll", type=float, metavar="DEG", help="camera roll (degrees)")
     g.add_argument("--camera-file", type=Path, metavar="JSON", help="intrinsics and mounting (see README)")
@@ -68,17 +47,17 @@ def _add_run_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--time-source", choices=("log", "publish", "header"), default="log",
                    help="which timestamp orders and labels the output (default: log)")
     d = p.add_argument_group("detector")
-    d.add_argument("--detector-threshold", type=_probability, default=None, metavar="P",
+    d.add_argument("--detector-threshold", type=probability, default=None, metavar="P",
                    help="final pedestrian score a detection needs (default: the model's validated operating point, "
                         "recorded in its metadata; see pedlog/models/MODEL_CARD.md)")
     d.add_argument("--model", type=Path, help="an ONNX model following pedlog's model contract (default: shipped)")
     add_verifier_options(d)
-    d.add_argument("--min-height", type=_positive_float, default=50.0, metavar="PX",
+    d.add_argument("--min-height", type=positive_float, default=50.0, metavar="PX",
                    help="smallest pedestrian height searched for (px)")
     d.add_argument("--max-frames", type=int, metavar="N", help="process at most N frames per camera (all messages are still copied)")
     e = p.add_argument_group("events")
-    e.add_argument("--range-event", type=_positive_float, default=10.0, metavar="M", help="mark pedestrians closer than M metres")
-    e.add_argument("--ttc-event", type=_positive_float, default=2.0, metavar="S", help="mark time to collision below S seconds")
+    e.add_argument("--range-event", type=positive_float, default=10.0, metavar="M", help="mark pedestrians closer than M metres")
+    e.add_argument("--ttc-event", type=positive_float, default=2.0, metavar="S", help="mark time to collision below S seconds")
     o = p.add_argument_group("output")
     o.add_argument("--force", action="store_true", help="overwrite an existing output")
     o.add_argument("--chunk-size", type=int, default=4 * 1024 * 1024, metavar="BYTES")
@@ -95,22 +74,6 @@ def _add_run_options(p: argparse.ArgumentParser) -> None:
     r.add_argument("--rerun-thin", type=int, default=1, metavar="N", help="send every Nth image to rerun (long logs)")
     r.add_argument("--rerun-in-process", action="store_true",
                    help="run rerun in pedlog's own process (default: a child process beside the pipeline)")
-
-
-def add_verifier_options(parser: argparse.ArgumentParser | argparse._ArgumentGroup, evaluation: bool = False) -> None:
-    """Add --verifier ONNX / --no-verifier (read back with verifier_choice); run, batch and the evaluations share them."""
-    v = parser.add_mutually_exclusive_group()
-    v.add_argument("--verifier", type=Path, metavar="ONNX",
-                   help="second-stage model that rescores the proposals (default: the shipped one with the shipped model)")
-    v.add_argument("--no-verifier", action="store_true",
-                   help="evaluate the first stage alone" if evaluation else "one stage: report the first model's scores")
-
-
-def verifier_choice(args: argparse.Namespace) -> Path | str | None:
-    """Map --verifier / --no-verifier to RunConfig.verifier ("auto" when neither is given)."""
-    if getattr(args, "no_verifier", False):
-        return None
-    return args.verifier.resolve() if getattr(args, "verifier", None) else "auto"
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -192,8 +155,8 @@ def _describe_event(ev: dict) -> str:
 
 
 def _info(args: argparse.Namespace) -> int:
-    from pedlog.info import format_table, summarize
-    from pedlog.source import LogSource
+    from pedlog.review.info import format_table, summarize
+    from pedlog.io.source import LogSource
 
     with LogSource(args.log) as src:
         summary = summarize(src)
@@ -202,7 +165,7 @@ def _info(args: argparse.Namespace) -> int:
 
 
 def _export(args: argparse.Namespace) -> int:
-    from pedlog.exports import export
+    from pedlog.review.exports import export
 
     export(args.log, args.format, args.output)
     return 0

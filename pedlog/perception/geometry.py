@@ -25,7 +25,7 @@ from pedlog.types import CameraModel, Detections, Mounting, Transform
 PERSON_HEIGHT_M = 1.70
 PERSON_HEIGHT_SIGMA_M = 0.10
 # Where the detector's points sit on the body: its training targets put the head point and the feet 3/52 of the
-# person's height inside the top of the head and the soles (pedlog.detector.PART_INSET; the part calibration fits
+# person's height inside the top of the head and the soles (pedlog.perception.detector.PART_INSET; the part calibration fits
 # the reported points to that), which for the prior's 1.70 m is 0.098 m. An anatomical ankle (about 0.08 m up) would
 # make the ground range of a detection about 1% long, and the height prior's span 1% long too.
 PART_INSET_OF_HEIGHT = 3.0 / 52.0
@@ -505,7 +505,7 @@ def estimate_range(
         "range_height_m": np.where(height_ok, r_hgt, np.nan),
         "range_source": src,
         "lateral_sigma_m": rng * sigma_u,  # bearing error times range
-        # The two estimates' own errors, for a tracker that learns each person's height (pedlog.smoothing): the
+        # The two estimates' own errors, for a tracker that learns each person's height (pedlog.tracking.smoothing): the
         # ground one's, and the height one's without the prior's (the part a per-person height removes).
         "range_ground_sigma_m": np.where(ground_ok, np.sqrt(var_g), np.nan),
         "range_height_noise_sigma_m": np.where(height_ok, np.sqrt(var_hgt_noise), np.nan),

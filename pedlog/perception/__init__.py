@@ -1,0 +1,1 @@
+"""From a frame to pedestrians with head, feet and range: the model contract, the detector, and the camera geometry."""
