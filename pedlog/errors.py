@@ -1,12 +1,19 @@
-"""pedlog's errors. The CLI turns each into one line on stderr and a non-zero exit; nothing else lives here."""
+"""pedlog's errors and exit codes. The CLI turns each error into one line on stderr and a non-zero exit."""
 
 from __future__ import annotations
+
+# The exit statuses of `pedlog` and `pedlog batch`, defined once (see pedlog.cli's docstring for what each means).
+EXIT_OK = 0
+EXIT_ERROR = 1  # an error: nothing written (batch: some log failed)
+EXIT_USAGE = 2  # the command line is wrong
+EXIT_DAMAGED = 3  # done, but an input log was damaged: its readable part was processed
+EXIT_INTERRUPTED = 130  # Ctrl-C (128 + SIGINT, as shells report it)
 
 
 class PedlogError(Exception):
     """Base of every error pedlog raises on purpose; `exit_code` is what the CLI returns."""
 
-    exit_code = 1
+    exit_code = EXIT_ERROR
 
 
 class InputError(PedlogError):
@@ -28,7 +35,7 @@ class OutputError(PedlogError):
 class UsageError(PedlogError):
     """The command line itself is wrong."""
 
-    exit_code = 2
+    exit_code = EXIT_USAGE
 
 
 class DecodeError(InputError):
