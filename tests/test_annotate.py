@@ -19,9 +19,7 @@ from mcap_protobuf.schema import build_file_descriptor_set
 
 from pedlog.review import annotate
 from pedlog.review.annotate import (
-    EventDetector,
     encode_json,
-    event_message,
     image_annotations,
     image_annotations_schema,
     load_schema,
@@ -29,6 +27,7 @@ from pedlog.review.annotate import (
     range_series,
     track_color,
 )
+from pedlog.tracking.events import EventDetector, event_message
 from pedlog.types import Detections, Frame
 
 T0 = 1_700_000_000_123_456_789

@@ -30,6 +30,7 @@ from pedlog.paths import check_output_path, same_file
 from pedlog.io.sink import OutputLog, chunk_copy_supported
 from pedlog.tracking.smoothing import RangeSmoother
 from pedlog.io.source import CameraChannel, LogSource, RawChunk
+from pedlog.tracking.events import EventDetector
 from pedlog.tracking.tracker import Tracker
 from pedlog.types import CameraModel, Detections, Frame, Mounting, Transform
 
@@ -118,7 +119,7 @@ class CameraRun:
     mounting: Mounting | None
     tracker: Tracker
     smoother: RangeSmoother
-    events: annotate.EventDetector
+    events: EventDetector
     out_ids: dict[str, int] = field(default_factory=dict)
     frames: int = 0
     detections: int = 0
@@ -320,7 +321,7 @@ def run(cfg: RunConfig) -> RunSummary:
             mounting = _mounting_for(cfg, cam, cam.frame_id or model.frame_id, tfs)
             runs[cam.channel_id] = CameraRun(
                 cam, model, mounting, Tracker(), RangeSmoother(),
-                annotate.EventDetector(range_threshold_m=cfg.range_event_m, ttc_threshold_s=cfg.ttc_event_s),
+                EventDetector(range_threshold_m=cfg.range_event_m, ttc_threshold_s=cfg.ttc_event_s),
             )
         detector = Detector(
             cfg.model, threshold=cfg.detector_threshold, min_height_px=cfg.min_height_px, threads=cfg.threads,

@@ -37,9 +37,7 @@ TOPIC_SUFFIXES = {
     "annotations": "/pedlog/annotations",
     "ranges": "/pedlog/ranges",
 }
-EVENTS_TOPIC = "/pedlog/events"
-
-EVENT_KINDS = ("range_below", "ttc_below")
+EVENTS_TOPIC = "/pedlog/events"  # the messages themselves: pedlog.tracking.events
 
 # Untracked and unconfirmed detections are drawn grey so that colour always means "a track you can follow".
 GREY = (0.6, 0.6, 0.6)
@@ -280,66 +278,3 @@ def image_annotations_schema() -> tuple[str, bytes]:
 
     add(ImageAnnotations.DESCRIPTOR.file)
     return ImageAnnotations.DESCRIPTOR.full_name, fds.SerializeToString()
-
-
-def event_message(kind: str, track_id: int, value: float, threshold: float, image_topic: str, time_ns: int) -> dict:
-    """Return a pedlog.Event message (a JSON-ready dict)."""
-    if kind not in EVENT_KINDS:
-        msg = f"unknown event kind {kind!r} (expected one of {', '.join(EVENT_KINDS)})"
-        raise ValueError(msg)
-    return {
-        "schema_version": SCHEMA_VERSION,
-        "kind": kind,
-        "track_id": int(track_id),
-        "value": float(value),
-        "threshold": float(threshold),
-        "image_topic": image_topic,
-        "timestamp": timestamp(time_ns),
-    }
-
-
-class EventDetector:
-    """Emit a pedlog.Event when a track first comes closer than a range or below a time to collision.
-
-    Each (image topic, track, kind) fires once per crossing: it re-arms only after the value has gone back beyond the
-    threshold by `rearm_margin` (relative), so noise around the threshold does not fire every frame.
-    """
-
-    def __init__(
-        self,
-        range_threshold_m: float = 10.0,
-        ttc_threshold_s: float = 2.0,
-        *,
-        rearm_margin: float = 0.1,
-        confirmed_only: bool = True,
-    ) -> None:
-        self.range_threshold_m = float(range_threshold_m)
-        self.ttc_threshold_s = float(ttc_threshold_s)
-        self.rearm_margin = float(rearm_margin)
-        self.confirmed_only = confirmed_only
-        self.summary: list[dict] = []  # every event emitted so far, in order
-        self._fired: set[tuple[str, int, str]] = set()  # crossings currently "below", waiting to re-arm
-
-    def update(self, frame: Frame, dets: Detections, time_ns: int) -> list[dict]:
-        """Feed one frame's tracked detections; return the events that fired in it (usually none)."""
-        events = []
-        for row in _rows(dets):
-            if row.track_id is None or (self.confirmed_only and dets.confirmed is not None and not row.confirmed):
-                continue
-            # The smoothed range, when there is one, keeps single noisy measurements from firing.
-            checks = (
-                ("range_below", row.shown_range, self.range_threshold_m),
-                ("ttc_below", row.ttc_s, self.ttc_threshold_s),
-            )
-            for kind, value, threshold in checks:
-                if value is None:
-                    continue
-                key = (frame.topic, row.track_id, kind)
-                if key in self._fired:
-                    if value > threshold * (1.0 + self.rearm_margin):
-                        self._fired.discard(key)
-                elif 0.0 <= value < threshold:
-                    self._fired.add(key)
-                    events.append(event_message(kind, row.track_id, value, threshold, frame.topic, time_ns))
-        self.summary.extend(events)
-        return events
