@@ -7,6 +7,9 @@ an optional non-camera log channel, attachments and metadata, with the real writ
 
 Times: frame i is captured at start_ns + i/fps (its header stamp), published publish_delay_ns later and logged
 log_delay_ns after capture, so tests can tell the three apart.
+
+The message definitions recorded as schemas (ROS .msg texts, Foxglove JSON Schemas) live in pedlog.testing.messages,
+with where each was copied from.
 """
 
 from __future__ import annotations
@@ -24,6 +27,19 @@ import numpy as np
 from mcap.writer import CompressionType
 from mcap.writer import Writer as McapWriter
 
+from pedlog.testing.messages import (
+    FOXGLOVE_CAMERA_CALIBRATION_SCHEMA,
+    FOXGLOVE_COMPRESSED_IMAGE_SCHEMA,
+    FOXGLOVE_FRAME_TRANSFORM_SCHEMA,
+    FOXGLOVE_LOG_SCHEMA,
+    FOXGLOVE_RAW_IMAGE_SCHEMA,
+    ROS1_MSGDEFS,
+    ROS2_CAMERA_INFO,
+    ROS2_COMPRESSED_IMAGE,
+    ROS2_IMAGE,
+    ROS2_LOG,
+    ROS2_TF_MESSAGE,
+)
 from pedlog.types import CameraModel, Transform
 
 START_NS = 1_700_000_000_000_000_000  # 2023-11-14, a plausible drive date
@@ -49,344 +65,6 @@ RAW_ENCODINGS = (
 )
 COMPRESSED_ENCODINGS = ("jpeg", "png")
 
-# ---------------------------------------------------------------------------------------------------------------------
-# Message definitions in the concatenated form rosbag2 / rosbag record store as the MCAP schema (main type first, then
-# each dependency after a line of 80 '=' and "MSG: pkg/Type"). Field lines are the real ones from the common_interfaces
-# / rcl_interfaces / ros_comm .msg files; their long comment blocks are left out.
-
-_SEP = "=" * 80 + "\n"
-
-
-def _concat(main: str, *deps: tuple[str, str]) -> str:
-    return main + "".join(f"{_SEP}MSG: {name}\n{text}" for name, text in deps)
-
-
-_ROS2_TIME = ("builtin_interfaces/Time", "int32 sec\nuint32 nanosec\n")
-_ROS2_HEADER = (
-    "std_msgs/Header",
-    (
-        "# Standard metadata for higher-level stamped data types.\n"
-        "builtin_interfaces/Time stamp\n"
-        "# Transform frame with which this data is associated.\n"
-        "string frame_id\n"
-    ),
-)
-_ROI = (
-    "sensor_msgs/RegionOfInterest",
-    (
-        "uint32 x_offset  # Leftmost pixel of the ROI\n"
-        "uint32 y_offset  # Topmost pixel of the ROI\n"
-        "uint32 height    # Height of ROI\n"
-        "uint32 width     # Width of ROI\n"
-        "bool do_rectify\n"
-    ),
-)
-_GEOM_DEPS_ROS2 = (
-    ("geometry_msgs/TransformStamped", "std_msgs/Header header\nstring child_frame_id\nTransform transform\n"),
-    _ROS2_HEADER,
-    _ROS2_TIME,
-    ("geometry_msgs/Transform", "Vector3 translation\nQuaternion rotation\n"),
-    ("geometry_msgs/Vector3", "float64 x\nfloat64 y\nfloat64 z\n"),
-    ("geometry_msgs/Quaternion", "float64 x 0\nfloat64 y 0\nfloat64 z 0\nfloat64 w 1\n"),
-)
-_IMAGE_FIELDS = (
-    "std_msgs/Header header # Header timestamp should be acquisition time of image\n"
-    "uint32 height                # image height, that is, number of rows\n"
-    "uint32 width                 # image width, that is, number of columns\n"
-    "string encoding       # Encoding of pixels -- channel meaning, ordering, size\n"
-    "uint8 is_bigendian    # is this data bigendian?\n"
-    "uint32 step           # Full row length in bytes\n"
-    "uint8[] data          # actual matrix data, size is (step * rows)\n"
-)
-_COMPRESSED_FIELDS = "std_msgs/Header header\nstring format\nuint8[] data\n"
-
-ROS2_IMAGE = _concat(_IMAGE_FIELDS, _ROS2_HEADER, _ROS2_TIME)
-ROS2_COMPRESSED_IMAGE = _concat(_COMPRESSED_FIELDS, _ROS2_HEADER, _ROS2_TIME)
-ROS2_CAMERA_INFO = _concat(
-    "std_msgs/Header header\n"
-    "uint32 height\n"
-    "uint32 width\n"
-    "string distortion_model\n"
-    "float64[] d\n"
-    "float64[9]  k # 3x3 row-major matrix\n"
-    "float64[9]  r # 3x3 row-major matrix\n"
-    "float64[12] p # 3x4 row-major matrix\n"
-    "uint32 binning_x\n"
-    "uint32 binning_y\n"
-    "RegionOfInterest roi\n",
-    _ROS2_HEADER,
-    _ROS2_TIME,
-    _ROI,
-)
-ROS2_TF_MESSAGE = _concat("geometry_msgs/TransformStamped[] transforms\n", *_GEOM_DEPS_ROS2)
-ROS2_LOG = _concat(
-    "byte DEBUG=10\nbyte INFO=20\nbyte WARN=30\nbyte ERROR=40\nbyte FATAL=50\n"
-    "builtin_interfaces/Time stamp\n"
-    "uint8 level\n"
-    "string name # name of the node\n"
-    "string msg # message\n"
-    "string file # file the message came from\n"
-    "string function # function the message came from\n"
-    "uint32 line # line the message came from\n",
-    _ROS2_TIME,
-)
-
-_ROS1_HEADER = ("std_msgs/Header", "uint32 seq\ntime stamp\nstring frame_id\n")
-ROS1_IMAGE = _concat(_IMAGE_FIELDS.replace("std_msgs/Header", "Header"), _ROS1_HEADER)
-ROS1_COMPRESSED_IMAGE = _concat(_COMPRESSED_FIELDS.replace("std_msgs/Header", "Header"), _ROS1_HEADER)
-ROS1_CAMERA_INFO = _concat(
-    "Header header\n"
-    "uint32 height\n"
-    "uint32 width\n"
-    "string distortion_model\n"
-    "float64[] D\n"
-    "float64[9]  K # 3x3 row-major matrix\n"
-    "float64[9]  R # 3x3 row-major matrix\n"
-    "float64[12] P # 3x4 row-major matrix\n"
-    "uint32 binning_x\n"
-    "uint32 binning_y\n"
-    "RegionOfInterest roi\n",
-    _ROS1_HEADER,
-    _ROI,
-)
-ROS1_TF_MESSAGE = _concat(
-    "geometry_msgs/TransformStamped[] transforms\n",
-    ("geometry_msgs/TransformStamped", "Header header\nstring child_frame_id\nTransform transform\n"),
-    _ROS1_HEADER,
-    ("geometry_msgs/Transform", "Vector3 translation\nQuaternion rotation\n"),
-    ("geometry_msgs/Vector3", "float64 x\nfloat64 y\nfloat64 z\n"),
-    ("geometry_msgs/Quaternion", "float64 x\nfloat64 y\nfloat64 z\nfloat64 w\n"),
-)
-ROS1_LOG = _concat(
-    "byte DEBUG=1 #debug level\nbyte INFO=2  #general level\nbyte WARN=4  #warning level\n"
-    "byte ERROR=8 #error level\nbyte FATAL=16 #fatal/critical level\n"
-    "Header header\n"
-    "byte level\n"
-    "string name # name of the node\n"
-    "string msg # message\n"
-    "string file # file the message came from\n"
-    "string function # function the message came from\n"
-    "uint32 line # line the message came from\n"
-    "string[] topics # topic names that the node publishes\n",
-    _ROS1_HEADER,
-)
-
-# ---------------------------------------------------------------------------------------------------------------------
-# Foxglove's published JSON Schemas (github.com/foxglove/foxglove-sdk, schemas/jsonschema/*.json; RawImage.json at
-# 41cc9108, the others at 40ea5ebe). Structure, titles, types, bounds and required lists are as published; the longest
-# descriptions are cut to their first sentence.
-
-
-def _time(description: str) -> dict[str, Any]:
-    return {
-        "type": "object",
-        "title": "time",
-        "properties": {
-            "sec": {"type": "integer", "minimum": 0},
-            "nsec": {"type": "integer", "minimum": 0, "maximum": 999999999},
-        },
-        "description": description,
-    }
-
-
-def _ref(title: str, description: str) -> dict[str, Any]:
-    return {
-        "title": title,
-        "description": description,
-        "type": "object",
-        "properties": {
-            "topic": {"type": "string", "description": f"Topic name of the {description.split()[-1]} message"},
-            "message_id": {
-                "type": "string",
-                "description": f"Unique identifier of the {description.split()[-1]} message (e.g., UUID7, ULID, or custom format)",
-            },
-        },
-        "required": ["topic", "message_id"],
-    }
-
-
-_MESSAGE_ID = {
-    "type": "string",
-    "description": "Unique identifier for this message (e.g., UUID7, ULID, or custom format)",
-}
-_INPUT_REF = _ref("foxglove.InputReference", "Reference to an input message used in lineage tracking")
-_INPUT_REF["properties"]["topic"]["description"] = "Topic name of the input message"
-_INPUT_REF["properties"]["message_id"]["description"] = (
-    "Unique identifier of the input message (e.g., UUID7, ULID, or custom format)"
-)
-_STATE_REF = _ref("foxglove.StateReference", "Optional reference to the state of the processing node")
-_STATE_REF["properties"]["topic"]["description"] = "Topic name of the state message"
-_STATE_REF["properties"]["message_id"]["description"] = (
-    "Unique identifier of the state message (e.g., UUID7, ULID, or custom format)"
-)
-_LINEAGE = {
-    "title": "foxglove.LineageInfo",
-    "description": "Lineage information for tracking data provenance",
-    "type": "object",
-    "properties": {
-        "inputs": {
-            "type": "array",
-            "items": _INPUT_REF,
-            "description": "References to input messages that contributed to this message",
-        },
-        "processing_node": {"type": "string", "description": "Name of the processing node that produced this message"},
-        "state": _STATE_REF,
-    },
-    "required": ["inputs", "processing_node"],
-}
-_GENERATED = "Generated by https://github.com/foxglove/foxglove-sdk"
-_FRAME_DESC = (
-    "Frame of reference for the {}. The origin of the frame is the optical center of the camera. +x points to the "
-    "right in the image, +y points down, and +z points into the plane of the image."
-)
-
-FOXGLOVE_RAW_IMAGE_SCHEMA: dict[str, Any] = {
-    "title": "foxglove.RawImage",
-    "description": "A raw image",
-    "$comment": _GENERATED,
-    "type": "object",
-    "properties": {
-        "timestamp": _time("Timestamp of image"),
-        "frame_id": {"type": "string", "description": _FRAME_DESC.format("image")},
-        "width": {"type": "integer", "minimum": 0, "description": "Image width in pixels"},
-        "height": {"type": "integer", "minimum": 0, "description": "Image height in pixels"},
-        "encoding": {
-            "type": "string",
-            "description": "Encoding of the raw image data. See the `data` field description for supported values.",
-        },
-        "step": {
-            "type": "integer",
-            "minimum": 0,
-            "description": "Byte length of a single row. This is usually some multiple of `width` depending on the "
-            "encoding, but can be greater to incorporate padding.",
-        },
-        "data": {"type": "string", "contentEncoding": "base64", "description": "Raw image data."},
-    },
-}
-FOXGLOVE_COMPRESSED_IMAGE_SCHEMA: dict[str, Any] = {
-    "title": "foxglove.CompressedImage",
-    "description": "A compressed image",
-    "$comment": _GENERATED,
-    "type": "object",
-    "properties": {
-        "timestamp": _time("Timestamp of image"),
-        "frame_id": {"type": "string", "description": _FRAME_DESC.format("image")},
-        "data": {"type": "string", "contentEncoding": "base64", "description": "Compressed image data"},
-        "format": {"type": "string", "description": "Image format\n\nSupported values: `jpeg`, `png`, `webp`, `avif`"},
-        "message_id": _MESSAGE_ID,
-        "lineage": _LINEAGE,
-    },
-    "required": ["timestamp", "frame_id", "data", "format"],
-}
-_NUMBERS = {"type": "array", "items": {"type": "number"}}
-FOXGLOVE_CAMERA_CALIBRATION_SCHEMA: dict[str, Any] = {
-    "title": "foxglove.CameraCalibration",
-    "description": "Camera calibration parameters",
-    "$comment": _GENERATED,
-    "type": "object",
-    "properties": {
-        "timestamp": _time("Timestamp of calibration data"),
-        "frame_id": {"type": "string", "description": _FRAME_DESC.format("camera")},
-        "width": {"type": "integer", "minimum": 0, "description": "Image width"},
-        "height": {"type": "integer", "minimum": 0, "description": "Image height"},
-        "distortion_model": {"type": "string", "description": "Name of distortion model"},
-        "D": {**_NUMBERS, "description": "Distortion parameters"},
-        "K": {
-            **_NUMBERS,
-            "minItems": 9,
-            "maxItems": 9,
-            "description": "Intrinsic camera matrix (3x3 row-major matrix)",
-        },
-        "R": {
-            **_NUMBERS,
-            "minItems": 9,
-            "maxItems": 9,
-            "description": "Rectification matrix (stereo cameras only, 3x3 row-major matrix)",
-        },
-        "P": {
-            **_NUMBERS,
-            "minItems": 12,
-            "maxItems": 12,
-            "description": "Projection/camera matrix (3x4 row-major matrix)",
-        },
-        "message_id": _MESSAGE_ID,
-        "lineage": _LINEAGE,
-    },
-    "required": ["timestamp", "frame_id", "width", "height", "distortion_model", "D", "K", "R", "P"],
-}
-
-
-def _xyz(title: str, description: str, comps: dict[str, str]) -> dict[str, Any]:
-    return {
-        "title": title,
-        "description": description,
-        "type": "object",
-        "properties": {k: {"type": "number", "description": v} for k, v in comps.items()},
-        "required": list(comps),
-    }
-
-
-FOXGLOVE_FRAME_TRANSFORM_SCHEMA: dict[str, Any] = {
-    "title": "foxglove.FrameTransform",
-    "description": "A transform between two reference frames in 3D space. The transform defines the position and "
-    "orientation of a child frame within a parent frame.",
-    "$comment": _GENERATED,
-    "type": "object",
-    "properties": {
-        "timestamp": _time("Timestamp of transform"),
-        "parent_frame_id": {"type": "string", "description": "Name of the parent frame"},
-        "child_frame_id": {"type": "string", "description": "Name of the child frame"},
-        "translation": _xyz(
-            "foxglove.Vector3",
-            "Translation component of the transform, representing the position of the child frame's origin in the "
-            "parent frame.",
-            {"x": "x coordinate length", "y": "y coordinate length", "z": "z coordinate length"},
-        ),
-        "rotation": _xyz(
-            "foxglove.Quaternion",
-            "Rotation component of the transform, representing the orientation of the child frame in the parent frame",
-            {"x": "x value", "y": "y value", "z": "z value", "w": "w value"},
-        ),
-        "message_id": _MESSAGE_ID,
-        "lineage": _LINEAGE,
-    },
-    "required": ["timestamp", "parent_frame_id", "child_frame_id", "translation", "rotation"],
-}
-_LEVELS = ("UNKNOWN", "DEBUG", "INFO", "WARNING", "ERROR", "FATAL")
-FOXGLOVE_LOG_SCHEMA: dict[str, Any] = {
-    "title": "foxglove.Log",
-    "description": "A log message",
-    "$comment": _GENERATED,
-    "type": "object",
-    "properties": {
-        "timestamp": _time("Timestamp of log message"),
-        "level": {
-            "title": "foxglove.LogLevel",
-            "description": "Log level",
-            "oneOf": [
-                {"title": name, "const": i, "description": f"{name.capitalize()} log level"}
-                for i, name in enumerate(_LEVELS)
-            ],
-        },
-        "message": {"type": "string", "description": "Log message"},
-        "name": {"type": "string", "description": "Process or node name"},
-        "file": {"type": "string", "description": "Filename"},
-        "line": {"type": "integer", "minimum": 0, "description": "Line number in the file"},
-        "message_id": _MESSAGE_ID,
-        "lineage": _LINEAGE,
-    },
-    "required": ["timestamp", "level", "message", "name", "file", "line"],
-}
-FOXGLOVE_JSON_SCHEMAS = {
-    s["title"]: s
-    for s in (
-        FOXGLOVE_RAW_IMAGE_SCHEMA,
-        FOXGLOVE_COMPRESSED_IMAGE_SCHEMA,
-        FOXGLOVE_CAMERA_CALIBRATION_SCHEMA,
-        FOXGLOVE_FRAME_TRANSFORM_SCHEMA,
-        FOXGLOVE_LOG_SCHEMA,
-    )
-}
 
 # ---------------------------------------------------------------------------------------------------------------------
 # Pixel encoding
@@ -667,13 +345,7 @@ def _ros1_types() -> dict[str, Any]:
         from mcap_ros1._vendor.genpy import dynamic  # type: ignore[import-untyped]
 
     types: dict[str, Any] = {}
-    for name, text in (
-        ("sensor_msgs/Image", ROS1_IMAGE),
-        ("sensor_msgs/CompressedImage", ROS1_COMPRESSED_IMAGE),
-        ("sensor_msgs/CameraInfo", ROS1_CAMERA_INFO),
-        ("tf2_msgs/TFMessage", ROS1_TF_MESSAGE),
-        ("rosgraph_msgs/Log", ROS1_LOG),
-    ):
+    for name, text in ROS1_MSGDEFS.items():
         generated = dynamic.generate_dynamic(name, text)
         types[name] = generated[name]
         for dep in (
