@@ -10,8 +10,19 @@ import onnx
 import pytest
 from onnx import TensorProto, helper, numpy_helper
 
-from pedlog.perception.detector import Detector, _odds_weights, boxes_from_parts, calibrate_parts, nms
 from pedlog.errors import ModelError
+from pedlog.perception.boxes import (
+    box_area,
+    boxes_from_parts,
+    calibrate_parts,
+    fitted_boxes,
+    image_order_feet,
+    ioa_matrix,
+    iou_matrix,
+    nms,
+)
+from pedlog.perception.contract import ModelContract, read_contract
+from pedlog.perception.detector import Detector, _odds_weights
 from pedlog.types import Detections
 
 WIN_H, WIN_W, STRIDE = 72, 40, 8
@@ -141,6 +152,51 @@ def test_threshold_and_nms(model: Path) -> None:
     assert sorted(float(c) for c in nmsd.xyxy[:, [0, 2]].mean(axis=1).round(-1)) == pytest.approx([80, 230], abs=15)
 
 
+def test_iou_matrix() -> None:
+    iou = iou_matrix(np.array([[0, 0, 10, 10], [20, 20, 30, 30]]), np.array([[5, 0, 15, 10]]))
+    assert iou.shape == (2, 1)
+    assert iou[0, 0] == 50 / 150 and iou[1, 0] == 0
+    # Boxes without area (a point, an inverted side) overlap nothing; NaN corners give 0, not NaN.
+    odd = np.array([[5, 5, 5, 5], [10, 0, 0, 10], [np.nan, 0, 10, 10]])
+    np.testing.assert_array_equal(iou_matrix(odd, np.array([[0, 0, 10, 10]])), np.zeros((3, 1)))
+    np.testing.assert_array_equal(box_area(odd[:2]), [0.0, 0.0])
+
+
+def test_ioa_matrix_is_the_share_of_the_first_box_covered() -> None:
+    ioa = ioa_matrix(np.array([[0, 0, 10, 10], [3, 3, 3, 3]]), np.array([[5, 0, 15, 10], [0, 0, 1, 1]]))
+    np.testing.assert_allclose(ioa, [[0.5, 0.01], [0.0, 0.0]])
+
+
+def test_box_math_gives_empty_for_empty() -> None:
+    none4, none_parts = np.zeros((0, 4)), np.zeros((0, 3, 2), np.float32)
+    assert iou_matrix(none4, np.ones((2, 4))).shape == (0, 2) and iou_matrix(np.ones((2, 4)), none4).shape == (2, 0)
+    assert ioa_matrix(none4, none4).shape == (0, 0) and box_area(none4).shape == (0,)
+    assert boxes_from_parts(none_parts).shape == (0, 4)
+    boxes, ok = fitted_boxes(none_parts)
+    assert boxes.shape == (0, 4) and ok.shape == (0,)
+    assert calibrate_parts(none_parts, 1.1, 0.05).shape == (0, 3, 2)
+    assert image_order_feet(none_parts).shape == (0, 3, 2)
+
+
+def test_image_order_feet_puts_the_image_left_foot_first() -> None:
+    parts = np.array([[[5, 0], [8, 10], [2, 10]], [[5, 0], [1, 10], [9, 11]]], np.float32)
+    out = image_order_feet(parts)
+    np.testing.assert_array_equal(out[0], [[5, 0], [2, 10], [8, 10]])
+    np.testing.assert_array_equal(out[1], parts[1])
+    assert parts[0, 1, 0] == 8  # the input is left as it was
+
+
+def test_read_contract_takes_the_geometry_and_refuses_a_missing_key() -> None:
+    c = read_contract(Path("toy.onnx"), META)
+    assert isinstance(c, ModelContract) and c.geometry == (72, 40, 8, 10.0, 62.0, 20.0) and c.name == "toy"
+    np.testing.assert_allclose(c.nominal_parts, NOMINAL.reshape(3, 2) * [40, 72], atol=1e-4)
+    meta = {k: v for k, v in META.items() if k != "pedlog.stride"}
+    with pytest.raises(ModelError, match=r"pedlog\.stride is missing.*pedlog\.perception\.contract"):
+        read_contract(Path("toy.onnx"), meta)
+    with pytest.raises(ModelError, match=r"pedlog\.part_gain='3' must lie in \[0\.5, 2\]"):
+        read_contract(Path("toy.onnx"), {**META, "pedlog.part_gain": "3"})
+
+
 def test_nms_is_greedy_by_score() -> None:
     boxes = np.array([[0, 0, 10, 10], [1, 0, 11, 10], [50, 50, 60, 60], [0, 0, 10, 5]], float)
     scores = np.array([0.5, 0.9, 0.3, 0.8])
@@ -175,7 +231,8 @@ def test_band_search_matches_the_full_pyramid_inside_the_band(model: Path) -> No
     lv_full = {i: lv.person_px for i, lv in enumerate(d.levels(*img.shape[:2]))}
     lv_band = {i: lv.person_px for i, lv in enumerate(d.levels(*img.shape[:2], feet_rows))}
     full_map = {
-        (lv_full[int(li)], *map(int, c)): (s, p) for li, c, s, p in zip(full.level, full.cell, full.score, full.parts)
+        (lv_full[int(li)], *map(int, c)): (s, p)
+        for li, c, s, p in zip(full.level, full.cell, full.score, full.parts, strict=True)
     }
     for li, c, s, p in zip(band.level, band.cell, band.score, band.parts, strict=True):
         key = (lv_band[int(li)], *map(int, c))
@@ -183,9 +240,9 @@ def test_band_search_matches_the_full_pyramid_inside_the_band(model: Path) -> No
         np.testing.assert_allclose(s, full_map[key][0], atol=1e-5)
         np.testing.assert_allclose(p, full_map[key][1], atol=1e-3)
     # And every full-pyramid window whose nominal feet lie inside the band is also scored by the band search.
-    band_keys = {(lv_band[int(li)], *map(int, c)) for li, c in zip(band.level, band.cell)}
+    band_keys = {(lv_band[int(li)], *map(int, c)) for li, c in zip(band.level, band.cell, strict=True)}
     feet_y = full.parts[:, 1:, 1].mean(axis=1)
-    for li, c, fy in zip(full.level, full.cell, feet_y):
+    for li, c, fy in zip(full.level, full.cell, feet_y, strict=True):
         lo, hi = feet_rows(lv_full[int(li)])
         if lo + 10 <= fy <= hi - 10:
             assert (lv_full[int(li)], *map(int, c)) in band_keys

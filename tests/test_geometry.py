@@ -296,9 +296,8 @@ def test_range_eval_on_a_generated_kitti_folder(tmp_path, capsys) -> None:
 def test_part_offsets_follow_the_detectors_part_convention() -> None:
     # The geometry must put the head point and the feet where the detector's training targets (and its part
     # calibration) put them, or every range carries the difference as a bias.
-    detector = pytest.importorskip("pedlog.perception.detector")
-    from pedlog.perception import geometry
+    from pedlog.perception import boxes, geometry
 
-    assert geometry.PART_INSET_OF_HEIGHT == pytest.approx(detector.PART_INSET)
-    inset_m = detector.PART_INSET * geometry.PERSON_HEIGHT_M
-    assert geometry.ANKLE_HEIGHT_M == pytest.approx(inset_m) and geometry.HEAD_POINT_BELOW_TOP_M == pytest.approx(inset_m)
+    assert pytest.approx(boxes.PART_INSET) == geometry.PART_INSET_OF_HEIGHT
+    inset_m = boxes.PART_INSET * geometry.PERSON_HEIGHT_M
+    assert pytest.approx(inset_m) == geometry.ANKLE_HEIGHT_M and pytest.approx(inset_m) == geometry.HEAD_POINT_BELOW_TOP_M

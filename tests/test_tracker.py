@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from pedlog.tracking.tracker import Tracker, iou_matrix
+from pedlog.tracking.tracker import Tracker
 from pedlog.types import Detections
 
 FRAME_NS = 66_666_667  # 15 fps
@@ -21,12 +21,6 @@ def dets_for(boxes: list[list[float]], scores: list[float] | None = None) -> Det
 
 def box_at(x: float, y: float = 200.0, w: float = 40.0, h: float = 100.0) -> list[float]:
     return [x, y, x + w, y + h]
-
-
-def test_iou_matrix() -> None:
-    iou = iou_matrix(np.array([[0, 0, 10, 10], [20, 20, 30, 30]]), np.array([[5, 0, 15, 10]]))
-    assert iou.shape == (2, 1)
-    assert iou[0, 0] == 50 / 150 and iou[1, 0] == 0
 
 
 def test_ids_confirmation_and_every_detection_reported() -> None:

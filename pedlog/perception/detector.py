@@ -1,35 +1,7 @@
 """Find pedestrians and their head and feet in one RGB frame with pedlog's ONNX network; the only onnxruntime import.
 
-The model contract (for users who bring their own model)
---------------------------------------------------------
-A pedlog model is an ONNX file with
-
-- one input ``image``: float32 (N, 3, H, W), RGB, values 0..255, any H >= window_h and W >= window_w;
-- two outputs, for the window whose top-left corner is at (x, y) = (stride * j, stride * i) of the input:
-  ``score`` (N, 1, h, w), the probability that the window holds a pedestrian, and
-  ``parts`` (N, 6, h, w), the head, left foot and right foot (x, y) as fractions of the window's width and height;
-  pedlog's own network uses valid convolutions with a 71x39 receptive field, so h = floor((H - 71) / 8) + 1;
-- ``metadata_props``: ``pedlog.window_h`` (72), ``pedlog.window_w`` (40), ``pedlog.stride`` (8), ``pedlog.person_top``
-  (10) and ``pedlog.person_bottom`` (62), the rows of the top of the head and of the soles of the nominal pedestrian in
-  the window, ``pedlog.center_x`` (20), the column of the pedestrian's axis, ``pedlog.parts`` ("1": the parts output is
-  trained; "0": a detection-only model whose parts output is ignored and the nominal part positions are used) and
-  ``pedlog.name``, shown in output metadata (the file's stem when absent).
-
-A 72x40 window gives a 1x1 output, so the same model scores single windows (``Detector.score_windows``).
-
-Optional keys: ``pedlog.feet_order`` ("image": the left-foot output is the foot on the image's left; "anatomical":
-the person's own left foot) and, for a second-stage model, ``pedlog.role`` ("verifier") with
-``pedlog.proposal_threshold``, the first-stage score its training proposals were drawn at; and
-``pedlog.operating_threshold``, the score threshold chosen on the model's validation windows, used when no threshold
-is given (that of the verifier when there is one); ``pedlog.part_gain`` and ``pedlog.part_shift``, a calibration of
-the reported head and feet rows fitted on held-out frames (``pedlog.training.calibrate_parts``; the final stage's
-applies). Whatever a model's order, pedlog reports ``left_foot`` as the foot
-on the image's left.
-
-A verifier follows the same contract and the same window geometry as the first stage. It is not slid over the frame:
-it rescores only the windows the first stage proposes (score >= its proposal threshold), and its score and parts
-replace the first stage's. The shipped model comes with a shipped verifier (``pedlog-verifier.onnx``), a wider network
-that could not be evaluated densely within the speed budget but costs little on a few dozen proposals per frame.
+What a model must hold (inputs, outputs, metadata, verifiers) is the model contract in ``pedlog.perception.contract``;
+the box math (NMS, boxes from head and feet) is in ``pedlog.perception.boxes``.
 
 How a frame is searched
 -----------------------
@@ -61,7 +33,6 @@ import hashlib
 import os
 from collections.abc import Callable
 from dataclasses import dataclass, replace
-from importlib import resources
 from pathlib import Path
 
 import cv2
@@ -69,65 +40,20 @@ import numpy as np
 import onnxruntime as ort
 
 from pedlog.errors import ModelError
+from pedlog.perception.boxes import BOX_ASPECT, boxes_from_parts, calibrate_parts, fitted_boxes, image_order_feet, nms
+from pedlog.perception.contract import (
+    DEFAULT_MODEL_NAME,
+    DEFAULT_VERIFIER_NAME,
+    ModelContract,
+    default_model_path,
+    read_contract,
+)
 from pedlog.types import Detections
 
-DEFAULT_MODEL_NAME = "pedlog-mtnet.onnx"
-DEFAULT_VERIFIER_NAME = "pedlog-verifier.onnx"
-BOX_ASPECT = 0.41  # width / height of a pedestrian box, as in the Caltech protocol (Dollar et al.)
-# The nominal pedestrian's head point and ankles sit 3/52 of its height inside the box (rows 13 and 59 of 10..62).
-PART_INSET = 3.0 / 52.0
 # Box heights, relative to a detection's, that Detector.refine scores around it (the pyramid's step is 1.25).
 REFINE_SCALES = (0.85, 0.92, 1.0, 1.08, 1.17, 1.27)
-_REQUIRED_META = ("window_h", "window_w", "stride", "person_top", "person_bottom", "center_x")
 
 FeetRows = Callable[[float], tuple[float, float]]
-
-
-def default_model_path(name: str = DEFAULT_MODEL_NAME) -> Path:
-    """Return the path of a model shipped with pedlog (it may not exist in a source checkout without the model)."""
-    try:
-        return Path(str(resources.files("pedlog") / "models" / name))
-    except (ModuleNotFoundError, TypeError):  # unusual loaders: fall back to the source tree
-        return Path(__file__).resolve().parents[1] / "models" / name
-
-
-@dataclass(frozen=True)
-class ModelContract:
-    """The window geometry a model was trained with, read from its metadata."""
-
-    window_h: int
-    window_w: int
-    stride: int
-    person_top: float
-    person_bottom: float
-    center_x: float
-    parts: bool
-    name: str
-    feet_order: str = "anatomical"
-    proposal_threshold: float | None = None  # set for a second-stage (verifier) model
-    operating_threshold: float | None = None  # the score threshold recommended by the model's validation
-    # Calibration of the final head and feet rows, fitted on held-out frames (pedlog.training.calibrate_parts):
-    # y' = mid + part_shift * span + part_gain * (y - mid), mid and span those of the head and the feet mid-point.
-    part_gain: float = 1.0
-    part_shift: float = 0.0
-
-    @property
-    def geometry(self) -> tuple[float, ...]:
-        """The window geometry a first stage and its verifier must share."""
-        return (self.window_h, self.window_w, self.stride, self.person_top, self.person_bottom, self.center_x)
-
-    @property
-    def person_height(self) -> float:
-        """Height of the nominal pedestrian in the window (px)."""
-        return self.person_bottom - self.person_top
-
-    @property
-    def nominal_parts(self) -> np.ndarray:
-        """The nominal pedestrian's head, left and right foot (3, 2) in window px (head and ankles 3/52 inside)."""
-        inset = PART_INSET * self.person_height
-        head = (self.center_x, self.person_top + inset)
-        foot = (self.center_x, self.person_bottom - inset)
-        return np.array([head, foot, foot], np.float32)
 
 
 @dataclass
@@ -165,98 +91,6 @@ class Candidates:
         )
 
 
-def _meta_number(path: Path, meta: dict[str, str], key: str, lo: float, hi: float) -> float:
-    """Return the optional metadata number pedlog.KEY, refusing one that is not a number in [lo, hi]."""
-    raw = meta[f"pedlog.{key}"]
-    try:
-        value = float(raw)
-    except ValueError as err:
-        msg = f"{path}: metadata pedlog.{key}={raw!r} is not a number"
-        raise ModelError(msg) from err
-    if not lo <= value <= hi:
-        msg = f"{path}: metadata pedlog.{key}={raw!r} must lie in [{lo:g}, {hi:g}]"
-        raise ModelError(msg)
-    return value
-
-
-def _read_contract(path: Path, meta: dict[str, str]) -> ModelContract:
-    vals: dict[str, float] = {}
-    for key in _REQUIRED_META:
-        raw = meta.get(f"pedlog.{key}")
-        if raw is None:
-            msg = f"{path}: metadata key pedlog.{key} is missing; pedlog models carry the window geometry (see pedlog.perception.detector)"
-            raise ModelError(msg)
-        try:
-            vals[key] = float(raw)
-        except ValueError as err:
-            msg = f"{path}: metadata pedlog.{key}={raw!r} is not a number"
-            raise ModelError(msg) from err
-    c = ModelContract(
-        window_h=int(vals["window_h"]),
-        window_w=int(vals["window_w"]),
-        stride=int(vals["stride"]),
-        person_top=vals["person_top"],
-        person_bottom=vals["person_bottom"],
-        center_x=vals["center_x"],
-        parts=meta.get("pedlog.parts", "1").strip() != "0",
-        name=meta.get("pedlog.name", path.stem),
-        feet_order=meta.get("pedlog.feet_order", "anatomical").strip(),
-    )
-    if "pedlog.operating_threshold" in meta:
-        c = replace(c, operating_threshold=_meta_number(path, meta, "operating_threshold", 0.0, 1.0))
-    if "pedlog.part_gain" in meta:
-        c = replace(c, part_gain=_meta_number(path, meta, "part_gain", 0.5, 2.0))
-    if "pedlog.part_shift" in meta:
-        c = replace(c, part_shift=_meta_number(path, meta, "part_shift", -0.5, 0.5))
-    if meta.get("pedlog.role", "").strip() == "verifier":
-        raw = meta.get("pedlog.proposal_threshold", "")
-        try:
-            thr = float(raw)
-        except ValueError as err:
-            msg = f"{path}: a verifier needs metadata pedlog.proposal_threshold as a number, found {raw!r}"
-            raise ModelError(msg) from err
-        if not 0.0 <= thr < 1.0:
-            msg = f"{path}: metadata pedlog.proposal_threshold={raw!r} must lie in [0, 1)"
-            raise ModelError(msg)
-        c = replace(c, proposal_threshold=thr)
-    if not (c.window_h > 0 and c.window_w > 0 and c.stride > 0 and 0 <= c.person_top < c.person_bottom <= c.window_h):
-        msg = f"{path}: inconsistent window geometry in metadata ({c})"
-        raise ModelError(msg)
-    return c
-
-
-def nms(xyxy: np.ndarray, score: np.ndarray, iou: float, contained: float | None = None) -> np.ndarray:
-    """Return the indices kept by greedy non-maximum suppression, best score first: (n, 4), (n,) -> (k,).
-
-    A box is suppressed by a better-scoring kept box when their IoU exceeds `iou`, or, with `contained`, when more
-    than that fraction of the smaller of the two lies inside the other (the 'min' overlap of Dollar's ACF detector):
-    this removes detections of a person's torso or legs that sit inside the whole-person detection.
-    """
-    n = len(score)
-    if n == 0:
-        return np.zeros(0, np.int64)
-    b = np.asarray(xyxy, np.float64).reshape(-1, 4)
-    area = np.clip(b[:, 2] - b[:, 0], 0, None) * np.clip(b[:, 3] - b[:, 1], 0, None)
-    order = np.argsort(-np.asarray(score, np.float64), kind="stable")
-    keep: list[int] = []
-    # One vectorised pass per kept box: a frame keeps tens of boxes, so the loop is short.
-    while order.size:
-        i = order[0]
-        keep.append(int(i))
-        rest = order[1:]
-        w = np.clip(np.minimum(b[i, 2], b[rest, 2]) - np.maximum(b[i, 0], b[rest, 0]), 0, None)
-        h = np.clip(np.minimum(b[i, 3], b[rest, 3]) - np.maximum(b[i, 1], b[rest, 1]), 0, None)
-        inter = w * h
-        union = area[i] + area[rest] - inter
-        drop = inter > iou * np.where(union > 0, union, np.inf)
-        if contained is not None:
-            drop |= inter > contained * np.where(
-                np.minimum(area[i], area[rest]) > 0, np.minimum(area[i], area[rest]), np.inf
-            )
-        order = rest[~drop]
-    return np.array(keep, np.int64)
-
-
 def _cache_key(feet_rows: FeetRows, height: int, width: int) -> tuple[object, ...] | None:
     """Return a hashable key that identifies a ground-plane constraint, or None when it cannot be cached."""
     # The pipeline builds functools.partial(geometry.feet_rows, camera, mounting) per frame: equal partials of frozen
@@ -277,7 +111,7 @@ def _feet_limits(feet_rows: FeetRows, heights: np.ndarray) -> tuple[np.ndarray, 
     """Evaluate feet_rows at every height (k,): (lo (k,), hi (k,)); one call when it accepts an array."""
     try:
         res = feet_rows(heights)  # type: ignore[arg-type]
-    except Exception:  # noqa: BLE001 - a scalar-only callable: ask it one height at a time below
+    except Exception:  # any failure means a scalar-only callable: ask it one height at a time below
         res = None
     if res is not None and len(res) == 2:
         lo, hi = np.asarray(res[0], np.float64), np.asarray(res[1], np.float64)
@@ -285,24 +119,6 @@ def _feet_limits(feet_rows: FeetRows, heights: np.ndarray) -> tuple[np.ndarray, 
             return np.minimum(lo, hi), np.maximum(lo, hi)
     pairs = np.array([feet_rows(float(p)) for p in heights], np.float64).reshape(-1, 2)
     return pairs.min(axis=1), pairs.max(axis=1)
-
-
-def boxes_from_parts(parts: np.ndarray) -> np.ndarray:
-    """Return pedestrian boxes (n, 4) from head and feet (n, 3, 2): the head and ankles sit 3/46 of their span inside."""
-    head = parts[:, 0]
-    ankle = parts[:, 1:].mean(axis=1)
-    span = ankle[:, 1] - head[:, 1]
-    top = head[:, 1] - 3.0 / 46.0 * span
-    bottom = ankle[:, 1] + 3.0 / 46.0 * span
-    cx = (head[:, 0] + ankle[:, 0]) / 2
-    half = BOX_ASPECT * (bottom - top) / 2
-    return np.stack([cx - half, top, cx + half, bottom], axis=1)
-
-
-def _fitted_boxes(parts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Return the boxes of new head and feet (n, 3, 2), and which of them are usable (finite, head above the feet)."""
-    fitted = boxes_from_parts(parts)
-    return fitted, np.isfinite(fitted).all(axis=1) & (fitted[:, 3] > fitted[:, 1])
 
 
 def _odds_weights(score: np.ndarray) -> np.ndarray:
@@ -314,22 +130,6 @@ def _odds_weights(score: np.ndarray) -> np.ndarray:
     logit = np.log(s) - np.log1p(-s)
     w = np.exp(logit - logit.max(axis=1, keepdims=True))
     return w / w.sum(axis=1, keepdims=True)
-
-
-def calibrate_parts(parts: np.ndarray, gain: float, shift: float) -> np.ndarray:
-    """Return head and feet (n, 3, 2) with their rows stretched by `gain` about their middle and moved by `shift` spans.
-
-    The middle and the span are those of the head and the feet's mid-point; columns are kept.
-    """
-    if gain == 1.0 and shift == 0.0:
-        return parts
-    out = np.array(parts, np.float32)
-    head_y = out[:, 0, 1]
-    feet_y = out[:, 1:, 1].mean(axis=1)
-    mid = (head_y + feet_y) / 2
-    span = feet_y - head_y
-    out[:, :, 1] = mid[:, None] + shift * span[:, None] + gain * (out[:, :, 1] - mid[:, None])
-    return out
 
 
 def _octave(octaves: list[np.ndarray], k: int) -> np.ndarray:
@@ -357,16 +157,8 @@ def _crop_windows(band: np.ndarray, ys: np.ndarray, xs: np.ndarray, wh: int, ww:
     return np.ascontiguousarray(view[ys, xs])
 
 
-def image_order_feet(parts: np.ndarray) -> np.ndarray:
-    """Return parts (n, 3, 2) with the left foot being the one further left in the image (a copy)."""
-    out = np.array(parts, copy=True)
-    swap = out[:, 1, 0] > out[:, 2, 0]
-    out[swap, 1], out[swap, 2] = parts[swap, 2], parts[swap, 1]
-    return out
-
-
 class Detector:
-    """A pedestrian detector over pedlog's ONNX network (see the module docstring for the model contract)."""
+    """A pedestrian detector over pedlog's ONNX network (see pedlog.perception.contract for the model contract)."""
 
     def __init__(
         self,
@@ -409,7 +201,7 @@ class Detector:
         self.part_calibration = bool(part_calibration)
         self.refine_flip = bool(refine_flip)
         self._session = self._open(self.path, threads)
-        self._contract = _read_contract(self.path, self._session.get_modelmeta().custom_metadata_map)
+        self._contract = read_contract(self.path, self._session.get_modelmeta().custom_metadata_map)
         self._check_shapes()
         self._sha256: str | None = None
         self._band_cache: dict[tuple[object, ...], list[Level]] = {}
@@ -713,7 +505,7 @@ class Detector:
         final = self.final_contract
         if self.part_calibration and (final.part_gain != 1.0 or final.part_shift != 0.0):
             parts = calibrate_parts(parts, final.part_gain, final.part_shift)
-            fitted, ok = _fitted_boxes(parts)
+            fitted, ok = fitted_boxes(parts)
             xyxy = np.where(ok[:, None], fitted, xyxy).astype(np.float32)
         return Detections(xyxy, score, image_order_feet(parts))
 
@@ -777,7 +569,7 @@ class Detector:
                 img_parts = np.concatenate([img_parts, f_img.reshape(n, 2 * k, 3, 2)], axis=1)
             weights = _odds_weights(score)
             new = np.einsum("nw,nwpc->npc", weights, img_parts).astype(np.float32)
-            fitted, ok = _fitted_boxes(new)
+            fitted, ok = fitted_boxes(new)
             parts[ok], xyxy[ok] = new[ok], fitted[ok]
         return xyxy, parts
 

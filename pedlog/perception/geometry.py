@@ -25,7 +25,7 @@ from pedlog.types import CameraModel, Detections, Mounting, Transform
 PERSON_HEIGHT_M = 1.70
 PERSON_HEIGHT_SIGMA_M = 0.10
 # Where the detector's points sit on the body: its training targets put the head point and the feet 3/52 of the
-# person's height inside the top of the head and the soles (pedlog.perception.detector.PART_INSET; the part calibration fits
+# person's height inside the top of the head and the soles (pedlog.perception.boxes.PART_INSET; the part calibration fits
 # the reported points to that), which for the prior's 1.70 m is 0.098 m. An anatomical ankle (about 0.08 m up) would
 # make the ground range of a detection about 1% long, and the height prior's span 1% long too.
 PART_INSET_OF_HEIGHT = 3.0 / 52.0

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
+from pedlog.perception.boxes import iou_matrix
 from pedlog.types import Detections
 
 _NO_MATCH = 1e6  # cost of a pair that fails the gates; never chosen as a match
@@ -32,20 +33,6 @@ class _Track:
         """Return the box (4,) expected at t_ns under constant velocity (dt capped so long gaps do not fly off)."""
         dt = min(max((t_ns - self.last_seen_ns) * 1e-9, 0.0), max_dt_s)
         return self.box + self.velocity * dt
-
-
-def iou_matrix(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Return the IoU (n, m) of boxes a (n, 4) and b (m, 4), xyxy."""
-    a = np.asarray(a, dtype=np.float64).reshape(-1, 4)
-    b = np.asarray(b, dtype=np.float64).reshape(-1, 4)
-    ix = np.clip(np.minimum(a[:, None, 2], b[None, :, 2]) - np.maximum(a[:, None, 0], b[None, :, 0]), 0, None)
-    iy = np.clip(np.minimum(a[:, None, 3], b[None, :, 3]) - np.maximum(a[:, None, 1], b[None, :, 1]), 0, None)
-    inter = ix * iy
-    area_a = (a[:, 2] - a[:, 0]) * (a[:, 3] - a[:, 1])
-    area_b = (b[:, 2] - b[:, 0]) * (b[:, 3] - b[:, 1])
-    union = area_a[:, None] + area_b[None, :] - inter
-    with np.errstate(divide="ignore", invalid="ignore"):
-        return np.where(union > 0, inter / union, 0.0)
 
 
 class Tracker:

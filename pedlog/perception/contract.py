@@ -1,0 +1,161 @@
+"""The model contract: what an ONNX file must hold to be a pedlog model, read and checked from its metadata.
+
+The model contract (for users who bring their own model)
+--------------------------------------------------------
+A pedlog model is an ONNX file with
+
+- one input ``image``: float32 (N, 3, H, W), RGB, values 0..255, any H >= window_h and W >= window_w;
+- two outputs, for the window whose top-left corner is at (x, y) = (stride * j, stride * i) of the input:
+  ``score`` (N, 1, h, w), the probability that the window holds a pedestrian, and
+  ``parts`` (N, 6, h, w), the head, left foot and right foot (x, y) as fractions of the window's width and height;
+  pedlog's own network uses valid convolutions with a 71x39 receptive field, so h = floor((H - 71) / 8) + 1;
+- ``metadata_props``: ``pedlog.window_h`` (72), ``pedlog.window_w`` (40), ``pedlog.stride`` (8), ``pedlog.person_top``
+  (10) and ``pedlog.person_bottom`` (62), the rows of the top of the head and of the soles of the nominal pedestrian in
+  the window, ``pedlog.center_x`` (20), the column of the pedestrian's axis, ``pedlog.parts`` ("1": the parts output is
+  trained; "0": a detection-only model whose parts output is ignored and the nominal part positions are used) and
+  ``pedlog.name``, shown in output metadata (the file's stem when absent).
+
+A 72x40 window gives a 1x1 output, so the same model scores single windows (``Detector.score_windows``).
+
+Optional keys: ``pedlog.feet_order`` ("image": the left-foot output is the foot on the image's left; "anatomical":
+the person's own left foot) and, for a second-stage model, ``pedlog.role`` ("verifier") with
+``pedlog.proposal_threshold``, the first-stage score its training proposals were drawn at; and
+``pedlog.operating_threshold``, the score threshold chosen on the model's validation windows, used when no threshold
+is given (that of the verifier when there is one); ``pedlog.part_gain`` and ``pedlog.part_shift``, a calibration of
+the reported head and feet rows fitted on held-out frames (``pedlog.training.calibrate_parts``; the final stage's
+applies). Whatever a model's order, pedlog reports ``left_foot`` as the foot
+on the image's left.
+
+A verifier follows the same contract and the same window geometry as the first stage. It is not slid over the frame:
+it rescores only the windows the first stage proposes (score >= its proposal threshold), and its score and parts
+replace the first stage's. The shipped model comes with a shipped verifier (``pedlog-verifier.onnx``), a wider network
+that could not be evaluated densely within the speed budget but costs little on a few dozen proposals per frame.
+
+How the detector searches a frame with such a model is told in ``pedlog.perception.detector``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+
+from pedlog.errors import ModelError
+from pedlog.perception.boxes import PART_INSET
+
+DEFAULT_MODEL_NAME = "pedlog-mtnet.onnx"
+DEFAULT_VERIFIER_NAME = "pedlog-verifier.onnx"
+REQUIRED_META = ("window_h", "window_w", "stride", "person_top", "person_bottom", "center_x")
+
+
+def default_model_path(name: str = DEFAULT_MODEL_NAME) -> Path:
+    """Return the path of a model shipped with pedlog (it may not exist in a source checkout without the model)."""
+    try:
+        return Path(str(resources.files("pedlog") / "models" / name))
+    except (ModuleNotFoundError, TypeError):  # unusual loaders: fall back to the source tree
+        return Path(__file__).resolve().parents[1] / "models" / name
+
+
+@dataclass(frozen=True)
+class ModelContract:
+    """The window geometry a model was trained with, read from its metadata."""
+
+    window_h: int
+    window_w: int
+    stride: int
+    person_top: float
+    person_bottom: float
+    center_x: float
+    parts: bool
+    name: str
+    feet_order: str = "anatomical"
+    proposal_threshold: float | None = None  # set for a second-stage (verifier) model
+    operating_threshold: float | None = None  # the score threshold recommended by the model's validation
+    # Calibration of the final head and feet rows, fitted on held-out frames (pedlog.training.calibrate_parts):
+    # y' = mid + part_shift * span + part_gain * (y - mid), mid and span those of the head and the feet mid-point.
+    part_gain: float = 1.0
+    part_shift: float = 0.0
+
+    @property
+    def geometry(self) -> tuple[float, ...]:
+        """The window geometry a first stage and its verifier must share."""
+        return (self.window_h, self.window_w, self.stride, self.person_top, self.person_bottom, self.center_x)
+
+    @property
+    def person_height(self) -> float:
+        """Height of the nominal pedestrian in the window (px)."""
+        return self.person_bottom - self.person_top
+
+    @property
+    def nominal_parts(self) -> np.ndarray:
+        """The nominal pedestrian's head, left and right foot (3, 2) in window px (head and ankles 3/52 inside)."""
+        inset = PART_INSET * self.person_height
+        head = (self.center_x, self.person_top + inset)
+        foot = (self.center_x, self.person_bottom - inset)
+        return np.array([head, foot, foot], np.float32)
+
+
+def _meta_number(path: Path, meta: dict[str, str], key: str, lo: float, hi: float) -> float:
+    """Return the optional metadata number pedlog.KEY, refusing one that is not a number in [lo, hi]."""
+    raw = meta[f"pedlog.{key}"]
+    try:
+        value = float(raw)
+    except ValueError as err:
+        msg = f"{path}: metadata pedlog.{key}={raw!r} is not a number"
+        raise ModelError(msg) from err
+    if not lo <= value <= hi:
+        msg = f"{path}: metadata pedlog.{key}={raw!r} must lie in [{lo:g}, {hi:g}]"
+        raise ModelError(msg)
+    return value
+
+
+def read_contract(path: Path, meta: dict[str, str]) -> ModelContract:
+    """Return the contract in a model's metadata map (path only names the model in errors); raise ModelError if bad."""
+    vals: dict[str, float] = {}
+    for key in REQUIRED_META:
+        raw = meta.get(f"pedlog.{key}")
+        if raw is None:
+            msg = (
+                f"{path}: metadata key pedlog.{key} is missing; "
+                "pedlog models carry the window geometry (see pedlog.perception.contract)"
+            )
+            raise ModelError(msg)
+        try:
+            vals[key] = float(raw)
+        except ValueError as err:
+            msg = f"{path}: metadata pedlog.{key}={raw!r} is not a number"
+            raise ModelError(msg) from err
+    c = ModelContract(
+        window_h=int(vals["window_h"]),
+        window_w=int(vals["window_w"]),
+        stride=int(vals["stride"]),
+        person_top=vals["person_top"],
+        person_bottom=vals["person_bottom"],
+        center_x=vals["center_x"],
+        parts=meta.get("pedlog.parts", "1").strip() != "0",
+        name=meta.get("pedlog.name", path.stem),
+        feet_order=meta.get("pedlog.feet_order", "anatomical").strip(),
+    )
+    if "pedlog.operating_threshold" in meta:
+        c = replace(c, operating_threshold=_meta_number(path, meta, "operating_threshold", 0.0, 1.0))
+    if "pedlog.part_gain" in meta:
+        c = replace(c, part_gain=_meta_number(path, meta, "part_gain", 0.5, 2.0))
+    if "pedlog.part_shift" in meta:
+        c = replace(c, part_shift=_meta_number(path, meta, "part_shift", -0.5, 0.5))
+    if meta.get("pedlog.role", "").strip() == "verifier":
+        raw = meta.get("pedlog.proposal_threshold", "")
+        try:
+            thr = float(raw)
+        except ValueError as err:
+            msg = f"{path}: a verifier needs metadata pedlog.proposal_threshold as a number, found {raw!r}"
+            raise ModelError(msg) from err
+        if not 0.0 <= thr < 1.0:
+            msg = f"{path}: metadata pedlog.proposal_threshold={raw!r} must lie in [0, 1)"
+            raise ModelError(msg)
+        c = replace(c, proposal_threshold=thr)
+    if not (c.window_h > 0 and c.window_w > 0 and c.stride > 0 and 0 <= c.person_top < c.person_bottom <= c.window_h):
+        msg = f"{path}: inconsistent window geometry in metadata ({c})"
+        raise ModelError(msg)
+    return c
