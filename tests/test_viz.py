@@ -2,73 +2,15 @@
 
 from __future__ import annotations
 
-import re
-import shutil
 import socket
-import subprocess
-import sys
 import urllib.request
 from pathlib import Path
 
-import cv2
-import numpy as np
 import pytest
+from rrd_helpers import TOPIC, chunks, frames, rerun_cli, run_cli
 
 from pedlog.errors import OutputError, UsageError
-from pedlog.types import Detections, Frame
 from pedlog.review.viz import RerunSink, _entity
-
-T0 = 1_700_000_000_000_000_000
-TOPIC = "/cam/front/image/compressed"
-
-
-def rerun_cli() -> str:
-    """Return the rerun binary installed beside this interpreter (or on PATH)."""
-    beside = Path(sys.executable).parent / "rerun"
-    found = str(beside) if beside.exists() else shutil.which("rerun")
-    if found is None:
-        pytest.skip("the rerun CLI (shipped with rerun-sdk) is not installed")
-    return found
-
-
-def run_cli(*args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([rerun_cli(), *args], capture_output=True, text=True, timeout=60, check=False)
-
-
-def frames(n: int, *, jpeg: bool) -> list[tuple[Frame, Detections]]:
-    """Return n small frames with 0..2 tracked pedestrians (track 3 unconfirmed at first, one untracked)."""
-    img = np.full((48, 64, 3), 90, np.uint8)
-    data = cv2.imencode(".jpg", img)[1].tobytes() if jpeg else None
-    out = []
-    for k in range(n):
-        t = T0 + k * 33_000_000
-        fr = Frame(
-            TOPIC, img, t, t, t - 1000, frame_id="cam", encoding="jpeg" if jpeg else "rgb8", compressed=data, index=k
-        )
-        m = k % 3  # 0, 1, 2 pedestrians: an empty frame has to clear the previous boxes
-        d = Detections(
-            np.tile([[10.0, 5.0, 20.0, 40.0]], (m, 1)) + np.arange(m)[:, None] * 25,
-            np.full(m, 0.9),
-            np.tile([[[15.0, 6.0], [12.0, 39.0], [18.0, 39.0]]], (m, 1, 1)) + np.arange(m)[:, None, None] * 25,
-            track_id=np.array([3, -1][:m], np.int64),
-            confirmed=np.array([k > 1, False][:m]),
-            range_m=np.full(m, 12.0 - k),
-            range_sigma_m=np.full(m, 0.5),
-            track_range_m=np.full(m, 12.0 - k),
-            track_range_sigma_m=np.full(m, 0.4),
-            range_rate_mps=np.full(m, -1.0),
-            ttc_s=np.full(m, np.nan) if k < 3 else np.full(m, 4.0),
-        )
-        out.append((fr, d))
-    return out
-
-
-def chunks(rrd: Path) -> list[tuple[int, str, str]]:
-    """Return (rows, entity, data columns) of each chunk `rerun rrd print` lists."""
-    res = run_cli("rrd", "print", str(rrd))
-    assert res.returncode == 0, res.stderr
-    pattern = re.compile(r"with (\d+) rows .* - (/\S+) - data columns: \[(.*)\]")
-    return [(int(m[1]), m[2], m[3]) for m in pattern.finditer(res.stdout + res.stderr)]
 
 
 def test_saved_rrd_verifies_and_holds_the_entities(tmp_path: Path) -> None:
@@ -145,7 +87,7 @@ def test_serve_web_binds_localhost_and_stops_on_close() -> None:
             RerunSink(serve_web=True, grpc_port=grpc_port, web_port=free_port())
     finally:
         sink.close()
-    with pytest.raises(OSError):
+    with pytest.raises(ConnectionRefusedError):  # the gRPC server is gone, not just busy
         socket.create_connection(("127.0.0.1", grpc_port), timeout=0.5).close()
 
 

@@ -8,12 +8,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from rrd_helpers import chunks, frames, run_cli
 
 from pedlog.errors import OutputError, UsageError
 from pedlog.io.sink import temp_path_for
 from pedlog.review.viz import RerunSink
 from pedlog.review.viz_process import RerunProcess, decode, encode
-from tests.test_viz import chunks, frames, run_cli
 
 
 def test_child_writes_the_recording_the_sink_writes_in_process(tmp_path: Path) -> None:
@@ -52,10 +52,15 @@ def test_raw_images_cross_the_pipe(tmp_path: Path) -> None:
 
 def test_abort_leaves_no_recording(tmp_path: Path) -> None:
     rrd = tmp_path / "gone.rrd"
-    with pytest.raises(KeyboardInterrupt), RerunProcess(save=rrd) as proc:
-        for fr, d in frames(3, jpeg=True):
-            proc.log_frame(fr, d, fr.log_time)
-        raise KeyboardInterrupt
+
+    def interrupted_run() -> None:
+        with RerunProcess(save=rrd) as proc:
+            for fr, d in frames(3, jpeg=True):
+                proc.log_frame(fr, d, fr.log_time)
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        interrupted_run()
     assert list(tmp_path.iterdir()) == []
 
 
@@ -74,9 +79,9 @@ def test_an_error_in_the_child_is_raised_in_the_parent_as_one_line(tmp_path: Pat
     proc = RerunProcess(connect="not-a-url")
     with pytest.raises(UsageError, match="cannot connect to rerun at 'not-a-url'"):
         proc.web_url  # noqa: B018 - waits for the child's answer
-    with pytest.raises(UsageError, match="cannot connect to rerun"):
-        for fr, d in frames(2, jpeg=True):
-            proc.log_frame(fr, d, fr.log_time)
+    fr, d = frames(1, jpeg=True)[0]
+    with pytest.raises(UsageError, match="cannot connect to rerun"):  # and again on the next frame logged
+        proc.log_frame(fr, d, fr.log_time)
     proc.abort()
 
 
