@@ -1,4 +1,4 @@
-"""Tests of pedlog.perception.geometry: undistortion, ground and height ranges, feet rows, mounting from tf and camera files."""
+"""Tests of pedlog.perception.geometry and .mounting: undistortion, ground and height ranges, feet rows, tf and camera files."""
 
 from __future__ import annotations
 
@@ -21,11 +21,9 @@ from pedlog.perception.geometry import (
     estimate_range,
     feet_rows,
     level_from_camera,
-    load_camera_file,
-    mounting_from_transforms,
-    resolve_mounting,
     undistort_points,
 )
+from pedlog.perception.mounting import load_camera_file, mounting_from_transforms, resolve_mounting
 from pedlog.types import CameraModel, Detections, Mounting, Transform
 
 CAM = CameraModel(width=1242, height=375, fx=707.0, fy=707.0, cx=604.0, cy=180.5, source="test")
