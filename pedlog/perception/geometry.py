@@ -172,6 +172,141 @@ def fuse_estimates(
     return (r_a * w_a + r_b * w_b) / (w_a + w_b), 1.0 / (w_a + w_b)
 
 
+def _check_calibration(camera: CameraModel, mounting: Mounting) -> None:
+    """Raise CalibrationError for intrinsics that cannot be used or a mounting height that is not positive."""
+    problem = camera.problem()
+    if problem:
+        msg = f"camera {camera.source or camera.frame_id or '?'}: {problem}"
+        raise CalibrationError(msg)
+    if not math.isfinite(mounting.height_m) or mounting.height_m <= 0:
+        msg = f"mounting {mounting.source or '?'}: height {mounting.height_m:g} m must be positive; give {HEIGHT_FLAG}"
+        raise CalibrationError(msg)
+
+
+def _no_ranges(dets: Detections) -> Detections:
+    """Return empty detections (0,) with every field and extra array of estimate_range, empty."""
+    z = np.zeros(0)
+    extra = {**dets.extra, "range_ground_m": z, "range_height_m": z, "range_source": np.zeros(0, np.int8)}
+    extra.update(lateral_sigma_m=z, range_ground_sigma_m=z, range_height_noise_sigma_m=z)
+    return dets.with_fields(range_m=z, range_sigma_m=z, position_m=np.zeros((0, 2)), extra=extra)
+
+
+def _part_rays(dets: Detections, camera: CameraModel, rot: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Undistort each foot mid-point and head point: normalised feet (n, 2), foot and head rays (n, 3) in level."""
+    n = len(dets)
+    feet_px = dets.feet.astype(np.float64)
+    head_px = dets.head.astype(np.float64)
+    uv = undistort_points(np.concatenate([feet_px, head_px]), camera)
+    uv_f, uv_h = uv[:n], uv[n:]
+    d_f = np.column_stack([uv_f, np.ones(n)]) @ rot.T
+    d_h = np.column_stack([uv_h, np.ones(n)]) @ rot.T
+    return uv_f, d_f, d_h
+
+
+def _part_sigma(dets: Detections, camera: CameraModel) -> tuple[np.ndarray, np.ndarray]:
+    """Return a part point's error (n,) across and down the image in normalised units: a floor plus a share of box height."""
+    box_h = np.abs(dets.xyxy[:, 3] - dets.xyxy[:, 1]).astype(np.float64)
+    sigma_px = PIXEL_SIGMA_PX + PIXEL_SIGMA_BOX_FRACTION * box_h
+    return sigma_px / camera.fx, sigma_px / camera.fy
+
+
+def _ground_range(
+    uv_f: np.ndarray,
+    d_f: np.ndarray,
+    mounting: Mounting,
+    foot_height_m: float,
+    sigma_u: np.ndarray,
+    sigma_v: np.ndarray,
+    max_range_m: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Range along the foot rays d_f (n, 3) to the feet's plane: range, variance and where it holds, (n,) each.
+
+    r = drop * rho / d_y; its variance sums the row, column, pitch and height errors, each through dr/ds.
+    """
+    n = len(d_f)
+    rot = level_from_camera(mounting)
+    rho_f = np.hypot(d_f[:, 0], d_f[:, 2])
+    drop = mounting.height_m - foot_height_m
+    with np.errstate(divide="ignore", invalid="ignore"):
+        below = d_f[:, 1] > 1e-9
+        r_g = np.where(below, drop * rho_f / d_f[:, 1], np.nan)
+        dr_dv = _range_derivative(d_f, np.broadcast_to(rot[:, 1], (n, 3)), drop)
+        dr_du = _range_derivative(d_f, np.broadcast_to(rot[:, 0], (n, 3)), drop)
+        e_pitch = np.column_stack([uv_f, np.ones(n)]) @ _dlevel_dpitch(mounting).T
+        dr_dth = _range_derivative(d_f, e_pitch, drop)  # ~ -(r^2 + h^2) / h for a level camera
+        dr_dh = r_g / drop
+        var_g = (
+            (dr_dv * sigma_v) ** 2
+            + (dr_du * sigma_u) ** 2
+            + (dr_dth * mounting.pitch_sigma_rad) ** 2
+            + (dr_dh * mounting.height_sigma_m) ** 2
+        )
+    ok = below & np.isfinite(r_g) & (r_g > 0) & (r_g <= max_range_m) & np.isfinite(var_g)
+    return r_g, var_g, ok
+
+
+def _feet_cut(dets: Detections, img_h: float, edge_margin_px: float) -> np.ndarray:
+    """Return which detections (n,) have a foot or the box bottom within edge_margin_px of the image's bottom edge."""
+    return (np.nanmax(dets.parts[:, 1:, 1], axis=1) >= img_h - edge_margin_px) | (
+        dets.xyxy[:, 3] >= img_h - edge_margin_px
+    )
+
+
+def _height_range(
+    d_f: np.ndarray, d_h: np.ndarray, sigma_v: np.ndarray, span: float, span_sigma: float, max_range_m: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Range from the angle foot and head rays (n, 3) subtend on a person span m tall: range, variance, its pixel part, ok.
+
+    A vertical segment of span S at horizontal distance D subtends tan(a_f) - tan(a_h) = S / D, a = depression angle
+    of each ray (tan a = d_y / rho); for a level camera D = f S / (y_foot - y_head). span_sigma is the prior's error.
+    """
+    rho_f = np.hypot(d_f[:, 0], d_f[:, 2])
+    rho_h = np.hypot(d_h[:, 0], d_h[:, 2])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        dtan = d_f[:, 1] / rho_f - d_h[:, 1] / rho_h
+        r_hgt = span / dtan
+        # dD/D = dS/S (the person's height) and dD = D^2/S * d(dtan), d(dtan) ~ sqrt(2) sigma_v (two points)
+        var_noise = (r_hgt**2 / span) ** 2 * 2 * sigma_v**2  # the pixels' part, without the prior's
+        var_hgt = (r_hgt * span_sigma / span) ** 2 + var_noise
+    ok = np.isfinite(r_hgt) & (dtan > 0) & (r_hgt > 0) & (r_hgt <= max_range_m) & np.isfinite(var_hgt)
+    return r_hgt, var_hgt, var_noise, ok
+
+
+def _choose_or_fuse(
+    ground: tuple[np.ndarray, np.ndarray, np.ndarray],
+    height: tuple[np.ndarray, np.ndarray, np.ndarray],
+    feet_cut: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Pick or fuse the (range, variance, ok) (n,) of the two estimates: range, variance and range_source, (n,) each.
+
+    The height estimate alone where the feet are cut off or the ground ray fails, the ground one alone where the
+    height one fails, else both by inverse variance: r = (r_g / s_g^2 + r_h / s_h^2) / (1 / s_g^2 + 1 / s_h^2).
+    """
+    (r_g, var_g, ground_ok), (r_hgt, var_hgt, height_ok) = ground, height
+    n = len(feet_cut)
+    use_g = ground_ok & ~(feet_cut & height_ok)
+    use_h = height_ok & (feet_cut | ~ground_ok)
+    fuse = ground_ok & height_ok & ~feet_cut
+    rng = np.full(n, np.nan)
+    var = np.full(n, np.nan)
+    src = np.zeros(n, np.int8)
+    only_g = use_g & ~fuse
+    rng[only_g], var[only_g], src[only_g] = r_g[only_g], var_g[only_g], SOURCE_GROUND
+    only_h = use_h & ~fuse
+    rng[only_h], var[only_h], src[only_h] = r_hgt[only_h], var_hgt[only_h], SOURCE_HEIGHT
+    rng[fuse], var[fuse] = fuse_estimates(r_g[fuse], var_g[fuse], r_hgt[fuse], var_hgt[fuse])
+    src[fuse] = SOURCE_FUSED
+    return rng, var, src
+
+
+def _positions(d_f: np.ndarray, d_h: np.ndarray, feet_cut: np.ndarray, rng: np.ndarray) -> np.ndarray:
+    """Return (lateral x, forward z) m (n, 2) at range rng (n,) along the foot ray's bearing (the head's if feet cut)."""
+    rho_f = np.hypot(d_f[:, 0], d_f[:, 2])
+    rho_h = np.hypot(d_h[:, 0], d_h[:, 2])
+    bearing = np.where(feet_cut[:, None], d_h[:, [0, 2]] / rho_h[:, None], d_f[:, [0, 2]] / rho_f[:, None])
+    return bearing * rng[:, None]
+
+
 def estimate_range(
     dets: Detections,
     camera: CameraModel,
@@ -195,87 +330,22 @@ def estimate_range(
     range_ground_m, range_height_m, range_source (0 none, 1 ground, 2 height, 3 fused), lateral_sigma_m,
     range_ground_sigma_m, range_height_noise_sigma_m (the height estimate's error less the prior's).
     """
-    n = len(dets)
-    problem = camera.problem()
-    if problem:
-        msg = f"camera {camera.source or camera.frame_id or '?'}: {problem}"
-        raise CalibrationError(msg)
-    if not math.isfinite(mounting.height_m) or mounting.height_m <= 0:
-        msg = f"mounting {mounting.source or '?'}: height {mounting.height_m:g} m must be positive; give {HEIGHT_FLAG}"
-        raise CalibrationError(msg)
-    if n == 0:
-        z = np.zeros(0)
-        extra = {**dets.extra, "range_ground_m": z, "range_height_m": z, "range_source": np.zeros(0, np.int8)}
-        extra.update(lateral_sigma_m=z, range_ground_sigma_m=z, range_height_noise_sigma_m=z)
-        return dets.with_fields(range_m=z, range_sigma_m=z, position_m=np.zeros((0, 2)), extra=extra)
+    _check_calibration(camera, mounting)
+    if len(dets) == 0:
+        return _no_ranges(dets)
     img_h = float(image_size[1] if image_size is not None else camera.height)
-
-    # 1. Undistort the foot mid-point and the head point; rays in the level frame.
-    feet_px = dets.feet.astype(np.float64)
-    head_px = dets.head.astype(np.float64)
-    uv = undistort_points(np.concatenate([feet_px, head_px]), camera)
-    uv_f, uv_h = uv[:n], uv[n:]
-    rot = level_from_camera(mounting)
-    d_f = np.column_stack([uv_f, np.ones(n)]) @ rot.T  # (n, 3) foot rays
-    d_h = np.column_stack([uv_h, np.ones(n)]) @ rot.T  # (n, 3) head rays
-    rho_f = np.hypot(d_f[:, 0], d_f[:, 2])
-    rho_h = np.hypot(d_h[:, 0], d_h[:, 2])
-
-    # 2. Pixel error of a part point: a floor plus a share of the box height; in normalised units.
-    box_h = np.abs(dets.xyxy[:, 3] - dets.xyxy[:, 1]).astype(np.float64)
-    sigma_px = PIXEL_SIGMA_PX + PIXEL_SIGMA_BOX_FRACTION * box_h
-    sigma_v = sigma_px / camera.fy
-    sigma_u = sigma_px / camera.fx
-
-    # 3. Ground estimate: r = drop * rho / d_y; variance from the row, column, pitch and height errors.
-    drop = mounting.height_m - foot_height_m
-    with np.errstate(divide="ignore", invalid="ignore"):
-        below = d_f[:, 1] > 1e-9
-        r_g = np.where(below, drop * rho_f / d_f[:, 1], np.nan)
-        dr_dv = _range_derivative(d_f, np.broadcast_to(rot[:, 1], (n, 3)), drop)
-        dr_du = _range_derivative(d_f, np.broadcast_to(rot[:, 0], (n, 3)), drop)
-        e_pitch = np.column_stack([uv_f, np.ones(n)]) @ _dlevel_dpitch(mounting).T
-        dr_dth = _range_derivative(d_f, e_pitch, drop)  # ~ -(r^2 + h^2) / h for a level camera
-        dr_dh = r_g / drop
-        var_g = (
-            (dr_dv * sigma_v) ** 2
-            + (dr_du * sigma_u) ** 2
-            + (dr_dth * mounting.pitch_sigma_rad) ** 2
-            + (dr_dh * mounting.height_sigma_m) ** 2
-        )
-    ground_ok = below & np.isfinite(r_g) & (r_g > 0) & (r_g <= max_range_m) & np.isfinite(var_g)
-    feet_cut = (np.nanmax(dets.parts[:, 1:, 1], axis=1) >= img_h - edge_margin_px) | (
-        dets.xyxy[:, 3] >= img_h - edge_margin_px
-    )
-
-    # 4. Height estimate: a vertical segment of span S at horizontal distance D subtends tan(a_f) - tan(a_h) = S / D,
-    #    a = depression angle of each ray (tan a = d_y / rho); for a level camera D = f S / (y_foot - y_head).
+    # 1. Rays through the foot mid-point and the head point, in the level frame; 2. a part point's error.
+    uv_f, d_f, d_h = _part_rays(dets, camera, level_from_camera(mounting))
+    sigma_u, sigma_v = _part_sigma(dets, camera)
+    # 3. The ground estimate, and where the feet are cut off by the bottom edge.
+    r_g, var_g, ground_ok = _ground_range(uv_f, d_f, mounting, foot_height_m, sigma_u, sigma_v, max_range_m)
+    feet_cut = _feet_cut(dets, img_h, edge_margin_px)
+    # 4. The height estimate over the head-point-to-foot-point span of the prior's person.
     span = person_height_m - head_offset_m - foot_height_m
-    with np.errstate(divide="ignore", invalid="ignore"):
-        dtan = d_f[:, 1] / rho_f - d_h[:, 1] / rho_h
-        r_hgt = span / dtan
-        # dD/D = dS/S (the person's height) and dD = D^2/S * d(dtan), d(dtan) ~ sqrt(2) sigma_v (two points)
-        var_hgt_noise = (r_hgt**2 / span) ** 2 * 2 * sigma_v**2  # the pixels' part, without the prior's
-        var_hgt = (r_hgt * person_height_sigma_m / span) ** 2 + var_hgt_noise
-    height_ok = np.isfinite(r_hgt) & (dtan > 0) & (r_hgt > 0) & (r_hgt <= max_range_m) & np.isfinite(var_hgt)
-
-    # 5. Choose or fuse: inverse variance, r = (r_g / s_g^2 + r_h / s_h^2) / (1 / s_g^2 + 1 / s_h^2).
-    use_g = ground_ok & ~(feet_cut & height_ok)
-    use_h = height_ok & (feet_cut | ~ground_ok)
-    fuse = ground_ok & height_ok & ~feet_cut
-    rng = np.full(n, np.nan)
-    var = np.full(n, np.nan)
-    src = np.zeros(n, np.int8)
-    only_g = use_g & ~fuse
-    rng[only_g], var[only_g], src[only_g] = r_g[only_g], var_g[only_g], SOURCE_GROUND
-    only_h = use_h & ~fuse
-    rng[only_h], var[only_h], src[only_h] = r_hgt[only_h], var_hgt[only_h], SOURCE_HEIGHT
-    rng[fuse], var[fuse] = fuse_estimates(r_g[fuse], var_g[fuse], r_hgt[fuse], var_hgt[fuse])
-    src[fuse] = SOURCE_FUSED
-
-    # 6. Position along the horizontal bearing of the foot ray (the head's where the feet are cut off).
-    bearing = np.where(feet_cut[:, None], d_h[:, [0, 2]] / rho_h[:, None], d_f[:, [0, 2]] / rho_f[:, None])
-    position = bearing * rng[:, None]
+    r_hgt, var_hgt, var_hgt_noise, height_ok = _height_range(d_f, d_h, sigma_v, span, person_height_sigma_m, max_range_m)
+    # 5. Choose or fuse; 6. the position along the bearing.
+    rng, var, src = _choose_or_fuse((r_g, var_g, ground_ok), (r_hgt, var_hgt, height_ok), feet_cut)
+    position = _positions(d_f, d_h, feet_cut, rng)
     extra = {
         **dets.extra,
         "range_ground_m": np.where(ground_ok, r_g, np.nan),
