@@ -1,1 +1,1 @@
-"""From a frame to pedestrians with head, feet and range: the model contract, the detector, and the camera geometry."""
+"""From a frame to pedestrians with head, feet and range: model contract, box math, detector, camera geometry, mounting."""
