@@ -36,13 +36,9 @@ IMAGE, INFO = "/camera/image_raw", "/camera/camera_info"
 
 
 def model_args() -> list[str]:
-    """Return the --model arguments: none when the shipped model exists, else the smoke model (or skip)."""
-    if default_model_path().exists():
-        return []
-    smoke = Path("/tmp/smoke/m.onnx")
-    if not smoke.exists():
-        pytest.skip("no detector model: neither the shipped pedlog-mtnet.onnx nor /tmp/smoke/m.onnx exists")
-    return ["--model", str(smoke)]
+    """Return the --model arguments: none, since these tests run the shipped model (a missing one fails them)."""
+    assert default_model_path().exists(), f"the shipped model {default_model_path()} is missing from the package"
+    return []
 
 
 def pattern(i: int) -> np.ndarray:
@@ -440,11 +436,18 @@ def test_unreadable_inputs_give_one_line(tmp_path: Path, capsys: pytest.CaptureF
     elif kind == "directory":
         log.mkdir()
     out = tmp_path / "out.mcap"
+    digest = sha(log) if log.is_file() else None  # taken before the run, so "unchanged" compares two moments
     rc, err, _ = run_log(log, out, capsys)
-    digest = sha(log) if log.is_file() else ""
     assert rc == 1
-    assert_clean_error(rc, err, out, log, digest, str(log)) if log.is_file() else None
-    assert err.startswith("pedlog: error:") and "Traceback" not in err and not out.exists()
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert len(lines) == 1 and lines[0].startswith("pedlog: error:") and str(log) in lines[0], err
+    assert "Traceback" not in err and not out.exists() and not temp_path_for(out).exists()
+    if digest is not None:
+        assert_clean_error(rc, err, out, log, digest, re.escape(str(log)))
+    elif kind == "directory":
+        assert log.is_dir() and not any(log.iterdir())
+    else:
+        assert not log.exists()
 
 
 @pytest.mark.parametrize("kind", ["pickle", "text"])
