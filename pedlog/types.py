@@ -26,7 +26,7 @@ class CameraModel:
     source: str = ""  # where it came from, for messages and metadata: "/cam/camera_info", "--fx/--fy/--cx/--cy", a file
 
     @property
-    def K(self) -> np.ndarray:  # noqa: N802 - the conventional name
+    def K(self) -> np.ndarray:
         """Return the 3x3 camera matrix."""
         return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
 
@@ -38,7 +38,8 @@ class CameraModel:
         if self.fx <= 0 or self.fy <= 0:
             return f"focal length must be positive (fx={self.fx:g}, fy={self.fy:g})"
         if self.distortion_model not in DISTORTION_MODELS:
-            return f"unsupported distortion model {self.distortion_model!r} (supported: plumb_bob, rational_polynomial, equidistant)"
+            supported = "plumb_bob, rational_polynomial, equidistant"
+            return f"unsupported distortion model {self.distortion_model!r} (supported: {supported})"
         if not np.all(np.isfinite(np.asarray(self.distortion, dtype=float))):
             return "distortion coefficients are not finite"
         return None

@@ -22,10 +22,10 @@ from mcap.writer import Writer as McapWriter
 from mcap_ros2.writer import Writer as Ros2Writer
 
 from pedlog import cli
-from pedlog.testing import fuzz
-from pedlog.perception.detector import default_model_path
-from pedlog.testing.logwriters import ROS2_CAMERA_INFO, ROS2_COMPRESSED_IMAGE, ROS2_IMAGE, ROS2_TF_MESSAGE, encode_compressed
 from pedlog.io.sink import temp_path_for
+from pedlog.perception.detector import default_model_path
+from pedlog.testing import fuzz
+from pedlog.testing.logwriters import ROS2_CAMERA_INFO, ROS2_COMPRESSED_IMAGE, ROS2_IMAGE, ROS2_TF_MESSAGE, encode_compressed
 from pedlog.types import CameraModel
 
 W, H = 64, 48
@@ -92,8 +92,8 @@ def write_log(
             }]
         }
         w.write_message("/tf_static", tf_schema, tf, log_time=T0, publish_time=T0)
-        for n, spec in enumerate(images):
-            spec = dict(spec)
+        for n, given in enumerate(images):
+            spec = dict(given)
             i = spec.pop("i", n)
             t = log_times[n] if log_times else T0 + (n + 1) * DT
             stamp = spec.pop("stamp", t)
@@ -329,7 +329,7 @@ def _peak_rss_run(argv: list[str]) -> tuple[int, str, float]:
         "print('PEAK_RSS_KB', peak, file=sys.stderr)\n"
         "sys.exit(rc)\n"
     )
-    p = subprocess.run([sys.executable, "-c", code, *argv], capture_output=True, text=True, timeout=120)
+    p = subprocess.run([sys.executable, "-c", code, *argv], capture_output=True, text=True, timeout=120, check=False)
     m = re.search(r"PEAK_RSS_KB (\d+)", p.stderr)
     assert m, p.stderr
     return p.returncode, p.stderr.replace(m.group(0), "").strip(), int(m.group(1)) / 1024
@@ -376,7 +376,7 @@ def test_chunk_claiming_huge_size_is_refused_before_allocating(tmp_path: Path, b
 def test_zstd_bomb_under_a_small_claim_is_refused_before_allocating(tmp_path: Path, baseline_rss: float) -> None:
     """A chunk that claims 4 KiB but whose zstd frame expands to 512 MiB must not be expanded (cut-off log: scan path)."""
     raw = good_log(tmp_path / "full.mcap", n=4).read_bytes()
-    data_end = [r for r in fuzz.records(raw) if r[0] == 0x0F][0][1]
+    data_end = next(r for r in fuzz.records(raw) if r[0] == 0x0F)[1]
     cobj = zstandard.ZstdCompressor(level=3).compressobj(size=512 << 20)  # streamed: the test itself stays small
     zeros = b"\0" * (1 << 20)
     bomb = b"".join(cobj.compress(zeros) for _ in range(512)) + cobj.flush()
@@ -469,7 +469,10 @@ def test_non_onnx_model_is_a_model_error(tmp_path: Path, capsys: pytest.CaptureF
 
 
 _FORBIDDEN = [
-    (re.compile(r"^\s*(import|from)\s+(pickle|cPickle|marshal|shelve|dill|joblib)\b", re.MULTILINE), "unsafe deserialiser import"),
+    (
+        re.compile(r"^\s*(import|from)\s+(pickle|cPickle|marshal|shelve|dill|joblib)\b", re.MULTILINE),
+        "unsafe deserialiser import",
+    ),
     (re.compile(r"(?<![\w.])(eval|exec)\s*\("), "eval/exec call"),
     (re.compile(r"torch\.load\s*\((?![^)]*weights_only\s*=\s*True)"), "torch.load without weights_only=True"),
     (re.compile(r"yaml\.load\s*\((?![^)]*SafeLoader)"), "yaml.load without SafeLoader"),

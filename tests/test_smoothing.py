@@ -52,7 +52,9 @@ def test_approaching_pedestrian_is_smoothed_with_rate_and_ttc() -> None:
         out = sm.update(measured([(1.0, z)], [1.0], [7]), t)
         raw.append(z - math.hypot(1.0, z_true))
         smooth.append(out.track_range_m[0] - math.hypot(1.0, z_true))
-    rmse = lambda e: float(np.sqrt(np.mean(np.square(e[30:]))))  # after the start-up
+    def rmse(e: list[float]) -> float:
+        return float(np.sqrt(np.mean(np.square(e[30:]))))  # after the start-up
+
     assert rmse(smooth) < 0.4 * rmse(raw)
     assert out.range_rate_mps[0] == pytest.approx(-1.5, abs=0.3)
     assert out.ttc_s[0] == pytest.approx(out.track_range_m[0] / -out.range_rate_mps[0])
@@ -103,8 +105,8 @@ def test_empty() -> None:
 
 def test_a_track_learns_its_persons_height_and_the_prior_bias_goes() -> None:
     """A 1.55 m walker: the height prior (1.70 m) ranges them ~10% too far; the track learns 1.55 m from its frames."""
-    from pedlog.perception.geometry import estimate_range
     from pedlog.evaluation.simulate import SIM_CAMERA, SIM_MOUNTING, Walker, render
+    from pedlog.perception.geometry import estimate_range
 
     walker = Walker((0.0, 30.0), (0.0, -1.2), height_m=1.55)
     rng = np.random.default_rng(0)
