@@ -87,17 +87,18 @@ def test_an_error_in_the_child_is_raised_in_the_parent_as_one_line(tmp_path: Pat
 
 def test_child_discards_the_recording_when_its_parent_disappears(tmp_path: Path) -> None:
     rrd = tmp_path / "orphan.rrd"
-    child = subprocess.Popen(
+    # Popen as a context closes the child's stdout too, which the test reads from but never ends itself.
+    with subprocess.Popen(
         [sys.executable, "-m", "pedlog.review.viz_process"], stdin=subprocess.PIPE, stdout=subprocess.PIPE
-    )
-    assert child.stdin is not None and child.stdout is not None
-    child.stdin.write(encode("open", {"save": str(rrd)}))
-    for fr, d in frames(3, jpeg=True):
-        child.stdin.write(encode("frame", {"time_ns": fr.log_time}, fr, d))
-    child.stdin.flush()
-    assert decode(child.stdout)[0] == "ready"
-    child.stdin.close()  # what a parent killed mid-run leaves: the pipe closed, no "close"
-    assert child.wait(timeout=60) == 0
+    ) as child:
+        assert child.stdin is not None and child.stdout is not None
+        child.stdin.write(encode("open", {"save": str(rrd)}))
+        for fr, d in frames(3, jpeg=True):
+            child.stdin.write(encode("frame", {"time_ns": fr.log_time}, fr, d))
+        child.stdin.flush()
+        assert decode(child.stdout)[0] == "ready"
+        child.stdin.close()  # what a parent killed mid-run leaves: the pipe closed, no "close"
+        assert child.wait(timeout=60) == 0
     assert not rrd.exists() and not temp_path_for(rrd).exists()
 
 

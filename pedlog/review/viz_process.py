@@ -15,6 +15,7 @@ discarded (abort). A parent that dies closes the pipe, and the child then discar
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import os
@@ -127,10 +128,8 @@ def _widen_pipe(pipe: IO[bytes] | None) -> None:
     setpipe = getattr(fcntl, "F_SETPIPE_SZ", None) if fcntl is not None else None
     if pipe is None or setpipe is None:
         return
-    try:
+    with contextlib.suppress(OSError):  # over /proc/sys/fs/pipe-max-size: the default buffer works, with more hand-offs
         fcntl.fcntl(pipe.fileno(), setpipe, PIPE_BYTES)
-    except OSError:
-        pass  # over /proc/sys/fs/pipe-max-size: the default buffer works, with more hand-offs
 
 
 class RerunProcess(KeptOnCleanExit):
@@ -183,29 +182,28 @@ class RerunProcess(KeptOnCleanExit):
                 pipe.flush()
             except (BrokenPipeError, OSError):
                 broken = True  # the child is gone; its reply or its exit code says why
-        try:
+        with contextlib.suppress(OSError):  # a broken pipe cannot be flushed on close; the child is gone anyway
             pipe.close()
-        except OSError:
-            pass
 
     def _read(self) -> None:
         out = self._proc.stdout
         assert out is not None
-        while True:
-            try:
-                kind, body, _, _ = decode(out)
-            except (EOFError, OSError, ValueError):
-                break
-            if kind == "ready":
-                self._web_url = body.get("web_url")  # type: ignore[assignment]
-                self._ready.set()
-            elif kind == "error":
-                cls = getattr(errors, str(body.get("type")), OutputError)
-                if not (isinstance(cls, type) and issubclass(cls, PedlogError)):
-                    cls = OutputError
-                self._error = cls(str(body.get("message")))
-            elif kind == "closed":
-                self._child_closed = True
+        with out:  # this thread is the pipe's only reader: it closes it when the child's replies end
+            while True:
+                try:
+                    kind, body, _, _ = decode(out)
+                except (EOFError, OSError, ValueError):
+                    break
+                if kind == "ready":
+                    self._web_url = body.get("web_url")  # type: ignore[assignment]
+                    self._ready.set()
+                elif kind == "error":
+                    cls = getattr(errors, str(body.get("type")), OutputError)
+                    if not (isinstance(cls, type) and issubclass(cls, PedlogError)):
+                        cls = OutputError
+                    self._error = cls(str(body.get("message")))
+                elif kind == "closed":
+                    self._child_closed = True
         self._ready.set()  # the child is gone: nobody waits for it any longer
 
     # -- RerunSink's interface ------------------------------------------------------------------------------------
@@ -305,7 +303,7 @@ def _serve(inp: IO[bytes], replies: IO[bytes]) -> int:
         if options.get("save") is not None:
             options["save"] = Path(str(options["save"]))
         sink = RerunSink(**options)  # type: ignore[arg-type]
-    except Exception as err:  # noqa: BLE001 - reported to the parent, which raises it
+    except Exception as err:  # everything: reported to the parent, which raises it
         return failed(err)
     try:
         reply("ready", web_url=sink.web_url)
@@ -350,10 +348,8 @@ def main() -> int:
     try:
         return _serve(sys.stdin.buffer, replies)
     finally:
-        try:
+        with contextlib.suppress(OSError):  # the parent closed its end first: nothing is left to tell it
             replies.close()
-        except OSError:
-            pass
 
 
 if __name__ == "__main__":
