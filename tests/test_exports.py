@@ -7,6 +7,7 @@ import importlib.util
 import json
 import math
 import os
+import re
 import sys
 from pathlib import Path
 
@@ -14,10 +15,11 @@ import numpy as np
 import pytest
 from mcap.writer import Writer
 
-from pedlog.review import annotate
 from pedlog.errors import InputError, OutputError, UsageError
-from pedlog.review.exports import FORMATS, export
 from pedlog.io.reader import TABLE_COLUMNS, read_events, read_pedestrians, read_ranges, track_series, tracks_table
+from pedlog.review import annotate
+from pedlog.review.exports import FORMATS, export
+from pedlog.tracking.events import EventDetector
 from pedlog.types import Detections, Frame
 
 T0 = 1_700_000_000_000_000_000
@@ -76,7 +78,7 @@ def write_annotated(path: Path, *, rear: bool = False) -> None:
                 channels[topic] = writer.register_channel(topic=topic, message_encoding="json", schema_id=ids[schema])
             return channels[topic]
 
-        events = annotate.EventDetector(range_threshold_m=10.0)
+        events = EventDetector(range_threshold_m=10.0)
         frames = [(frame(FRONT, i), d) for i, d in enumerate(FRONT_FRAMES)]
         if rear:
             frames += [(frame(REAR, i), dets([1], 20.0)) for i in range(2)]
@@ -173,7 +175,7 @@ def test_every_format_writes_a_file(annotated: Path, tmp_path: Path) -> None:
 def test_several_cameras_need_a_topic(tmp_path: Path) -> None:
     path = tmp_path / "two.mcap"
     write_annotated(path, rear=True)
-    with pytest.raises(UsageError, match="several cameras .*/cam/front/image, /cam/rear/image"):
+    with pytest.raises(UsageError, match=r"several cameras .*/cam/front/image, /cam/rear/image"):
         export(path, "mot", tmp_path / "x.txt")
     assert export(path, "mot", tmp_path / "rear.txt", topic=REAR) == 2
     assert export(path, "csv", tmp_path / "all.csv") == 8
@@ -185,16 +187,16 @@ def test_bad_inputs(annotated: Path, tmp_path: Path) -> None:
     with pytest.raises(UsageError, match="unknown export format 'xlsx'; choose one of csv, parquet, mot, kitti"):
         export(annotated, "xlsx", tmp_path / "t.xlsx")
     (tmp_path / "exists.csv").write_text("x")
-    with pytest.raises(OutputError, match="exists.csv exists; remove it or pass force"):
+    with pytest.raises(OutputError, match=re.escape("exists.csv exists; remove it or pass force")):
         export(annotated, "csv", tmp_path / "exists.csv")
     assert export(annotated, "csv", tmp_path / "exists.csv", force=True) == 6
     with pytest.raises(OutputError, match="does not exist; create it first"):
         export(annotated, "csv", tmp_path / "nowhere" / "t.csv")
-    with pytest.raises(InputError, match="missing.mcap: no such file"):
+    with pytest.raises(InputError, match=re.escape("missing.mcap: no such file")):
         export(tmp_path / "missing.mcap", "csv", tmp_path / "m.csv")
     junk = tmp_path / "junk.mcap"
     junk.write_bytes(b"this is not an mcap file at all")
-    with pytest.raises(InputError, match="junk.mcap: not a readable MCAP file"):
+    with pytest.raises(InputError, match=re.escape("junk.mcap: not a readable MCAP file")):
         tracks_table(junk)
 
 
@@ -210,7 +212,7 @@ def test_newer_major_version_is_refused(tmp_path: Path) -> None:
         body = {"schema_version": "2.0", "image_topic": "/x", "frame_id": "", "timestamp": {"sec": 0, "nsec": 0}}
         writer.add_message(cid, log_time=1, data=json.dumps({**body, "pedestrians": []}).encode(), publish_time=1)
         writer.finish()
-    with pytest.raises(InputError, match="schema_version 2.0, this pedlog reads 1.x"):
+    with pytest.raises(InputError, match=re.escape("schema_version 2.0, this pedlog reads 1.x")):
         tracks_table(path)
 
 

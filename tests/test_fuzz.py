@@ -1,8 +1,8 @@
 """Fuzz the input side with hypothesis: damaged logs, image payloads and calibrations raise only PedlogError.
 
-The generators live in pedlog.testing.fuzz (shared with `python -m pedlog.testing.fuzz --seconds N` for longer runs). Example counts
-are bounded so that the module stays under a minute on two busy cores; the number of cases run is printed in the
-terminal summary and a minimum is asserted, so a run that silently generated nothing cannot pass.
+The generators live in pedlog.testing.fuzz (shared with `python -m pedlog.testing.fuzz --seconds N` for longer runs).
+Example counts are bounded so that the module stays under a minute on two busy cores; the number of cases run is
+printed in the terminal summary and a minimum is asserted, so a run that silently generated nothing cannot pass.
 """
 
 from __future__ import annotations
@@ -14,8 +14,8 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from pedlog.testing import fuzz
 from pedlog.io.decode import RAW_ENCODINGS
+from pedlog.testing import fuzz
 
 COUNTS = {"logs": 0, "images": 0, "calibration": 0}
 LOG_EXAMPLES = 100
@@ -153,7 +153,11 @@ def test_mutated_images_raise_only_decode_errors() -> None:
     payloads = fuzz.seed_images()
 
     @settings(max_examples=IMAGE_EXAMPLES, **_SETTINGS)
-    @given(case=st.one_of(raw_images().map(lambda o: ("image", o)), compressed_images(payloads).map(lambda o: ("compressed_image", o))))
+    @given(
+        case=st.one_of(
+            raw_images().map(lambda o: ("image", o)), compressed_images(payloads).map(lambda o: ("compressed_image", o))
+        )
+    )
     def check(case: tuple[str, dict]) -> None:
         COUNTS["images"] += 1
         kind, obj = case
@@ -206,7 +210,10 @@ KNOWN_CASES = [
     ("ros2_jpeg", [("footer_length", 2**63 - 1)]),
     ("ros1_jpeg_plain", [("footer_length", 2**64 - 1)]),
     # source.py _parse: a record body whose string length overflows io.BytesIO.read (OverflowError)
-    ("ros2_rgb8", [("graft", 8, 25, 2), ("word", 129, 2**63 - 1), ("splice", 2939, 219, 2521), ("word", 7238, 14917889710383524054)]),
+    (
+        "ros2_rgb8",
+        [("graft", 8, 25, 2), ("word", 129, 2**63 - 1), ("splice", 2939, 219, 2521), ("word", 7238, 14917889710383524054)],
+    ),
 ]
 
 
@@ -215,7 +222,7 @@ def test_known_reproducers(name: str, ops: list[tuple], seeds: tuple[Path, dict[
     """Replay damage cases that once raised something other than PedlogError."""
     folder, data, fields = seeds
     if ops[0][0] == "footer_length":  # the footer's own length field: the last record's bytes 1..9
-        footer = [r for r in fuzz.records(data[name]) if r[0] == 0x02][0]
+        footer = next(r for r in fuzz.records(data[name]) if r[0] == 0x02)
         ops = [("field", fields[name].index((footer[1] + 1, 8)), ops[0][1])]
     failure = fuzz.log_case(folder, data, fields, name, ops)
     assert failure is None, failure.report()

@@ -7,8 +7,8 @@ from pathlib import Path
 
 from test_source import _multi_camera_log, make_log
 
-from pedlog.review.info import format_table, summarize
 from pedlog.io.source import LogSource
+from pedlog.review.info import format_table, summarize
 
 
 def test_summary_of_a_drive(tmp_path: Path) -> None:

@@ -2,10 +2,11 @@
 
 from __future__ import annotations
 
+from collections.abc import Set
 from typing import Any
 
-from pedlog.io import decode
 from pedlog.errors import DecodeError
+from pedlog.io import decode
 from pedlog.io.source import CameraChannel, LogSource
 
 
@@ -116,12 +117,12 @@ def format_table(summary: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def _table(header: list[str], rows: list[list[str]], right: set[int] = frozenset()) -> list[str]:
-    """Return the lines of a table whose columns are padded to their widest cell."""
+def _table(header: list[str], rows: list[list[str]], right: Set[int] = frozenset()) -> list[str]:
+    """Return the lines of a table whose columns are padded to their widest cell (every row has a cell per column)."""
     widths = [max(len(str(r[i])) for r in [header, *rows]) for i in range(len(header))]
 
     def line(cells: list[str]) -> str:
-        parts = [str(c).rjust(w) if i in right else str(c).ljust(w) for i, (c, w) in enumerate(zip(cells, widths))]
+        parts = [str(c).rjust(w) if i in right else str(c).ljust(w) for i, (c, w) in enumerate(zip(cells, widths, strict=True))]
         return "  ".join(parts).rstrip()
 
     return [line(header), line(["-" * w for w in widths]), *(line(r) for r in rows)]

@@ -19,9 +19,9 @@ from typing import IO
 
 import numpy as np
 
-from pedlog.review.annotate import label, track_color
 from pedlog.errors import OutputError, UsageError
 from pedlog.paths import KeptOnCleanExit, check_output_path, temp_path_for
+from pedlog.review.annotate import label, track_color
 from pedlog.types import Detections, Frame
 
 try:

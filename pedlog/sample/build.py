@@ -15,8 +15,8 @@ import cv2
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from pedlog.testing.logwriters import write_ros2
 from pedlog.sample import SAMPLE_LOG
+from pedlog.testing.logwriters import write_ros2
 from pedlog.types import CameraModel, Transform
 
 # Estimated for vtest.avi (768x576, an elevated camera looking down at a campus path): see README.md.

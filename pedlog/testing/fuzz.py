@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import base64
+import functools
 import random
 import struct
 import sys
@@ -30,6 +31,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from pedlog.errors import DecodeError, PedlogError
 from pedlog.io.decode import (
     RAW_ENCODINGS,
     MessageDecoder,
@@ -38,9 +40,8 @@ from pedlog.io.decode import (
     frame_from,
     transforms_from,
 )
-from pedlog.errors import DecodeError, PedlogError
-from pedlog.testing.logwriters import write_foxglove_json, write_foxglove_protobuf, write_ros1, write_ros2
 from pedlog.io.source import LogSource
+from pedlog.testing.logwriters import write_foxglove_json, write_foxglove_protobuf, write_ros1, write_ros2
 from pedlog.types import CameraModel, Transform
 
 MAGIC = b"\x89MCAP0\r\n"
@@ -417,7 +418,9 @@ def decode_image(kind: str, obj: dict[str, Any]) -> np.ndarray | None:
 CALIBRATION_VALUES = (float("nan"), float("inf"), -float("inf"), 0.0, -0.0, -500.0, 1e-300, 1e300, 500.0, 320.0)
 
 
-def calibration_case(k: Sequence[Any], d: Sequence[Any] | None, width: Any, height: Any, model: Any, *, ros2: bool) -> dict[str, Any]:
+def calibration_case(
+    k: Sequence[Any], d: Sequence[Any] | None, width: Any, height: Any, model: Any, *, ros2: bool
+) -> dict[str, Any]:
     """Return a CameraInfo / CameraCalibration message (dict) with the given K, D, size and distortion model."""
     obj: dict[str, Any] = {"width": width, "height": height, "distortion_model": model}
     obj["k" if ros2 else "K"] = list(k)
@@ -466,7 +469,7 @@ def run_case(target: str, reproducer: str, fn: Callable[[], object]) -> Failure 
         fn()
     except PedlogError:
         return None
-    except Exception as err:  # noqa: BLE001 - catching everything else is the point: it is the bug being looked for
+    except Exception as err:  # everything else is caught on purpose: it is the bug being looked for
         return Failure(target, reproducer, f"{type(err).__name__}: {err}", traceback.format_exc())
     return None
 
@@ -532,7 +535,9 @@ def _random_calibration(rng: random.Random) -> dict[str, Any]:
     return calibration_case(k, d, size, size, model, ros2=rng.random() < 0.5)
 
 
-def drive(seconds: float, seed: int, targets: Sequence[str], save: Path | None = None, say: Callable[[str], None] = print) -> Tally:
+def drive(
+    seconds: float, seed: int, targets: Sequence[str], save: Path | None = None, say: Callable[[str], None] = print
+) -> Tally:
     """Run random cases of the targets for `seconds`; return the tally."""
     rng = random.Random(seed)
     tally = Tally()
@@ -558,10 +563,10 @@ def drive(seconds: float, seed: int, targets: Sequence[str], save: Path | None =
                     failure.saved.write_bytes((folder / "case.mcap").read_bytes())
             elif target == "images":
                 kind, obj = _random_image_case(crng, payloads)
-                failure = run_case("image", f"frame_from({kind!r}, {_short(obj)})", lambda: decode_image(kind, obj))
+                failure = run_case("image", f"frame_from({kind!r}, {_short(obj)})", functools.partial(decode_image, kind, obj))
             else:
                 obj = _random_calibration(crng)
-                failure = run_case("calibration", f"camera_from({obj!r})", lambda: decode_calibration(obj))
+                failure = run_case("calibration", f"camera_from({obj!r})", functools.partial(decode_calibration, obj))
             tally.counts[target] += 1
             if failure is not None:
                 failure.reproducer += f" [driver seed {seed}, case seed {case_seed}]"
