@@ -1,5 +1,7 @@
 """`python -m pedlog` is the `pedlog` command."""
 
+from __future__ import annotations
+
 from pedlog.cli import main
 
 raise SystemExit(main())

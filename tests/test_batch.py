@@ -4,17 +4,19 @@ from __future__ import annotations
 
 import argparse
 import json
-from dataclasses import replace
+from dataclasses import asdict, replace
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from pedlog import batch
-from pedlog.perception.detector import default_model_path
+from pedlog.cli import batch as cli_batch
+from pedlog.cli.options import Parser
 from pedlog.errors import InputError, OutputError, UsageError
-from pedlog.testing.logwriters import write_ros2
+from pedlog.perception.detector import default_model_path
 from pedlog.pipeline import RunConfig
+from pedlog.testing.logwriters import write_ros2
 from pedlog.types import CameraModel, Transform
 
 H, W = 120, 160
@@ -93,7 +95,7 @@ def test_discover_reports_missing_paths_and_empty_inputs(tmp_path: Path) -> None
         batch.discover_logs([tmp_path / "nope.mcap"])
     with pytest.raises(InputError, match=r"\*\.mcap: the pattern matches no file"):
         batch.discover_logs([str(tmp_path / "*.mcap")])
-    with pytest.raises(InputError, match="no .mcap logs found in"):
+    with pytest.raises(InputError, match=r"no \.mcap logs found in"):
         batch.discover_logs([tmp_path])
 
 
@@ -108,10 +110,10 @@ def test_output_names_hash_colliding_stems_only(tmp_path: Path) -> None:
 
 
 def test_exit_status_and_table() -> None:
-    done = batch.LogResult("/x/a.mcap", "/o/a.annotated.mcap", "done", 6, 2, 1.23)
-    bad = batch.LogResult("/x/b.mcap", "", "failed", reason="/x/b.mcap: not an MCAP file")
-    dmg = batch.LogResult("/x/c.mcap", "", "damaged", 3, 0, 0.5, reason="truncated")
-    skip = batch.LogResult("/x/d.mcap", "", "skipped", reason="output exists")
+    done = batch.LogResult("/x/a.mcap", "/o/a.annotated.mcap", batch.Status.DONE, 6, 2, 1.23)
+    bad = batch.LogResult("/x/b.mcap", "", batch.Status.FAILED, reason="/x/b.mcap: not an MCAP file")
+    dmg = batch.LogResult("/x/c.mcap", "", batch.Status.DAMAGED, 3, 0, 0.5, reason="truncated")
+    skip = batch.LogResult("/x/d.mcap", "", batch.Status.SKIPPED, reason="output exists")
     assert batch.exit_status([done, skip]) == 0
     assert batch.exit_status([done, dmg]) == 3
     assert batch.exit_status([dmg, bad, done]) == 1
@@ -121,6 +123,14 @@ def test_exit_status_and_table() -> None:
     assert lines[1].split() == ["a.mcap", "done", "6", "2", "1.2"]
     assert lines[2].split()[:5] == ["b.mcap", "failed", "-", "-", "0.0"] and lines[2].endswith("not an MCAP file")
     assert lines[-1] == "1 done, 1 skipped, 1 failed, 1 damaged of 4 logs"
+
+
+def test_statuses_and_engines_keep_their_values() -> None:
+    """The statuses are strings in the table, the progress lines and the summary JSON; the CLI's engines are batch's."""
+    assert [str(s) for s in batch.Status] == ["done", "skipped", "failed", "damaged"]
+    res = batch.LogResult("/x/a.mcap", "/o/a.annotated.mcap", batch.Status.DONE)
+    assert json.loads(json.dumps(asdict(res)))["status"] == "done" and f"{res.status}" == "done"
+    assert batch.ENGINES == cli_batch.ENGINES == tuple(batch.Engine) == ("local", "ray")
 
 
 def test_ray_engine_without_ray_names_the_extra(monkeypatch: pytest.MonkeyPatch) -> None:
@@ -249,10 +259,8 @@ def test_ray_engine_runs_each_log_as_a_task_and_skips_on_rerun(local_ray, logs: 
 
 
 def _parser() -> argparse.ArgumentParser:
-    from pedlog.cli import _Parser
-
-    p = _Parser(prog="pedlog")
-    batch.add_batch_parser(p.add_subparsers(dest="command", parser_class=_Parser))
+    p = Parser(prog="pedlog")
+    cli_batch.add_parser(p.add_subparsers(dest="command", parser_class=Parser))
     return p
 
 
@@ -278,7 +286,7 @@ def test_batch_command_table_summary_json_and_exit_status(
         "--summary-json",
         str(tmp_path / "s.json"),
     ]
-    code = batch.run_batch_command(_parser().parse_args(argv))
+    code = cli_batch.handle(_parser().parse_args(argv))
     cap = capsys.readouterr()
     assert code == 1
     assert "drive_01.mcap done 3 frames" in cap.err and "broken.mcap failed: " in cap.err
@@ -286,17 +294,17 @@ def test_batch_command_table_summary_json_and_exit_status(
     assert (out / "drive_01.annotated.mcap").is_file() and (rrd / "drive_01.rrd").is_file()
     saved = {Path(r["input"]).name: r for r in json.loads((tmp_path / "s.json").read_text())}
     assert saved["drive_01.mcap"]["status"] == "done" and saved["broken.mcap"]["status"] == "failed"
-    code = batch.run_batch_command(_parser().parse_args([*argv[:2], "-o", str(out), *argv[5:], "--quiet"]))
+    code = cli_batch.handle(_parser().parse_args([*argv[:2], "-o", str(out), *argv[5:], "--quiet"]))
     assert code == 0 and capsys.readouterr().err == ""
 
 
 def test_batch_command_rejects_single_log_viewer_options(tmp_path: Path) -> None:
     args = _parser().parse_args(["batch", str(tmp_path), "-o", str(tmp_path / "o"), "--rerun-save", "x.rrd"])
     with pytest.raises(UsageError, match=r"--rerun-save is for a single log \(pedlog run\); use --rerun-save-dir"):
-        batch.run_batch_command(args)
+        cli_batch.handle(args)
     (tmp_path / "f").write_text("")
     args = _parser().parse_args(["batch", str(tmp_path), "-o", str(tmp_path / "f")])
     with pytest.raises(OutputError, match="exists and is not a folder"):
-        batch.run_batch_command(args)
+        cli_batch.handle(args)
     with pytest.raises(UsageError, match="--jobs: expected a whole number of at least 1"):
         _parser().parse_args(["batch", str(tmp_path), "-o", str(tmp_path / "o"), "--jobs", "0"])

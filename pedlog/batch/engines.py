@@ -1,0 +1,213 @@
+"""Run a batch's logs: each in a spawned local process (a pool, `--jobs` at a time) or as a Ray task."""
+
+from __future__ import annotations
+
+import enum
+import os
+from collections.abc import Callable, Sequence
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, ThreadPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
+from dataclasses import replace
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+from pedlog.batch.discover import output_complete
+from pedlog.batch.results import LogResult, Status, crashed, display_names, one_line, progress_line
+from pedlog.batch.worker import init_local_worker, run_one
+from pedlog.errors import UsageError
+
+if TYPE_CHECKING:
+    from pedlog.pipeline import RunConfig
+
+
+class Engine(enum.StrEnum):
+    """Where the logs run."""
+
+    LOCAL = "local"  # spawned processes on this machine
+    RAY = "ray"  # Ray tasks, on a local Ray instance or a cluster
+
+
+# Plain strings, for argparse's choices and the messages (argparse shows a choice's repr).
+ENGINES = tuple(e.value for e in Engine)
+RAY_EXTRA_HINT = "pip install 'pedlog[ray]'"
+
+
+def default_jobs(threads: int | None) -> int:
+    """Return how many logs to run at once: usable cores // threads per log (at least 1)."""
+    return max(1, available_cores() // (threads or 1))
+
+
+def available_cores() -> int:
+    """Return the cores this process may use (its affinity mask where the OS has one)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # macOS, Windows
+        return os.cpu_count() or 1
+
+
+def run_batch(
+    cfgs: Sequence[RunConfig],
+    *,
+    engine: str = Engine.LOCAL,
+    jobs: int | None = None,
+    threads: int | None = None,
+    ray_address: str | None = None,
+    progress: Callable[[str], None] | None = None,
+) -> list[LogResult]:
+    """Run every config (skipping finished outputs unless its force is set) and return the results in input order."""
+    if engine not in ENGINES:
+        msg = f"--engine must be one of {', '.join(ENGINES)}, not {engine!r}"
+        raise UsageError(msg)
+    if jobs is not None and jobs < 1:
+        msg = f"--jobs must be at least 1, not {jobs}"
+        raise UsageError(msg)
+    if threads is not None and threads < 1:
+        msg = f"--threads must be at least 1, not {threads}"
+        raise UsageError(msg)
+    say = progress or (lambda _s: None)
+    total = len(cfgs)
+    shown = display_names([Path(c.input) for c in cfgs])
+    results: dict[int, LogResult] = {}
+    todo: list[tuple[int, RunConfig]] = []
+    for i, cfg in enumerate(cfgs):
+        if not cfg.force and output_complete(cfg.output) and (cfg.rerun_save is None or cfg.rerun_save.exists()):
+            results[i] = LogResult(str(cfg.input), str(cfg.output), Status.SKIPPED, reason=f"output exists: {cfg.output}")
+            say(progress_line(len(results), total, shown[i], results[i]))
+            continue
+        if cfg.output.exists() or cfg.output.is_symlink() or (cfg.rerun_save is not None and cfg.rerun_save.exists()):
+            # Ours but unfinished (or lacking the recording asked for, or only the recording there): redo it rather
+            # than stop at "output exists".
+            todo.append((i, replace(cfg, force=True)))
+        else:
+            todo.append((i, cfg))
+
+    def finished(i: int, res: LogResult) -> None:
+        results[i] = res
+        say(progress_line(len(results), total, shown[i], res))
+
+    if todo:
+        if engine == Engine.LOCAL:
+            _run_local(todo, jobs, threads, finished)
+        else:
+            _run_ray(todo, jobs, threads, ray_address, finished)
+    return [results[i] for i in range(total)]
+
+
+def _run_local(
+    todo: list[tuple[int, RunConfig]], jobs: int | None, threads: int | None, finished: Callable[[int, LogResult], None]
+) -> None:
+    """Run the logs in spawned worker processes; logs caught in a crashed pool are rerun one per process."""
+    import multiprocessing
+
+    jobs = min(jobs or default_jobs(threads), len(todo))
+    threads = threads or max(1, available_cores() // jobs)
+    # spawn: a fresh interpreter per worker, never a fork of a parent holding threads or onnxruntime sessions.
+    ctx = multiprocessing.get_context("spawn")
+    broken: list[tuple[int, RunConfig]] = []
+    pool = ProcessPoolExecutor(max_workers=jobs, mp_context=ctx, initializer=init_local_worker, initargs=(threads,))
+    try:
+        futures: dict[Future[LogResult], tuple[int, RunConfig]] = {
+            pool.submit(run_one, cfg, threads): (i, cfg) for i, cfg in todo
+        }
+        pending = set(futures)
+        while pending:
+            done, pending = wait(pending, return_when=FIRST_COMPLETED)
+            for fut in done:
+                i, cfg = futures[fut]
+                try:
+                    finished(i, fut.result())
+                except BrokenProcessPool:
+                    # A worker died (segfault, out-of-memory kill) and took the pool with it; which log did it is
+                    # unknown, so every log it held is rerun below, each in a process of its own.
+                    broken.append((i, cfg))
+    except BaseException:
+        pool.shutdown(wait=False, cancel_futures=True)
+        raise
+    pool.shutdown(wait=True)
+    if broken:
+        _run_isolated(sorted(broken, key=lambda t: t[0]), jobs, threads, ctx, finished)
+
+
+def _run_isolated(
+    todo: list[tuple[int, RunConfig]], jobs: int, threads: int, ctx: object, finished: Callable[[int, LogResult], None]
+) -> None:
+    """Run each log in a one-process pool of its own, `jobs` at a time, so a crash is pinned on its log."""
+
+    def one(cfg: RunConfig) -> LogResult:
+        with ProcessPoolExecutor(
+            max_workers=1, mp_context=ctx, initializer=init_local_worker, initargs=(threads,)
+        ) as p:  # type: ignore[arg-type]
+            try:
+                return p.submit(run_one, cfg, threads).result()
+            except BrokenProcessPool:
+                return crashed(cfg, "its worker process died (crashed, or killed for lack of memory)")
+
+    with ThreadPoolExecutor(max_workers=jobs) as tp:
+        futures = {tp.submit(one, cfg): i for i, cfg in todo}
+        pending = set(futures)
+        while pending:
+            done, pending = wait(pending, return_when=FIRST_COMPLETED)
+            for fut in done:
+                finished(futures[fut], fut.result())
+
+
+def _import_ray():
+    """Return the ray module, or raise a UsageError naming the extra that installs it."""
+    try:
+        import ray
+    except ImportError as err:
+        msg = (
+            f"--engine ray needs Ray, which is not installed; install it with {RAY_EXTRA_HINT} (or use --engine local)"
+        )
+        raise UsageError(msg) from err
+    return ray
+
+
+def _run_ray(
+    todo: list[tuple[int, RunConfig]],
+    jobs: int | None,
+    threads: int | None,
+    address: str | None,
+    finished: Callable[[int, LogResult], None],
+) -> None:
+    """Run one Ray task per log (joining the cluster at `address`, or a local one); at most `jobs` in flight."""
+    ray = _import_ray()
+    threads = threads or 1
+    started = False
+    if not ray.is_initialized():
+        try:
+            if address:
+                ray.init(address=address, logging_level="WARNING")
+            else:
+                ray.init(include_dashboard=False, logging_level="WARNING")
+        except Exception as err:  # ray raises ConnectionError, RuntimeError, ValueError, ... for an unreachable cluster
+            where = f"the Ray cluster at {address}" if address else "a local Ray instance"
+            msg = f"cannot start or join {where}: {one_line(str(err))[:300]}"
+            raise UsageError(msg) from err
+        started = True
+    # Inputs and outputs are absolute paths (plan() resolves them): on a cluster they must be on storage every node
+    # mounts at the same path. A worker crash is retried once (a node lost), not three times (a log that crashes).
+    task = ray.remote(num_cpus=threads, max_retries=1)(run_one)
+    queue = list(todo)
+    inflight: dict[object, tuple[int, RunConfig]] = {}
+    limit = jobs or len(queue)
+    try:
+        while queue or inflight:
+            while queue and len(inflight) < limit:
+                i, cfg = queue.pop(0)
+                inflight[task.remote(cfg, threads)] = (i, cfg)
+            done, _ = ray.wait(list(inflight), num_returns=1)
+            for ref in done:
+                i, cfg = inflight.pop(ref)
+                try:
+                    res = ray.get(ref)
+                except Exception as err:  # the task's worker or node died; the others go on
+                    res = crashed(cfg, f"its Ray task failed ({type(err).__name__}: {one_line(str(err))[:200]})")
+                finished(i, res)
+    except BaseException:
+        for ref in inflight:
+            ray.cancel(ref, force=True)
+        raise
+    finally:
+        if started:
+            ray.shutdown()

@@ -1,0 +1,112 @@
+"""`pedlog batch`: run the pipeline over many logs, in parallel processes (local) or as Ray tasks.
+
+Progress lines go to stderr as logs finish; the table of results goes to stdout at the end.
+
+Exit status: 0 every log done or skipped; 1 some log failed; 3 some input log was damaged (its readable part was
+processed) and none failed; 2 usage error; 130 interrupted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shlex
+import sys
+from dataclasses import asdict
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+from pedlog.cli.options import add_run_options, per_log_config
+from pedlog.cmdline import positive_int
+from pedlog.errors import EXIT_INTERRUPTED, OutputError, UsageError
+
+if TYPE_CHECKING:
+    from pedlog.pipeline import RunConfig
+
+# As pedlog.batch.ENGINES, written out so that building the parser imports no engine.
+ENGINES = ("local", "ray")
+
+
+def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
+    """Add the `batch` subcommand (with every per-log option of `pedlog run`) to the command line's subparsers."""
+    p = sub.add_parser("batch", help="run over many logs in parallel (local processes or Ray)")
+    p.add_argument("inputs", nargs="+", metavar="INPUT", help=".mcap files, folders (searched recursively) or globs")
+    p.add_argument("-o", "--output-dir", type=Path, required=True, metavar="OUTDIR",
+                   help="where OUTDIR/<stem>.annotated.mcap go (created if missing)")
+    p.add_argument("--engine", choices=ENGINES, default="local", help="local processes (default) or Ray tasks")
+    p.add_argument("--jobs", type=positive_int, metavar="N", help="logs at once (default: cores // --threads)")
+    p.add_argument("--threads", type=positive_int, metavar="N",
+                   help="detector threads per log (default: local cores // jobs; ray 1)")
+    p.add_argument("--ray-address", metavar="ADDR", help="join this Ray cluster (default: start a local one)")
+    p.add_argument("--rerun-save-dir", type=Path, metavar="DIR", help="also save OUTDIR-named .rrd recordings here")
+    p.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
+    p.add_argument("--summary-json", type=Path, metavar="PATH", help="also write every log's result as JSON")
+    add_run_options(p)
+    return p
+
+
+def run_config_from_args(args: argparse.Namespace, command_line: str) -> RunConfig:
+    """Return the per-log options of a parsed `batch` command as a RunConfig template (input/output unset)."""
+    from pedlog.pipeline import RunConfig
+
+    options = per_log_config(args)
+    # Absolute, so that every worker (on any Ray node) finds the same files.
+    options["camera_file"] = args.camera_file.resolve() if args.camera_file else None
+    options["model"] = args.model.resolve() if args.model else None
+    return RunConfig(input=Path(), output=Path(), **options, command_line=command_line)
+
+
+def handle(args: argparse.Namespace) -> int:
+    """Run `pedlog batch` from parsed arguments; print progress and the results table; return the exit status."""
+    from pedlog.batch import discover_logs, exit_status, format_table, plan, run_batch
+
+    # One viewer or one .rrd cannot take many logs at once; --rerun-connect can (each log is its own recording).
+    for flag, value in (
+        ("--rerun-save", args.rerun_save),
+        ("--rerun-spawn", args.rerun_spawn),
+        ("--rerun-web", args.rerun_web),
+    ):
+        if value:
+            hint = "; use --rerun-save-dir DIR for one .rrd per log" if flag == "--rerun-save" else ""
+            msg = f"pedlog batch: {flag} is for a single log (pedlog run){hint}"
+            raise UsageError(msg)
+    outdir: Path = args.output_dir
+    if outdir.exists() and not outdir.is_dir():
+        msg = f"{outdir}: exists and is not a folder; give a folder for -o"
+        raise OutputError(msg)
+    logs = discover_logs(args.inputs, exclude=outdir)
+    for d in (outdir, args.rerun_save_dir):
+        if d is None:
+            continue
+        try:
+            d.mkdir(parents=True, exist_ok=True)
+        except OSError as err:
+            msg = f"{d}: cannot create the folder: {err.strerror or err}"
+            raise OutputError(msg) from err
+    base = run_config_from_args(args, shlex.join(["pedlog", *sys.argv[1:]]))
+    cfgs = plan(logs, outdir, base, args.rerun_save_dir)
+
+    def progress(line: str) -> None:
+        if not args.quiet:
+            print(line, file=sys.stderr, flush=True)
+
+    try:
+        results = run_batch(
+            cfgs,
+            engine=args.engine,
+            jobs=args.jobs,
+            threads=args.threads,
+            ray_address=args.ray_address,
+            progress=progress,
+        )
+    except KeyboardInterrupt:
+        msg = (
+            "pedlog: interrupted; the logs reported done above have complete outputs, the others none: "
+            "run the same command again to do the rest"
+        )
+        print(msg, file=sys.stderr)
+        return EXIT_INTERRUPTED
+    print(format_table(results), flush=True)
+    if args.summary_json:
+        args.summary_json.write_text(json.dumps([asdict(r) for r in results], indent=2))
+    return exit_status(results)

@@ -1,0 +1,77 @@
+"""`pedlog run`: one log in, an annotated MCAP (and optionally a rerun recording) out, a summary on stderr."""
+
+from __future__ import annotations
+
+import argparse
+import shlex
+import sys
+from pathlib import Path
+
+from pedlog.cli.options import add_run_options, per_log_config
+from pedlog.errors import EXIT_DAMAGED, EXIT_OK
+
+
+def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
+    """Add the `run` subcommand to the command line's subparsers."""
+    p = sub.add_parser("run", help="detect, range and track pedestrians; write an annotated MCAP")
+    p.add_argument("log", type=Path)
+    p.add_argument("-o", "--output", type=Path, required=True, metavar="OUT.mcap")
+    p.add_argument("--quiet", action="store_true", help="no progress or summary on stderr")
+    p.add_argument("--summary-json", type=Path, metavar="PATH", help="also write the run summary as JSON")
+    add_run_options(p)
+    return p
+
+
+def handle(args: argparse.Namespace) -> int:
+    """Run the pipeline over one log; print the summary and warnings; return the exit status."""
+    from pedlog.pipeline import RunConfig, run
+
+    def progress(line: str) -> None:
+        if not args.quiet:
+            print(line, file=sys.stderr, flush=True)
+
+    cfg = RunConfig(
+        input=args.log,
+        output=args.output,
+        **per_log_config(args),
+        rerun_save=args.rerun_save,
+        rerun_spawn=args.rerun_spawn,
+        rerun_web=args.rerun_web,
+        rerun_in_process=args.rerun_in_process,
+        command_line=shlex.join(["pedlog", *sys.argv[1:]]),
+        progress=progress,
+    )
+    summary = run(cfg)
+    if summary.removed_stale_temp:
+        print(f"pedlog: warning: removed {summary.removed_stale_temp}, left by an earlier run that was killed", file=sys.stderr)
+    if args.summary_json:
+        args.summary_json.write_text(summary.to_json())
+    if not args.quiet:
+        frames = sum(summary.frames.values())
+        dets = sum(summary.detections.values())
+        print(
+            f"wrote {summary.output}: {frames} frames, {dets} detections, {summary.messages_copied} input messages "
+            f"copied, {len(summary.events)} events, {summary.seconds:.1f} s "
+            f"({frames / max(summary.seconds, 1e-9):.1f} frames/s)",
+            file=sys.stderr,
+        )
+        for ev in summary.events:
+            print(f"  event: {describe_event(ev)}", file=sys.stderr)
+        for topic, reasons in summary.skipped.items():
+            for reason, n in reasons.items():
+                print(f"  skipped {n} frame(s) of {topic}: {reason}", file=sys.stderr)
+    if summary.damage:
+        print(f"pedlog: warning: {summary.damage}", file=sys.stderr)
+        return EXIT_DAMAGED
+    return EXIT_OK
+
+
+def describe_event(ev: dict) -> str:
+    """Return one line for an event: when, which track, what crossed which threshold."""
+    ts = ev.get("timestamp") or {}
+    t = ts.get("sec", 0) + ts.get("nsec", 0) * 1e-9
+    what = {"range_below": ("range", "m"), "ttc_below": ("time to collision", "s")}.get(ev.get("kind"), (ev.get("kind"), ""))
+    return (
+        f"t={t:.2f} {ev.get('image_topic', '')} track {ev.get('track_id')}: {what[0]} {ev.get('value', float('nan')):.1f}"
+        f" {what[1]} < {ev.get('threshold')} {what[1]}"
+    )
