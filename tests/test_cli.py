@@ -16,11 +16,11 @@ import pytest
 from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory as ProtobufDecoderFactory
 
-from pedlog.review import annotate
 from pedlog.cli import main
-from pedlog.testing.logwriters import write_foxglove_json, write_foxglove_protobuf, write_ros1, write_ros2
-from pedlog.sample import SAMPLE_LOG
 from pedlog.io.source import LogSource
+from pedlog.review import annotate
+from pedlog.sample import SAMPLE_LOG
+from pedlog.testing.logwriters import write_foxglove_json, write_foxglove_protobuf, write_ros1, write_ros2
 from pedlog.types import CameraModel, Transform
 
 H, W = 120, 160
@@ -74,7 +74,10 @@ FLAVOURS = [
 def _records(path: Path) -> dict:
     with path.open("rb") as f:
         r = make_reader(f)
-        msgs = [(c.topic, s.name if s else "", m.log_time, m.publish_time, bytes(m.data)) for s, c, m in r.iter_messages(log_time_order=True)]
+        msgs = [
+            (c.topic, s.name if s else "", m.log_time, m.publish_time, bytes(m.data))
+            for s, c, m in r.iter_messages(log_time_order=True)
+        ]
         atts = [(a.name, a.media_type, bytes(a.data)) for a in r.iter_attachments()]
         meta = {m.name: dict(m.metadata) for m in r.iter_metadata()}
     return {"messages": msgs, "attachments": atts, "metadata": meta}
@@ -146,7 +149,8 @@ def test_an_explicit_compression_rewrites_the_copied_chunks(tmp_path: Path, caps
 
 def _validate_json_channels(messages: list) -> None:
     """Every message on pedlog's JSON channels validates against its schema from schemas/."""
-    schemas = {name: json.loads(annotate.load_schema(name)) for name in (annotate.PEDESTRIAN_ARRAY, annotate.TRACK_RANGES, annotate.EVENT)}
+    names = (annotate.PEDESTRIAN_ARRAY, annotate.TRACK_RANGES, annotate.EVENT)
+    schemas = {name: json.loads(annotate.load_schema(name)) for name in names}
     seen = 0
     for _topic, schema_name, _lt, _pt, data in messages:
         if schema_name in schemas:
@@ -278,6 +282,40 @@ def test_usage_errors_exit_2(tmp_path: Path, capsys: pytest.CaptureFixture) -> N
     assert main(["run", "x.mcap", "-o", "y.mcap", "--detector-threshold", "2"]) == 2
     assert "probability" in _err(capsys)
     assert main(["frobnicate"]) == 2
+
+
+HEAVY = ("cv2", "numpy", "onnxruntime", "mcap", "rerun")
+
+
+@pytest.mark.parametrize("argv", [["--version"], ["--help"], ["run", "--help"], ["batch", "--help"], ["bench", "--help"]])
+def test_version_and_help_import_no_heavy_module(argv: list[str]) -> None:
+    """The subcommands import their machinery when they run, so the parser alone loads none of it."""
+    code = (
+        "import json, sys\n"
+        "from pedlog.cli import main\n"
+        "try:\n"
+        "    main(json.loads(sys.argv[1]))\n"
+        "except SystemExit:\n"
+        "    pass\n"
+        f"print(json.dumps(sorted(m for m in sys.modules if m.split('.')[0] in {HEAVY!r})), file=sys.stderr)\n"
+    )
+    r = subprocess.run([sys.executable, "-c", code, json.dumps(argv)], capture_output=True, text=True, timeout=120, check=True)
+    assert "usage: pedlog" in r.stdout or r.stdout.startswith("pedlog ")
+    assert json.loads(r.stderr.splitlines()[-1]) == []
+
+
+def test_python_m_pedlog_is_the_command() -> None:
+    r = subprocess.run([sys.executable, "-m", "pedlog", "--version"], capture_output=True, text=True, timeout=120, check=False)
+    assert r.returncode == 0 and r.stdout.startswith("pedlog "), r.stderr
+    r = subprocess.run([sys.executable, "-m", "pedlog"], capture_output=True, text=True, timeout=120, check=False)
+    assert r.returncode == 2 and r.stderr.startswith("usage: pedlog")
+
+
+def test_the_bench_parser_offers_the_benchmarks_sizes() -> None:
+    from pedlog.cli import bench
+    from pedlog.tools.bench import SIZES
+
+    assert tuple(sorted(SIZES)) == bench.SIZES
 
 
 @pytest.fixture(scope="module")

@@ -13,9 +13,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from pedlog.io.sink import temp_path_for
 from pedlog.perception.detector import default_model_path
 from pedlog.testing.logwriters import write_ros2
-from pedlog.io.sink import temp_path_for
 from pedlog.types import CameraModel, Transform
 
 W, H, N = 320, 240, 200
@@ -94,7 +94,7 @@ def test_sigkill_leaves_at_most_the_temp_file_and_the_next_run_cleans_it(long_lo
     left = temp_path_for(out).exists()
     r = subprocess.run(
         [sys.executable, "-m", "pedlog", "run", str(long_log), "-o", str(out), "--max-frames", "5", *model_args()],
-        capture_output=True, text=True, timeout=300,
+        capture_output=True, text=True, timeout=300, check=False,
     )
     assert r.returncode == 0, r.stderr
     assert out.exists() and not temp_path_for(out).exists()
