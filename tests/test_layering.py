@@ -54,7 +54,7 @@ OWNED_LIBRARIES: dict[str, tuple[str, ...]] = {
     "rerun": ("pedlog.review.viz",),
     "filterpy": ("pedlog.tracking.smoothing",),
     "torch": ("pedlog.training.",),
-    "ray": ("pedlog.batch",),
+    "ray": ("pedlog.batch.engines",),
 }
 
 
