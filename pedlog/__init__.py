@@ -11,15 +11,10 @@ pipeline, OpenCV, onnxruntime and mcap are imported only when a name that needs 
 from __future__ import annotations
 
 import importlib
-from importlib import metadata
 from typing import TYPE_CHECKING, Any
 
 from pedlog.errors import CalibrationError, DecodeError, InputError, ModelError, OutputError, PedlogError, UsageError
-
-try:
-    __version__ = metadata.version("pedlog")  # pyproject.toml's version is the only place it is written
-except metadata.PackageNotFoundError:  # a source tree that was never installed
-    __version__ = "0+unknown"
+from pedlog.version import __version__
 
 # name -> the module that defines it
 _LAZY = {

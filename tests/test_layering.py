@@ -19,7 +19,7 @@ import pytest
 PACKAGE = Path(__file__).resolve().parents[1] / "pedlog"
 
 # Room of a module: the first component below `pedlog`, with the shared base modules grouped as "base".
-BASE = {"errors", "types", "paths", "cmdline"}
+BASE = {"errors", "types", "paths", "cmdline", "version"}
 STAGES = {"io", "perception", "tracking", "review"}
 
 # Which rooms each room may import (its own is always allowed). Stages import only the base, but for two consumer
@@ -124,8 +124,6 @@ def test_imports_follow_the_layers() -> None:
         src, dst = room(importer), room(imported)
         if dst == src or dst in ALLOWED[src]:
             continue
-        if dst == "api" and imported == "pedlog" and src != "base":
-            continue  # `from pedlog import __version__`
         bad.append(f"{importer}:{line} imports {imported} ({src} -> {dst})")
     assert not bad, "imports across the layers:\n" + "\n".join(bad)
 

@@ -13,10 +13,10 @@ from __future__ import annotations
 import argparse
 import sys
 
-from pedlog import __version__
 from pedlog.cli import batch, bench, export, info, run
 from pedlog.cli.options import Parser
 from pedlog.errors import EXIT_ERROR, EXIT_INTERRUPTED, EXIT_USAGE, PedlogError
+from pedlog.version import __version__
 
 # In the order `pedlog --help` lists them.
 _COMMANDS = {"info": info, "run": run, "export": export, "batch": batch, "bench": bench}
