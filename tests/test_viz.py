@@ -7,10 +7,10 @@ import urllib.request
 from pathlib import Path
 
 import pytest
-from rrd_helpers import TOPIC, chunks, frames, rerun_cli, run_cli
 
 from pedlog.errors import OutputError, UsageError
 from pedlog.review.viz import RerunSink, _entity
+from rrd_helpers import TOPIC, chunks, frames, rerun_cli, run_cli
 
 
 def test_saved_rrd_verifies_and_holds_the_entities(tmp_path: Path) -> None:

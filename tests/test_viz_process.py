@@ -8,12 +8,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from rrd_helpers import chunks, frames, run_cli
 
 from pedlog.errors import OutputError, UsageError
 from pedlog.io.sink import temp_path_for
 from pedlog.review.viz import RerunSink
 from pedlog.review.viz_process import RerunProcess, decode, encode
+from rrd_helpers import chunks, frames, run_cli
 
 
 def test_child_writes_the_recording_the_sink_writes_in_process(tmp_path: Path) -> None:
