@@ -1,52 +1,50 @@
 """Open an MCAP log read-only: its channels, camera and calibration channels, and its raw messages in log-time order.
 
-Indexed logs are read through mcap's SeekingReader (log-time order, one chunk or a few in memory at a time). Logs
-without a usable summary (unindexed, or cut off when the recorder was killed) are read by a linear scan in file order
-that stops at the first damaged record and says in `LogSource.damage` where it stopped and what was recovered.
-Record and chunk sizes are checked against the file size and a limit before anything is allocated, because a
-corrupted length field must not turn into a multi-gigabyte read.
+An indexed log's summary is read through mcap's SeekingReader, and its chunks in log-time order, one chunk or a few
+in memory at a time. Logs without a usable summary (unindexed, or cut off when the recorder was killed) are read by a
+linear scan in file order that stops at the first damaged record and says in `LogSource.damage` where it stopped and
+what was recovered. The records themselves are read by pedlog.io.mcap_records, which checks record and chunk sizes
+against the file size and a limit before anything is allocated: a corrupted length field must not turn into a
+multi-gigabyte read.
 """
 
 from __future__ import annotations
 
 import heapq
-import io
 import os
-import struct
-import zlib
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any
 
-import lz4.frame
-import zstandard
-from mcap.exceptions import McapError
+from mcap.opcode import Opcode
 from mcap.reader import make_reader
 from mcap.records import Attachment, Channel, Message, Metadata, Schema, Statistics
 from mcap.summary import Summary
 
-from pedlog.io.decode import MessageDecoder, classify
 from pedlog.errors import InputError
-
-MAGIC = b"\x89MCAP0\r\n"
-MAX_RECORD_BYTES = 1 << 30  # a single record or a chunk's uncompressed data larger than 1 GiB is taken as corruption
-_FOOTER_LEN = 9 + 20  # opcode + length + summary_start, summary_offset_start, summary_crc
-_OP_HEADER, _OP_FOOTER, _OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE, _OP_CHUNK = 0x01, 0x02, 0x03, 0x04, 0x05, 0x06
-_OP_MESSAGE_INDEX, _OP_ATTACHMENT, _OP_METADATA, _OP_DATA_END = 0x07, 0x09, 0x0C, 0x0F
-_OP_NAMES = {
-    0x01: "header", 0x02: "footer", 0x03: "schema", 0x04: "channel", 0x05: "message", 0x06: "chunk",
-    0x07: "message index", 0x08: "chunk index", 0x09: "attachment", 0x0A: "attachment index", 0x0B: "statistics",
-    0x0C: "metadata", 0x0D: "metadata index", 0x0E: "summary offset", 0x0F: "data end",
-}
-_COMPRESSIONS = ("", "lz4", "zstd")
-# What a damaged byte stream makes mcap, struct, lz4 and zstandard raise; all of it becomes `damage` or InputError.
-_READ_ERRORS = (
-    McapError, ValueError, struct.error, EOFError, KeyError, IndexError, RuntimeError, MemoryError, OverflowError,
-    zstandard.ZstdError, UnicodeDecodeError,
+from pedlog.io.decode import MessageDecoder, classify
+from pedlog.io.mcap_records import (
+    CHUNK_SLACK,
+    COMPRESSIONS,
+    FOOTER_LEN,
+    MAGIC,
+    MAX_RECORD_BYTES,
+    READ_ERRORS,
+    Damage,
+    GuardedFile,
+    RecordScan,
+    chunk_head_at,
+    chunk_records,
+    message_index_at,
+    read_chunk,
+    read_footer,
+    read_profile,
 )
+
 _CAMERA_KINDS = ("image", "compressed_image")
 _SIBLING_CALIBRATION = ("camera_info", "calibration")
+
 
 @dataclass
 class ChannelSummary:
@@ -105,55 +103,6 @@ class RawChunk:
         return sum(len(v) for v in self.message_index.values())
 
 
-class _Damage(Exception):
-    """Internal: the byte stream stops making sense here (offset and what is wrong)."""
-
-    def __init__(self, offset: int, what: str) -> None:
-        super().__init__(what)
-        self.offset = offset
-        self.what = what
-
-
-class _GuardedFile:
-    """A read-only file view that refuses reads longer than the limit or than what is left of the file.
-
-    mcap's readers call `read(length)` with lengths taken from the file; a buffered read allocates that many bytes
-    before it finds out the file is shorter, so a corrupted length must be refused here first.
-    """
-
-    def __init__(self, f: IO[bytes], size: int, limit: int) -> None:
-        self._f = f
-        self._size = size
-        self._limit = limit
-
-    def read(self, n: int | None = -1) -> bytes:
-        """Read n bytes, refusing an implausible n."""
-        pos = self._f.tell()
-        if n is None or n < 0:
-            n = self._size - pos
-        if n > self._limit or n > self._size - pos:
-            msg = f"a record at byte {pos} claims {n} bytes, but only {self._size - pos} are left in the file"
-            raise McapError(msg)
-        return self._f.read(n)
-
-    def seek(self, offset: int, whence: int = io.SEEK_SET) -> int:
-        """Seek like the underlying file, refusing a target outside it (a corrupted offset in the summary)."""
-        base = {io.SEEK_SET: 0, io.SEEK_CUR: self._f.tell(), io.SEEK_END: self._size}.get(whence, 0)
-        target = base + offset
-        if target < 0 or target > self._size:
-            msg = f"an offset in the log points at byte {target}, outside the file ({self._size} bytes)"
-            raise McapError(msg)
-        return self._f.seek(target)
-
-    def tell(self) -> int:
-        """Return the position."""
-        return self._f.tell()
-
-    def seekable(self) -> bool:
-        """Say it can seek."""
-        return True
-
-
 class LogSource:
     """An MCAP log opened read-only. Use as a context manager; `damage` is set when reading hit a damaged part."""
 
@@ -195,7 +144,10 @@ class LogSource:
             raise InputError(msg)
         if head != MAGIC:
             self.close()
-            msg = f"{p}: not an MCAP file (wrong magic bytes at its start); give a .mcap log (convert a ROS 1 bag with `mcap convert`)"
+            msg = (
+                f"{p}: not an MCAP file (wrong magic bytes at its start); "
+                "give a .mcap log (convert a ROS 1 bag with `mcap convert`)"
+            )
             raise InputError(msg)
         self.profile = self._read_profile()
         try:
@@ -209,41 +161,27 @@ class LogSource:
 
         The output copies it, so that tools which key on the profile treat the annotated copy like the input.
         """
-        self._file.seek(len(MAGIC))
-        head = self._file.read(9)
-        if len(head) < 9 or head[0] != 0x01:
-            return ""
-        length = struct.unpack("<Q", head[1:])[0]
-        if length < 4 or length > min(1 << 20, self._size):
-            return ""
-        body = self._file.read(length)
-        n = struct.unpack("<I", body[:4])[0] if len(body) >= 4 else 0
-        if 4 + n > len(body):
-            return ""
-        try:
-            return body[4 : 4 + n].decode("utf-8")
-        except UnicodeDecodeError:
-            return ""
+        assert self._file is not None
+        return read_profile(self._file, self._size)
 
     def _read_summary(self) -> tuple[Summary | None, str | None]:
         """Return the validated summary, or None and why the log must be scanned instead."""
         f = self._file
         assert f is not None
-        if self._size < 2 * len(MAGIC) + _FOOTER_LEN:
+        if self._size < 2 * len(MAGIC) + FOOTER_LEN:
             return None, "the file is too short to hold a footer (cut off)"
-        f.seek(self._size - len(MAGIC) - _FOOTER_LEN)
-        tail = f.read(_FOOTER_LEN + len(MAGIC))
-        opcode, length, summary_start, _summary_offset_start, _crc = struct.unpack("<BQQQI", tail[:_FOOTER_LEN])
-        if tail[_FOOTER_LEN:] != MAGIC or opcode != _OP_FOOTER or length != 20:
+        footer = read_footer(f, self._size)
+        if footer is None:
             return None, "no footer at the end of the file (the recording was cut off)"
+        summary_start = footer.summary_start
         if summary_start == 0:
             return None, "the log has no summary section"
         if summary_start >= self._size:
             return None, f"the footer points at a summary beyond the end of the file (byte {summary_start})"
         f.seek(0)  # SeekingReader checks the magic wherever the file stands
         try:
-            summary = make_reader(_GuardedFile(f, self._size, self._limit)).get_summary()
-        except _READ_ERRORS as err:
+            summary = make_reader(GuardedFile(f, self._size, self._limit)).get_summary()
+        except READ_ERRORS as err:
             return None, f"its summary section is unreadable ({err})"
         if summary is None or not summary.chunk_indexes:
             # Without chunk indexes mcap would sort every message in memory; the scan streams them instead.
@@ -265,20 +203,19 @@ class LogSource:
             end = ci.chunk_start_offset + ci.chunk_length
             if ci.chunk_start_offset < len(MAGIC) or end > self._size:
                 return f"a chunk index points outside the file (bytes {ci.chunk_start_offset}..{end})"
-            if ci.uncompressed_size > self._limit or ci.chunk_length > self._limit + 1024:
+            if ci.uncompressed_size > self._limit or ci.chunk_length > self._limit + CHUNK_SLACK:
                 return f"the chunk at byte {ci.chunk_start_offset} claims {ci.uncompressed_size} uncompressed bytes"
-            if ci.compression not in _COMPRESSIONS:
+            if ci.compression not in COMPRESSIONS:
                 msg = (
                     f"{self.path}: chunk compression {ci.compression!r} is not supported (lz4, zstd or none); "
                     f"recompress the log with `mcap recompress`"
                 )
                 raise InputError(msg)
-            f.seek(ci.chunk_start_offset)
-            head = f.read(9 + 28)
-            if len(head) < 37:
+            head = chunk_head_at(f, ci.chunk_start_offset)
+            if head is None:
                 return f"the chunk at byte {ci.chunk_start_offset} is cut off"
-            opcode, length, _s, _e, usize = struct.unpack_from("<BQQQQ", head)
-            if opcode != _OP_CHUNK or length + 9 != ci.chunk_length or usize != ci.uncompressed_size:
+            opcode, length, usize = head
+            if opcode != Opcode.CHUNK or length + 9 != ci.chunk_length or usize != ci.uncompressed_size:
                 return f"the chunk at byte {ci.chunk_start_offset} does not match its index"
         for ch in summary.channels.values():
             if ch.schema_id and ch.schema_id not in summary.schemas:
@@ -337,35 +274,23 @@ class LogSource:
             times = self._index_times(ci.message_index_offsets[cid])
             if times is None:
                 return ci.message_start_time, max(c.message_end_time for c in chunks)
-            first = min(times) if first is None else min(first, min(times))
+            first = min(times) if first is None else min(first, *times)
         for ci in sorted(chunks, key=lambda c: -c.message_end_time):
             if last is not None and ci.message_end_time <= last:
                 break
             times = self._index_times(ci.message_index_offsets[cid])
             if times is None:
                 return first or 0, ci.message_end_time
-            last = max(times) if last is None else max(last, max(times))
+            last = max(times) if last is None else max(last, *times)
         return first or 0, last or 0
 
     def _index_times(self, offset: int) -> list[int] | None:
-        """Return the log times in the message index record at offset, or None when it is unreadable."""
-        f = self._file
-        assert f is not None
-        if offset < len(MAGIC) or offset > self._size - 9:  # a corrupted offset may not even fit a seek
+        """Return the log times in the message index record at offset, or None when it is unreadable or empty."""
+        assert self._file is not None
+        index = message_index_at(self._file, offset, self._size, self._limit)
+        if index is None or not index.records:
             return None
-        f.seek(offset)
-        head = f.read(9)
-        if len(head) < 9:
-            return None
-        opcode, length = struct.unpack("<BQ", head)
-        if opcode != _OP_MESSAGE_INDEX or length < 6 or length > min(self._limit, self._size - offset - 9):
-            return None
-        body = f.read(length)
-        _cid, n = struct.unpack_from("<HI", body)
-        n = min(n, len(body) - 6) // 16
-        if n == 0:
-            return None
-        return [struct.unpack_from("<Q", body, 6 + 16 * i)[0] for i in range(n)]
+        return [t for t, _ in index.records]
 
     def _summary_of(self, ch: Channel, schema: Schema | None, count: int, first: int, last: int) -> ChannelSummary:
         """Build one ChannelSummary."""
@@ -504,7 +429,7 @@ class LogSource:
     ) -> Iterator[Any]:
         """Yield the messages of the indexed chunks in log-time order, one chunk in memory at a time.
 
-        The chunks are read through `_scan_chunk`, not mcap's SeekingReader: mcap decompresses with
+        The chunks are read through pedlog.io.mcap_records, not mcap's SeekingReader: mcap decompresses with
         zstandard.decompress, which allocates whatever size the zstd frame header states, and lz4.frame.decompress,
         which has no limit at all, so a small chunk claiming a few KiB could expand to gigabytes before any check.
         The order is mcap's: chunks by (message start time, offset), messages by (log time, chunk offset, position).
@@ -540,25 +465,25 @@ class LogSource:
                     if raw_chunks:
                         raw: list[RawChunk] = []
                         # Parse the whole chunk before it is copied: a record that does not parse is damage.
-                        records = list(self._scan_chunk(f, off, item.chunk_length - 9, size - off - 9, raw=raw))
+                        records = list(self._read_chunk(f, off, item.chunk_length - 9, size - off - 9, raw=raw))
                         unknown = sorted(set(raw[0].message_index) - set(summary.channels))
                         if unknown:  # checked before the copy: an output must not hold a message of no channel
-                            raise _Damage(off, f"a message refers to channel {unknown[0]}, which the summary lacks")
+                            raise Damage(off, f"a message refers to channel {unknown[0]}, which the summary lacks")
                         yield raw[0]
                     else:
-                        records = self._scan_chunk(f, off, item.chunk_length - 9, size - off - 9)
+                        records = self._read_chunk(f, off, item.chunk_length - 9, size - off - 9)
                     for i, rec in enumerate(records):
                         if not isinstance(rec, Message):
                             continue
                         ch = summary.channels.get(rec.channel_id)
                         if ch is None:
-                            raise _Damage(off, f"a message refers to channel {rec.channel_id}, which the summary lacks")
+                            raise Damage(off, f"a message refers to channel {rec.channel_id}, which the summary lacks")
                         if keep is not None and ch.topic not in keep:
                             continue
                         schema = summary.schemas.get(ch.schema_id) if ch.schema_id else None
                         heapq.heappush(heap, (rec.log_time, off, i, seq, (schema, ch, rec)))
                         seq += 1
-            except _Damage as dmg:
+            except Damage as dmg:
                 self.damage = (
                     f"{self.path}: damaged chunk at byte {dmg.offset} ({dmg.what}); stopped after {n} messages in "
                     "log-time order, the rest of the log was not read"
@@ -610,60 +535,18 @@ class LogSource:
         keep = set(topics) if topics is not None else None
         n = 0
         with f:
-            size = os.fstat(f.fileno()).st_size
-            pos = len(MAGIC)
-            in_data = True
-            f.seek(pos)
+            scan = RecordScan(f, os.fstat(f.fileno()).st_size, self._limit, chunks=chunks)
             try:
-                while True:
-                    head = f.read(9)
-                    if not head:
-                        raise _Damage(pos, "the file ends without a footer (the recording was cut off)")
-                    if len(head) < 9:
-                        raise _Damage(pos, "the file ends inside a record header (the recording was cut off)")
-                    opcode, length = struct.unpack("<BQ", head)
-                    name = _OP_NAMES.get(opcode, f"unknown (opcode {opcode:#x})")
-                    left = size - pos - 9
-                    if opcode == _OP_FOOTER:
-                        # Check the length before seeking: a huge one does not fit a file offset (ValueError).
-                        if length > left:
-                            raise _Damage(pos, "the file ends inside its footer (cut off)")
-                        f.seek(pos + 9 + length)
-                        if f.read(len(MAGIC)) != MAGIC:
-                            raise _Damage(pos, "the file ends inside its footer (cut off)")
-                        return
-                    if opcode == _OP_DATA_END:
-                        in_data = False  # the summary section repeats schemas and channels; nothing more to yield
-                    if not in_data and length <= left:
-                        f.seek(length, io.SEEK_CUR)
-                    elif opcode == _OP_CHUNK and chunks:
-                        for rec in self._scan_chunk(f, pos, length, left):
-                            if isinstance(rec, Channel):
-                                chans[rec.id] = rec
-                            elif isinstance(rec, Message):
-                                n += 1
-                                if not self._wanted(rec, chans, keep, pos):
-                                    continue
-                            yield rec
-                    elif length > left:
-                        raise _Damage(pos, f"a {name} record claims {length} bytes but only {left} are left (cut off)")
-                    elif length > self._limit:
-                        raise _Damage(pos, f"a {name} record claims {length} bytes, more than pedlog accepts")
-                    elif opcode in (_OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE, _OP_ATTACHMENT, _OP_METADATA):
-                        rec = _parse(opcode, f.read(length), pos)
-                        if isinstance(rec, Channel):
-                            chans[rec.id] = rec
-                        elif isinstance(rec, Message):
-                            n += 1
-                            if not self._wanted(rec, chans, keep, pos):
-                                pos += 9 + length
-                                continue
-                        yield rec
-                    else:  # header, indexes, statistics, data end, unknown: nothing to yield
-                        f.seek(length, io.SEEK_CUR)
-                    pos += 9 + length
-            except _Damage as dmg:
-                if not in_data:  # every message had been read; only the index at the end is lost
+                for pos, rec in scan:
+                    if isinstance(rec, Channel):
+                        chans[rec.id] = rec
+                    elif isinstance(rec, Message):
+                        n += 1
+                        if not self._wanted(rec, chans, keep, pos):
+                            continue
+                    yield rec
+            except Damage as dmg:
+                if not scan.in_data:  # every message had been read; only the index at the end is lost
                     self.damage = (
                         f"{self.path}: cut off at byte {dmg.offset} in its summary section ({dmg.what}); "
                         f"all messages before it were recovered"
@@ -684,61 +567,23 @@ class LogSource:
         """Say whether a scanned message is yielded; a message of an unknown channel is damage."""
         ch = chans.get(rec.channel_id)
         if ch is None:
-            raise _Damage(pos, f"a message refers to channel {rec.channel_id}, which was never defined")
+            raise Damage(pos, f"a message refers to channel {rec.channel_id}, which was never defined")
         return keep is None or ch.topic in keep
 
-    def _scan_chunk(
+    def _read_chunk(
         self, f: IO[bytes], pos: int, length: int, left: int, raw: list[RawChunk] | None = None
     ) -> Iterator[Schema | Channel | Message]:
         """Yield the records of the chunk at pos; recover the complete records of a cut-off chunk, then stop.
 
         With `raw`, a whole chunk's RawChunk is appended to it once all its records have been yielded.
         """
-        if length > self._limit + 1024:
-            raise _Damage(pos, f"a chunk claims {length} bytes, more than pedlog accepts")
-        cut = length > left
-        body = f.read(min(length, left))
-        if len(body) < 8 + 8 + 8 + 4 + 4:
-            raise _Damage(pos, "the file ends inside a chunk header (the recording was cut off)")
-        start, end, usize, crc, clen = struct.unpack_from("<QQQII", body)
-        if usize > self._limit:
-            raise _Damage(pos, f"a chunk claims {usize} uncompressed bytes, more than pedlog accepts")
-        p = 32
-        compression = body[p : p + clen].decode("utf-8", "replace")
-        p += clen
-        if compression not in _COMPRESSIONS:
-            raise _Damage(pos, f"a chunk uses unsupported compression {compression!r}")
-        if len(body) < p + 8:
-            raise _Damage(pos, "the file ends inside a chunk header (the recording was cut off)")
-        (dlen,) = struct.unpack_from("<Q", body, p)
-        p += 8
-        if not cut and dlen > len(body) - p:
-            msg = f"a chunk's data claims {dlen} bytes, but the chunk holds only {len(body) - p} (corrupted)"
-            raise _Damage(pos, msg)
-        data = body[p : p + dlen]
-        if cut:
-            # Cut off: decompress what is there and keep the records that are whole; no CRC can vouch for them.
-            try:
-                buf = _decompress(compression, data, usize)[:usize]
-            except _READ_ERRORS:
-                buf = b""
-            yield from _chunk_records(buf, pos, partial=True)
-            raise _Damage(pos, f"the file ends inside a chunk of {length} bytes (the recording was cut off)")
-        try:
-            buf = _decompress(compression, data, usize)
-        except _READ_ERRORS as err:
-            raise _Damage(pos, f"a {compression} chunk does not decompress ({err})") from err
-        if len(buf) > usize:
-            msg = f"a {compression} chunk expands past the {usize} bytes it claims (corrupted, or a decompression bomb)"
-            raise _Damage(pos, msg)
-        if len(buf) != usize:
-            raise _Damage(pos, f"a chunk decompressed to {len(buf)} bytes instead of {usize}")
-        if crc and zlib.crc32(buf) != crc:
-            raise _Damage(pos, "a chunk fails its CRC check (corrupted)")
+        read = read_chunk(f, pos, length, left, self._limit)
         index: dict[int, list[tuple[int, int]]] | None = {} if raw is not None else None
-        yield from _chunk_records(buf, pos, partial=False, index=index)
+        yield from chunk_records(read, pos, index)
         if raw is not None and index is not None:
-            raw.append(RawChunk(body, start, end, compression, dlen, usize, index))
+            c = read.chunk
+            raw.append(RawChunk(read.body, c.message_start_time, c.message_end_time, c.compression, len(c.data),
+                                c.uncompressed_size, index))
 
 
 def sibling_calibration_topics(topic: str) -> list[str]:
@@ -758,7 +603,7 @@ def _frame_id_of_message(schema: Schema | None, channel: Channel, message: Messa
     """Return the frame_id in a message, "" when it cannot be decoded."""
     try:
         obj = MessageDecoder().decode(schema, channel, message.data)
-    except Exception:  # noqa: BLE001 - the frame_id is a pairing hint; a message that does not decode has none
+    except Exception:  # the frame_id is a pairing hint; a message that does not decode has none
         return ""
     return _frame_id_of(obj)
 
@@ -775,70 +620,6 @@ def _frame_id_of(obj: Any) -> str:
     if not isinstance(fid, str) or not fid:
         fid = getattr(obj, "frame_id", None)
     return fid if isinstance(fid, str) else ""
-
-
-def _decompress(compression: str, data: bytes, usize: int) -> bytes:
-    """Return a chunk's data decompressed, at most usize + 1 bytes whatever its frame header says.
-
-    One byte more than claimed is enough to tell a lying chunk; a decompression bomb never gets further.
-    zstandard's one-shot decompress(data, max_output_size) is not used: it ignores the limit and allocates the
-    content size that the frame header states. lz4.frame.decompress has no limit; its decompressor object does.
-    """
-    if compression == "zstd":
-        with zstandard.ZstdDecompressor().stream_reader(data) as reader:
-            return reader.read(usize + 1)
-    if compression == "lz4":
-        return lz4.frame.LZ4FrameDecompressor().decompress(data, max_length=usize + 1)
-    return data
-
-
-def _chunk_records(
-    buf: bytes, pos: int, *, partial: bool, index: dict[int, list[tuple[int, int]]] | None = None
-) -> Iterator[Schema | Channel | Message]:
-    """Yield the schema, channel and message records in a chunk's data; a record running past the end is damage.
-
-    `index`, when given, gets each message's (log time, offset in `buf`) under its channel id.
-    """
-    p, end = 0, len(buf)
-    view = memoryview(buf)
-    while p < end:
-        if end - p < 9:
-            if partial:
-                return
-            raise _Damage(pos, "a chunk ends inside a record header (corrupted)")
-        opcode, length = struct.unpack_from("<BQ", buf, p)
-        if length > end - p - 9:
-            if partial:
-                return
-            raise _Damage(pos, f"a record inside the chunk claims {length} bytes, more than the chunk holds (corrupted)")
-        if opcode in (_OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE):
-            rec = _parse(opcode, bytes(view[p + 9 : p + 9 + length]), pos)
-            if index is not None and opcode == _OP_MESSAGE:
-                index.setdefault(rec.channel_id, []).append((rec.log_time, p))
-            yield rec
-        p += 9 + length
-
-
-def _parse(opcode: int, body: bytes, pos: int) -> Schema | Channel | Message | Attachment | Metadata:
-    """Parse one whole record body with mcap's record classes; a body that does not parse is damage."""
-    from mcap.data_stream import ReadDataStream
-
-    try:
-        if opcode == _OP_MESSAGE:
-            if len(body) < 22:
-                raise _Damage(pos, "a message record is shorter than its fixed fields (corrupted)")
-            channel_id, sequence, log_time, publish_time = struct.unpack_from("<HIQQ", body)
-            return Message(channel_id=channel_id, sequence=sequence, log_time=log_time, publish_time=publish_time, data=body[22:])
-        stream = ReadDataStream(io.BytesIO(body))
-        if opcode == _OP_SCHEMA:
-            return Schema.read(stream)
-        if opcode == _OP_CHANNEL:
-            return Channel.read(stream)
-        if opcode == _OP_ATTACHMENT:
-            return Attachment.read(stream)
-        return Metadata.read(stream)
-    except _READ_ERRORS as err:
-        raise _Damage(pos, f"a {_OP_NAMES[opcode]} record does not parse ({err})") from err
 
 
 __all__ = ["MAX_RECORD_BYTES", "CameraChannel", "ChannelSummary", "LogSource", "RawChunk", "sibling_calibration_topics"]

@@ -1,0 +1,371 @@
+"""The MCAP record machinery under LogSource, on top of mcap's own opcodes and record classes.
+
+mcap parses the records (`mcap.records`, `mcap.opcode.Opcode`); this module adds only what mcap lacks for a log that
+may be damaged: every length checked against the file and a limit before anything is allocated, chunk decompression
+that stops one byte past the size the chunk claims, the complete records of a chunk that the file cuts off, and the
+byte offset of the record where a damaged stream stops (`Damage`), so that LogSource can say where it stopped.
+Private to pedlog.io: LogSource is the interface.
+"""
+
+from __future__ import annotations
+
+import io
+import struct
+import zlib
+from collections.abc import Iterator
+from dataclasses import dataclass
+from typing import IO
+
+import lz4.frame
+import zstandard
+from mcap.data_stream import ReadDataStream
+from mcap.exceptions import McapError
+from mcap.opcode import Opcode
+from mcap.records import Attachment, Channel, Chunk, Footer, Message, MessageIndex, Metadata, Schema
+
+MAGIC = b"\x89MCAP0\r\n"
+MAX_RECORD_BYTES = 1 << 30  # a single record or a chunk's uncompressed data larger than 1 GiB is taken as corruption
+CHUNK_SLACK = 1024  # a chunk record may exceed its uncompressed-size limit by its header fields (and a little)
+FOOTER_LEN = 9 + 20  # opcode + length + summary_start, summary_offset_start, summary_crc
+COMPRESSIONS = ("", "lz4", "zstd")
+# What a damaged byte stream makes mcap, struct, lz4 and zstandard raise; all of it becomes Damage or InputError.
+READ_ERRORS = (
+    McapError, ValueError, struct.error, EOFError, KeyError, IndexError, RuntimeError, MemoryError, OverflowError,
+    zstandard.ZstdError, UnicodeDecodeError,
+)
+
+Record = Schema | Channel | Message | Attachment | Metadata
+
+_RECORD_HEAD = struct.Struct("<BQ")  # opcode, record length: what precedes every record
+# A chunk's fields before its compression name (mcap's Chunk.read order). Read here rather than by Chunk.read because
+# a cut-off chunk's header must be read field by field to tell where the file ends; Chunk.read needs the whole record.
+_CHUNK_FIXED = struct.Struct("<QQQII")  # message start time, end time, uncompressed size, its CRC, compression length
+_MESSAGE_FIXED = 2 + 4 + 8 + 8  # channel id, sequence, log time, publish time
+_DATA_OPCODES = (Opcode.SCHEMA, Opcode.CHANNEL, Opcode.MESSAGE, Opcode.ATTACHMENT, Opcode.METADATA)
+_PARSERS = {Opcode.SCHEMA: Schema.read, Opcode.CHANNEL: Channel.read, Opcode.ATTACHMENT: Attachment.read,
+            Opcode.METADATA: Metadata.read}
+
+
+class Damage(Exception):
+    """The byte stream stops making sense at `offset` (a record's or chunk's start), for the reason `what`."""
+
+    def __init__(self, offset: int, what: str) -> None:
+        super().__init__(what)
+        self.offset = offset
+        self.what = what
+
+
+def record_name(opcode: int) -> str:
+    """Return a record kind's name for messages ("message index"), or "unknown (opcode 0x..)"."""
+    try:
+        return Opcode(opcode).name.lower().replace("_", " ")
+    except ValueError:
+        return f"unknown (opcode {opcode:#x})"
+
+
+class GuardedFile:
+    """A read-only file view that refuses reads longer than the limit or than what is left of the file.
+
+    mcap's readers call `read(length)` with lengths taken from the file; a buffered read allocates that many bytes
+    before it finds out the file is shorter, so a corrupted length must be refused here first.
+    """
+
+    def __init__(self, f: IO[bytes], size: int, limit: int) -> None:
+        self._f = f
+        self._size = size
+        self._limit = limit
+
+    def read(self, n: int | None = -1) -> bytes:
+        """Read n bytes, refusing an implausible n."""
+        pos = self._f.tell()
+        if n is None or n < 0:
+            n = self._size - pos
+        if n > self._limit or n > self._size - pos:
+            msg = f"a record at byte {pos} claims {n} bytes, but only {self._size - pos} are left in the file"
+            raise McapError(msg)
+        return self._f.read(n)
+
+    def seek(self, offset: int, whence: int = io.SEEK_SET) -> int:
+        """Seek like the underlying file, refusing a target outside it (a corrupted offset in the summary)."""
+        base = {io.SEEK_SET: 0, io.SEEK_CUR: self._f.tell(), io.SEEK_END: self._size}.get(whence, 0)
+        target = base + offset
+        if target < 0 or target > self._size:
+            msg = f"an offset in the log points at byte {target}, outside the file ({self._size} bytes)"
+            raise McapError(msg)
+        return self._f.seek(target)
+
+    def tell(self) -> int:
+        """Return the position."""
+        return self._f.tell()
+
+    def seekable(self) -> bool:
+        """Say it can seek."""
+        return True
+
+
+# -- single records at known offsets -----------------------------------------------------------------------------------
+
+
+def _stream(body: bytes) -> ReadDataStream:
+    return ReadDataStream(io.BytesIO(body))
+
+
+def read_profile(f: IO[bytes], size: int) -> str:
+    """Return the Header record's profile ("ros1", "ros2", ...), or "" when the header is unreadable."""
+    f.seek(len(MAGIC))
+    head = f.read(_RECORD_HEAD.size)
+    if len(head) < _RECORD_HEAD.size:
+        return ""
+    opcode, length = _RECORD_HEAD.unpack(head)
+    if opcode != Opcode.HEADER or length < 4 or length > min(1 << 20, size):
+        return ""
+    # Only the profile, the Header's first field, as Header.read reads it: a damaged library string after it must not
+    # lose the profile, and a profile the record cuts off is refused (mcap's stream would return the part it holds).
+    stream = _stream(f.read(length))
+    try:
+        n = stream.read4()
+        profile = stream.read(n)
+        return profile.decode("utf-8") if len(profile) == n else ""
+    except READ_ERRORS:
+        return ""
+
+
+def read_footer(f: IO[bytes], size: int) -> Footer | None:
+    """Return the Footer record that ends a file of `size` bytes (at least a footer and two magics), or None."""
+    f.seek(size - len(MAGIC) - FOOTER_LEN)
+    tail = f.read(FOOTER_LEN + len(MAGIC))
+    opcode, length = _RECORD_HEAD.unpack_from(tail)
+    if tail[FOOTER_LEN:] != MAGIC or opcode != Opcode.FOOTER or length != FOOTER_LEN - _RECORD_HEAD.size:
+        return None
+    return Footer.read(_stream(tail[_RECORD_HEAD.size : FOOTER_LEN]))
+
+
+def chunk_head_at(f: IO[bytes], offset: int) -> tuple[int, int, int] | None:
+    """Return (opcode, record length, uncompressed size) of the chunk at offset, None when the file cuts it off."""
+    f.seek(offset)
+    head = f.read(_RECORD_HEAD.size + _CHUNK_FIXED.size)
+    if len(head) < _RECORD_HEAD.size + _CHUNK_FIXED.size:
+        return None
+    opcode, length = _RECORD_HEAD.unpack_from(head)
+    _start, _end, usize, _crc, _clen = _CHUNK_FIXED.unpack_from(head, _RECORD_HEAD.size)
+    return opcode, length, usize
+
+
+def message_index_at(f: IO[bytes], offset: int, size: int, limit: int) -> MessageIndex | None:
+    """Return the MessageIndex record at offset, or None when it is not one.
+
+    Read as MessageIndex.read reads it, but only the whole entries that the record holds: the entries of an index whose
+    length field is damaged are kept, where mcap's reader would fail on the first one past the record's end.
+    """
+    if offset < len(MAGIC) or offset > size - _RECORD_HEAD.size:  # a corrupted offset may not even fit a seek
+        return None
+    f.seek(offset)
+    head = f.read(_RECORD_HEAD.size)
+    if len(head) < _RECORD_HEAD.size:
+        return None
+    opcode, length = _RECORD_HEAD.unpack(head)
+    if opcode != Opcode.MESSAGE_INDEX or length < 6 or length > min(limit, size - offset - _RECORD_HEAD.size):
+        return None
+    body = f.read(length)
+    stream = _stream(body)
+    channel_id = stream.read2()
+    n = min(stream.read4(), len(body) - 6) // 16
+    return MessageIndex(channel_id, [(stream.read8(), stream.read8()) for _ in range(n)])
+
+
+def parse_record(opcode: int, body: bytes, pos: int) -> Record:
+    """Parse one whole data record body with mcap's record classes; a body that does not parse is damage."""
+    try:
+        if opcode == Opcode.MESSAGE:
+            if len(body) < _MESSAGE_FIXED:
+                raise Damage(pos, "a message record is shorter than its fixed fields (corrupted)")
+            return Message.read(_stream(body), len(body))
+        return _PARSERS[opcode](_stream(body))
+    except READ_ERRORS as err:
+        raise Damage(pos, f"a {record_name(opcode)} record does not parse ({err})") from err
+
+
+# -- chunks ------------------------------------------------------------------------------------------------------------
+
+
+@dataclass
+class ChunkRead:
+    """A chunk record as read from the file: mcap's Chunk, and what checking and copying it need besides."""
+
+    chunk: Chunk
+    body: bytes  # the record after its opcode and length, as it lies in the file (less, when cut off)
+    length: int  # the record length that its header claims
+    cut: bool  # the file ends before the record does
+
+
+def read_chunk(f: IO[bytes], pos: int, length: int, left: int, limit: int) -> ChunkRead:
+    """Read the body of the chunk record at pos (the file stands after its length field); check its header fields.
+
+    `left` is what the file holds after the record's length field. A chunk cut off by the file's end is read as far
+    as it goes; `chunk_records` then yields its complete records.
+    """
+    if length > limit + CHUNK_SLACK:
+        raise Damage(pos, f"a chunk claims {length} bytes, more than pedlog accepts")
+    cut = length > left
+    body = f.read(min(length, left))
+    if len(body) < _CHUNK_FIXED.size:
+        raise Damage(pos, "the file ends inside a chunk header (the recording was cut off)")
+    start, end, usize, crc, clen = _CHUNK_FIXED.unpack_from(body)
+    if usize > limit:
+        raise Damage(pos, f"a chunk claims {usize} uncompressed bytes, more than pedlog accepts")
+    p = _CHUNK_FIXED.size
+    compression = body[p : p + clen].decode("utf-8", "replace")
+    p += clen
+    if compression not in COMPRESSIONS:
+        raise Damage(pos, f"a chunk uses unsupported compression {compression!r}")
+    if len(body) < p + 8:
+        raise Damage(pos, "the file ends inside a chunk header (the recording was cut off)")
+    (dlen,) = struct.unpack_from("<Q", body, p)
+    p += 8
+    if not cut and dlen > len(body) - p:
+        msg = f"a chunk's data claims {dlen} bytes, but the chunk holds only {len(body) - p} (corrupted)"
+        raise Damage(pos, msg)
+    chunk = Chunk(
+        compression=compression, data=body[p : p + dlen], message_start_time=start, message_end_time=end,
+        uncompressed_crc=crc, uncompressed_size=usize,
+    )
+    return ChunkRead(chunk, body, length, cut)
+
+
+def decompress(compression: str, data: bytes, usize: int) -> bytes:
+    """Return a chunk's data decompressed, at most usize + 1 bytes whatever its frame header says.
+
+    One byte more than claimed is enough to tell a lying chunk; a decompression bomb never gets further.
+    zstandard's one-shot decompress(data, max_output_size) is not used (nor mcap's get_chunk_data_stream, which calls
+    it): it ignores the limit and allocates the content size that the frame header states. lz4.frame.decompress has
+    no limit; its decompressor object does.
+    """
+    if compression == "zstd":
+        with zstandard.ZstdDecompressor().stream_reader(data) as reader:
+            return reader.read(usize + 1)
+    if compression == "lz4":
+        return lz4.frame.LZ4FrameDecompressor().decompress(data, max_length=usize + 1)
+    return data
+
+
+def chunk_records(
+    read: ChunkRead, pos: int, index: dict[int, list[tuple[int, int]]] | None = None
+) -> Iterator[Schema | Channel | Message]:
+    """Yield the schema, channel and message records of the chunk at pos, checked; a cut-off chunk's whole ones.
+
+    A chunk the file cuts off yields the records that are complete, then raises Damage: no CRC can vouch for them.
+    `index`, when given, gets each message's (log time, offset in the uncompressed data) under its channel id.
+    """
+    chunk = read.chunk
+    usize = chunk.uncompressed_size
+    if read.cut:
+        try:
+            buf = decompress(chunk.compression, chunk.data, usize)[:usize]
+        except READ_ERRORS:
+            buf = b""
+        yield from _records_in(buf, pos, partial=True)
+        raise Damage(pos, f"the file ends inside a chunk of {read.length} bytes (the recording was cut off)")
+    try:
+        buf = decompress(chunk.compression, chunk.data, usize)
+    except READ_ERRORS as err:
+        raise Damage(pos, f"a {chunk.compression} chunk does not decompress ({err})") from err
+    if len(buf) > usize:
+        msg = f"a {chunk.compression} chunk expands past the {usize} bytes it claims (corrupted, or a decompression bomb)"
+        raise Damage(pos, msg)
+    if len(buf) != usize:
+        raise Damage(pos, f"a chunk decompressed to {len(buf)} bytes instead of {usize}")
+    if chunk.uncompressed_crc and zlib.crc32(buf) != chunk.uncompressed_crc:
+        raise Damage(pos, "a chunk fails its CRC check (corrupted)")
+    yield from _records_in(buf, pos, partial=False, index=index)
+
+
+def _records_in(
+    buf: bytes, pos: int, *, partial: bool, index: dict[int, list[tuple[int, int]]] | None = None
+) -> Iterator[Schema | Channel | Message]:
+    """Yield the schema, channel and message records in a chunk's data; a record running past the end is damage.
+
+    With `partial` (a cut-off chunk), the records up to the first incomplete one instead.
+    """
+    p, end = 0, len(buf)
+    view = memoryview(buf)
+    # Messages are read straight from the chunk's data (one copy of their payload); their length bounds the read.
+    whole = io.BytesIO(buf)
+    stream = ReadDataStream(whole)
+    while p < end:
+        if end - p < _RECORD_HEAD.size:
+            if partial:
+                return
+            raise Damage(pos, "a chunk ends inside a record header (corrupted)")
+        opcode, length = _RECORD_HEAD.unpack_from(buf, p)
+        if length > end - p - _RECORD_HEAD.size:
+            if partial:
+                return
+            raise Damage(pos, f"a record inside the chunk claims {length} bytes, more than the chunk holds (corrupted)")
+        body_at = p + _RECORD_HEAD.size
+        if opcode == Opcode.MESSAGE:
+            if length < _MESSAGE_FIXED:
+                raise Damage(pos, "a message record is shorter than its fixed fields (corrupted)")
+            whole.seek(body_at)
+            rec = Message.read(stream, length)
+            if index is not None:
+                index.setdefault(rec.channel_id, []).append((rec.log_time, p))
+            yield rec
+        elif opcode in (Opcode.SCHEMA, Opcode.CHANNEL):
+            yield parse_record(opcode, bytes(view[body_at : body_at + length]), pos)
+        p = body_at + length
+
+
+# -- the linear scan ---------------------------------------------------------------------------------------------------
+
+
+class RecordScan:
+    """The data records of a log in file order, each with the byte offset of its record (in a chunk: the chunk's).
+
+    Iterating reads from after the magic to the footer and raises Damage where the byte stream stops making sense;
+    `in_data` then says whether that was still in the data section. Chunk bodies are skipped unless `chunks`; the
+    summary section's records (which repeat schemas and channels) are skipped.
+    """
+
+    def __init__(self, f: IO[bytes], size: int, limit: int, *, chunks: bool) -> None:
+        self._f = f
+        self._size = size
+        self._limit = limit
+        self._chunks = chunks
+        self.in_data = True
+
+    def __iter__(self) -> Iterator[tuple[int, Record]]:
+        f, size, limit = self._f, self._size, self._limit
+        pos = len(MAGIC)
+        f.seek(pos)
+        while True:
+            head = f.read(_RECORD_HEAD.size)
+            if not head:
+                raise Damage(pos, "the file ends without a footer (the recording was cut off)")
+            if len(head) < _RECORD_HEAD.size:
+                raise Damage(pos, "the file ends inside a record header (the recording was cut off)")
+            opcode, length = _RECORD_HEAD.unpack(head)
+            left = size - pos - _RECORD_HEAD.size
+            if opcode == Opcode.FOOTER:
+                # Check the length before seeking: a huge one does not fit a file offset (ValueError).
+                if length > left:
+                    raise Damage(pos, "the file ends inside its footer (cut off)")
+                f.seek(pos + _RECORD_HEAD.size + length)
+                if f.read(len(MAGIC)) != MAGIC:
+                    raise Damage(pos, "the file ends inside its footer (cut off)")
+                return
+            if opcode == Opcode.DATA_END:
+                self.in_data = False  # the summary section repeats schemas and channels; nothing more to yield
+            if not self.in_data and length <= left:
+                f.seek(length, io.SEEK_CUR)
+            elif opcode == Opcode.CHUNK and self._chunks:
+                for rec in chunk_records(read_chunk(f, pos, length, left, limit), pos):
+                    yield pos, rec
+            elif length > left:
+                raise Damage(pos, f"a {record_name(opcode)} record claims {length} bytes but only {left} are left (cut off)")
+            elif length > limit:
+                raise Damage(pos, f"a {record_name(opcode)} record claims {length} bytes, more than pedlog accepts")
+            elif opcode in _DATA_OPCODES:
+                yield pos, parse_record(opcode, f.read(length), pos)
+            else:  # header, indexes, statistics, data end, unknown: nothing to yield
+                f.seek(length, io.SEEK_CUR)
+            pos += _RECORD_HEAD.size + length
