@@ -20,7 +20,14 @@ from pedlog.cli import main
 from pedlog.io.source import LogSource
 from pedlog.review import annotate
 from pedlog.sample import SAMPLE_LOG
-from pedlog.testing.logwriters import write_foxglove_json, write_foxglove_protobuf, write_ros1, write_ros2
+from pedlog.testing.logwriters import (
+    LOG_DELAY_NS,
+    PUBLISH_DELAY_NS,
+    write_foxglove_json,
+    write_foxglove_protobuf,
+    write_ros1,
+    write_ros2,
+)
 from pedlog.types import CameraModel, Transform
 
 H, W = 120, 160
@@ -190,20 +197,33 @@ def test_time_source_header_labels_output(tmp_path: Path) -> None:
     recs = _records(out)["messages"]
     ped = [json.loads(m[4]) for m in recs if m[0].endswith("/pedlog/pedestrians")]
     img = [m for m in recs if m[0] == "/camera/image_raw/compressed"]
-    # Header stamps are written 3 ms before the log time by the test writer; the label follows --time-source.
-    for p, m in zip(ped, img, strict=True):
+    assert len(img) == len(_frames()) and len(ped) == len(img)
+    # The test writer stamps each header LOG_DELAY_NS before the log time and publishes PUBLISH_DELAY_NS after the
+    # stamp, so the label tells the three apart: with --time-source header it is exactly the header stamp.
+    assert PUBLISH_DELAY_NS != LOG_DELAY_NS
+    for p, (_topic, _schema, log_time, publish_time, _data) in zip(ped, img, strict=True):
         stamp = p["timestamp"]["sec"] * 1_000_000_000 + p["timestamp"]["nsec"]
-        assert stamp < m[2]
+        assert stamp == log_time - LOG_DELAY_NS == publish_time - PUBLISH_DELAY_NS
 
 
-def test_max_frames_still_copies_everything(tmp_path: Path) -> None:
+@pytest.mark.parametrize("compression", ["auto", "zstd"])  # chunks copied verbatim / messages copied one by one
+def test_max_frames_still_copies_everything(tmp_path: Path, compression: str) -> None:
     src = _write("ros2_rgb8", tmp_path / "in.mcap")
     out = tmp_path / "out.mcap"
     summary = tmp_path / "summary.json"
-    assert main(["run", str(src), "-o", str(out), "--quiet", "--max-frames", "2", "--summary-json", str(summary)]) == 0
+    argv = ["run", str(src), "-o", str(out), "--quiet", "--max-frames", "2", "--summary-json", str(summary)]
+    assert main([*argv, "--compression", compression]) == 0
     s = json.loads(summary.read_text())
     assert s["frames"] == {"/camera/image_raw": 2}
-    assert len(_records(src)["messages"]) == s["messages_copied"]
+    # Read back with mcap's own reader: every input message (topic, schema, log and publish time, bytes) is in the
+    # output, in order, also those after the last processed frame; pedlog's channels hold one message per frame.
+    a, b = _records(src), _records(out)
+    in_topics = {t for t, *_ in a["messages"]}
+    assert len(a["messages"]) > 2 * len(_frames())  # images, calibration, tf_static and the log channel
+    assert [m for m in b["messages"] if m[0] in in_topics] == a["messages"]
+    ped = [m for m in b["messages"] if m[0] == annotate.output_topic("/camera/image_raw", "pedestrians")]
+    assert len(ped) == 2
+    assert s["messages_copied"] == len(a["messages"])
 
 
 def _err(capsys: pytest.CaptureFixture) -> str:
