@@ -1,10 +1,13 @@
-"""Shared fixtures: a small known image sequence, its camera and a base -> camera static transform."""
+"""Shared fixtures: a small known image sequence, its camera, a base -> camera static transform, the shipped model."""
 
 from __future__ import annotations
+
+from pathlib import Path
 
 import numpy as np
 import pytest
 
+from pedlog.perception.contract import default_model_path
 from pedlog.types import CameraModel, Transform
 
 H, W = 48, 64
@@ -32,3 +35,11 @@ def camera() -> CameraModel:
 def tf_static() -> Transform:
     """base_footprint -> camera: 1.5 m up, 1 m forward, optical axes (z forward, x right, y down)."""
     return Transform("base_footprint", "cam_optical", (1.0, 0.0, 1.5), (-0.5, 0.5, -0.5, 0.5))
+
+
+@pytest.fixture(scope="session")
+def shipped_model() -> Path:
+    """Return the detector model shipped in the package; a missing one fails the test (it is part of the product)."""
+    path = default_model_path()
+    assert path.is_file(), f"the shipped model {path} is missing from the package (pedlog/models/); restore it"
+    return path

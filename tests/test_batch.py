@@ -14,19 +14,12 @@ from pedlog import batch
 from pedlog.cli import batch as cli_batch
 from pedlog.cli.options import Parser
 from pedlog.errors import InputError, OutputError, UsageError
-from pedlog.perception.detector import default_model_path
 from pedlog.pipeline import RunConfig
 from pedlog.testing.logwriters import write_ros2
 from pedlog.types import CameraModel, Transform
 
 H, W = 120, 160
 N_FRAMES = 3
-# The shipped model may not exist yet in a source checkout; the smoke model trained for the tests stands in.
-SMOKE_MODEL = Path("/tmp/smoke/m.onnx")
-MODEL = default_model_path() if default_model_path().is_file() else SMOKE_MODEL
-needs_model = pytest.mark.skipif(
-    not MODEL.is_file(), reason=f"no detector model at {default_model_path()} or {SMOKE_MODEL}"
-)
 # Few, large search windows keep each log well under a second on a small machine.
 MIN_HEIGHT = 90.0
 
@@ -58,8 +51,8 @@ def logs(tmp_path: Path) -> Path:
     return d
 
 
-def _cfgs(logs: Path, out: Path, **kw: object) -> list[RunConfig]:
-    base = RunConfig(input=Path(), output=Path(), model=MODEL, min_height_px=MIN_HEIGHT, **kw)
+def _cfgs(logs: Path, out: Path, model: Path, **kw: object) -> list[RunConfig]:
+    base = RunConfig(input=Path(), output=Path(), model=model, min_height_px=MIN_HEIGHT, **kw)
     out.mkdir(exist_ok=True)
     return batch.plan(batch.discover_logs([logs], exclude=out), out, base)
 
@@ -152,11 +145,12 @@ def test_ray_engine_without_ray_names_the_extra(monkeypatch: pytest.MonkeyPatch)
 # -- local engine ---------------------------------------------------------------------------------------------------------
 
 
-@needs_model
-def test_local_engine_two_jobs_failure_isolated_rerun_skips_force_redoes(logs: Path, tmp_path: Path) -> None:
+def test_local_engine_two_jobs_failure_isolated_rerun_skips_force_redoes(
+    logs: Path, tmp_path: Path, shipped_model: Path
+) -> None:
     out = tmp_path / "out"
     lines: list[str] = []
-    cfgs = _cfgs(logs, out)
+    cfgs = _cfgs(logs, out, shipped_model)
     results = batch.run_batch(cfgs, engine="local", jobs=2, progress=lines.append)
     by = _by_name(results)
     assert [r.name for r in results] == ["broken.mcap", "drive_03.mcap", "drive_01.mcap", "drive_02.mcap"]
@@ -173,24 +167,31 @@ def test_local_engine_two_jobs_failure_isolated_rerun_skips_force_redoes(logs: P
     assert any(line.endswith(f"drive_01.mcap done {N_FRAMES} frames " + line.split()[-2] + " s") for line in lines)
 
     # Re-run: finished outputs are skipped, the failed log is tried again, an unfinished output (here: truncated,
-    # as a copy cut short leaves it) is redone even without --force.
-    mtime = (out / "drive_01.annotated.mcap").stat().st_mtime_ns
+    # as a copy cut short leaves it) is redone even without --force. A hard link made now tells a skipped output (still
+    # the same file, same bytes) from a rewritten one (written under a temporary name and renamed: another file),
+    # whatever the clock's resolution; the link also keeps the old inode from being reused.
+    done = out / "drive_01.annotated.mcap"
+    kept = tmp_path / "drive_01.before.mcap"
+    kept.hardlink_to(done)
+    before = done.read_bytes()
     cut = out / "drive_02.annotated.mcap"
     cut.write_bytes(cut.read_bytes()[:-100])
     assert not batch.output_complete(cut)
-    again = _by_name(batch.run_batch(_cfgs(logs, out), engine="local", jobs=2))
+    again = _by_name(batch.run_batch(_cfgs(logs, out, shipped_model), engine="local", jobs=2))
     assert {n: r.status for n, r in again.items()} == {
         "broken.mcap": "failed",
         "drive_01.mcap": "skipped",
         "drive_02.mcap": "done",
         "drive_03.mcap": "skipped",
     }
-    assert batch.output_complete(cut) and (out / "drive_01.annotated.mcap").stat().st_mtime_ns == mtime
+    assert batch.output_complete(cut)
+    assert done.samefile(kept) and done.read_bytes() == before  # skipped: not opened for writing, not replaced
 
     # --force redoes every log.
-    forced = _by_name(batch.run_batch(_cfgs(logs, out, force=True), engine="local", jobs=2))
+    forced = _by_name(batch.run_batch(_cfgs(logs, out, shipped_model, force=True), engine="local", jobs=2))
     assert [forced[f"drive_0{k}.mcap"].status for k in (1, 2, 3)] == ["done"] * 3, [r.reason for r in forced.values()]
-    assert (out / "drive_01.annotated.mcap").stat().st_mtime_ns > mtime
+    assert not done.samefile(kept) and batch.output_complete(done)  # redone: a new file took the name
+    assert kept.read_bytes() == before  # the old file was left as it was, not written into before the rename
 
 
 class _KillsWorker:
@@ -202,13 +203,12 @@ class _KillsWorker:
         return os._exit, (70,)
 
 
-@needs_model
-def test_local_engine_pins_a_dying_worker_on_its_log(tmp_path: Path) -> None:
+def test_local_engine_pins_a_dying_worker_on_its_log(tmp_path: Path, shipped_model: Path) -> None:
     good = _write_log(tmp_path / "good.mcap", 1)
     out = tmp_path / "out"
     out.mkdir()
     cfgs = batch.plan(
-        [good, good.with_name("dies.mcap")], out, RunConfig(Path(), Path(), model=MODEL, min_height_px=MIN_HEIGHT)
+        [good, good.with_name("dies.mcap")], out, RunConfig(Path(), Path(), model=shipped_model, min_height_px=MIN_HEIGHT)
     )
     cfgs[1] = replace(cfgs[1], camera_file=_KillsWorker())
     by = _by_name(batch.run_batch(cfgs, engine="local", jobs=2))
@@ -226,7 +226,8 @@ def test_local_engine_pins_a_dying_worker_on_its_log(tmp_path: Path) -> None:
 @pytest.fixture
 def local_ray():
     """A real local Ray instance with two CPUs, shut down after the test."""
-    ray = pytest.importorskip("ray")
+    import ray  # in the test extra: a missing ray fails the test rather than skipping the engine
+
     ray.init(num_cpus=2, include_dashboard=False, logging_level="WARNING")
     try:
         yield ray
@@ -234,11 +235,12 @@ def local_ray():
         ray.shutdown()
 
 
-@needs_model
-def test_ray_engine_runs_each_log_as_a_task_and_skips_on_rerun(local_ray, logs: Path, tmp_path: Path) -> None:
+def test_ray_engine_runs_each_log_as_a_task_and_skips_on_rerun(
+    local_ray, logs: Path, tmp_path: Path, shipped_model: Path
+) -> None:
     out = tmp_path / "out"
     lines: list[str] = []
-    cfgs = _cfgs(logs, out)
+    cfgs = _cfgs(logs, out, shipped_model)
     cfgs.append(replace(cfgs[0], input=tmp_path / "dies.mcap", camera_file=_KillsWorker()))
     results = batch.run_batch(cfgs, engine="ray", progress=lines.append)
     by = _by_name(results)
@@ -251,7 +253,7 @@ def test_ray_engine_runs_each_log_as_a_task_and_skips_on_rerun(local_ray, logs: 
     assert sorted(line.split()[0] for line in lines) == [f"[{k}/5]" for k in range(1, 6)]
     # The batch joined the running instance and left it running for its owner.
     assert local_ray.is_initialized()
-    again = _by_name(batch.run_batch(_cfgs(logs, out), engine="ray", jobs=1))
+    again = _by_name(batch.run_batch(_cfgs(logs, out, shipped_model), engine="ray", jobs=1))
     assert [again[f"drive_0{k}.mcap"].status for k in (1, 2, 3)] == ["skipped"] * 3
 
 
@@ -264,9 +266,8 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
-@needs_model
 def test_batch_command_table_summary_json_and_exit_status(
-    logs: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+    logs: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str], shipped_model: Path
 ) -> None:
     out, rrd = tmp_path / "new" / "out", tmp_path / "rrd"
     argv = [
@@ -278,7 +279,7 @@ def test_batch_command_table_summary_json_and_exit_status(
         "--jobs",
         "2",
         "--model",
-        str(MODEL),
+        str(shipped_model),
         "--min-height",
         str(MIN_HEIGHT),
         "--rerun-save-dir",
