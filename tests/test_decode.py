@@ -14,21 +14,13 @@ import cv2
 import numpy as np
 import pytest
 from conftest import pattern
-from logmakers import write_foxglove_sdk, write_rosbag2_mcap
 from mcap.reader import make_reader
 
-from pedlog.testing import logwriters as lw
-from pedlog.io.decode import (
-    MessageDecoder,
-    camera_from,
-    classify,
-    decode_compressed,
-    frame_from,
-    jpeg_size,
-    png_size,
-    transforms_from,
-)
+from logmakers import write_foxglove_sdk, write_rosbag2_mcap
 from pedlog.errors import DecodeError
+from pedlog.io.decode import KINDS, ChannelKind, MessageDecoder, camera_from, classify, frame_from, transforms_from
+from pedlog.io.pixels import decode_compressed, jpeg_size, png_size
+from pedlog.testing import logwriters as lw
 from pedlog.types import CameraModel, Frame, Transform
 
 FLAVOURS = list(lw.WRITERS)
@@ -102,6 +94,14 @@ def gray(rgb: np.ndarray) -> np.ndarray:
 )
 def test_classify(schema: str, encoding: str, kind: str | None) -> None:
     assert classify(schema, encoding) == kind
+
+
+def test_channel_kinds_are_strings_that_read_as_their_values() -> None:
+    """Check ChannelKind members stand in for the old bare strings: equal, formatted and serialised as their values."""
+    kind = classify("sensor_msgs/msg/Image", "cdr")
+    assert kind is ChannelKind.IMAGE
+    assert kind == "image" and f"{kind}" == "image" and json.dumps({"kind": kind}) == '{"kind": "image"}'
+    assert KINDS == ("image", "compressed_image", "camera_info", "tf") == tuple(ChannelKind)
 
 
 # ---------------------------------------------------------------------------------------------------------------------

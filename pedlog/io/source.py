@@ -23,7 +23,7 @@ from mcap.records import Attachment, Channel, Message, Metadata, Schema, Statist
 from mcap.summary import Summary
 
 from pedlog.errors import InputError
-from pedlog.io.decode import MessageDecoder, classify
+from pedlog.io.decode import CAMERA_KINDS, ChannelKind, MessageDecoder, classify
 from pedlog.io.mcap_records import (
     CHUNK_SLACK,
     COMPRESSIONS,
@@ -42,7 +42,6 @@ from pedlog.io.mcap_records import (
     read_profile,
 )
 
-_CAMERA_KINDS = ("image", "compressed_image")
 _SIBLING_CALIBRATION = ("camera_info", "calibration")
 
 
@@ -58,7 +57,7 @@ class ChannelSummary:
     message_count: int
     first_log_time: int
     last_log_time: int
-    kind: str | None = None
+    kind: ChannelKind | None = None
 
     @property
     def rate_hz(self) -> float:
@@ -75,7 +74,7 @@ class CameraChannel:
 
     topic: str
     channel_id: int
-    kind: str  # "image" | "compressed_image"
+    kind: ChannelKind  # IMAGE or COMPRESSED_IMAGE
     calibration_topic: str | None = None
     frame_id: str = ""
 
@@ -337,7 +336,7 @@ class LogSource:
     def cameras(self, topics: list[str] | None = None) -> list[CameraChannel]:
         """Return the camera channels (all of them, or those named by --topics) with their calibration paired."""
         chans = self.channels()
-        cams = [c for c in chans if c.kind in _CAMERA_KINDS]
+        cams = [c for c in chans if c.kind in CAMERA_KINDS]
         if topics:
             known = ", ".join(sorted({c.topic for c in cams})) or "none"
             by_topic = {c.topic: c for c in chans}
@@ -346,7 +345,7 @@ class LogSource:
                 if ch is None:
                     msg = f"{self.path}: --topics {t}: no such channel in the log; camera topics are: {known}"
                     raise InputError(msg)
-                if ch.kind not in _CAMERA_KINDS:
+                if ch.kind not in CAMERA_KINDS:
                     msg = (
                         f"{self.path}: --topics {t}: not a camera channel (schema {ch.schema_name or 'none'!r}); "
                         f"camera topics are: {known}"
@@ -354,7 +353,7 @@ class LogSource:
                     raise InputError(msg)
             order = {t: i for i, t in enumerate(topics)}
             cams = sorted((c for c in cams if c.topic in order), key=lambda c: order[c.topic])
-        calibs = [c for c in chans if c.kind == "camera_info"]
+        calibs = [c for c in chans if c.kind == ChannelKind.CAMERA_INFO]
         out = []
         for c in cams:
             frame_id = self._frame_id(c.topic)
