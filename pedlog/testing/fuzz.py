@@ -1,12 +1,20 @@
 """Fuzz pedlog's input side for a time budget: damaged MCAP logs, image payloads and calibrations.
 
-    python -m pedlog.testing.fuzz --seconds 60 [--seed N] [--target all|logs|images|calibration] [--save DIR]
+    python -m pedlog.testing.fuzz --seconds 60 [--cases N] [--seed N] [--target all|logs|images|calibration] [--save DIR]
+
+--cases stops after N cases, so that a run with a given --seed is the same on any machine.
 
 The rule checked: whatever bytes come in, reading them (LogSource channels / cameras / messages / attachments /
 metadata, then decode.frame_from / camera_from / transforms_from on every camera, calibration and tf message) either
-works or raises a pedlog.errors.PedlogError subclass. Any other exception, or a result that breaks a contract (a
-frame that is not (H, W, 3) uint8, non-finite or non-positive focal lengths that CameraModel.problem() lets through),
-is a bug; it is printed with a reproducer (the seed log, the mutation list and, with --save, the damaged file).
+works or raises a pedlog.errors.PedlogError subclass. Any other exception, or a result that breaks a contract, is a
+bug; it is printed with a reproducer (the seed log, the mutation list and, with --save, the damaged file). The
+contracts checked besides the exception rule:
+- a frame is (H, W, 3) uint8, of the size a raw image message states;
+- a raw image whose data length is not height * step is a DecodeError, never a frame;
+- CameraModel.problem() refuses non-finite or non-positive focal lengths;
+- a log cut short (truncation only) is read up to the cut with its damage reported: the messages read are the
+  clean log's first messages, exactly as many as lie in whole records before the cut (recoverable_messages); a cut
+  inside the magic bytes is refused with an InputError.
 
 The generators here are shared with tests/test_fuzz.py, which drives them through hypothesis (with shrinking) in a
 bounded number of examples; this driver draws them from random.Random instead, for longer local runs.
@@ -17,6 +25,8 @@ from __future__ import annotations
 import argparse
 import base64
 import functools
+import hashlib
+import io
 import random
 import struct
 import sys
@@ -30,8 +40,11 @@ from typing import Any
 
 import cv2
 import numpy as np
+from mcap.data_stream import ReadDataStream
+from mcap.reader import breakup_chunk
+from mcap.records import Chunk, Message
 
-from pedlog.errors import DecodeError, PedlogError
+from pedlog.errors import DecodeError, InputError, PedlogError
 from pedlog.io.decode import (
     RAW_ENCODINGS,
     MessageDecoder,
@@ -46,6 +59,7 @@ from pedlog.types import CameraModel, Transform
 
 MAGIC = b"\x89MCAP0\r\n"
 _OP_CHUNK, _OP_CHUNK_INDEX, _OP_FOOTER, _OP_SCHEMA, _OP_CHANNEL = 0x06, 0x08, 0x02, 0x03, 0x04
+_OP_MESSAGE = 0x05
 
 # Values a corrupted length or offset field takes: zero, off by one, the 32/63/64-bit edges, just over pedlog's 1 GiB
 # record limit, and a few sizes relative to the file (filled in per case).
@@ -170,6 +184,34 @@ def _schema_channel_fields(data: bytes, opcode: int, body: int, end: int) -> lis
         (n,) = struct.unpack_from("<I", data, p)
         p += 4 + n
     return out
+
+
+def recoverable_messages(data: bytes, cut: int) -> tuple[int, int]:
+    """Return the least and the most messages of the valid MCAP `data` that a reader of data[:cut] must recover.
+
+    The least: the messages of every chunk that ends before the cut, those of an uncompressed chunk whose own records
+    end before it, and top-level message records that end before it. The most adds the messages of a compressed chunk
+    that the cut goes through: how much of a cut-off lz4 or zstd stream still decompresses depends on the codec.
+    """
+    least = most = 0
+    for opcode, start, end in records(data):
+        if opcode == _OP_MESSAGE and end <= cut:
+            least += 1
+        elif opcode == _OP_CHUNK and start < cut:
+            body = start + 9
+            (clen,) = struct.unpack_from("<I", data, body + 28)
+            chunk = Chunk.read(ReadDataStream(io.BytesIO(data[body:end])))
+            if end <= cut:
+                least += sum(isinstance(r, Message) for r in breakup_chunk(chunk))
+            elif chunk.compression:
+                most += sum(isinstance(r, Message) for r in breakup_chunk(chunk))
+            else:
+                p = body + 32 + clen + 8
+                while p + 9 <= end:
+                    inner, length = struct.unpack_from("<BQ", data, p)
+                    p += 9 + length
+                    least += inner == _OP_MESSAGE and p <= cut
+    return least, least + most
 
 
 # ---------------------------------------------------------------------------------------------------------------------
@@ -309,6 +351,49 @@ def consume_log(path: Path) -> dict[str, Any]:
     return counts
 
 
+def read_messages(path: Path) -> tuple[list[tuple[str, int, int, str]], str | None]:
+    """Return the messages of a log as (topic, log time, publish time, sha256 of the data), and its damage report."""
+    with LogSource(path) as src:
+        out = [
+            (channel.topic, message.log_time, message.publish_time, hashlib.sha256(message.data).hexdigest())
+            for _, channel, message in src.messages()
+        ]
+        return out, src.damage
+
+
+def truncation_problem(
+    path: Path, clean: Sequence[tuple[str, int, int, str]], expected: tuple[int, int], cut: int
+) -> str | None:
+    """Return what is wrong with reading the log at path, cut at byte `cut`, whose clean messages are `clean`.
+
+    `expected` is recoverable_messages(clean bytes, cut): (least, most). None when all is well: a cut inside the magic
+    raises InputError; any other cut is read with its damage reported, and the messages read are the first n of
+    clean, least <= n <= most.
+    """
+    try:
+        got, damage = read_messages(path)
+    except InputError as err:
+        if cut < len(MAGIC):
+            return None
+        return f"a log cut at byte {cut} (past its magic) was refused instead of read up to the cut: {err}"
+    if cut < len(MAGIC):
+        return f"a log cut at byte {cut}, inside its magic bytes, was read ({len(got)} messages) instead of refused"
+    if damage is None:
+        return f"a log cut at byte {cut} was read without its damage being reported"
+    least, most = expected
+    if not least <= len(got) <= most:
+        wanted = f"{least}" if least == most else f"{least} to {most}"
+        return f"a log cut at byte {cut} gave {len(got)} messages, not the {wanted} in whole records before the cut"
+    if got != list(clean[: len(got)]):
+        k = next(i for i, message in enumerate(got) if i >= len(clean) or message != clean[i])
+        clean_k = clean[k][:3] if k < len(clean) else "none"
+        return (
+            f"a log cut at byte {cut} gave messages that are not the clean log's first ones: "
+            f"message {k} is {got[k][:3]}, the clean log's is {clean_k}"
+        )
+    return None
+
+
 def check_frame(image: np.ndarray, width: int | None = None, height: int | None = None) -> None:
     """Raise AssertionError unless image is an (H, W, 3) uint8 array (of the given size)."""
     if not (isinstance(image, np.ndarray) and image.dtype == np.uint8 and image.ndim == 3 and image.shape[2] == 3):
@@ -407,6 +492,14 @@ def decode_image(kind: str, obj: dict[str, Any]) -> np.ndarray | None:
         return None
     if kind == "image":
         check_frame(frame.image, int(obj["width"]), int(obj["height"]))
+        data = obj["data"]
+        size = len(base64.b64decode(data)) if isinstance(data, str) else len(data)
+        if size != int(obj["step"]) * int(obj["height"]):
+            msg = (
+                f"frame_from decoded a raw image whose data has {size} bytes, not height*step = "
+                f"{obj['height']}*{obj['step']}; a wrong data length must be a DecodeError"
+            )
+            raise AssertionError(msg)
     else:
         check_frame(frame.image)
     return frame.image
@@ -480,8 +573,31 @@ def log_case(folder: Path, seeds: dict[str, bytes], fields: dict[str, list], nam
     data = apply(seeds[name], ops, fields[name], donors)
     path = folder / "case.mcap"
     path.write_bytes(data)
-    failure = run_case("log", f"seed={name!r} ops={list(ops)!r} ({len(data)} bytes)", lambda: consume_log(path))
+    reproducer = f"seed={name!r} ops={list(ops)!r} ({len(data)} bytes)"
+    failure = run_case("log", reproducer, lambda: consume_log(path))
+    if failure is None and ops and all(op[0] == "truncate" for op in ops):  # data is seeds[name][:len(data)]
+        clean = _clean_messages(folder, name, seeds[name])
+        problem = truncation_problem(path, clean, recoverable_messages(seeds[name], len(data)), len(data))
+        if problem is not None:
+            failure = Failure("log", reproducer, f"truncation contract broken: {problem}", "")
     return failure
+
+
+_CLEAN: dict[str, list[tuple[str, int, int, str]]] = {}  # sha256 of a seed log -> its messages, read once
+
+
+def _clean_messages(folder: Path, name: str, data: bytes) -> list[tuple[str, int, int, str]]:
+    """Return the messages of the undamaged seed log `name` (read once per content)."""
+    key = hashlib.sha256(data).hexdigest()
+    if key not in _CLEAN:
+        path = folder / f"clean-{name}.mcap"
+        path.write_bytes(data)
+        messages, damage = read_messages(path)
+        if damage is not None:
+            msg = f"seed log {name} reads as damaged: {damage}"
+            raise AssertionError(msg)
+        _CLEAN[key] = messages
+    return _CLEAN[key]
 
 
 # ---------------------------------------------------------------------------------------------------------------------
@@ -536,9 +652,14 @@ def _random_calibration(rng: random.Random) -> dict[str, Any]:
 
 
 def drive(
-    seconds: float, seed: int, targets: Sequence[str], save: Path | None = None, say: Callable[[str], None] = print
+    seconds: float,
+    seed: int,
+    targets: Sequence[str],
+    save: Path | None = None,
+    say: Callable[[str], None] = print,
+    max_cases: int | None = None,
 ) -> Tally:
-    """Run random cases of the targets for `seconds`; return the tally."""
+    """Run random cases of the targets for `seconds` (and at most max_cases of them); return the tally."""
     rng = random.Random(seed)
     tally = Tally()
     payloads = seed_images()
@@ -548,7 +669,8 @@ def drive(
         fields = {k: length_fields(v) for k, v in seeds.items()}
         names = sorted(seeds)
         deadline = time.monotonic() + seconds
-        while time.monotonic() < deadline:
+        # A case count makes a run the same on any machine (the tests use it); the time budget alone does not.
+        while time.monotonic() < deadline and (max_cases is None or sum(tally.counts.values()) < max_cases):
             target = rng.choice(list(targets))
             case_seed = rng.randrange(2**32)
             crng = random.Random(case_seed)  # one seed per case, so a failure can be replayed alone
@@ -589,13 +711,14 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m pedlog.testing.fuzz", description=__doc__.split("\n\n")[0])
     p.add_argument("--seconds", type=float, default=60.0, help="time budget (default 60)")
     p.add_argument("--seed", type=int, default=None, help="random seed (default: from the clock, printed)")
+    p.add_argument("--cases", type=int, default=None, help="stop after this many cases (within the time budget)")
     p.add_argument("--target", choices=("all", "logs", "images", "calibration"), default="all")
     p.add_argument("--save", type=Path, help="folder to save failing damaged logs into")
     args = p.parse_args(argv)
     seed = args.seed if args.seed is not None else int(time.time())
     targets = ("logs", "images", "calibration") if args.target == "all" else (args.target,)
     t0 = time.monotonic()
-    tally = drive(args.seconds, seed, targets, args.save, say=lambda s: print(s, file=sys.stderr))
+    tally = drive(args.seconds, seed, targets, args.save, say=lambda s: print(s, file=sys.stderr), max_cases=args.cases)
     total = sum(tally.counts.values())
     per = ", ".join(f"{k}: {v}" for k, v in tally.counts.items() if k in targets)
     print(
