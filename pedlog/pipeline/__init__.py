@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
-from pedlog.pipeline.runner import RunConfig, RunSummary, run
+from pedlog.pipeline.clock import Clock
+from pedlog.pipeline.config import RunConfig, RunSummary
+from pedlog.pipeline.runner import run
 
-__all__ = ["RunConfig", "RunSummary", "run"]
+__all__ = ["Clock", "RunConfig", "RunSummary", "run"]

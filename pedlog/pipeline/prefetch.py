@@ -87,7 +87,7 @@ class Prefetcher(Generic[T, R]):
                 self.work_seconds += time.perf_counter() - t1
                 if not self._put((item, result)):
                     return
-        except BaseException as err:  # noqa: BLE001 - handed to the consumer, which raises it
+        except BaseException as err:  # handed to the consumer, which raises it where it happened
             self._put(_Failure(err))
             return
         self._put(_END)

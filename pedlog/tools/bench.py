@@ -3,10 +3,11 @@
 All figures of one table come from one run on one machine, so their ratios hold even on a shared, noisy machine:
 end-to-end frames per second (and, on the same log, with decoding inline instead of on the read-ahead thread, and with
 the first stage of the detector alone), seconds per frame for each stage (read and decode overlap the network when
-they run ahead, so the stages then add up to more than the wall time), the ratio of end-to-end time to only reading and decoding
-the same JPEGs (the floor), the extra cost of saving an .rrd (medians of alternating runs; rerun in its child process, and in the pipeline's
-own for comparison), peak memory for a log and for one ten times longer, and how
-fast the non-camera channels are copied compared with reading them.
+they run ahead, so the stages then add up to more than the wall time), the ratio of end-to-end time to only reading
+and decoding the same JPEGs (the floor), the extra cost of saving an .rrd (medians of alternating runs; rerun in its
+child process, and in the pipeline's own for comparison), peak memory for a log and for one ten times longer, and how
+fast the non-camera channels are copied compared with reading them. The pipeline's stages are timed by this module's
+StageClock, which each benchmark run passes in (RunConfig.clock); a plain `pedlog run` times nothing.
 
 The frames come from the bundled sample log (real pedestrians, elevated camera), resized to each benchmark size; the logs
 are written with pedlog.testing.logwriters (mcap_ros2) as JPEG CompressedImage + CameraInfo + /tf_static.
@@ -15,6 +16,7 @@ are written with pedlog.testing.logwriters (mcap_ros2) as JPEG CompressedImage +
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import os
@@ -30,9 +32,9 @@ import cv2
 import numpy as np
 
 from pedlog.io import decode
-from pedlog.testing.logwriters import write_ros2
-from pedlog.sample import SAMPLE_LOG
 from pedlog.io.source import LogSource
+from pedlog.sample import SAMPLE_LOG
+from pedlog.testing.logwriters import write_ros2
 from pedlog.types import CameraModel, Transform
 
 # Level cameras like a car's: KITTI's colour camera, and a 1280x720 camera with a 90 degree field of view.
@@ -41,6 +43,42 @@ SIZES = {
     "1280x720": (CameraModel(1280, 720, 640.0, 640.0, 640.0, 360.0, frame_id="cam"), 1.5),
 }
 LEVEL_OPTICAL = (-0.5, 0.5, -0.5, 0.5)  # base_footprint -> optical frame (z forward, x right, y down)
+
+
+class StageClock:
+    """The pipeline's Clock (pedlog.pipeline.clock) for the benchmark: wall time per stage, and the loop's time.
+
+    The stages are read, decode, detect, geometry, track, write, rerun and rerun_close; read and decode overlap the
+    rest when they run ahead. The loop's figures are its wall time and the CPU time of the process (all its threads).
+    """
+
+    def __init__(self) -> None:
+        self.totals: dict[str, float] = {}
+        self.loop_seconds: float | None = None
+        self.loop_cpu_seconds: float | None = None
+
+    def add(self, stage: str, seconds: float) -> None:
+        """Charge `seconds` to `stage`."""
+        self.totals[stage] = self.totals.get(stage, 0.0) + seconds
+
+    @contextlib.contextmanager
+    def __call__(self, stage: str) -> Iterator[None]:
+        """Charge the wall time of the block to `stage`."""
+        t0 = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.add(stage, time.perf_counter() - t0)
+
+    @contextlib.contextmanager
+    def loop(self) -> Iterator[None]:
+        """Measure the message loop's wall and CPU time."""
+        t0, cpu0 = time.perf_counter(), time.process_time()
+        try:
+            yield
+        finally:
+            self.loop_seconds = time.perf_counter() - t0
+            self.loop_cpu_seconds = time.process_time() - cpu0
 
 
 def sample_frames() -> list[np.ndarray]:
@@ -100,7 +138,7 @@ def _run_child(
     prefetch: int = 4,
     verifier: str | None = "auto",
 ) -> dict:
-    """Run the pipeline in a fresh process (so peak memory is its own) and return its summary plus peak RSS.
+    """Run the pipeline in a fresh process (so peak memory is its own), timed by a StageClock; return its figures.
 
     'cpu' is the CPU seconds of that process and of its children (the rerun process, when it saved an .rrd): what the
     run cost in CPU, which the hypervisor's stolen time disturbs less than the wall time.
@@ -111,10 +149,11 @@ def _run_child(
     """
     code = (
         "import json,resource,sys;from pathlib import Path;from pedlog.pipeline import RunConfig,run;"
+        "from pedlog.tools.bench import StageClock;"
         "a=json.loads(sys.argv[1]);"
         "s=run(RunConfig(input=Path(a['log']),output=Path(a['out']),force=True,"
         "rerun_save=Path(a['rrd']) if a['rrd'] else None,rerun_in_process=a['in_process'],max_frames=a['max_frames'],"
-        "prefetch=a['prefetch'],verifier=a['verifier']));"
+        "prefetch=a['prefetch'],verifier=a['verifier'],clock=StageClock()));"
         "print(json.dumps({'seconds':s.seconds,'loop':s.loop_seconds,'loop_cpu':s.loop_cpu_seconds,'frames':sum(s.frames.values()),"
         "'stages':s.stage_seconds,'copied':s.messages_copied,"
         "'peak_rss_mb':resource.getrusage(resource.RUSAGE_SELF).ru_maxrss/1024,"

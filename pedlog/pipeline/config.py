@@ -1,0 +1,84 @@
+"""What a run is asked to do (RunConfig) and what it did (RunSummary)."""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+from pedlog.errors import UsageError
+from pedlog.pipeline.clock import Clock
+
+TIME_SOURCES = ("log", "publish", "header")
+
+
+@dataclass
+class RunConfig:
+    """Everything `pedlog run` needs, as plain values."""
+
+    input: Path
+    output: Path
+    force: bool = False
+    topics: list[str] | None = None
+    camera_height: float | None = None
+    camera_pitch_deg: float | None = None
+    camera_roll_deg: float | None = None
+    camera_file: Path | None = None
+    fx: float | None = None
+    fy: float | None = None
+    cx: float | None = None
+    cy: float | None = None
+    ground_frame: str = "base_footprint"
+    detector_threshold: float | None = None  # None: the model's operating point (its metadata), see cli.py
+    model: Path | None = None
+    verifier: Path | str | None = "auto"  # "auto": the shipped verifier with the shipped model; None: one stage
+    min_height_px: float = 50.0
+    threads: int | None = None  # onnxruntime intra-op threads (None: all cores); batch sets it per worker
+    max_frames: int | None = None
+    time_source: str = "log"
+    chunk_size: int = 4 * 1024 * 1024
+    compression: str = "auto"
+    range_event_m: float = 10.0
+    ttc_event_s: float = 2.0
+    rerun_save: Path | None = None
+    rerun_spawn: bool = False
+    rerun_connect: str | None = None
+    rerun_web: bool = False
+    rerun_web_host: str = "127.0.0.1"
+    rerun_thin: int = 1
+    rerun_in_process: bool = False  # run the rerun sink in this process, not in a child (pedlog.review.viz_process)
+    prefetch: int = 4  # frames read and decoded ahead on a worker thread while the network runs (0: inline)
+    command_line: str = ""
+    progress: Callable[[str], None] | None = None
+    clock: Clock | None = None  # times the stages for `pedlog bench` (pedlog.pipeline.clock); None: nothing is timed
+
+    def check(self) -> None:
+        """Raise UsageError for an option no run can use."""
+        if self.time_source not in TIME_SOURCES:
+            msg = f"--time-source must be one of {', '.join(TIME_SOURCES)}, not {self.time_source!r}"
+            raise UsageError(msg)
+
+
+@dataclass
+class RunSummary:
+    """What a run did, printed at its end and stored in the output's metadata."""
+
+    input: str
+    output: str
+    frames: dict[str, int]
+    detections: dict[str, int]
+    skipped: dict[str, dict[str, int]]
+    messages_copied: int
+    events: list[dict]
+    damage: str | None
+    seconds: float
+    # The clock's figures (RunConfig.clock); empty and None when the run was not timed.
+    stage_seconds: dict[str, float] = field(default_factory=dict)  # read and decode overlap the rest when read ahead
+    loop_seconds: float | None = None  # wall time of the message loop: the run without start-up and finishing
+    loop_cpu_seconds: float | None = None  # CPU time of the process (all its threads) during the message loop
+    removed_stale_temp: str | None = None  # a temporary file left by a killed run, removed by this one
+
+    def to_json(self) -> str:
+        """Return the summary as JSON."""
+        return json.dumps(asdict(self), indent=2)

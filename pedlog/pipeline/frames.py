@@ -1,0 +1,65 @@
+"""One camera frame through the stages (detect, range, track, smooth, events) and into the output log and rerun."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+from pedlog.io.sink import OutputLog
+from pedlog.perception import geometry
+from pedlog.perception.detector import Detector
+from pedlog.pipeline.cameras import CameraRun
+from pedlog.pipeline.clock import Clock
+from pedlog.pipeline.outputs import Viz
+from pedlog.pipeline.stream import CameraFrame
+from pedlog.review import annotate
+from pedlog.types import Detections, Frame
+
+PROGRESS_EVERY = 50  # frames of one camera between progress lines
+
+
+@dataclass
+class FrameStages:
+    """What every frame of a run goes through: the detector, then its camera's own state, then the outputs."""
+
+    detector: Detector
+    out: OutputLog
+    events_id: int  # the output's events channel, shared by the cameras
+    viz: Viz | None
+    clock: Clock
+    say: Callable[[str], None]
+
+    def __call__(self, cr: CameraRun, item: CameraFrame) -> None:
+        """Process one frame of camera `cr` and write what came of it."""
+        frame, t = item.frame, item.time_ns
+        dets = self._perceive(frame, cr, t)
+        cr.frames += 1
+        cr.detections += len(dets)
+        # The outputs carry the image message's own log and publish times, whatever the time source.
+        lt, pt = frame.log_time, frame.publish_time
+        out, clock = self.out, self.clock
+        with clock("write"):
+            out.write(cr.out_ids["pedestrians"], lt, pt, annotate.encode_json(annotate.pedestrian_array(frame, dets, t)))
+            out.write(cr.out_ids["annotations"], lt, pt, annotate.image_annotations(frame, dets, t))
+            out.write(cr.out_ids["ranges"], lt, pt, annotate.range_series(frame, dets, t))
+            for ev in cr.events.update(frame, dets, t):
+                out.write(self.events_id, lt, pt, annotate.encode_json(ev))
+        if self.viz is not None:
+            with clock("rerun"):
+                self.viz.log_frame(frame, dets, t)
+        if cr.frames % PROGRESS_EVERY == 0:
+            self.say(f"{cr.channel.topic}: {cr.frames} frames")
+
+    def _perceive(self, frame: Frame, cr: CameraRun, t: int) -> Detections:
+        """Run detection, range, tracking and smoothing on one frame."""
+        clock = self.clock
+        with clock("detect"):
+            dets = self.detector.detect(frame.image, cr.feet_rows)
+        with clock("geometry"):
+            if cr.camera is not None and cr.mounting is not None:
+                dets = geometry.estimate_range(dets, cr.camera, cr.mounting, (frame.image.shape[1], frame.image.shape[0]))
+        with clock("track"):
+            dets = cr.tracker.update(dets, t)
+            cr.smoother.drop(cr.tracker.removed_ids)  # keep the filters in step with the tracks
+            dets = cr.smoother.update(dets, t)
+        return dets

@@ -1,0 +1,154 @@
+"""The log as a typed stream of items: what to copy to the output, and the camera frames to process (or why not).
+
+One generator owns the reading, the one image decoder, the read-ahead thread (pedlog.pipeline.prefetch), --max-frames
+and the time-order rule, so the run's loop only dispatches. A camera message becomes a CameraFrame or a SkippedFrame
+until its camera has had --max-frames frames; after that it is not decoded at all (it is still copied).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterable, Iterator
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+from pedlog.errors import DecodeError
+from pedlog.io import decode
+from pedlog.io.source import LogSource, RawChunk
+from pedlog.pipeline.clock import Clock
+from pedlog.pipeline.prefetch import Prefetcher
+from pedlog.types import Frame
+
+if TYPE_CHECKING:  # the records as pedlog.io.source hands them over; the stream passes them on untouched
+    from mcap.records import Channel, Message, Schema
+
+    Record = RawChunk | tuple[Schema | None, Channel, Message]
+
+
+@dataclass(frozen=True, slots=True)
+class CopyChunk:
+    """An input chunk, for the output to copy verbatim (its messages come as items of their own)."""
+
+    chunk: RawChunk
+
+
+@dataclass(frozen=True, slots=True)
+class CopyMessage:
+    """An input message, for the output to copy on its own (the input's chunks are not copied verbatim)."""
+
+    schema: Schema | None
+    channel: Channel
+    message: Message
+
+
+@dataclass(frozen=True, slots=True)
+class CameraFrame:
+    """A decoded camera frame whose time advanced, to process; `time_ns` is its time by the run's time source."""
+
+    channel_id: int
+    frame: Frame
+    time_ns: int
+
+
+@dataclass(frozen=True, slots=True)
+class SkippedFrame:
+    """A camera message that gave no frame, and why (a DecodeError's line, or its time did not advance)."""
+
+    channel_id: int
+    reason: str
+
+
+StreamItem = CopyChunk | CopyMessage | CameraFrame | SkippedFrame
+
+
+@dataclass
+class _Camera:
+    """What the stream keeps per camera: its kind, the frames it handed out, and the time of the last one."""
+
+    kind: str
+    frames: int = 0  # what --max-frames counts: frames handed out for processing, not messages decoded
+    last_time: int | None = None
+
+
+def stream(
+    src: LogSource,
+    kinds: dict[int, str],
+    *,
+    chunks: bool,
+    max_frames: int | None,
+    time_source: str,
+    prefetch: int,
+    clock: Clock,
+) -> Iterator[StreamItem]:
+    """Yield the log as items, in the log's order: each camera message's copy (if any) before its frame.
+
+    `kinds` maps each camera's channel id to its kind ('image', 'compressed_image', ...). With `chunks`, each input
+    chunk comes first as a CopyChunk and no message is copied on its own. With `prefetch`, reading and decoding run
+    that many items ahead on a worker thread; close the generator (contextlib.closing) to stop it at once on an error.
+    """
+    cameras = {cid: _Camera(kind) for cid, kind in kinds.items()}
+    decoder = decode.MessageDecoder()
+    records = src.messages_and_chunks() if chunks else src.messages()
+
+    def take(record: Record) -> CameraFrame | SkippedFrame | None:
+        if isinstance(record, RawChunk):
+            return None
+        schema, channel, message = record
+        cam = cameras.get(channel.id)
+        if cam is None or (max_frames is not None and cam.frames >= max_frames):
+            return None
+        return _frame(decoder, cam, time_source, schema, channel, message)
+
+    # Reading ahead pays only where there is decoding to overlap; otherwise the thread hand-off is pure overhead.
+    if prefetch <= 0 or not kinds or max_frames == 0:
+        yield from _items(_inline(records, take, clock), chunks)
+        return
+    with Prefetcher(records, take, depth=prefetch) as pre:
+        try:
+            yield from _items(pre, chunks)
+        finally:
+            # Worker time, overlapping the network's: charged to read and decode as the inline path charges it.
+            clock.add("read", pre.read_seconds)
+            clock.add("decode", pre.work_seconds)
+
+
+def _frame(
+    decoder: decode.MessageDecoder, cam: _Camera, time_source: str, schema: Schema | None, channel: Channel, message: Message
+) -> CameraFrame | SkippedFrame:
+    """Decode one camera message and hold it to the time-order rule: its time must advance on its camera."""
+    try:
+        obj = decoder.decode(schema, channel, message.data)
+        frame = decode.frame_from(cam.kind, obj, channel.topic, message.log_time, message.publish_time, cam.frames)
+    except DecodeError as err:
+        return SkippedFrame(channel.id, str(err))
+    t = frame.time(time_source)
+    if cam.last_time is not None and t <= cam.last_time:
+        return SkippedFrame(channel.id, f"{channel.topic}: {time_source} time did not advance (went backwards or repeated)")
+    cam.last_time = t
+    cam.frames += 1
+    return CameraFrame(channel.id, frame, t)
+
+
+def _inline(
+    records: Iterable[Record], take: Callable[[Record], CameraFrame | SkippedFrame | None], clock: Clock
+) -> Iterator[tuple[Record, CameraFrame | SkippedFrame | None]]:
+    """Pair each record with its frame on this thread, as the Prefetcher does on its own."""
+    it = iter(records)
+    while True:
+        with clock("read"):
+            record = next(it, None)
+        if record is None:
+            return
+        with clock("decode"):
+            taken = take(record)
+        yield record, taken
+
+
+def _items(pairs: Iterable[tuple[Record, CameraFrame | SkippedFrame | None]], chunks: bool) -> Iterator[StreamItem]:
+    """Turn (record, frame) pairs into items: the copy first (a chunk, or a message when chunks are not copied)."""
+    for record, taken in pairs:
+        if isinstance(record, RawChunk):
+            yield CopyChunk(record)
+        elif not chunks:
+            yield CopyMessage(*record)
+        if taken is not None:
+            yield taken
