@@ -20,6 +20,7 @@ from pedlog.perception.geometry import (
     distort_points,
     estimate_range,
     feet_rows,
+    ground_points,
     level_from_camera,
     undistort_points,
 )
@@ -64,6 +65,63 @@ def test_level_ground_range_is_f_h_over_row_offset() -> None:
     x = (610 - CAM.cx) / CAM.fx * expected_z
     assert out.extra["range_ground_m"][0] == pytest.approx(math.hypot(x, expected_z), rel=1e-9)
     assert out.range_m.shape == (1,) and out.position_m.shape == (1, 2)
+
+
+# Ground ranges worked out by hand, without level_from_camera: person() renders with the same rotation that
+# estimate_range inverts, so a flipped pitch or roll sign cancels out there; these numbers do not.
+# Conventions (geometry.py, types.Mounting): camera x right, y down, z forward; pitch theta > 0 looks down; roll
+# phi > 0 puts the image's right side down. Camera 1000 px focal length, principal point (640, 360), height h = 1.5 m,
+# feet on the ground (foot height 0). A pixel (px, py) has normalised u = (px - 640) / 1000, v = (py - 360) / 1000.
+HAND_CAM = CameraModel(1280, 720, 1000.0, 1000.0, 640.0, 360.0, source="hand")
+HAND_H = 1.5
+HAND_CASES = [
+    # (pitch deg, roll deg, feet pixel, (lateral x, forward z) m)
+    # Pitch 5, feet on the principal point: the optical axis meets the ground at z = h / tan(5 deg) = 1.5 / 0.0874887.
+    (5.0, 0.0, (640, 360), (0.0, 17.1450785)),
+    # Pitch 5, feet 50 px below it: the ray dips 5 deg + atan(0.05) = 7.8624 deg; z = h / tan(7.8624 deg).
+    (5.0, 0.0, (640, 410), (0.0, 10.8622654)),
+    # Pitch -5 (looking up), 100 px below: the ray dips atan(0.1) - 5 deg = 0.7106 deg; z = h / tan(0.7106 deg).
+    # (A flipped pitch sign gives 5 deg + 5.7106 deg and 7.93 m.)
+    (-5.0, 0.0, (640, 460), (0.0, 120.940181)),
+    # Roll 10, centre column, 100 px below the centre (u = 0, v = 0.1): rolled right-side-down, the image's down
+    # direction leans left, so the ray is (-v sin phi, v cos phi, 1): z = h / (v cos phi) = 1.5 / 0.0984808,
+    # x = -v sin phi * z = -h tan phi = -1.5 * 0.176327.
+    (0.0, 10.0, (640, 460), (-0.26449047, 15.2313992)),
+    # Roll 10, centre row, 400 px right (u = 0.4, v = 0): the right side is the low side, the ray is
+    # (u cos phi, u sin phi, 1): z = h / (u sin phi) = 1.5 / 0.0694593, x = u cos phi * z = h / tan phi.
+    (0.0, 10.0, (1040, 360), (8.50692273, 21.5953893)),
+    # Roll does not move the principal point: pitch 5 and roll 10 there is pitch 5 alone.
+    (5.0, 10.0, (640, 360), (0.0, 17.1450785)),
+    # Pitch 5, roll 10, centre column 100 px below: roll first, (-v sin phi, v cos phi, 1), then pitch down:
+    # y' = cos theta v cos phi + sin theta = 0.185262, z' = cos theta - sin theta v cos phi = 0.987612,
+    # x' = -v sin phi = -0.0173648; the ground is h / y' along it: z = 7.99635, x = -0.140597.
+    (5.0, 10.0, (640, 460), (-0.14059688, 7.99634651)),
+]
+
+
+@pytest.mark.parametrize(("pitch_deg", "roll_deg", "feet_px", "expected"), HAND_CASES)
+def test_ground_range_of_pitched_and_rolled_cameras_by_hand(
+    pitch_deg: float, roll_deg: float, feet_px: tuple[int, int], expected: tuple[float, float]
+) -> None:
+    mount = Mounting(HAND_H, pitch_rad=math.radians(pitch_deg), roll_rad=math.radians(roll_deg))
+    x, y = feet_px
+    # No head point: only the ground estimate applies, so range and position are the ground ray's alone.
+    dets = Detections([[x - 10, y - 100, x + 10, y]], [0.9], [[[np.nan, np.nan], [x, y], [x, y]]])
+    out = estimate_range(dets, HAND_CAM, mount, foot_height_m=0.0)
+    assert out.extra["range_source"][0] == SOURCE_GROUND
+    assert out.extra["range_ground_m"][0] == pytest.approx(math.hypot(*expected), rel=1e-6)
+    assert out.range_m[0] == pytest.approx(math.hypot(*expected), rel=1e-6)
+    assert out.position_m[0] == pytest.approx(expected, rel=1e-6, abs=1e-9)
+    uv = np.array([[(x - HAND_CAM.cx) / HAND_CAM.fx, (y - HAND_CAM.cy) / HAND_CAM.fy]])
+    assert ground_points(uv, mount)[0] == pytest.approx(expected, rel=1e-6, abs=1e-9)
+
+
+def test_rolled_camera_sees_sky_on_its_high_side() -> None:
+    # Roll 10 deg lifts the image's left side: the centre row's left half looks above the horizon (u sin phi < 0).
+    mount = Mounting(HAND_H, roll_rad=math.radians(10.0))
+    left, right = ground_points(np.array([[-0.4, 0.0], [0.4, 0.0]]), mount)
+    assert np.all(np.isnan(left))
+    assert right == pytest.approx((8.50692273, 21.5953893), rel=1e-6)
 
 
 @pytest.mark.parametrize(
