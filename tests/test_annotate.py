@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import copy
 import io
 import json
 import math
+import re
 from pathlib import Path
 
 import numpy as np
@@ -68,6 +70,19 @@ def make_dets(
     )
 
 
+def event(kind: str, track_id: int, value: float, threshold: float, topic: str, nsec: int) -> dict:
+    """Return the pedlog.Event message expected, written out in full (every time here is in second 1_700_000_000)."""
+    return {
+        "schema_version": "1.0",
+        "kind": kind,
+        "track_id": track_id,
+        "value": value,
+        "threshold": threshold,
+        "image_topic": topic,
+        "timestamp": {"sec": 1_700_000_000, "nsec": nsec},
+    }
+
+
 def validator(name: str) -> Draft202012Validator:
     schema = json.loads(load_schema(name))
     Draft202012Validator.check_schema(schema)
@@ -85,7 +100,7 @@ def test_schema_files_are_valid_draft_2020_12(name: str) -> None:
 
 
 def test_load_schema_rejects_unknown_name() -> None:
-    with pytest.raises(ValueError, match="unknown pedlog schema 'pedlog.Nope'"):
+    with pytest.raises(ValueError, match=re.escape("unknown pedlog schema 'pedlog.Nope'")):
         load_schema("pedlog.Nope")
 
 
@@ -120,15 +135,34 @@ def test_pedestrian_array_empty_and_untracked_frames_match_schema() -> None:
     assert p["range_m"] is None and p["position_m"] is None and p["ttc_s"] is None
 
 
+OPTIONAL_NUMBERS = ("range_m", "range_sigma_m", "track_range_m", "track_range_sigma_m", "range_rate_mps", "ttc_s")
+
+
 def test_nan_everywhere_becomes_null() -> None:
-    d = make_dets([3], range_m=math.nan)
+    nan = np.array([math.nan])
+    d = make_dets([3]).with_fields(
+        range_m=nan, range_sigma_m=nan, track_range_m=nan, track_range_sigma_m=nan, range_rate_mps=nan, ttc_s=nan
+    )
     d.parts[0, 0] = np.nan  # the head is missing
-    d.position_m[0, 0] = np.nan
+    d.parts[0, 2, 1] = np.nan  # half a right foot is no foot
+    d.position_m[0, 0] = np.nan  # half a position is no position
     msg = pedestrian_array(make_frame(), d, T0)
     validator(annotate.PEDESTRIAN_ARRAY).validate(msg)
     p = msg["pedestrians"][0]
-    assert p["head"] is None and p["position_m"] is None and p["range_m"] is None and p["track_range_m"] is None
-    encode_json(msg)  # would raise on a NaN left behind
+    assert {k: p[k] for k in (*OPTIONAL_NUMBERS, "head", "right_foot", "position_m")} == dict.fromkeys(
+        (*OPTIONAL_NUMBERS, "head", "right_foot", "position_m")
+    )
+    assert p["left_foot"] == {"x": 15.0, "y": 59.0}
+    assert json.loads(encode_json(msg)) == msg
+    ranges = track_ranges_of(d)
+    assert {k: ranges["tracks"][0][k] for k in ("range_m", "track_range_m", "ttc_s")} == dict.fromkeys(
+        ("range_m", "track_range_m", "ttc_s")
+    )
+
+
+def track_ranges_of(d: Detections) -> dict:
+    """Return the TrackRanges message of one frame as it is written (encoded, then parsed back)."""
+    return json.loads(range_series(make_frame(), d, T0))
 
 
 def test_encode_json_refuses_nan() -> None:
@@ -136,10 +170,34 @@ def test_encode_json_refuses_nan() -> None:
         encode_json({"x": math.nan})
 
 
-def test_schema_rejects_nan_and_missing_fields() -> None:
+@pytest.mark.parametrize(
+    "where",
+    [("pedestrians", 0, "range_m"), ("pedestrians", 0, "ttc_s"), ("pedestrians", 0, "box", "x1"), ("pedestrians", 0, "score")],
+)
+def test_a_nan_in_a_message_is_refused_not_written(where: tuple) -> None:
+    # The contract (schemas/README.md, the schemas' descriptions): an undefined number is null, never NaN. JSON Schema
+    # cannot say "finite" (jsonschema takes float('nan') for a number, and json.loads reads the token NaN), so the
+    # writer holds the contract: pedestrian_array writes null for NaN, and encode_json refuses a NaN left anywhere
+    # instead of writing the non-JSON token NaN.
+    msg = pedestrian_array(make_frame(), make_dets([1]), T0)
+    assert b"NaN" not in encode_json(msg)
+    bad = copy.deepcopy(msg)
+    node = bad
+    for key in where[:-1]:
+        node = node[key]
+    node[where[-1]] = math.nan
+    with pytest.raises(ValueError, match="Out of range float values are not JSON compliant"):
+        encode_json(bad)
+
+
+def test_schema_rejects_missing_fields_wrong_types_and_another_major_version() -> None:
     v = validator(annotate.PEDESTRIAN_ARRAY)
+    assert v.is_valid(pedestrian_array(make_frame(), make_dets([1]), T0))
     msg = pedestrian_array(make_frame(), make_dets([1]), T0)
     del msg["pedestrians"][0]["ttc_s"]
+    assert not v.is_valid(msg)
+    msg = pedestrian_array(make_frame(), make_dets([1]), T0)
+    msg["pedestrians"][0]["range_m"] = "12.5"
     assert not v.is_valid(msg)
     msg = pedestrian_array(make_frame(), make_dets([1]), T0)
     msg["schema_version"] = "2.0"
@@ -171,8 +229,8 @@ def test_image_annotations_decode_with_foxglove_classes() -> None:
 def test_track_colours_are_stable_and_distinct() -> None:
     a = ImageAnnotations.FromString(image_annotations(make_frame(0), make_dets([4, 5]), T0))
     b = ImageAnnotations.FromString(image_annotations(make_frame(1), make_dets([5, 4]), T0))
-    colour = {t.text.split()[1]: (p.outline_color.r, p.outline_color.g) for t, p in zip(a.texts, a.points[::3])}
-    colour_b = {t.text.split()[1]: (p.outline_color.r, p.outline_color.g) for t, p in zip(b.texts, b.points[::3])}
+    colour = {t.text.split()[1]: (p.outline_color.r, p.outline_color.g) for t, p in zip(a.texts, a.points[::3], strict=True)}
+    colour_b = {t.text.split()[1]: (p.outline_color.r, p.outline_color.g) for t, p in zip(b.texts, b.points[::3], strict=True)}
     assert colour == colour_b
     assert colour["4"] != colour["5"]
     assert track_color(None) == track_color(-1) == track_color(3, confirmed=False) == annotate.GREY
@@ -223,26 +281,31 @@ def test_event_detector_fires_once_per_crossing() -> None:
     for k, r in enumerate(ranges):
         fired.append(det.update(make_frame(k), make_dets([7], range_m=r), T0 + k))
     assert [len(f) for f in fired] == [0, 0, 1, 0, 0, 0, 0, 1, 0]
-    first = fired[2][0]
+    first, second = fired[2][0], fired[7][0]
     validator(annotate.EVENT).validate(first)
-    assert (first["kind"], first["track_id"], first["value"], first["threshold"]) == ("range_below", 7, 9.5, 10.0)
-    assert first["timestamp"] == annotate.timestamp(T0 + 2)
-    assert det.summary == [fired[2][0], fired[7][0]]
+    assert first == event("range_below", 7, 9.5, 10.0, TOPIC, 123_456_791)
+    assert second == event("range_below", 7, 9.8, 10.0, TOPIC, 123_456_796)  # re-armed by 12.0, beyond 10 + 10 %
+    assert det.summary == [first, second]
 
 
 def test_event_detector_ttc_per_track_and_topic() -> None:
-    det = EventDetector(range_threshold_m=1.0, ttc_threshold_s=2.0)
-    assert det.update(make_frame(0), make_dets([1, 2], range_m=30.0, ttc_s=[5.0, 1.5]), T0) != []
-    assert det.update(make_frame(1), make_dets([1, 2], range_m=30.0, ttc_s=[1.9, 1.2]), T0)[0]["track_id"] == 1
-    assert det.update(make_frame(2), make_dets([1, 2], range_m=30.0, ttc_s=[1.0, 1.0]), T0) == []
+    det = EventDetector(range_threshold_m=1.0, ttc_threshold_s=2.0)  # 30 m never fires: only time to collision
+    first = det.update(make_frame(0), make_dets([1, 2], range_m=30.0, ttc_s=[5.0, 1.5]), T0)
+    assert first == [event("ttc_below", 2, 1.5, 2.0, TOPIC, 123_456_789)]
+    # Track 1 crosses now; track 2 is still below from frame 0 and does not fire again.
+    second = det.update(make_frame(1), make_dets([1, 2], range_m=30.0, ttc_s=[1.9, 1.2]), T0 + 1)
+    assert second == [event("ttc_below", 1, 1.9, 2.0, TOPIC, 123_456_790)]
+    assert det.update(make_frame(2), make_dets([1, 2], range_m=30.0, ttc_s=[1.0, 1.0]), T0 + 2) == []
     # The same track id on another camera is another track.
-    other = det.update(make_frame(3, "/cam/rear"), make_dets([1], range_m=30.0, ttc_s=1.0), T0)
-    assert [(e["image_topic"], e["kind"]) for e in other] == [("/cam/rear", "ttc_below")]
-    assert len(det.summary) == 3
+    other = det.update(make_frame(3, "/cam/rear"), make_dets([1], range_m=30.0, ttc_s=1.0), T0 + 3)
+    assert other == [event("ttc_below", 1, 1.0, 2.0, "/cam/rear", 123_456_792)]
+    assert det.summary == first + second + other
 
 
 def test_event_detector_ignores_unconfirmed_and_untracked() -> None:
     det = EventDetector()
     assert det.update(make_frame(), make_dets([1], confirmed=[False], range_m=3.0), T0) == []
     assert det.update(make_frame(), make_dets(None), T0) == []
-    assert det.update(make_frame(), make_dets([1], confirmed=[True], range_m=3.0), T0)[0]["kind"] == "range_below"
+    # The smoothed range (3.0; the frame's own is 3.2) against the default 10 m; no ttc (NaN) means no ttc event.
+    fired = det.update(make_frame(), make_dets([1], confirmed=[True], range_m=3.0), T0)
+    assert fired == [event("range_below", 1, 3.0, 10.0, TOPIC, 123_456_789)]
