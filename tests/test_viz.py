@@ -67,24 +67,48 @@ def test_entity_paths() -> None:
     assert _entity("/") == "camera"
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+def free_ports(n: int) -> list[int]:
+    """Return n distinct ports that are free on 127.0.0.1 now (held all at once while chosen, so they differ)."""
+    socks = [socket.socket() for _ in range(n)]
+    try:
+        for s in socks:
+            s.bind(("127.0.0.1", 0))
+        return [s.getsockname()[1] for s in socks]
+    finally:
+        for s in socks:
+            s.close()
+
+
+def serve_web_sink(attempts: int = 5) -> tuple[RerunSink, int, int]:
+    """Return a web-serving RerunSink and its gRPC and web ports, choosing new ones when another process took one.
+
+    RerunSink serves on the ports it is given and has no way to hand back one its server picked (port 0), so a port
+    seen free here can be taken by another process before the server binds it; the sink then refuses with "cannot
+    serve rerun on 127.0.0.1:PORT", and fresh ports are chosen. A sink that always refuses still fails the test.
+    """
+    for _ in range(attempts):
+        grpc_port, web_port = free_ports(2)
+        try:
+            return RerunSink(serve_web=True, grpc_port=grpc_port, web_port=web_port), grpc_port, web_port
+        except OutputError as err:
+            if "cannot serve rerun on 127.0.0.1:" not in str(err):
+                raise
+            taken = err
+    pytest.fail(f"no free pair of ports in {attempts} tries; the last: {taken}")
 
 
 def test_serve_web_binds_localhost_and_stops_on_close() -> None:
     rerun_cli()
-    grpc_port, web_port = free_port(), free_port()
-    sink = RerunSink(serve_web=True, grpc_port=grpc_port, web_port=web_port)
+    sink, grpc_port, web_port = serve_web_sink()
     try:
         assert sink.web_url is not None and sink.web_url.startswith(f"http://127.0.0.1:{web_port}/?url=")
         with urllib.request.urlopen(f"http://127.0.0.1:{web_port}/", timeout=5) as page:
             assert page.status == 200
         fr, d = frames(2, jpeg=True)[1]
         sink.log_frame(fr, d, fr.log_time)
+        # Our own server holds grpc_port now: a second one is refused, whatever else runs on the machine.
         with pytest.raises(OutputError, match=f"cannot serve rerun on 127.0.0.1:{grpc_port}"):
-            RerunSink(serve_web=True, grpc_port=grpc_port, web_port=free_port())
+            RerunSink(serve_web=True, grpc_port=grpc_port, web_port=free_ports(1)[0])
     finally:
         sink.close()
     with pytest.raises(ConnectionRefusedError):  # the gRPC server is gone, not just busy
