@@ -24,5 +24,7 @@ def handle(args: argparse.Namespace) -> int:
 
     with LogSource(args.log) as src:
         summary = summarize(src)
-    print(json.dumps(summary, indent=2) if args.json else format_table(summary))
+    # JSON keeps the log's strings exact; ensure_ascii writes every non-ASCII character (bidi overrides included) and
+    # every control character as an escape, so the terminal sees only ASCII. The table escapes them visibly instead.
+    print(json.dumps(summary, indent=2, ensure_ascii=True) if args.json else format_table(summary))
     return EXIT_DAMAGED if summary.get("damage") else EXIT_OK

@@ -8,6 +8,7 @@ from typing import Any
 from pedlog.errors import DecodeError
 from pedlog.io import decode
 from pedlog.io.source import CameraChannel, LogSource
+from pedlog.review.terminal import printable
 
 
 def summarize(source: LogSource) -> dict[str, Any]:
@@ -88,12 +89,15 @@ def _field(obj: Any, name: str) -> Any:
 
 
 def format_table(summary: dict[str, Any]) -> str:
-    """Render a summary as aligned plain-text tables."""
-    lines = [f"{summary['path']}: {summary['message_count']} messages over {summary['duration_s']:.3f} s"]
+    """Render a summary as aligned plain-text tables, every string from the log escaped for the terminal."""
+    # Topics, frame ids, encodings, the path and the messages quoting them come from the log (or its name): a newline
+    # in one would forge a row, an escape sequence or bidi override would rewrite what the reader sees. printable()
+    # shows them as \n, \x1b, \u202e; --json carries the exact strings.
+    lines = [f"{printable(summary['path'])}: {summary['message_count']} messages over {summary['duration_s']:.3f} s"]
     if not summary.get("indexed", True):
-        lines.append(f"read by linear scan: {summary.get('scan_reason') or 'no index'}")
+        lines.append(f"read by linear scan: {printable(summary.get('scan_reason') or 'no index')}")
     if summary.get("damage"):
-        lines.append(f"DAMAGED: {summary['damage']}")
+        lines.append(f"DAMAGED: {printable(summary['damage'])}")
     lines.append("")
     rows = [
         [c["topic"], c["schema"] or "-", c["message_encoding"], str(c["messages"]), f"{c['rate_hz']:.2f}", c["kind"] or ""]
@@ -113,19 +117,24 @@ def format_table(summary: dict[str, Any]) -> str:
     lines += _table(["topic", "kind", "encoding", "size", "frame_id", "calibration"], cam_rows)
     for c in summary["cameras"]:
         if c.get("problem"):
-            lines.append(f"  {c['topic']}: {c['problem']}")
+            lines.append(f"  {printable(c['topic'])}: {printable(c['problem'])}")
     return "\n".join(lines)
 
 
 def _table(header: list[str], rows: list[list[str]], right: Set[int] = frozenset()) -> list[str]:
-    """Return the lines of a table whose columns are padded to their widest cell (every row has a cell per column)."""
-    widths = [max(len(str(r[i])) for r in [header, *rows]) for i in range(len(header))]
+    """Return the lines of a table whose columns are padded to their widest cell (every row has a cell per column).
 
-    def line(cells: list[str]) -> str:
-        parts = [str(c).rjust(w) if i in right else str(c).ljust(w) for i, (c, w) in enumerate(zip(cells, widths, strict=True))]
+    Each cell is escaped with printable(), so that a log's string cannot break the table.
+    """
+    # Escaped before measuring, so that a column is as wide as what the terminal shows.
+    cells = [[printable(c) for c in r] for r in [header, *rows]]
+    widths = [max(len(r[i]) for r in cells) for i in range(len(header))]
+
+    def line(row: list[str]) -> str:
+        parts = [c.rjust(w) if i in right else c.ljust(w) for i, (c, w) in enumerate(zip(row, widths, strict=True))]
         return "  ".join(parts).rstrip()
 
-    return [line(header), line(["-" * w for w in widths]), *(line(r) for r in rows)]
+    return [line(cells[0]), line(["-" * w for w in widths]), *(line(r) for r in cells[1:])]
 
 
 __all__ = ["format_table", "summarize"]
