@@ -1,45 +1,105 @@
-"""Write an annotated MCAP's tracks as CSV, Parquet, MOTChallenge or KITTI tracking text, for tables and TrackEval."""
+"""Write an annotated MCAP's tracks as CSV, Parquet, MOTChallenge or KITTI tracking text, for tables and TrackEval.
+
+Every export file is written under a temporary name beside it (pedlog.paths) and renamed when complete, so an
+interrupted or failed export leaves no half-written file under the name. A log that holds no pedlog output is refused;
+a damaged one (cut off, a corrupt chunk) is exported as far as it could be read, and export_log says what was lost.
+"""
 
 from __future__ import annotations
 
+import contextlib
 import csv
-from collections.abc import Callable
+import os
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import IO, Any
 
 from pedlog.errors import InputError, OutputError, UsageError
-from pedlog.io.reader import TABLE_COLUMNS, pedestrian_topics, tracks_table
+from pedlog.io.reader import TABLE_COLUMNS, _decode, frame_rows
+from pedlog.io.source import LogSource
+from pedlog.paths import check_output_path, fsync_dir, same_file, temp_path_for
+from pedlog.review.annotate import PEDESTRIAN_ARRAY
+from pedlog.review.terminal import printable
 
 FORMATS = ("csv", "parquet", "mot", "kitti")
 
 # KITTI tracking's values for what a 2D tracker does not know (devkit readme): truncated/occluded -1, alpha -10,
 # dimensions -1, location -1000, rotation_y -10.
 _KITTI_UNKNOWN_3D = "-1 -1 -1 -1000 -1000 -1000 -10"
+_PEDLOG_METADATA = "pedlog"  # the metadata record pedlog run writes (pedlog.pipeline.outputs), before its own chunks
+
+
+@dataclass(frozen=True)
+class ExportResult:
+    """What an export wrote: its file, the rows in it, what they came from, and what of the input was lost."""
+
+    path: Path
+    rows: int
+    frames: int  # processed frames (pedlog.PedestrianArray messages) read, of the exported camera(s)
+    detections: int  # detections in those frames; mot and kitti keep only the tracked (confirmed) ones as rows
+    damage: str | None = None  # the input's damage (LogSource.damage): the rows before it were exported, the rest lost
+    note: str | None = None  # why no row was written, when none was
+
+
+@dataclass
+class _Table:
+    """The detections of an annotated MCAP as far as it could be read."""
+
+    rows: list[dict[str, Any]] = field(default_factory=list)
+    frames: dict[str, int] = field(default_factory=dict)  # processed frames per image topic
+    damage: str | None = None
+
+
+@contextlib.contextmanager
+def _replacing(out_path: Path, *, binary: bool) -> Iterator[IO[Any]]:
+    """Open a temporary file beside out_path; when the block ends cleanly fsync and rename it onto out_path, else delete it."""
+    tmp = temp_path_for(out_path)
+    tmp.unlink(missing_ok=True)  # one that a killed export left behind
+    try:
+        # "x": never write through something that appeared under the temporary name since it was removed
+        with open(tmp, "xb") if binary else open(tmp, "x", newline="", encoding="utf-8") as f:
+            yield f
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, out_path)
+    except BaseException:  # KeyboardInterrupt too: no partial file is left, under either name
+        with contextlib.suppress(OSError):  # best effort: the next export to this name removes it
+            tmp.unlink()
+        raise
+    fsync_dir(out_path.parent)
 
 
 def write_csv(rows: list[dict[str, Any]], out_path: Path) -> int:
     """Write table rows as CSV with a header of TABLE_COLUMNS (empty cells where undefined); return the row count."""
-    with out_path.open("w", newline="", encoding="utf-8") as f:
+    with _replacing(out_path, binary=False) as f:
         writer = csv.DictWriter(f, fieldnames=list(TABLE_COLUMNS))
         writer.writeheader()
         writer.writerows(rows)
     return len(rows)
 
 
-def write_parquet(rows: list[dict[str, Any]], out_path: Path) -> int:
-    """Write table rows as Parquet (nulls where undefined); return the row count."""
+def _pyarrow() -> tuple[Any, Any]:
+    """Return pyarrow and pyarrow.parquet, or raise UsageError saying how to install them."""
     try:
         import pyarrow as pa
         import pyarrow.parquet as pq
     except ImportError as err:
         msg = "Parquet export needs pyarrow: pip install 'pedlog[export]' (or export to csv)"
         raise UsageError(msg) from err
+    return pa, pq
+
+
+def write_parquet(rows: list[dict[str, Any]], out_path: Path) -> int:
+    """Write table rows as Parquet (nulls where undefined); return the row count."""
+    pa, pq = _pyarrow()
     # An explicit schema keeps column types when a column is all null (e.g. no range in a short clip).
     types = {"image_topic": pa.string(), "frame_id": pa.string(), "frame_index": pa.int64(), "log_time_ns": pa.int64()}
     types |= {"track_id": pa.int64(), "confirmed": pa.bool_()}
     schema = pa.schema([(name, types.get(name, pa.float64())) for name in TABLE_COLUMNS])
     table = pa.Table.from_pylist(rows, schema=schema)
-    pq.write_table(table, out_path)
+    with _replacing(out_path, binary=True) as f:
+        pq.write_table(table, f)
     return len(rows)
 
 
@@ -69,24 +129,103 @@ def kitti_lines(rows: list[dict[str, Any]], *, confirmed_only: bool = True) -> l
 
 
 def _write_lines(lines: list[str], out_path: Path) -> int:
-    out_path.write_text("".join(line + "\n" for line in lines), encoding="utf-8")
+    with _replacing(out_path, binary=False) as f:
+        f.write("".join(line + "\n" for line in lines))
     return len(lines)
 
 
-def _select_topic(rows: list[dict[str, Any]], topic: str | None, path: Path) -> list[dict[str, Any]]:
-    topics = pedestrian_topics(path)  # from the messages, so a camera without a single detection still counts
+def _read_table(path: Path) -> _Table:
+    """Read the detections of an annotated MCAP up to any damage; raise InputError for a log without pedlog output."""
+    if not path.is_file():
+        msg = f"{path}: no such file; give the annotated MCAP that pedlog wrote"
+        raise InputError(msg)
+    # LogSource, not mcap's reader: the same bounded decompression and damage handling as pedlog's input side.
+    try:
+        src = LogSource(path)
+    except InputError as err:
+        why = str(err).removeprefix(f"{path}: ")
+        msg = f"{path}: not a readable MCAP file ({why}); give the annotated MCAP that pedlog wrote"
+        raise InputError(msg) from err
+    table = _Table()
+    with src:
+        # Only the channels that carry pedestrians: a drive log holds far more image bytes than JSON.
+        topics = sorted({c.topic for c in src.channels() if c.schema_name == PEDESTRIAN_ARRAY and c.message_encoding == "json"})
+        if not topics:
+            raise InputError(_no_pedlog_output(path, src))
+        for _schema, channel, message in src.messages(topics):
+            obj = _decode(path, channel.topic, message.log_time, message.data)
+            try:
+                image_topic = obj["image_topic"]
+                # frame_rows numbers a message that lacks frame_index by the topic's frames so far
+                n = table.frames.get(image_topic, 0)
+                table.rows.extend(frame_rows(message.log_time, obj, n))
+            except (KeyError, TypeError) as err:
+                msg = (
+                    f"{path}: {PEDESTRIAN_ARRAY} on {printable(channel.topic)} at log time {message.log_time} lacks "
+                    f"field {printable(err)}; file is damaged"
+                )
+                raise InputError(msg) from err
+            table.frames[image_topic] = n + 1
+        table.damage = src.damage
+    return table
+
+
+def _no_pedlog_output(path: Path, src: LogSource) -> str:
+    """Return the one-line error for a log whose readable part holds no pedlog.PedestrianArray channel."""
+    if src.damage is None:
+        return (
+            f"{path}: no pedlog output in this log (no {PEDESTRIAN_ARRAY} channel); export reads the MCAP that "
+            "`pedlog run` writes: run pedlog on this log first"
+        )
+    if any(m.name == _PEDLOG_METADATA for m in src.metadata()):
+        return f"{src.damage}; this pedlog output is damaged before its own channels, nothing to export: run pedlog again"
+    return (
+        f"{src.damage}; no {PEDESTRIAN_ARRAY} channel before the damage, nothing to export (export reads the MCAP that "
+        "`pedlog run` writes)"
+    )
+
+
+def _select_topic(table: _Table, topic: str | None, path: Path) -> list[dict[str, Any]]:
+    topics = sorted(table.frames)  # from the messages, so a camera without a single detection still counts
+    listed = ", ".join(printable(t) for t in topics)  # the log's topics, quoted in a message for the terminal
     if topic is None:
         if len(topics) > 1:
-            msg = f"{path} has detections from several cameras ({', '.join(topics)}); choose one image topic to export"
+            msg = f"{path} has detections from several cameras ({listed}); choose one image topic to export (--topic)"
             raise UsageError(msg)
-        return rows
+        return table.rows
     if topic not in topics:
-        msg = f"{path} has no pedlog output for image topic {topic!r} (it has: {', '.join(topics) or 'none'})"
+        msg = f"{path} has no pedlog output for image topic {topic!r} (it has: {listed or 'none'})"
         raise InputError(msg)
-    return [r for r in rows if r["image_topic"] == topic]
+    return [r for r in table.rows if r["image_topic"] == topic]
 
 
-def export(
+def _check_output(out_path: Path, path: Path, *, force: bool) -> None:
+    """Refuse an export path that is the input, a folder, inside a missing folder, or an existing file without force."""
+    # pedlog.paths' rules. Two are worded here, for export's library callers (force=True, where the CLI has --force):
+    # the missing folder, and the existing file (checked after the input and folder cases, which force does not lift).
+    if not out_path.parent.is_dir():
+        msg = f"{out_path}: folder {out_path.parent} does not exist; create it first"
+        raise OutputError(msg)
+    check_output_path(out_path, force=True, input_path=path, what="export")
+    if same_file(temp_path_for(out_path), path):  # the stale temporary file would be removed before writing
+        msg = f"{path}: is the temporary file name of the export {out_path.name}; give another output path"
+        raise OutputError(msg)
+    if (out_path.exists() or out_path.is_symlink()) and not force:
+        msg = f"{out_path} exists; remove it or pass force (--force) to overwrite"
+        raise OutputError(msg)
+
+
+def _empty_note(fmt: str, frames: int, detections: int, confirmed_only: bool) -> str:
+    """Say why an export holds no row."""
+    if frames == 0:
+        return "no processed frame was read (no pedlog.PedestrianArray message)"
+    if detections == 0:
+        return f"none of the {frames} processed frames has a detection"
+    tracked = "on a confirmed track" if confirmed_only else "on a track"
+    return f"none of the {detections} detections in {frames} processed frames is {tracked} ({fmt} holds tracked ones only)"
+
+
+def export_log(
     path: str | Path,
     fmt: str,
     out_path: str | Path,
@@ -94,11 +233,14 @@ def export(
     topic: str | None = None,
     confirmed_only: bool = True,
     force: bool = False,
-) -> int:
-    """Export an annotated MCAP's detections to `fmt` ('csv', 'parquet', 'mot', 'kitti'); return the rows written.
+    allow_damaged: bool = True,
+) -> ExportResult:
+    """Export an annotated MCAP's detections to `fmt` ('csv', 'parquet', 'mot', 'kitti'); say what was written.
 
     csv and parquet hold every detection of every camera; mot and kitti hold one camera's tracked detections (only
     confirmed tracks unless confirmed_only is False), numbered by the image's frame_index (MOT 1-based, KITTI 0-based).
+    A damaged log's detections before the damage are exported and `damage` says what was lost (allow_damaged=False refuses
+    it instead, writing nothing). A log without pedlog output raises InputError and writes nothing.
     """
     path, out_path = Path(path), Path(out_path)
     writers: dict[str, Callable[[list[dict[str, Any]], Path], int]] = {
@@ -110,17 +252,38 @@ def export(
     if fmt not in writers:
         msg = f"unknown export format {fmt!r}; choose one of {', '.join(FORMATS)}"
         raise UsageError(msg)
-    if out_path.exists() and not force:
-        msg = f"{out_path} exists; remove it or pass force (--force) to overwrite"
-        raise OutputError(msg)
-    if not out_path.parent.is_dir():
-        msg = f"{out_path}: folder {out_path.parent} does not exist; create it first"
-        raise OutputError(msg)
-    rows = tracks_table(path)
+    if fmt == "parquet":
+        _pyarrow()  # before reading the log, not after
+    _check_output(out_path, path, force=force)
+    table = _read_table(path)
+    if table.damage and not allow_damaged:
+        msg = f"{table.damage}; the annotated MCAP is damaged: run pedlog again to rewrite it"
+        raise InputError(msg)
+    rows = table.rows
     if fmt in ("mot", "kitti") or topic is not None:
-        rows = _select_topic(rows, topic, path)
+        rows = _select_topic(table, topic, path)
+    frames = sum(n for t, n in table.frames.items() if topic is None or t == topic)
     try:
-        return writers[fmt](rows, out_path)
+        written = writers[fmt](rows, out_path)
     except OSError as err:
         msg = f"{out_path}: cannot write ({err.strerror or err})"
         raise OutputError(msg) from err
+    note = None if written else _empty_note(fmt, frames, len(rows), confirmed_only)
+    return ExportResult(out_path, written, frames, len(rows), table.damage, note)
+
+
+def export(
+    path: str | Path,
+    fmt: str,
+    out_path: str | Path,
+    *,
+    topic: str | None = None,
+    confirmed_only: bool = True,
+    force: bool = False,
+) -> int:
+    """Export an annotated MCAP's detections as export_log does, refusing a damaged log; return the rows written."""
+    result = export_log(path, fmt, out_path, topic=topic, confirmed_only=confirmed_only, force=force, allow_damaged=False)
+    return result.rows
+
+
+__all__ = ["FORMATS", "ExportResult", "export", "export_log", "kitti_lines", "mot_lines", "write_csv", "write_parquet"]
