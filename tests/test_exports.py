@@ -32,10 +32,12 @@ def frame(topic: str, index: int) -> Frame:
     return Frame(topic, np.zeros((4, 4, 3), np.uint8), t, t, None, frame_id="cam", index=index)
 
 
-def dets(track_ids: list[int], rng: float, confirmed: list[bool] | None = None) -> Detections:
+def dets(track_ids: list[int], rng: float, confirmed: list[bool] | None = None, shift: int = 0) -> Detections:
+    """Return tracked detections side by side; `shift` moves and grows the boxes, so that each frame's differ."""
     n = len(track_ids)
-    xyxy = np.array([[10.0 + 40 * i, 20.0, 30.0 + 40 * i, 80.0] for i in range(n)]).reshape(n, 4)
-    parts = np.array([[[20.0 + 40 * i, 22.0], [15.0 + 40 * i, 79.0], [25.0 + 40 * i, 79.0]] for i in range(n)])
+    x0, y2 = 10.0 + 2 * shift, 80.0 + 5 * shift
+    xyxy = np.array([[x0 + 40 * i, 20.0, x0 + 20 + 40 * i, y2] for i in range(n)]).reshape(n, 4)
+    parts = np.array([[[x0 + 10 + 40 * i, 22.0], [x0 + 5 + 40 * i, y2 - 1], [x0 + 15 + 40 * i, y2 - 1]] for i in range(n)])
     return Detections(
         xyxy,
         np.full(n, 0.75),
@@ -56,10 +58,30 @@ def dets(track_ids: list[int], rng: float, confirmed: list[bool] | None = None) 
 # frame, and an untracked detection (-1) that MOT and KITTI leave out.
 FRONT_FRAMES = [
     dets([1, 2], 12.0, [True, False]),
-    dets([1, 2], 11.0),
+    dets([1, 2], 11.0, shift=1),
     Detections.empty(),
-    dets([1, -1], 9.0, [True, False]),
+    dets([1, -1], 9.0, [True, False], shift=3),
 ]
+REAR_FRAMES = [dets([1], 20.0, shift=k) for k in range(2)]
+
+
+def expected_boxes(frames: list[Detections], *, confirmed_only: bool = True) -> list[tuple]:
+    """Return (frame index, track id, x1, y1, x2, y2, score) of the frames' tracked detections, by frame and id.
+
+    Taken from the detections written, not from the reader, so that an export is checked against what went in.
+    """
+    out = [
+        (k, int(d.track_id[i]), *(float(v) for v in d.xyxy[i]), float(d.score[i]))
+        for k, d in enumerate(frames)
+        for i in range(len(d))
+        if d.track_id[i] >= 0 and (d.confirmed[i] or not confirmed_only)
+    ]
+    return sorted(out, key=lambda b: (b[0], b[1]))
+
+
+def csv_cell(value: object) -> str:
+    """Return how csv writes a table value: empty for None, str() otherwise (repr for floats: exact)."""
+    return "" if value is None else str(value)
 
 
 def write_annotated(path: Path, *, rear: bool = False) -> None:
@@ -81,7 +103,7 @@ def write_annotated(path: Path, *, rear: bool = False) -> None:
         events = EventDetector(range_threshold_m=10.0)
         frames = [(frame(FRONT, i), d) for i, d in enumerate(FRONT_FRAMES)]
         if rear:
-            frames += [(frame(REAR, i), dets([1], 20.0)) for i in range(2)]
+            frames += [(frame(REAR, i), d) for i, d in enumerate(REAR_FRAMES)]
         for fr, d in sorted(frames, key=lambda x: x[0].log_time):
             t = fr.log_time
             msg = annotate.encode_json(annotate.pedestrian_array(fr, d, t))
@@ -107,9 +129,21 @@ def test_reader_reads_every_frame_and_table(annotated: Path) -> None:
     assert [len(m["pedestrians"]) for _, _, m in msgs] == [2, 2, 0, 2]
     assert {topic for topic, _, _ in msgs} == {f"{FRONT}/pedlog/pedestrians"}
     rows = tracks_table(annotated)
-    assert len(rows) == 6 and set(rows[0]) == set(TABLE_COLUMNS)
+    assert len(rows) == 6 and all(tuple(r) == TABLE_COLUMNS for r in rows)
     assert rows[0]["track_id"] == 1 and rows[0]["range_m"] == pytest.approx(12.3)
     assert rows[-1]["track_id"] is None and rows[-1]["frame_index"] == 3
+    # Every row is one written detection: frame, time, track, box, parts and ranges as they went in.
+    written = [(k, i, d) for k, d in enumerate(FRONT_FRAMES) for i in range(len(d))]
+    assert len(written) == len(rows)
+    for row, (k, i, d) in zip(rows, written, strict=True):
+        tid = int(d.track_id[i])
+        assert (row["image_topic"], row["frame_index"], row["log_time_ns"]) == (FRONT, k, T0 + k * 100_000_000)
+        assert (row["track_id"], row["confirmed"]) == (tid if tid >= 0 else None, bool(d.confirmed[i]))
+        assert [row[c] for c in ("x1", "y1", "x2", "y2")] == d.xyxy[i].tolist()
+        parts = ("head_x", "head_y", "left_foot_x", "left_foot_y", "right_foot_x", "right_foot_y")
+        assert [row[c] for c in parts] == d.parts[i].ravel().tolist()
+        assert row["score"] == float(d.score[i]) and row["track_range_m"] == d.track_range_m[i]
+        assert row["ttc_s"] == (None if tid == 2 else d.track_range_m[i] / 2.0)
     series = track_series(rows)
     assert sorted(series) == [(FRONT, 1), (FRONT, 2)]
     assert series[(FRONT, 1)]["track_range_m"].tolist() == [12.0, 11.0, 9.0]
@@ -125,6 +159,9 @@ def test_csv_export(annotated: Path, tmp_path: Path) -> None:
         reader = csv.DictReader(f)
         assert tuple(reader.fieldnames) == TABLE_COLUMNS
         rows = list(reader)
+    # Each CSV row is the table's row, cell for cell (None an empty cell, floats exactly).
+    table = tracks_table(annotated)
+    assert rows == [{k: csv_cell(v) for k, v in r.items()} for r in table]
     assert rows[0]["image_topic"] == FRONT and float(rows[0]["track_range_m"]) == 12.0
     assert rows[-1]["track_id"] == "" and rows[1]["ttc_s"] == ""  # None -> empty cell
 
@@ -136,8 +173,10 @@ def test_parquet_export(annotated: Path, tmp_path: Path) -> None:
     table = pq.read_table(out)
     assert tuple(table.column_names) == TABLE_COLUMNS
     assert str(table.schema.field("track_id").type) == "int64"
+    # Each Parquet row is the table's row, value for value and of the same type (nulls where None).
+    assert table.to_pylist() == tracks_table(annotated)
     assert table.column("track_id").to_pylist() == [1, 2, 1, 2, 1, None]
-    assert table.column("x1").to_pylist()[:2] == [10.0, 50.0]
+    assert table.column("x1").to_pylist() == [10.0, 50.0, 12.0, 52.0, 16.0, 56.0]
 
 
 def test_mot_export(annotated: Path, tmp_path: Path) -> None:
@@ -147,9 +186,16 @@ def test_mot_export(annotated: Path, tmp_path: Path) -> None:
     fields = [line.split(",") for line in lines]
     assert all(len(f) == 10 for f in fields)
     assert [(int(f[0]), int(f[1])) for f in fields] == [(1, 1), (2, 1), (2, 2), (4, 1)]  # 1-based frames
-    first = [float(v) for v in fields[0]]
-    assert first[2:7] == [10.0, 20.0, 20.0, 60.0, 0.75] and first[7:] == [-1, -1, -1]
-    assert export(annotated, "mot", tmp_path / "all.txt", confirmed_only=False) == 5
+
+    def mot(boxes: list[tuple]) -> list[list[float]]:  # frame, id, left, top, width, height, conf, x, y, z
+        return [[k + 1, tid, x1, y1, x2 - x1, y2 - y1, score, -1, -1, -1] for k, tid, x1, y1, x2, y2, score in boxes]
+
+    assert [[float(v) for v in f] for f in fields] == mot(expected_boxes(FRONT_FRAMES))
+    assert [float(v) for v in fields[0]] == [1, 1, 10.0, 20.0, 20.0, 60.0, 0.75, -1, -1, -1]
+    everything = tmp_path / "all.txt"
+    assert export(annotated, "mot", everything, confirmed_only=False) == 5
+    got = [[float(v) for v in line.split(",")] for line in everything.read_text().splitlines()]
+    assert got == mot(expected_boxes(FRONT_FRAMES, confirmed_only=False))
 
 
 def test_kitti_export(annotated: Path, tmp_path: Path) -> None:
@@ -164,12 +210,29 @@ def test_kitti_export(annotated: Path, tmp_path: Path) -> None:
     assert [float(v) for v in first[10:17]] == [-1, -1, -1, -1000, -1000, -1000, -10]
     assert float(first[17]) == 0.75
     assert [int(c[0]) for c in cols] == [0, 1, 1, 3]
+    # Every line: frame, track id and box of a confirmed track as written, the 3D fields unknown, the score.
+    unknown = [-1.0, -1.0, -10.0]
+    unknown_3d = [-1.0, -1.0, -1.0, -1000.0, -1000.0, -1000.0, -10.0]
+    assert all(c[2] == "Pedestrian" for c in cols)
+    got = [[int(c[0]), int(c[1]), *(float(v) for v in c[3:])] for c in cols]
+    assert got == [
+        [k, tid, *unknown, x1, y1, x2, y2, *unknown_3d, score] for k, tid, x1, y1, x2, y2, score in expected_boxes(FRONT_FRAMES)
+    ]
 
 
-def test_every_format_writes_a_file(annotated: Path, tmp_path: Path) -> None:
+def test_every_format_reports_the_rows_it_wrote(annotated: Path, tmp_path: Path) -> None:
+    pq = pytest.importorskip("pyarrow.parquet")
+    in_file = {
+        "csv": lambda path: len(path.read_text().splitlines()) - 1,  # less the header
+        "parquet": lambda path: pq.read_table(path).num_rows,
+        "mot": lambda path: len(path.read_text().splitlines()),
+        "kitti": lambda path: len(path.read_text().splitlines()),
+    }
+    assert set(in_file) == set(FORMATS)
+    expected = {"csv": 6, "parquet": 6, "mot": 4, "kitti": 4}  # every detection; the confirmed tracks' only
     for fmt in FORMATS:
         out = tmp_path / f"out.{fmt}"
-        assert export(annotated, fmt, out) > 0 and out.stat().st_size > 0
+        assert export(annotated, fmt, out) == in_file[fmt](out) == expected[fmt], fmt
 
 
 def test_several_cameras_need_a_topic(tmp_path: Path) -> None:
@@ -177,8 +240,13 @@ def test_several_cameras_need_a_topic(tmp_path: Path) -> None:
     write_annotated(path, rear=True)
     with pytest.raises(UsageError, match=r"several cameras .*/cam/front/image, /cam/rear/image"):
         export(path, "mot", tmp_path / "x.txt")
-    assert export(path, "mot", tmp_path / "rear.txt", topic=REAR) == 2
+    rear = tmp_path / "rear.txt"
+    assert export(path, "mot", rear, topic=REAR) == 2
+    got = [[float(v) for v in line.split(",")[:7]] for line in rear.read_text().splitlines()]
+    assert got == [[k + 1, tid, x1, y1, x2 - x1, y2 - y1, score] for k, tid, x1, y1, x2, y2, score in expected_boxes(REAR_FRAMES)]
     assert export(path, "csv", tmp_path / "all.csv") == 8
+    with (tmp_path / "all.csv").open(newline="") as f:
+        assert list(csv.DictReader(f)) == [{k: csv_cell(v) for k, v in r.items()} for r in tracks_table(path)]
     with pytest.raises(InputError, match="no pedlog output for image topic '/cam/side'"):
         export(path, "kitti", tmp_path / "y.txt", topic="/cam/side")
 
