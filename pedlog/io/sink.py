@@ -6,6 +6,7 @@ finished without error, so a crash, Ctrl-C or full disk never leaves a half-writ
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import io
 import os
@@ -19,8 +20,8 @@ from mcap.records import Attachment, Channel, ChunkIndex, Message, MessageIndex,
 from mcap.writer import CompressionType, IndexType, Writer
 
 from pedlog.errors import OutputError
-from pedlog.paths import TEMP_SUFFIX, KeptOnCleanExit, check_output_path, fsync_dir, temp_path_for
 from pedlog.io.source import RawChunk
+from pedlog.paths import TEMP_SUFFIX, KeptOnCleanExit, check_output_path, fsync_dir, temp_path_for
 
 try:  # the compressors mcap's writer uses; it imports them the same way
     import lz4.frame
@@ -50,6 +51,21 @@ _CHUNK_HEAD = struct.Struct("<BQQQQI")  # opcode, record length, start time, end
 _RECORD_HEAD = struct.Struct("<BQ")  # opcode, record length
 _MAX_ID = 0xFFFF  # schema and channel ids are uint16
 
+# The private state of mcap's Writer that _FastWriter uses (name-mangled; mcap is pinned below 1.7 for it). Where it
+# is missing, _FastWriter falls back to mcap's own code, slower and without verbatim chunks, so that nothing fails:
+# tests/test_mcap_private.py checks every name here on a real Writer, and that it is still of the kind used here.
+MESSAGE_STATE = ("_Writer__statistics", "_Writer__chunk_builder", "_Writer__chunk_size")  # the fast add_message
+CHUNK_STATE = (  # besides MESSAGE_STATE: the fast chunk writing, input ids, verbatim chunks
+    "_Writer__stream", "_Writer__record_builder", "_Writer__compression", "_Writer__enable_crcs",
+    "_Writer__enable_data_crcs", "_Writer__index_types", "_Writer__chunk_indices", "_Writer__flush", "_Writer__schemas",
+    "_Writer__channels",
+)
+# The Writer's chunk builder's state that the fast add_message and chunk writing read and reset (private too).
+BUILDER_STATE = ("record_writer", "num_messages", "message_start_time", "message_end_time", "message_indices", "add_schema",
+                 "add_channel")
+# Looked up on Writer itself: _FastWriter overrides it (under the mangled name, so that Writer.finish calls the override).
+FINALIZE_CHUNK = "_Writer__finalize_chunk"
+
 
 class _FastWriter(Writer):
     """mcap's Writer with a faster add_message for chunked output: the same bytes, indexes and statistics.
@@ -64,19 +80,18 @@ class _FastWriter(Writer):
 
     def __init__(self, *args: object, **kwargs: object) -> None:
         super().__init__(*args, **kwargs)
-        self._fast = all(
-            hasattr(self, a) for a in ("_Writer__statistics", "_Writer__chunk_builder", "_Writer__chunk_size", "_Writer__finalize_chunk")
+        self._fast = (
+            hasattr(Writer, FINALIZE_CHUNK)
+            and all(hasattr(self, a) for a in MESSAGE_STATE)
+            and all(hasattr(self._Writer__chunk_builder, a) for a in BUILDER_STATE)
         )
-        self._fast_chunks = self._fast and all(
-            hasattr(self, a)
-            for a in (
-                "_Writer__stream", "_Writer__record_builder", "_Writer__compression", "_Writer__enable_crcs",
-                "_Writer__enable_data_crcs", "_Writer__index_types", "_Writer__chunk_indices", "_Writer__flush",
-                "_Writer__schemas", "_Writer__channels",
-            )
-        ) and not self._Writer__enable_data_crcs  # pedlog never asks for the data-section CRC
+        self._fast_chunks = (
+            self._fast
+            and all(hasattr(self, a) for a in CHUNK_STATE)
+            and not self._Writer__enable_data_crcs  # pedlog never asks for the data-section CRC
+        )
 
-    def _Writer__finalize_chunk(self) -> None:  # noqa: N802 - overrides mcap's name-mangled private method
+    def _Writer__finalize_chunk(self) -> None:  # overrides mcap's name-mangled private method
         """Write the open chunk straight from its buffer: the same records as mcap's, three fewer copies of the data.
 
         mcap copies a chunk's bytes out of its buffer, into a record builder, out of that and into the file; for a log
@@ -345,10 +360,8 @@ class OutputLog(KeptOnCleanExit):
         """Drop the partial output: close and delete the temporary file."""
         self._writer = None
         if self._file is not None:
-            try:
+            with contextlib.suppress(OSError):  # the file is being thrown away; a failing close changes nothing
                 self._file.close()
-            except OSError:
-                pass  # the file is being thrown away; a failing close changes nothing
             self._file = None
         try:
             self.temp_path.unlink()
