@@ -172,11 +172,16 @@ def test_output_folder_missing_or_a_directory(tmp_path: Path) -> None:
 @pytest.mark.parametrize("exc", [RuntimeError, KeyboardInterrupt])
 def test_exception_removes_the_temporary_file(tmp_path: Path, exc: type[BaseException]) -> None:
     out_path = tmp_path / "out.mcap"
-    with pytest.raises(exc), OutputLog(out_path) as out:
-        cid = out.add_channel("/x", "json", "x", "jsonschema", b"{}")
-        out.write(cid, T0, T0, b"{}")
-        assert temp_path_for(out_path).exists()
-        raise exc
+
+    def write_then_raise() -> None:
+        with OutputLog(out_path) as out:
+            cid = out.add_channel("/x", "json", "x", "jsonschema", b"{}")
+            out.write(cid, T0, T0, b"{}")
+            assert temp_path_for(out_path).exists()
+            raise exc
+
+    with pytest.raises(exc):
+        write_then_raise()
     assert not out_path.exists()
     assert sorted(os.listdir(tmp_path)) == []
 
@@ -218,7 +223,7 @@ def test_write_error_is_an_output_error_and_leaves_nothing(tmp_path: Path) -> No
             print("OutputError:", err)
             sys.exit(3)
     """)
-    res = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=60)
+    res = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=60, check=False)
     assert res.returncode == 3, res.stderr
     assert "out.mcap: cannot write the output log: File too large" in res.stdout
     assert os.listdir(tmp_path) == []
@@ -244,7 +249,7 @@ def _rerun_cmd() -> list[str] | None:
         candidates.insert(0, [exe])
     for cmd in candidates:
         try:
-            res = subprocess.run([*cmd, "mcap", "check", "--help"], capture_output=True, text=True, timeout=60)
+            res = subprocess.run([*cmd, "mcap", "check", "--help"], capture_output=True, text=True, timeout=60, check=False)
         except (OSError, subprocess.TimeoutExpired):
             continue
         if res.returncode == 0 and "Check an .mcap file" in res.stdout:
@@ -263,7 +268,7 @@ def test_rerun_mcap_check_finds_no_issue(tmp_path: Path, verbatim: bool) -> None
         copy_log_verbatim(src, out, own=True)
     else:
         copy_log(src, out, chunk_size=1024)  # several chunks per topic, so chunk ordering is checked
-    res = subprocess.run([*cmd, "mcap", "check", "--full", str(out)], capture_output=True, text=True, timeout=120)
+    res = subprocess.run([*cmd, "mcap", "check", "--full", str(out)], capture_output=True, text=True, timeout=120, check=False)
     text = res.stdout + res.stderr
     assert res.returncode == 0, text
     # `rerun mcap check` exits 0 either way; a bad topic's row reads PROBLEM, a good one's "ok".
@@ -273,7 +278,7 @@ def test_rerun_mcap_check_finds_no_issue(tmp_path: Path, verbatim: bool) -> None
 
 
 @pytest.mark.parametrize(("maker", "encoding"), [("rosbag2", "rgb8"), ("rosbag2", "jpeg"), ("foxglove", "jpeg")])
-def test_copy_of_recorder_logs(tmp_path: Path, maker: str, encoding: str, frames: list, camera) -> None:  # noqa: ANN001
+def test_copy_of_recorder_logs(tmp_path: Path, maker: str, encoding: str, frames: list, camera) -> None:
     from logmakers import write_foxglove_sdk, write_rosbag2_mcap
 
     if maker == "rosbag2":

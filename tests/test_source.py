@@ -26,11 +26,11 @@ T0 = 1_700_000_000_000_000_000
 JSON_SCHEMA = b'{"type": "object"}'  # a minimal JSON Schema: pedlog reads JSON messages without validating them
 
 
-def _msg(name: str, **kw):  # noqa: ANN202 - a rosbags message class instance
+def _msg(name: str, **kw):  # returns a rosbags message class instance
     return TS.types[name](**kw)
 
 
-def _header(t: int, frame_id: str):  # noqa: ANN202
+def _header(t: int, frame_id: str):
     return _msg(
         "std_msgs/msg/Header",
         stamp=_msg("builtin_interfaces/msg/Time", sec=t // 1_000_000_000, nanosec=t % 1_000_000_000),
@@ -93,7 +93,7 @@ class Written:
 class LogBuilder:
     """A thin layer over mcap's Writer that registers ROS 2 / JSON channels and records what it wrote."""
 
-    def __init__(self, f, **writer_kw) -> None:  # noqa: ANN001
+    def __init__(self, f, **writer_kw) -> None:
         self.f = f
         self.w = Writer(f, **writer_kw)
         self.w.start(profile="ros2", library="pedlog-tests")
@@ -267,7 +267,7 @@ def test_messages_out_of_order_in_file_come_out_sorted(tmp_path: Path) -> None:
             b.add("/chatter", T0 + dt, string_msg(f"m{i}" * 30), seq=i)
         w = b.finish()
     with LogSource(p) as src:
-        assert len(src._summary.chunk_indexes) > 3  # noqa: SLF001 - the point of the test is several chunks
+        assert len(src._summary.chunk_indexes) > 3  # the point of the test is several chunks
         assert rows(src) == by_time(w.messages)
 
 
@@ -674,7 +674,10 @@ def _multi_camera_log(path: Path) -> None:
             b.add("/rear/image_rect/compressed", t, compressed_msg(t, "rear_cam"))
             b.add("/rear/camera_info", t, camera_info_msg(t, "rear_cam"))
             stamp = {"sec": t // 10**9, "nsec": t % 10**9}
-            jpg = base64.b64decode("/9j/4AAQSkZJRgABAQAAAQABAAD/2wBDAP//////////////////////////////////////////////////////////////////////////////////////wAALCAABAAEBAREA/8QAFAABAAAAAAAAAAAAAAAAAAAAA//EABQQAQAAAAAAAAAAAAAAAAAAAAD/2gAIAQEAAD8AN//Z")
+            jpg = base64.b64decode(
+                "/9j/4AAQSkZJRgABAQAAAQABAAD/2wBDAP//////////////////////////////////////////////////////////////////////////"
+                "////////////wAALCAABAAEBAREA/8QAFAABAAAAAAAAAAAAAAAAAAAAA//EABQQAQAAAAAAAAAAAAAAAAAAAAD/2gAIAQEAAD8AN//Z"
+            )
             b.add("/front/image", t, json.dumps(
                 {"timestamp": stamp, "frame_id": "front_cam", "format": "jpeg", "data": base64.b64encode(jpg).decode()}
             ).encode())

@@ -10,9 +10,9 @@ from typing import Any
 
 import numpy as np
 
-from pedlog.review.annotate import EVENT, PEDESTRIAN_ARRAY, SCHEMA_VERSION, TRACK_RANGES
 from pedlog.errors import InputError
 from pedlog.io.source import LogSource
+from pedlog.review.annotate import EVENT, PEDESTRIAN_ARRAY, SCHEMA_VERSION, TRACK_RANGES
 
 # Columns of tracks_table(), in order; exports write them in this order too.
 TABLE_COLUMNS = (
@@ -57,7 +57,8 @@ def read_messages(path: str | Path, schema_name: str) -> Iterator[tuple[str, int
     try:
         src = LogSource(path)
     except InputError as err:
-        msg = f"{path}: not a readable MCAP file ({str(err).removeprefix(f'{path}: ')}); give the annotated MCAP that pedlog wrote"
+        reason = str(err).removeprefix(f"{path}: ")
+        msg = f"{path}: not a readable MCAP file ({reason}); give the annotated MCAP that pedlog wrote"
         raise InputError(msg) from err
     with src:
         # Only read the channels that carry this schema; a drive log holds far more image bytes than JSON.
@@ -168,7 +169,7 @@ def tracks_table(path: str | Path) -> list[dict[str, Any]]:
 
 
 def track_series(rows: list[dict[str, Any]]) -> dict[tuple[str, int], dict[str, np.ndarray]]:
-    """Group tracks_table rows by (image_topic, track_id) into float arrays: time_s, frame_index and SERIES_FIELDS (NaN = none)."""
+    """Group tracks_table rows by (image_topic, track_id) into float arrays: time_s, frame_index, SERIES_FIELDS (NaN = none)."""
     grouped: dict[tuple[str, int], list[dict[str, Any]]] = {}
     for row in rows:
         if row["track_id"] is not None:
