@@ -6,7 +6,7 @@ from collections.abc import Set
 from typing import Any
 
 from pedlog.errors import DecodeError
-from pedlog.io import decode
+from pedlog.io import decode, pixels
 from pedlog.io.source import CameraChannel, LogSource
 from pedlog.review.terminal import printable
 
@@ -64,14 +64,14 @@ def _camera(source: LogSource, cam: CameraChannel) -> dict[str, Any]:
             out["encoding"] = str(_field(obj, "encoding") or "")
         else:
             fmt = str(_field(obj, "format") or "")
-            parsed = decode.compressed_kind(fmt)
+            parsed = pixels.compressed_kind(fmt)
             out["encoding"] = parsed[0] if parsed else fmt
             data = _field(obj, "data")
             if isinstance(data, str):  # JSON carries bytes base64-encoded: decode the frame to learn its size
                 frame = decode.frame_from(cam.kind, obj, cam.topic, message.log_time, message.publish_time, 0)
                 out["height"], out["width"] = frame.image.shape[:2]
             elif parsed and data is not None:
-                size = decode.jpeg_size(data) if parsed[0] == "jpeg" else decode.png_size(data)
+                size = pixels.jpeg_size(data) if parsed[0] == "jpeg" else pixels.png_size(data)
                 if size:
                     out["width"], out["height"] = size
     except DecodeError as err:
