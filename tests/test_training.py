@@ -160,7 +160,8 @@ def test_regression_only_windows_carry_parts_but_no_class() -> None:
 def test_part_calibration_fit_recovers_a_known_distortion_and_is_written_to_the_model(tmp_path: Path) -> None:
     import shutil
 
-    from pedlog.perception.detector import calibrate_parts, default_model_path
+    from pedlog.perception.boxes import calibrate_parts
+    from pedlog.perception.contract import default_model_path
     from pedlog.training import calibrate_parts as cp
 
     rng = np.random.default_rng(0)

@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from pedlog.errors import InputError
+from pedlog.perception.boxes import ioa_matrix, iou_matrix
 
 ASPECT = 0.41
 FPPI_REFS = np.logspace(-2.0, 0.0, 9)
@@ -193,35 +194,6 @@ def standardise(xyxy: np.ndarray, aspect: float = ASPECT) -> np.ndarray:
     half = aspect * (b[:, 3] - b[:, 1]) / 2
     b[:, 0], b[:, 2] = cx - half, cx + half
     return b
-
-
-def iou_matrix(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Intersection over union of every pair: (n, 4), (m, 4) -> (n, m)."""
-    inter = _intersection(a, b)
-    area_a = _area(a)[:, None]
-    area_b = _area(b)[None, :]
-    union = area_a + area_b - inter
-    return np.where(union > 0, inter / np.where(union > 0, union, 1), 0.0)
-
-
-def ioa_matrix(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Intersection over the area of the first box of every pair: (n, 4), (m, 4) -> (n, m)."""
-    inter = _intersection(a, b)
-    area_a = _area(a)[:, None]
-    return np.where(area_a > 0, inter / np.where(area_a > 0, area_a, 1), 0.0)
-
-
-def _area(b: np.ndarray) -> np.ndarray:
-    b = np.asarray(b, np.float64).reshape(-1, 4)
-    return np.clip(b[:, 2] - b[:, 0], 0, None) * np.clip(b[:, 3] - b[:, 1], 0, None)
-
-
-def _intersection(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    a = np.asarray(a, np.float64).reshape(-1, 4)
-    b = np.asarray(b, np.float64).reshape(-1, 4)
-    w = np.minimum(a[:, None, 2], b[None, :, 2]) - np.maximum(a[:, None, 0], b[None, :, 0])
-    h = np.minimum(a[:, None, 3], b[None, :, 3]) - np.maximum(a[:, None, 1], b[None, :, 1])
-    return np.clip(w, 0, None) * np.clip(h, 0, None)
 
 
 @dataclass

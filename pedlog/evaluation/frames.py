@@ -21,7 +21,6 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from pedlog.perception.detector import Detector, nms
 from pedlog.cmdline import add_verifier_options, verifier_choice
 from pedlog.errors import PedlogError
 from pedlog.evaluation.common import (
@@ -33,6 +32,8 @@ from pedlog.evaluation.common import (
     load_pennfudan,
     match_frame,
 )
+from pedlog.perception.boxes import nms
+from pedlog.perception.detector import Detector
 
 FeetRows = Callable[[float], tuple[float, float]]
 
@@ -60,7 +61,10 @@ class Result:
         )
 
 
-HEADER = f"{'dataset':<10} {'detector':<40} {'images':>6} {'peds':>6} {'LAMR':>7} {'MR@0.1fp':>9} {'MR@1fp':>7} {'thr@0.1fp':>9} {'ms/frame':>9}"
+HEADER = (
+    f"{'dataset':<10} {'detector':<40} {'images':>6} {'peds':>6} {'LAMR':>7} {'MR@0.1fp':>9} {'MR@1fp':>7} "
+    f"{'thr@0.1fp':>9} {'ms/frame':>9}"
+)
 
 
 def read_rgb(path: Path) -> np.ndarray:
@@ -230,8 +234,8 @@ def run(args: argparse.Namespace) -> list[Result]:
         return b[ok], s[ok]
 
     out: list[Result] = []
-    for dataset, frames in sets:
-        frames = frames[: args.limit] if args.limit else frames
+    for dataset, all_frames in sets:
+        frames = all_frames[: args.limit] if args.limit else all_frames
         has_geometry = any(fr.calib is not None for fr in frames)
         for d in detectors:
             out.append(evaluate(d.name, frames, with_detector(d, ground=False), dataset, args.min_height))

@@ -31,8 +31,8 @@ from scipy.optimize import linear_sum_assignment
 from pedlog.cmdline import add_verifier_options, verifier_choice
 from pedlog.errors import InputError, PedlogError
 from pedlog.evaluation.common import kitti_label_lines, read_kitti_calib
+from pedlog.perception.boxes import iou_matrix
 from pedlog.perception.geometry import ANKLE_HEIGHT_M, HEAD_POINT_BELOW_TOP_M, estimate_range
-from pedlog.tracking.tracker import iou_matrix
 from pedlog.types import CameraModel, Detections, Mounting
 
 KITTI_HEIGHT_M = 1.65

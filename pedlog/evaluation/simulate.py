@@ -13,6 +13,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from pedlog.perception.boxes import iou_matrix
 from pedlog.perception.geometry import (
     ANKLE_HEIGHT_M,
     HEAD_POINT_BELOW_TOP_M,
@@ -21,7 +22,7 @@ from pedlog.perception.geometry import (
     level_from_camera,
 )
 from pedlog.tracking.smoothing import RangeSmoother
-from pedlog.tracking.tracker import Tracker, iou_matrix
+from pedlog.tracking.tracker import Tracker
 from pedlog.types import CameraModel, Detections, Mounting
 
 SIM_CAMERA = CameraModel(
@@ -206,7 +207,7 @@ def run_scenario(
     n_frames = int(sc.duration_s * sc.fps)
     raw_err, smooth_err = [], []
     last_track: dict[int, int] = {}
-    switches: dict[int, int] = {i: 0 for i in range(len(sc.walkers))}
+    switches: dict[int, int] = dict.fromkeys(range(len(sc.walkers)), 0)
     track_ids: set[int] = set()
     frames = dets_total = 0
     max_iou = 0.0
@@ -278,9 +279,8 @@ def main(argv: list[str] | None = None) -> int:
         f"{'scenario':<16} {'frames':>6} {'dets':>5} {'raw RMSE m':>10} {'smooth m':>9} {'ratio':>6} "
         f"{'id sw':>5} {'tracks':>6} {'walkers':>7} {'max IoU':>7}"
     )
-    for sc in default_scenarios():
-        if args.seed is not None:
-            sc = replace(sc, seed=args.seed)
+    for default in default_scenarios():
+        sc = default if args.seed is None else replace(default, seed=args.seed)
         if args.duration is not None:
             sc = replace(sc, duration_s=args.duration)
         res = run_scenario(sc)

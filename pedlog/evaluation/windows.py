@@ -23,9 +23,10 @@ from pathlib import Path
 
 import numpy as np
 
-from pedlog.perception.detector import Detector, image_order_feet
 from pedlog.cmdline import add_verifier_options, verifier_choice
 from pedlog.errors import InputError, PedlogError
+from pedlog.perception.boxes import image_order_feet
+from pedlog.perception.detector import Detector
 
 FPPW_REFS = (1e-4, 1e-3, 1e-2)
 PART_NAMES = ("head", "left_foot", "right_foot", "feet_mid")

@@ -20,7 +20,7 @@ the training targets put them (3/52 of the height inside the top and the soles).
     gain  = target span / detected span,
     shift = (target middle - detected middle) / detected span,
 
-and `Detector.detect` then reports y' = mid + shift * span + gain * (y - mid) (`pedlog.perception.detector.calibrate_parts`). They
+and `Detector.detect` then reports y' = mid + shift * span + gain * (y - mid) (`pedlog.perception.boxes.calibrate_parts`). They
 are written into the final stage's ONNX metadata (`pedlog.part_gain`, `pedlog.part_shift`): the verifier's for the
 cascade, the first stage's for `--no-verifier`. INRIA's test split and CamVid's validation and test sequences
 (0006R0, Seq05VD) are reported before and after, as checks.
@@ -40,8 +40,8 @@ import cv2
 import numpy as np
 
 from pedlog.cmdline import add_verifier_options, verifier_choice
-from pedlog.perception.detector import PART_INSET, Detector, calibrate_parts
-from pedlog.evaluation.common import iou_matrix
+from pedlog.perception.boxes import PART_INSET, calibrate_parts, iou_matrix
+from pedlog.perception.detector import Detector
 from pedlog.training import data
 from pedlog.types import Detections
 
