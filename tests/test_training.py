@@ -9,11 +9,11 @@ import pytest
 
 torch = pytest.importorskip("torch", reason="training needs the train extra (pip install -e '.[train]')")
 
+from pedlog.datasets import loaders, windowsets  # noqa: E402
+from pedlog.datasets.window import STRIDE, WIN_H, WIN_W  # noqa: E402
 from pedlog.perception.detector import Detector  # noqa: E402
-from pedlog.training import data  # noqa: E402
 from pedlog.training.export import export_onnx, fit_temperature  # noqa: E402
 from pedlog.training.model import ExportNet, PedNet  # noqa: E402
-from pedlog.training.window import STRIDE, WIN_H, WIN_W  # noqa: E402
 
 
 def _net(seed: int = 0) -> PedNet:
@@ -81,8 +81,8 @@ def test_flip_mirrors_pixels_and_swaps_the_feet() -> None:
     x = np.zeros((1, WIN_H, WIN_W, 3), np.uint8)
     x[0, :, 0] = 255
     parts = np.array([[20.0, 13.0, 10.0, 59.0, 30.0, 59.0]], np.float32)
-    ws = data.WindowSet(x, np.ones(1, np.int64), parts, np.ones(1, bool))
-    data.flip(ws, np.array([True]))
+    ws = windowsets.WindowSet(x, np.ones(1, np.int64), parts, np.ones(1, bool))
+    windowsets.flip(ws, np.array([True]))
     assert ws.x[0, :, WIN_W - 1].min() == 255 and ws.x[0, :, 0].max() == 0
     head, left, right = ws.parts[0].reshape(3, 2)
     assert head[0] == pytest.approx(WIN_W - 1 - 20.0)
@@ -92,9 +92,9 @@ def test_flip_mirrors_pixels_and_swaps_the_feet() -> None:
 def test_misplacements_stay_clear_of_the_positive_jitter() -> None:
     """Misaligned negatives never overlap the positives' range (4.5 px shift, 12% scale): labels cannot contradict."""
     rng = np.random.default_rng(0)
-    jit = data.Jitter()
+    jit = windowsets.Jitter()
     for _ in range(2000):
-        log_s, shift = data.misplacement(rng)
+        log_s, shift = windowsets.misplacement(rng)
         off_scale = abs(log_s) >= 0.45
         off_x = abs(shift[0]) >= 12
         off_y = abs(shift[1]) >= 16
@@ -134,10 +134,10 @@ def test_verifier_export_carries_its_role_and_the_detector_uses_it(tmp_path: Pat
 
 
 def test_image_feet_order_puts_the_left_foot_on_the_left() -> None:
-    root = data.default_data_root()
+    root = loaders.default_data_root()
     if not (root / "market1501" / "keypoints-train.csv").exists():
         pytest.skip("needs the shared Market-1501 data")
-    crops = data.load_market(root, "val", feet_order="image")[:200]
+    crops = loaders.load_market(root, "val", feet_order="image")[:200]
     assert crops and all(c.left_foot[0] <= c.right_foot[0] for c in crops)
 
 
@@ -145,14 +145,14 @@ def test_regression_only_windows_carry_parts_but_no_class() -> None:
     rng = np.random.default_rng(0)
     img = np.zeros((128, 64, 3), np.uint8)
     img[20:120, 20:44] = 200
-    crop = data.PartCrop(img, np.array([32.0, 22.0]), np.array([28.0, 115.0]), np.array([36.0, 115.0]))
-    bg = data.NegativeFrame(np.full((200, 200, 3), 60, np.uint8), None)
-    ws = data.regression_windows([crop], [bg], 200, rng)
-    assert ws.x.shape == (200, WIN_H, WIN_W, 3) and np.all(ws.y == data.IGNORE) and ws.has_parts.all()
+    crop = loaders.PartCrop(img, np.array([32.0, 22.0]), np.array([28.0, 115.0]), np.array([36.0, 115.0]))
+    bg = loaders.NegativeFrame(np.full((200, 200, 3), 60, np.uint8), None)
+    ws = windowsets.regression_windows([crop], [bg], 200, rng)
+    assert ws.x.shape == (200, WIN_H, WIN_W, 3) and np.all(ws.y == windowsets.IGNORE) and ws.has_parts.all()
     span = ws.parts[:, 3] - ws.parts[:, 1]  # left ankle y - head y, window px
     assert span.min() < 46 * 0.8 and span.max() > 46 * 1.25  # well beyond the positives' +-12%
     logits = torch.zeros(4, 2)
-    y = torch.tensor([1, data.IGNORE, 0, data.IGNORE])
+    y = torch.tensor([1, windowsets.IGNORE, 0, windowsets.IGNORE])
     full = torch.nn.functional.cross_entropy(logits, y)
     assert torch.isfinite(full)  # torch skips the ignored labels
 

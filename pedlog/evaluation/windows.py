@@ -3,14 +3,15 @@
     python -m pedlog.evaluation.windows [--model PATH] [--data DIR] [--json]
 
 (a) Positives are Market-1501 test-folder crops (pasted over test-split street background) and INRIA test-split
-positives, as many windows as there are crops, drawn with replacement; negatives are >= 100,000 windows cut from the test-split negative frames (a quarter of them pasted
-feathered patches, as in training). The windows come from pedlog.training.data with a fixed seed, so every model is
-scored on the same windows. (b) Head, left-foot and right-foot errors on the Market test positives, in px of the 72x40
-window and as a fraction of each pedestrian's height (its true head-to-ankle span / (46/52)), once without any
-geometric jitter and once with training's default jitter. The left foot is the one on the image's left, in the truth
-and in the prediction (pedlog reports feet in that order). With a verifier (the default for the shipped model) the
-windows are scored as the detector scores them: a window the first stage does not propose scores 0, the others get
-the verifier's score and parts; --no-verifier scores the first stage alone.
+positives, as many windows as there are crops, drawn with replacement; negatives are >= 100,000 windows cut from the
+test-split negative frames (a quarter of them pasted feathered patches, as in training). The windows are drawn by
+pedlog.datasets.windowsets with a fixed seed, as training draws its own, so every model is scored on the same windows.
+(b) Head, left-foot and right-foot errors on the Market test positives, in px of the 72x40 window and as a fraction of
+each pedestrian's height (its true head-to-ankle span / (46/52)), once without any geometric jitter and once with
+training's default jitter. The left foot is the one on the image's left, in the truth and in the prediction (pedlog
+reports feet in that order). With a verifier (the default for the shipped model) the windows are scored as the
+detector scores them: a window the first stage does not propose scores 0, the others get the verifier's score and
+parts; --no-verifier scores the first stage alone.
 """
 
 from __future__ import annotations
@@ -24,6 +25,8 @@ from pathlib import Path
 import numpy as np
 
 from pedlog.cmdline import add_verifier_options, verifier_choice
+from pedlog.datasets import loaders
+from pedlog.datasets.windowsets import Jitter, make_windows
 from pedlog.errors import InputError, PedlogError
 from pedlog.perception.boxes import image_order_feet
 from pedlog.perception.detector import Detector
@@ -69,9 +72,6 @@ def run(
     verifier: Path | str | None = "auto",
 ) -> dict[str, object]:
     """Build the test windows, score them and return the report."""
-    # Training code needs only numpy and cv2 here (no torch).
-    from pedlog.training import data
-
     det = Detector(model, threads=threads, verifier=verifier)
     need = [root / "market1501" / "keypoints-test.csv", root / "inria_pos", root / "negatives"]
     missing = [str(p) for p in need if not p.exists()]
@@ -79,14 +79,14 @@ def run(
         msg = f"{root}: not pedlog's data folder (missing {', '.join(missing)}); pass --data or set PEDLOG_DATA"
         raise InputError(msg)
     t0 = time.perf_counter()
-    market = data.load_market(root, "test")
-    inria = data.load_inria(root, "test")
-    negs = data.load_negatives(root, "test")
+    market = loaders.load_market(root, "test")
+    inria = loaders.load_inria(root, "test")
+    negs = loaders.load_negatives(root, "test")
     if not market or not inria or not negs:
         msg = f"{root}: the test split is empty ({len(market)} Market crops, {len(inria)} INRIA, {len(negs)} negative frames)"
         raise InputError(msg)
     rng = np.random.default_rng(seed)
-    ws = data.make_windows(market, inria, negs, len(market), len(inria), n_neg, rng)
+    ws = make_windows(market, inria, negs, len(market), len(inria), n_neg, rng)
     t_build = time.perf_counter() - t0
     t1 = time.perf_counter()
     score, _ = det.score_cascade(ws.x)
@@ -103,9 +103,9 @@ def run(
     mr_i, _ = miss_rate_at_fppw(np.r_[score[is_inria], score[ws.y == 0]], np.r_[ws.y[is_inria], ws.y[ws.y == 0]], 1e-4)
 
     parts: dict[str, object] = {}
-    jitters = {"no_jitter": data.Jitter(shift=0, log_scale=0, angle=0), "default_jitter": data.Jitter()}
+    jitters = {"no_jitter": Jitter(shift=0, log_scale=0, angle=0), "default_jitter": Jitter()}
     for key, jit in jitters.items():
-        pw = data.make_windows(market, inria[:1], negs, len(market), 0, 0, np.random.default_rng(seed + 1), jit=jit)
+        pw = make_windows(market, inria[:1], negs, len(market), 0, 0, np.random.default_rng(seed + 1), jit=jit)
         _, pred = det.score_cascade(pw.x)
         true = image_order_feet(pw.parts.reshape(-1, 3, 2))
         nominal = np.broadcast_to(det.contract.nominal_parts, true.shape)
@@ -157,15 +157,13 @@ def format_table(rep: dict[str, object]) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     """Evaluate a model on the held-out test windows and print a table (or JSON)."""
-    from pedlog.training.data import default_data_root
-
     ap = argparse.ArgumentParser(
         prog="python -m pedlog.evaluation.windows",
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     ap.add_argument("--model", type=Path, default=None, help="ONNX model (default: the shipped pedlog model)")
-    ap.add_argument("--data", type=Path, default=default_data_root(), help="the shared data folder")
+    ap.add_argument("--data", type=Path, default=loaders.default_data_root(), help="the shared data folder")
     ap.add_argument("--negatives", type=int, default=100_000, help="negative windows (>= 1e4 per 1e-4 point)")
     ap.add_argument("--seed", type=int, default=2015)
     ap.add_argument("--threads", type=int, default=None)

@@ -40,9 +40,9 @@ import cv2
 import numpy as np
 
 from pedlog.cmdline import add_verifier_options, verifier_choice
+from pedlog.datasets import loaders
 from pedlog.perception.boxes import PART_INSET, calibrate_parts, iou_matrix
 from pedlog.perception.detector import Detector
-from pedlog.training import data
 from pedlog.types import Detections
 
 PAD = 40  # px of reflected border around each crop, so the person stands away from the image edge as in a scene
@@ -204,14 +204,14 @@ def calibrate(
     if source == "camvid":
         fit_rows, fit_name = camvid_part_rows(det, root, CAMVID_FIT), f"CamVid {'+'.join(CAMVID_FIT)}"
     elif source == "inria":
-        fit_rows, fit_name = inria_part_rows(det, data.load_inria(root, "val")), "INRIA validation"
+        fit_rows, fit_name = inria_part_rows(det, loaders.load_inria(root, "val")), "INRIA validation"
     else:
         msg = f"unknown calibration source {source!r}: use camvid or inria"
         raise ValueError(msg)
     if len(fit_rows.head) < MIN_PEOPLE:
         return [f"{det.name}: only {len(fit_rows.head)} of {fit_rows.people} people detected in {fit_name}; no fit"]
     checks = {
-        "INRIA test": inria_part_rows(det, data.load_inria(root, "test")),
+        "INRIA test": inria_part_rows(det, loaders.load_inria(root, "test")),
         f"CamVid {'+'.join(CAMVID_CHECK)}": camvid_part_rows(det, root, CAMVID_CHECK),
     }
     gain, shift = fit(fit_rows)
@@ -244,7 +244,7 @@ def _line(name: str, e: dict[str, float]) -> str:
 def main(argv: list[str] | None = None) -> int:
     """Fit, print, and with --write record the calibration."""
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--data", type=Path, default=data.default_data_root())
+    ap.add_argument("--data", type=Path, default=loaders.default_data_root())
     ap.add_argument("--model", type=Path, default=None, help="first stage (default: the shipped one)")
     add_verifier_options(ap)
     ap.add_argument("--threshold", type=float, default=0.5, help="detection threshold while fitting (default 0.5)")

@@ -12,8 +12,8 @@ import onnx
 import onnxruntime as ort
 import torch
 
+from pedlog.datasets.window import CENTER_X, PERSON_BOTTOM, PERSON_TOP, STRIDE, WIN_H, WIN_W
 from pedlog.training.model import ExportNet, PedNet
-from pedlog.training.window import CENTER_X, PERSON_BOTTOM, PERSON_TOP, STRIDE, WIN_H, WIN_W
 
 
 def fit_temperature(logits: np.ndarray, y: np.ndarray) -> float:
@@ -131,13 +131,13 @@ def main(argv: list[str] | None = None) -> None:
     """Export a training checkpoint (.pt), fitting the score temperature on the validation windows."""
     import argparse
 
-    from pedlog.training import data
+    from pedlog.datasets import loaders
     from pedlog.training.train import predict_logits, validation_windows
 
     ap = argparse.ArgumentParser(description=main.__doc__)
     ap.add_argument("checkpoint", type=Path)
     ap.add_argument("--out", type=Path, required=True)
-    ap.add_argument("--data", type=Path, default=data.default_data_root())
+    ap.add_argument("--data", type=Path, default=loaders.default_data_root())
     ap.add_argument("--name", help="model name recorded in the metadata (default: the output's stem)")
     a = ap.parse_args(argv)
     import pathlib
@@ -152,8 +152,8 @@ def main(argv: list[str] | None = None) -> None:
     proposals = ck["args"].get("proposals", "None")
     verifier_threshold = None if proposals == "None" else float(ck["args"]["proposal_threshold"])
     val = validation_windows(
-        data.load_market(a.data, "val", feet_order=order), data.load_inria(a.data, "val"),
-        data.load_negatives(a.data, "val"), None if verifier_threshold is None else Path(proposals),
+        loaders.load_market(a.data, "val", feet_order=order), loaders.load_inria(a.data, "val"),
+        loaders.load_negatives(a.data, "val"), None if verifier_threshold is None else Path(proposals),
         verifier_threshold or 0.0,
     )
     logits = predict_logits(net, val.x)

@@ -10,7 +10,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from pedlog.training.window import WIN_H, WIN_W
+from pedlog.datasets.window import WIN_H, WIN_W
 
 
 def _block(cin: int, cout: int, k: int, stride: int) -> nn.Sequential:

@@ -19,14 +19,14 @@ import onnx
 from onnxruntime.quantization import CalibrationDataReader, QuantFormat, QuantType, quantize_static
 from onnxruntime.quantization.shape_inference import quant_pre_process
 
-from pedlog.training import data
+from pedlog.datasets import loaders
 
 
 class _Frames(CalibrationDataReader):
     """Training-split images at the pyramid scales the detector uses."""
 
     def __init__(self, root: Path, limit: int = 40) -> None:
-        frames = data.load_negatives(root, "train")
+        frames = loaders.load_negatives(root, "train")
         rng = np.random.default_rng(0)
         picks = [frames[i].image for i in rng.choice(len(frames), size=min(limit, len(frames)), replace=False)]
         items = []
@@ -35,7 +35,7 @@ class _Frames(CalibrationDataReader):
                 im = cv2.resize(img, None, fx=s, fy=s, interpolation=cv2.INTER_AREA)
                 if im.shape[0] >= 72 and im.shape[1] >= 40:
                     items.append({"image": im.transpose(2, 0, 1)[None].astype(np.float32)})
-        positives = data.load_inria(root, "train")[:256]
+        positives = loaders.load_inria(root, "train")[:256]
         tiles = np.stack([cv2.resize(p, (40, 72), interpolation=cv2.INTER_AREA) for p in positives])
         items.append({"image": tiles.transpose(0, 3, 1, 2).astype(np.float32)})
         self._it = iter(items)
@@ -70,7 +70,7 @@ def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("model", type=Path)
     ap.add_argument("--out", type=Path, required=True)
-    ap.add_argument("--data", type=Path, default=data.default_data_root())
+    ap.add_argument("--data", type=Path, default=loaders.default_data_root())
     a = ap.parse_args(argv)
     quantize(a.model, a.out, a.data)
     print(f"wrote {a.out}")

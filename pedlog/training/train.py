@@ -37,11 +37,11 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from pedlog.datasets import loaders, windowsets
+from pedlog.datasets.window import STRIDE, WIN_H, WIN_W
 from pedlog.evaluation.windows import miss_rate_at_fppw
-from pedlog.training import data
 from pedlog.training.export import export_onnx, fit_temperature, operating_threshold
 from pedlog.training.model import PedNet
-from pedlog.training.window import STRIDE, WIN_H, WIN_W
 
 
 def photometric(x: torch.Tensor, g: torch.Generator) -> torch.Tensor:
@@ -82,7 +82,7 @@ def rotate_hue(x: torch.Tensor, g: torch.Generator, max_deg: float, frac: float 
 
 
 def mine_proposals(
-    model: Path, frames: list[data.NegativeFrame], threshold: float, scales: tuple[float, ...], limit: int
+    model: Path, frames: list[loaders.NegativeFrame], threshold: float, scales: tuple[float, ...], limit: int
 ) -> np.ndarray:
     """Return the windows a first-stage ONNX model proposes on person-free frames (what a verifier must reject)."""
     from pedlog.perception.detector import Detector
@@ -112,26 +112,26 @@ def mine_proposals(
 
 
 def validation_windows(
-    market: list[data.PartCrop],
+    market: list[loaders.PartCrop],
     inria: list[np.ndarray],
-    negatives: list[data.NegativeFrame],
+    negatives: list[loaders.NegativeFrame],
     proposals: Path | None = None,
     proposal_threshold: float = 0.3,
-) -> data.WindowSet:
+) -> windowsets.WindowSet:
     """Return the fixed validation windows (seed 7) that training reports on and export calibrates on.
 
     A verifier (`proposals`: its first-stage model) is validated on what it will see: the first stage's proposals on
     the validation frames too.
     """
-    val = data.make_windows(market, inria, negatives, 3000, 1000, 30000, np.random.default_rng(7), n_misaligned=5000)
+    val = windowsets.make_windows(market, inria, negatives, 3000, 1000, 30000, np.random.default_rng(7), n_misaligned=5000)
     if proposals is None:
         return val
     vhard = mine_proposals(proposals, negatives, proposal_threshold, VAL_PROPOSAL_SCALES, 20000)
     print(f"first-stage proposals on validation frames: {len(vhard)}", flush=True)
-    return data.WindowSet.concat([val, data.WindowSet.negatives(vhard)])
+    return windowsets.WindowSet.concat([val, windowsets.WindowSet.negatives(vhard)])
 
 
-def blur_some(ws: data.WindowSet, rng: np.random.Generator, frac: float = 0.2) -> None:
+def blur_some(ws: windowsets.WindowSet, rng: np.random.Generator, frac: float = 0.2) -> None:
     """Blur a fraction of windows in place (defocus and motion blur of real cameras)."""
     for i in np.flatnonzero(rng.random(len(ws.y)) < frac):
         k = int(rng.choice([3, 5]))
@@ -173,7 +173,7 @@ def predict_logits(net: PedNet, x: np.ndarray, batch: int = 2048) -> np.ndarray:
 
 
 def mine_hard(
-    net: PedNet, frames: list[data.NegativeFrame], rng: np.random.Generator, limit: int, thr: float = 0.3
+    net: PedNet, frames: list[loaders.NegativeFrame], rng: np.random.Generator, limit: int, thr: float = 0.3
 ) -> np.ndarray:
     """Scan negative frames densely over a pyramid and return the windows the network calls pedestrian."""
     net.eval()
@@ -214,7 +214,7 @@ def mine_hard(
 def main(argv: list[str] | None = None) -> None:
     """Train, validate, export."""
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--data", type=Path, default=data.default_data_root())
+    ap.add_argument("--data", type=Path, default=loaders.default_data_root())
     ap.add_argument("--out", type=Path, default=Path("pedlog/models/pedlog-mtnet.onnx"))
     ap.add_argument("--epochs", type=int, default=16)
     ap.add_argument("--market", type=int, default=30000, help="Market positives drawn per epoch")
@@ -249,11 +249,11 @@ def main(argv: list[str] | None = None) -> None:
     g = torch.Generator().manual_seed(args.seed)
     t0 = time.time()
     order = args.feet_order
-    market = data.load_market(args.data, "train", feet_order=order)
-    inria = data.load_inria(args.data, "train")
-    negs = data.load_negatives(args.data, "train")
-    vm, vi = data.load_market(args.data, "val", feet_order=order), data.load_inria(args.data, "val")
-    vn = data.load_negatives(args.data, "val")
+    market = loaders.load_market(args.data, "train", feet_order=order)
+    inria = loaders.load_inria(args.data, "train")
+    negs = loaders.load_negatives(args.data, "train")
+    vm, vi = loaders.load_market(args.data, "val", feet_order=order), loaders.load_inria(args.data, "val")
+    vn = loaders.load_negatives(args.data, "val")
     print(f"train: {len(market)} market, {len(inria)} inria, {len(negs)} negative frames; "
           f"val: {len(vm)}, {len(vi)}, {len(vn)} ({time.time() - t0:.0f}s)", flush=True)
     val = validation_windows(vm, vi, vn, args.proposals, args.proposal_threshold)
@@ -279,13 +279,13 @@ def main(argv: list[str] | None = None) -> None:
             new = mine_hard(net, negs, rng, limit=args.hard_max // 2)
             hard = np.concatenate([hard, new])[-args.hard_max :]
             print(f"  mined {len(new)} hard negatives, pool {len(hard)}", flush=True)
-        ws = data.make_windows(
+        ws = windowsets.make_windows(
             market, inria, negs, args.market, args.inria, args.neg, rng, hard=hard, n_misaligned=args.misaligned
         )
         if args.reg_only > 0:
-            extra = data.regression_windows(market, negs, args.reg_only, rng)
-            data.flip(extra, rng.random(len(extra.y)) < 0.5)
-            ws = data.WindowSet.concat([ws, extra])
+            extra = windowsets.regression_windows(market, negs, args.reg_only, rng)
+            windowsets.flip(extra, rng.random(len(extra.y)) < 0.5)
+            ws = windowsets.WindowSet.concat([ws, extra])
         blur_some(ws, rng)
         tgen = time.time() - te
         net.train()
@@ -300,7 +300,7 @@ def main(argv: list[str] | None = None) -> None:
                 x = rotate_hue(x, g, args.hue)
             y = torch.from_numpy(ws.y[idx])
             logits, reg = net(x)
-            labelled = y != data.IGNORE
+            labelled = y != windowsets.IGNORE
             # Regression-only windows (--reg-only) carry no class: the classification loss skips them.
             loss_cls = F.cross_entropy(logits[:, :, 0, 0], y) if bool(labelled.any()) else torch.zeros(())
             has = torch.from_numpy(ws.has_parts[idx])

@@ -1,4 +1,4 @@
-"""The canonical detection window shared by training, export and the runtime detector.
+"""The canonical detection window: the window draws, training and export share it; export records it in the model.
 
 The network sees a 72x40 (rows x cols) RGB window. A standing pedestrian in it is 52 px tall from the top of the head
 (row 10) to the soles (row 62), centred on column 20. The part targets are the head point (mean of the visible nose,
