@@ -12,8 +12,9 @@ torch = pytest.importorskip("torch", reason="training needs the train extra (pip
 from pedlog.datasets import loaders, windowsets  # noqa: E402
 from pedlog.datasets.window import STRIDE, WIN_H, WIN_W  # noqa: E402
 from pedlog.perception.detector import Detector  # noqa: E402
-from pedlog.training.export import export_onnx, fit_temperature  # noqa: E402
+from pedlog.training.export import export_onnx  # noqa: E402
 from pedlog.training.model import ExportNet, PedNet  # noqa: E402
+from pedlog.training.validation import fit_temperature  # noqa: E402
 
 
 def _net(seed: int = 0) -> PedNet:

@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
+import argparse
 import copy
 import json
-from pathlib import Path
+from pathlib import Path, PosixPath
 from typing import Any
 
 import numpy as np
@@ -12,37 +13,16 @@ import onnx
 import onnxruntime as ort
 import torch
 
+from pedlog.datasets import loaders
 from pedlog.datasets.window import CENTER_X, PERSON_BOTTOM, PERSON_TOP, STRIDE, WIN_H, WIN_W
-from pedlog.training.model import ExportNet, PedNet
-
-
-def fit_temperature(logits: np.ndarray, y: np.ndarray) -> float:
-    """Return the temperature minimising the validation log-loss of softmax(logits / T): (n, 2), (n,) -> T."""
-    best_t, best_nll = 1.0, np.inf
-    for t in np.exp(np.linspace(np.log(0.5), np.log(20.0), 60)):
-        z = logits / t
-        z = z - z.max(axis=1, keepdims=True)
-        logp = z - np.log(np.exp(z).sum(axis=1, keepdims=True))
-        nll = -float(np.mean(logp[np.arange(len(y)), y]))
-        if nll < best_nll:
-            best_t, best_nll = float(t), nll
-    return best_t
-
-
-OPERATING_FPPW = 3e-4  # the validation false-positive rate per window the default threshold is chosen at
-
-
-def calibrated_scores(logits: np.ndarray, temperature: float) -> np.ndarray:
-    """Return the pedestrian probability of (n, 2) logits after temperature scaling, as the shipped graph gives it."""
-    z = logits / temperature
-    return 1.0 / (1.0 + np.exp(-(z[:, 1] - z[:, 0])))
-
-
-def operating_threshold(logits: np.ndarray, y: np.ndarray, temperature: float, fppw: float = OPERATING_FPPW) -> float:
-    """Return the temperature-scaled score that lets `fppw` of the validation negatives through."""
-    score = calibrated_scores(logits, temperature)
-    neg = np.sort(score[y == 0])[::-1]
-    return float(neg[min(int(fppw * len(neg)), len(neg) - 1)]) if len(neg) else 0.5
+from pedlog.training.model import ExportNet, PedNet, predict_logits
+from pedlog.training.validation import (
+    OPERATING_FPPW,
+    calibrated_scores,
+    fit_temperature,
+    operating_threshold,
+    validation_windows,
+)
 
 
 def export_onnx(
@@ -75,7 +55,9 @@ def export_onnx(
         str(out),
         input_names=["image"],
         output_names=["score", "parts"],
-        dynamic_axes={"image": {0: "n", 2: "h", 3: "w"}, "score": {0: "n", 2: "oh", 3: "ow"}, "parts": {0: "n", 2: "oh", 3: "ow"}},
+        dynamic_axes={
+            "image": {0: "n", 2: "h", 3: "w"}, "score": {0: "n", 2: "oh", 3: "ow"}, "parts": {0: "n", 2: "oh", 3: "ow"}
+        },
         opset_version=17,
         dynamo=False,
     )
@@ -129,21 +111,14 @@ def check_parity(model: ExportNet, path: Path, tol: float = 2e-4) -> float:
 
 def main(argv: list[str] | None = None) -> None:
     """Export a training checkpoint (.pt), fitting the score temperature on the validation windows."""
-    import argparse
-
-    from pedlog.datasets import loaders
-    from pedlog.training.train import predict_logits, validation_windows
-
     ap = argparse.ArgumentParser(description=main.__doc__)
     ap.add_argument("checkpoint", type=Path)
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("--data", type=Path, default=loaders.default_data_root())
     ap.add_argument("--name", help="model name recorded in the metadata (default: the output's stem)")
     a = ap.parse_args(argv)
-    import pathlib
-
     # weights_only: a checkpoint is data; the only non-tensor objects allowed in are the paths among the arguments.
-    with torch.serialization.safe_globals([pathlib.PosixPath]):
+    with torch.serialization.safe_globals([PosixPath]):
         ck = torch.load(a.checkpoint, weights_only=True)
     net = PedNet(width=ck["width"])
     net.load_state_dict(ck["state"])

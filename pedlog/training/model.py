@@ -3,10 +3,12 @@
 Valid (unpadded) convolutions throughout, and the paper's fully connected layer as a convolution whose kernel covers the
 whole remaining map, so a 72x40 window gives one output and a larger image gives the same network slid at stride 8:
 the windows the detector scores at run time are exactly the windows it was trained on, with no padding artefacts.
+`predict` and `predict_logits` score windows with it in torch (validation, export's calibration).
 """
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -22,7 +24,7 @@ class PedNet(nn.Module):
 
     def __init__(self, width: float = 1.0, dropout: float = 0.3) -> None:
         super().__init__()
-        c = [max(8, int(round(v * width))) for v in (12, 24, 32, 48, 64)]
+        c = [max(8, round(v * width)) for v in (12, 24, 32, 48, 64)]
         self.trunk = nn.Sequential(
             _block(3, c[0], 3, 2),  # 72x40 -> 35x19
             _block(c[0], c[1], 3, 2),  # -> 17x9
@@ -78,3 +80,29 @@ class ExportNet(nn.Module):
     def forward(self, image: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         logits, parts = self.net(image)
         return torch.softmax(logits / self.temperature, dim=1)[:, 1:2], parts
+
+
+def to_tensor(x: np.ndarray) -> torch.Tensor:
+    """(n, H, W, 3) uint8 -> (n, 3, H, W) float32."""
+    return torch.from_numpy(np.ascontiguousarray(x)).permute(0, 3, 1, 2).float()
+
+
+def predict(net: PedNet, x: np.ndarray, batch: int = 2048) -> tuple[np.ndarray, np.ndarray]:
+    """Score windows: (n,) pedestrian probability and (n, 6) parts in px."""
+    net.eval()
+    probs, parts = [], []
+    with torch.no_grad():
+        for i in range(0, len(x), batch):
+            logits, reg = net(to_tensor(x[i : i + batch]))
+            probs.append(torch.softmax(logits, 1)[:, 1, 0, 0].numpy())
+            parts.append(reg[:, :, 0, 0].numpy())
+    scale = np.array([WIN_W, WIN_H] * 3, np.float32)
+    return np.concatenate(probs), np.concatenate(parts) * scale
+
+
+def predict_logits(net: PedNet, x: np.ndarray, batch: int = 2048) -> np.ndarray:
+    """Return the raw (n, 2) logits of windows."""
+    net.eval()
+    with torch.no_grad():
+        out = [net(to_tensor(x[i : i + batch]))[0][:, :, 0, 0].numpy() for i in range(0, len(x), batch)]
+    return np.concatenate(out)

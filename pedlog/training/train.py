@@ -40,8 +40,15 @@ import torch.nn.functional as F
 from pedlog.datasets import loaders, windowsets
 from pedlog.datasets.window import STRIDE, WIN_H, WIN_W
 from pedlog.evaluation.windows import miss_rate_at_fppw
-from pedlog.training.export import export_onnx, fit_temperature, operating_threshold
-from pedlog.training.model import PedNet
+from pedlog.training.export import export_onnx
+from pedlog.training.model import PedNet, predict, predict_logits, to_tensor
+from pedlog.training.validation import (
+    VAL_PROPOSAL_SCALES,
+    fit_temperature,
+    mine_proposals,
+    operating_threshold,
+    validation_windows,
+)
 
 
 def photometric(x: torch.Tensor, g: torch.Generator) -> torch.Tensor:
@@ -57,9 +64,6 @@ def photometric(x: torch.Tensor, g: torch.Generator) -> torch.Tensor:
     x[grey] = x[grey].mean(dim=1, keepdim=True).expand(-1, 3, -1, -1)
     x = x + torch.randn(x.shape, generator=g) * torch.empty(n, 1, 1, 1).uniform_(0, 6, generator=g)
     return x.clamp_(0, 255)
-
-
-VAL_PROPOSAL_SCALES = (1.0, 0.8, 1.25, 1.6)  # the validation proposals, whatever the training ones
 
 
 def rotate_hue(x: torch.Tensor, g: torch.Generator, max_deg: float, frac: float = 0.5) -> torch.Tensor:
@@ -81,56 +85,6 @@ def rotate_hue(x: torch.Tensor, g: torch.Generator, max_deg: float, frac: float 
     return torch.einsum("nij,njhw->nihw", r, x).clamp_(0, 255)
 
 
-def mine_proposals(
-    model: Path, frames: list[loaders.NegativeFrame], threshold: float, scales: tuple[float, ...], limit: int
-) -> np.ndarray:
-    """Return the windows a first-stage ONNX model proposes on person-free frames (what a verifier must reject)."""
-    from pedlog.perception.detector import Detector
-
-    det = Detector(model, threshold=threshold)
-    found: list[np.ndarray] = []
-    for f in frames:
-        h, w = f.image.shape[:2]
-        for s in scales:
-            size = (round(w * s), round(h * s))
-            img = f.image if s == 1.0 else cv2.resize(f.image, size, interpolation=cv2.INTER_LINEAR)
-            cand = det.candidates(img, with_windows=True)
-            if cand.windows is None or not len(cand.score):
-                continue
-            keep = np.ones(len(cand.score), bool)
-            if f.forbidden is not None:  # CamVid: drop proposals that touch a (dilated) person or cyclist
-                ii = f.forbidden
-                b = np.clip(cand.xyxy / s, 0, [w - 1, h - 1, w - 1, h - 1]).astype(int)
-                x0, y0, x1, y1 = b[:, 0], b[:, 1], b[:, 2] + 1, b[:, 3] + 1
-                inside = ii[y1, x1] - ii[y0, x1] - ii[y1, x0] + ii[y0, x0]
-                keep = inside == 0
-            found.append(cand.windows[keep])
-    pool = np.concatenate(found) if found else np.zeros((0, WIN_H, WIN_W, 3), np.uint8)
-    if len(pool) > limit:
-        pool = pool[np.random.default_rng(0).permutation(len(pool))[:limit]]
-    return pool
-
-
-def validation_windows(
-    market: list[loaders.PartCrop],
-    inria: list[np.ndarray],
-    negatives: list[loaders.NegativeFrame],
-    proposals: Path | None = None,
-    proposal_threshold: float = 0.3,
-) -> windowsets.WindowSet:
-    """Return the fixed validation windows (seed 7) that training reports on and export calibrates on.
-
-    A verifier (`proposals`: its first-stage model) is validated on what it will see: the first stage's proposals on
-    the validation frames too.
-    """
-    val = windowsets.make_windows(market, inria, negatives, 3000, 1000, 30000, np.random.default_rng(7), n_misaligned=5000)
-    if proposals is None:
-        return val
-    vhard = mine_proposals(proposals, negatives, proposal_threshold, VAL_PROPOSAL_SCALES, 20000)
-    print(f"first-stage proposals on validation frames: {len(vhard)}", flush=True)
-    return windowsets.WindowSet.concat([val, windowsets.WindowSet.negatives(vhard)])
-
-
 def blur_some(ws: windowsets.WindowSet, rng: np.random.Generator, frac: float = 0.2) -> None:
     """Blur a fraction of windows in place (defocus and motion blur of real cameras)."""
     for i in np.flatnonzero(rng.random(len(ws.y)) < frac):
@@ -138,38 +92,10 @@ def blur_some(ws: windowsets.WindowSet, rng: np.random.Generator, frac: float = 
         ws.x[i] = cv2.GaussianBlur(ws.x[i], (k, k), 0) if rng.random() < 0.5 else cv2.blur(ws.x[i], (k, 1))
 
 
-def to_tensor(x: np.ndarray) -> torch.Tensor:
-    """(n, H, W, 3) uint8 -> (n, 3, H, W) float32."""
-    return torch.from_numpy(np.ascontiguousarray(x)).permute(0, 3, 1, 2).float()
-
-
 def norm_parts(p: np.ndarray) -> torch.Tensor:
     """Parts in px (n, 6) -> fractions of the window."""
     scale = np.array([WIN_W, WIN_H] * 3, np.float32)
     return torch.from_numpy(p / scale)
-
-
-def predict(net: PedNet, x: np.ndarray, batch: int = 2048) -> tuple[np.ndarray, np.ndarray]:
-    """Score windows: (n,) pedestrian probability and (n, 6) parts in px."""
-    net.eval()
-    probs, parts = [], []
-    with torch.no_grad():
-        for i in range(0, len(x), batch):
-            logits, reg = net(to_tensor(x[i : i + batch]))
-            probs.append(torch.softmax(logits, 1)[:, 1, 0, 0].numpy())
-            parts.append(reg[:, :, 0, 0].numpy())
-    scale = np.array([WIN_W, WIN_H] * 3, np.float32)
-    return np.concatenate(probs), np.concatenate(parts) * scale
-
-
-def predict_logits(net: PedNet, x: np.ndarray, batch: int = 2048) -> np.ndarray:
-    """Return the raw (n, 2) logits of windows."""
-    net.eval()
-    out = []
-    with torch.no_grad():
-        for i in range(0, len(x), batch):
-            out.append(net(to_tensor(x[i : i + batch]))[0][:, :, 0, 0].numpy())
-    return np.concatenate(out)
 
 
 def mine_hard(
