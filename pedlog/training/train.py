@@ -30,6 +30,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
@@ -37,9 +38,12 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from pedlog.datasets import loaders, windowsets
+from pedlog.datasets import loaders
+from pedlog.datasets.loaders import NegativeFrame, PartCrop
 from pedlog.datasets.window import STRIDE, WIN_H, WIN_W
+from pedlog.datasets.windowsets import IGNORE, WindowSet, flip, make_windows, regression_windows
 from pedlog.evaluation.windows import miss_rate_at_fppw
+from pedlog.training.calibrate_parts import calibrate
 from pedlog.training.export import export_onnx
 from pedlog.training.model import PedNet, predict, predict_logits, to_tensor
 from pedlog.training.validation import (
@@ -49,6 +53,8 @@ from pedlog.training.validation import (
     operating_threshold,
     validation_windows,
 )
+
+# -- augmentation and hard negatives -------------------------------------------------------------------------------
 
 
 def photometric(x: torch.Tensor, g: torch.Generator) -> torch.Tensor:
@@ -85,7 +91,7 @@ def rotate_hue(x: torch.Tensor, g: torch.Generator, max_deg: float, frac: float 
     return torch.einsum("nij,njhw->nihw", r, x).clamp_(0, 255)
 
 
-def blur_some(ws: windowsets.WindowSet, rng: np.random.Generator, frac: float = 0.2) -> None:
+def blur_some(ws: WindowSet, rng: np.random.Generator, frac: float = 0.2) -> None:
     """Blur a fraction of windows in place (defocus and motion blur of real cameras)."""
     for i in np.flatnonzero(rng.random(len(ws.y)) < frac):
         k = int(rng.choice([3, 5]))
@@ -99,7 +105,7 @@ def norm_parts(p: np.ndarray) -> torch.Tensor:
 
 
 def mine_hard(
-    net: PedNet, frames: list[loaders.NegativeFrame], rng: np.random.Generator, limit: int, thr: float = 0.3
+    net: PedNet, frames: list[NegativeFrame], rng: np.random.Generator, limit: int, thr: float = 0.3
 ) -> np.ndarray:
     """Scan negative frames densely over a pyramid and return the windows the network calls pedestrian."""
     net.eval()
@@ -137,8 +143,11 @@ def mine_hard(
     return np.stack(found[:limit]) if found else np.zeros((0, WIN_H, WIN_W, 3), np.uint8)
 
 
-def main(argv: list[str] | None = None) -> None:
-    """Train, validate, export."""
+# -- the steps of a training run, in the order main() takes them --------------------------------------------------
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    """Return the training options; the defaults are the shipped first stage's recipe."""
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--data", type=Path, default=loaders.default_data_root())
     ap.add_argument("--out", type=Path, default=Path("pedlog/models/pedlog-mtnet.onnx"))
@@ -167,13 +176,22 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--feet-order", choices=("anatomical", "image"), default="anatomical",
                     help="image: the left-foot target is the foot on the image's left (unambiguous from behind)")
     ap.add_argument("--seed", type=int, default=1501)
-    args = ap.parse_args(argv)
+    return ap.parse_args(argv)
 
-    torch.set_num_threads(args.threads)
-    torch.manual_seed(args.seed)
-    rng = np.random.default_rng(args.seed)
-    g = torch.Generator().manual_seed(args.seed)
-    t0 = time.time()
+
+@dataclass
+class TrainingData:
+    """The training split's sources, the fixed validation windows and the first pool of hard negatives."""
+
+    market: list[PartCrop]
+    inria: list[np.ndarray]
+    negatives: list[NegativeFrame]
+    val: WindowSet
+    hard: np.ndarray  # (n, 72, 40, 3) uint8: a verifier's first-stage proposals; empty for a first stage
+
+
+def build_data(args: argparse.Namespace, t0: float) -> TrainingData:
+    """Load the training and validation splits, draw the validation windows and, for a verifier, mine the proposals."""
     order = args.feet_order
     market = loaders.load_market(args.data, "train", feet_order=order)
     inria = loaders.load_inria(args.data, "train")
@@ -188,99 +206,164 @@ def main(argv: list[str] | None = None) -> None:
         scales = tuple(args.proposal_scales)
         hard = mine_proposals(args.proposals, negs, args.proposal_threshold, scales, args.hard_max)
         print(f"first-stage proposals on negative frames: {len(hard)} train ({time.time() - t0:.0f}s)", flush=True)
+    return TrainingData(market, inria, negs, val, hard)
 
+
+@dataclass
+class Optimisation:
+    """The network, its optimiser and schedule; `step` counts batches over all epochs (the schedule's clock)."""
+
+    net: PedNet
+    opt: torch.optim.Optimizer
+    sched: torch.optim.lr_scheduler.OneCycleLR
+    reg_weight: float
+    step: int = 0
+
+
+def start_optimisation(args: argparse.Namespace, pool: int) -> Optimisation:
+    """Build the network, AdamW and a one-cycle schedule sized for --epochs epochs of windows plus `pool` hard ones."""
     net = PedNet(width=args.width)
     opt = torch.optim.AdamW(net.parameters(), lr=args.lr, weight_decay=1e-4)
-    # The one-cycle schedule must end with the last batch. Self-mining fills its pool towards --hard-max; a verifier's
-    # pool of proposals is fixed (and counted as it is).
-    pool = len(hard) if args.proposals is not None else args.hard_max
     steps_per_epoch = (args.market + args.inria + args.neg + pool + args.reg_only) // args.batch
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=args.lr, total_steps=args.epochs * steps_per_epoch + 10)
-    reg_w = 0.0 if args.no_parts else args.reg_weight
-    history = []
-    step = 0
+    return Optimisation(net, opt, sched, 0.0 if args.no_parts else args.reg_weight)
+
+
+def epoch_windows(args: argparse.Namespace, d: TrainingData, hard: np.ndarray, rng: np.random.Generator) -> WindowSet:
+    """Draw one epoch's fresh windows: positives, negatives, the hard pool and any regression-only ones, some blurred."""
+    ws = make_windows(
+        d.market, d.inria, d.negatives, args.market, args.inria, args.neg, rng, hard=hard, n_misaligned=args.misaligned
+    )
+    if args.reg_only > 0:
+        extra = regression_windows(d.market, d.negatives, args.reg_only, rng)
+        flip(extra, rng.random(len(extra.y)) < 0.5)
+        ws = WindowSet.concat([ws, extra])
+    blur_some(ws, rng)
+    return ws
+
+
+def train_epoch(
+    o: Optimisation, ws: WindowSet, args: argparse.Namespace, rng: np.random.Generator, g: torch.Generator
+) -> dict[str, float]:
+    """Run one shuffled pass of batches over the epoch's windows; return the mean classification and part losses."""
+    o.net.train()
+    perm = rng.permutation(len(ws.y))
+    tot = {"cls": 0.0, "reg": 0.0, "n": 0}
+    for i in range(0, len(perm) - args.batch + 1, args.batch):
+        if o.step >= o.sched.total_steps - 1:
+            break
+        idx = perm[i : i + args.batch]
+        x = photometric(to_tensor(ws.x[idx]), g)
+        if args.hue > 0:
+            x = rotate_hue(x, g, args.hue)
+        y = torch.from_numpy(ws.y[idx])
+        logits, reg = o.net(x)
+        labelled = y != IGNORE
+        # Regression-only windows (--reg-only) carry no class: the classification loss skips them.
+        loss_cls = F.cross_entropy(logits[:, :, 0, 0], y) if bool(labelled.any()) else torch.zeros(())
+        has = torch.from_numpy(ws.has_parts[idx])
+        loss_reg = F.mse_loss(reg[has, :, 0, 0], norm_parts(ws.parts[idx][has.numpy()])) if has.any() else torch.zeros(())
+        loss = loss_cls + o.reg_weight * loss_reg
+        o.opt.zero_grad()
+        loss.backward()
+        o.opt.step()
+        o.sched.step()
+        o.step += 1
+        tot["cls"] += loss_cls.item()
+        tot["reg"] += loss_reg.item()
+        tot["n"] += 1
+    return {"loss_cls": tot["cls"] / max(tot["n"], 1), "loss_reg": tot["reg"] / max(tot["n"], 1)}
+
+
+def validate(net: PedNet, val: WindowSet) -> dict[str, float]:
+    """Return the validation miss rates at 1e-3 and 1e-2 false positives per window, and the mean part error (px)."""
+    sv, pv = predict(net, val.x)
+    mr3, _ = miss_rate_at_fppw(sv, val.y, 1e-3)
+    mr2, _ = miss_rate_at_fppw(sv, val.y, 1e-2)
+    perr = np.abs(pv[val.has_parts] - val.parts[val.has_parts]).reshape(-1, 3, 2)
+    perr_px = float(np.mean(np.hypot(perr[..., 0], perr[..., 1])))
+    return {"val_miss_at_1e-3": mr3, "val_miss_at_1e-2": mr2, "val_part_err_px": perr_px}
+
+
+def save_checkpoint(net: PedNet, args: argparse.Namespace, history: list[dict[str, float]]) -> None:
+    """Write the weights, width, history and options beside --out, as OUT.pt (what `export` re-exports)."""
+    ckpt = args.out.with_suffix(".pt")
+    ckpt.parent.mkdir(parents=True, exist_ok=True)
+    options = {k: str(v) for k, v in vars(args).items()}
+    torch.save({"state": net.state_dict(), "width": args.width, "history": history, "args": options}, ckpt)
+
+
+def train(
+    args: argparse.Namespace, d: TrainingData, rng: np.random.Generator, g: torch.Generator
+) -> tuple[PedNet, list[dict[str, float]]]:
+    """Train for --epochs, mining hard negatives every --hard-every epochs; report and checkpoint after each epoch."""
+    hard = d.hard
+    # The one-cycle schedule must end with the last batch. Self-mining fills its pool towards --hard-max; a verifier's
+    # pool of proposals is fixed (and counted as it is).
+    o = start_optimisation(args, len(hard) if args.proposals is not None else args.hard_max)
+    history: list[dict[str, float]] = []
     for epoch in range(args.epochs):
         te = time.time()
         if args.hard_every > 0 and epoch > 0 and epoch % args.hard_every == 0:
-            new = mine_hard(net, negs, rng, limit=args.hard_max // 2)
+            new = mine_hard(o.net, d.negatives, rng, limit=args.hard_max // 2)
             hard = np.concatenate([hard, new])[-args.hard_max :]
             print(f"  mined {len(new)} hard negatives, pool {len(hard)}", flush=True)
-        ws = windowsets.make_windows(
-            market, inria, negs, args.market, args.inria, args.neg, rng, hard=hard, n_misaligned=args.misaligned
-        )
-        if args.reg_only > 0:
-            extra = windowsets.regression_windows(market, negs, args.reg_only, rng)
-            windowsets.flip(extra, rng.random(len(extra.y)) < 0.5)
-            ws = windowsets.WindowSet.concat([ws, extra])
-        blur_some(ws, rng)
+        ws = epoch_windows(args, d, hard, rng)
         tgen = time.time() - te
-        net.train()
-        perm = rng.permutation(len(ws.y))
-        tot = {"cls": 0.0, "reg": 0.0, "n": 0}
-        for i in range(0, len(perm) - args.batch + 1, args.batch):
-            if step >= sched.total_steps - 1:
-                break
-            idx = perm[i : i + args.batch]
-            x = photometric(to_tensor(ws.x[idx]), g)
-            if args.hue > 0:
-                x = rotate_hue(x, g, args.hue)
-            y = torch.from_numpy(ws.y[idx])
-            logits, reg = net(x)
-            labelled = y != windowsets.IGNORE
-            # Regression-only windows (--reg-only) carry no class: the classification loss skips them.
-            loss_cls = F.cross_entropy(logits[:, :, 0, 0], y) if bool(labelled.any()) else torch.zeros(())
-            has = torch.from_numpy(ws.has_parts[idx])
-            if has.any():
-                loss_reg = F.mse_loss(reg[has, :, 0, 0], norm_parts(ws.parts[idx][has.numpy()]))
-            else:
-                loss_reg = torch.zeros(())
-            loss = loss_cls + reg_w * loss_reg
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
-            sched.step()
-            step += 1
-            tot["cls"] += loss_cls.item()
-            tot["reg"] += loss_reg.item()
-            tot["n"] += 1
-        sv, pv = predict(net, val.x)
-        mr3, _ = miss_rate_at_fppw(sv, val.y, 1e-3)
-        mr2, _ = miss_rate_at_fppw(sv, val.y, 1e-2)
-        perr = np.abs(pv[val.has_parts] - val.parts[val.has_parts]).reshape(-1, 3, 2)
-        perr_px = float(np.mean(np.hypot(perr[..., 0], perr[..., 1])))
-        rec = {
-            "epoch": epoch,
-            "loss_cls": tot["cls"] / max(tot["n"], 1),
-            "loss_reg": tot["reg"] / max(tot["n"], 1),
-            "val_miss_at_1e-3": mr3,
-            "val_miss_at_1e-2": mr2,
-            "val_part_err_px": perr_px,
-            "gen_s": tgen,
-            "epoch_s": time.time() - te,
-        }
+        losses = train_epoch(o, ws, args, rng, g)
+        rec = {"epoch": epoch, **losses, **validate(o.net, d.val), "gen_s": tgen, "epoch_s": time.time() - te}
         history.append(rec)
         print(json.dumps(rec), flush=True)
-        ckpt = args.out.with_suffix(".pt")
-        ckpt.parent.mkdir(parents=True, exist_ok=True)
-        torch.save({"state": net.state_dict(), "width": args.width, "history": history, "args": {k: str(v) for k, v in vars(args).items()}}, ckpt)
+        save_checkpoint(o.net, args, history)
+    return o.net, history
+
+
+def calibrate_scores(net: PedNet, val: WindowSet) -> tuple[float, float]:
+    """Return the score temperature fitted on the validation windows and the operating threshold it gives."""
     net.eval()
     val_logits = predict_logits(net, val.x)
     temperature = fit_temperature(val_logits, val.y)
     print(f"score temperature fitted on the validation windows: {temperature:.3f}", flush=True)
+    return temperature, operating_threshold(val_logits, val.y, temperature)
+
+
+def export(
+    args: argparse.Namespace, net: PedNet, history: list[dict[str, float]], temperature: float, operating: float,
+    t0: float,
+) -> None:
+    """Write the ONNX model to --out with its metadata (a verifier's role and proposal threshold included)."""
     export_onnx(
         net, args.out, parts=not args.no_parts, history=history, args=vars(args), temperature=temperature,
-        feet_order=order, verifier_threshold=args.proposal_threshold if args.proposals is not None else None,
-        operating=operating_threshold(val_logits, val.y, temperature),
+        feet_order=args.feet_order, verifier_threshold=args.proposal_threshold if args.proposals is not None else None,
+        operating=operating,
     )
     print(f"exported {args.out} after {time.time() - t0:.0f}s", flush=True)
-    # The head and feet calibration belongs to the whole detector (a verifier's: with its first stage), fitted on
-    # CamVid's training-sequence pedestrians and recorded in the exported file (pedlog.training.calibrate_parts).
-    if args.out.suffix == ".onnx":
-        from pedlog.training.calibrate_parts import calibrate
 
-        first, second = (args.proposals, args.out) if args.proposals is not None else (args.out, None)
-        for line in calibrate(args.data, first, second, write=True):
-            print(line, flush=True)
+
+def calibrate_exported_parts(args: argparse.Namespace) -> None:
+    """Fit the head and feet calibration of the exported detector, record it in --out and print the report."""
+    # The calibration belongs to the whole detector (a verifier's: with its first stage), fitted on CamVid's
+    # training-sequence pedestrians and recorded in the exported file (pedlog.training.calibrate_parts).
+    if args.out.suffix != ".onnx":
+        return
+    first, second = (args.proposals, args.out) if args.proposals is not None else (args.out, None)
+    for line in calibrate(args.data, first, second, write=True):
+        print(line, flush=True)
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Train, validate, export."""
+    args = parse_args(argv)
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(args.seed)
+    rng = np.random.default_rng(args.seed)
+    g = torch.Generator().manual_seed(args.seed)
+    t0 = time.time()
+    d = build_data(args, t0)
+    net, history = train(args, d, rng, g)
+    temperature, operating = calibrate_scores(net, d.val)
+    export(args, net, history, temperature, operating, t0)
+    calibrate_exported_parts(args)
 
 
 if __name__ == "__main__":
