@@ -16,9 +16,9 @@ import pytest
 from mcap.writer import Writer
 
 from pedlog.errors import InputError, OutputError, UsageError
-from pedlog.io.reader import TABLE_COLUMNS, read_events, read_pedestrians, read_ranges, track_series, tracks_table
 from pedlog.review import annotate
 from pedlog.review.exports import FORMATS, export
+from pedlog.review.reader import TABLE_COLUMNS, read_events, read_pedestrians, read_ranges, track_series, tracks_table
 from pedlog.tracking.events import EventDetector
 from pedlog.types import Detections, Frame
 

@@ -26,7 +26,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from pedlog.io.decode import RAW_ENCODINGS
+from pedlog.io.pixels import RAW_ENCODINGS
 from pedlog.testing import fuzz
 
 COUNTS = {"logs": 0, "images": 0, "calibration": 0}

@@ -27,10 +27,10 @@ from mcap.writer import CompressionType, Writer
 
 from pedlog import cli
 from pedlog.errors import InputError, UsageError
-from pedlog.io.reader import TABLE_COLUMNS, tracks_table
 from pedlog.paths import temp_path_for
 from pedlog.review import annotate
 from pedlog.review.exports import FORMATS, export, export_log
+from pedlog.review.reader import TABLE_COLUMNS, tracks_table
 from pedlog.review.terminal import printable
 from pedlog.sample import SAMPLE_LOG
 from pedlog.testing.logwriters import write_ros2

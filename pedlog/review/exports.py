@@ -16,10 +16,10 @@ from pathlib import Path
 from typing import IO, Any
 
 from pedlog.errors import InputError, OutputError, UsageError
-from pedlog.io.reader import TABLE_COLUMNS, _decode, frame_rows
 from pedlog.io.source import LogSource
 from pedlog.paths import check_output_path, fsync_dir, same_file, temp_path_for
 from pedlog.review.annotate import PEDESTRIAN_ARRAY
+from pedlog.review.reader import TABLE_COLUMNS, _decode, frame_rows
 from pedlog.review.terminal import printable
 
 FORMATS = ("csv", "parquet", "mot", "kitti")

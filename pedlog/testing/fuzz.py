@@ -46,13 +46,13 @@ from mcap.records import Chunk, Message
 
 from pedlog.errors import DecodeError, InputError, PedlogError
 from pedlog.io.decode import (
-    RAW_ENCODINGS,
     MessageDecoder,
     camera_from,
     classify,
     frame_from,
     transforms_from,
 )
+from pedlog.io.pixels import RAW_ENCODINGS
 from pedlog.io.source import LogSource
 from pedlog.testing.logwriters import write_foxglove_json, write_foxglove_protobuf, write_ros1, write_ros2
 from pedlog.types import CameraModel, Transform
