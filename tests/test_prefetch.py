@@ -40,9 +40,13 @@ def test_a_worker_error_is_raised_on_the_consumer_after_the_items_before_it() ->
         return i
 
     seen = []
-    with Prefetcher(range(10), work) as pre, pytest.raises(ValueError, match="bad item 5"):
-        for item, _ in pre:
-            seen.append(item)
+
+    def consume() -> None:
+        with Prefetcher(range(10), work) as pre:
+            seen.extend(item for item, _ in pre)
+
+    with pytest.raises(ValueError, match="bad item 5"):
+        consume()
     assert seen == [0, 1, 2, 3, 4]
 
 
