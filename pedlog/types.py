@@ -7,6 +7,10 @@ from dataclasses import dataclass, field, fields
 import numpy as np
 
 # Distortion models pedlog understands (ROS names; foxglove uses the same strings).
+# The version of the JSON messages pedlog writes (schemas/README.md: minor versions only add optional fields). Their
+# writers sit in two rooms (review.annotate, tracking.events) that may not import each other, so it lives here.
+SCHEMA_VERSION = "1.0"
+
 DISTORTION_MODELS = ("", "none", "plumb_bob", "rational_polynomial", "equidistant", "kannala_brandt")
 
 

@@ -41,10 +41,6 @@ import onnxruntime as ort
 
 from pedlog.errors import ModelError
 from pedlog.perception.boxes import BOX_ASPECT, boxes_from_parts, calibrate_parts, fitted_boxes, image_order_feet, nms
-
-# Transitional (issue 14): pedlog/training/calibrate_parts.py still imports PART_INSET from here. Delete this line
-# once it imports it from pedlog.perception.boxes.
-from pedlog.perception.boxes import PART_INSET as PART_INSET
 from pedlog.perception.contract import (
     DEFAULT_MODEL_NAME,
     DEFAULT_VERIFIER_NAME,

@@ -19,12 +19,6 @@ import numpy as np
 
 from pedlog.errors import CalibrationError
 from pedlog.perception.mounting import HEIGHT_FLAG
-
-# Transitional (issue 14): pipeline/runner.py still calls these as geometry.X. Delete these three lines once it
-# imports them from pedlog.perception.mounting.
-from pedlog.perception.mounting import load_camera_file as load_camera_file
-from pedlog.perception.mounting import mounting_from_transforms as mounting_from_transforms
-from pedlog.perception.mounting import resolve_mounting as resolve_mounting
 from pedlog.types import CameraModel, Detections, Mounting
 
 # Human-body priors for the height estimate (metres).

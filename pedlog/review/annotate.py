@@ -19,10 +19,7 @@ from google.protobuf.descriptor import FileDescriptor
 from google.protobuf.descriptor_pb2 import FileDescriptorSet
 from google.protobuf.timestamp_pb2 import Timestamp
 
-from pedlog.types import Detections, Frame
-
-# Version of the JSON contract written into every message; readers check the major number.
-SCHEMA_VERSION = "1.0"
+from pedlog.types import SCHEMA_VERSION, Detections, Frame
 
 PEDESTRIAN_ARRAY = "pedlog.PedestrianArray"
 TRACK_RANGES = "pedlog.TrackRanges"

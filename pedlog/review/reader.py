@@ -12,7 +12,8 @@ import numpy as np
 
 from pedlog.errors import InputError
 from pedlog.io.source import LogSource
-from pedlog.review.annotate import EVENT, PEDESTRIAN_ARRAY, SCHEMA_VERSION, TRACK_RANGES
+from pedlog.review.annotate import EVENT, PEDESTRIAN_ARRAY, TRACK_RANGES
+from pedlog.types import SCHEMA_VERSION
 
 # Columns of tracks_table(), in order; exports write them in this order too.
 TABLE_COLUMNS = (

@@ -11,11 +11,7 @@ from collections.abc import Iterator
 
 import numpy as np
 
-from pedlog.types import Detections, Frame
-
-# The pedlog.Event contract's version: the same number as pedlog.review.annotate.SCHEMA_VERSION, which this room may
-# not import (tracking sits below review). Bump both together.
-SCHEMA_VERSION = "1.0"
+from pedlog.types import SCHEMA_VERSION, Detections, Frame
 
 EVENT_KINDS = ("range_below", "ttc_below")
 
