@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from pedlog.cmdline import positive_int
+
 # As sorted(pedlog.tools.bench.SIZES), written out so that building the parser imports neither OpenCV nor numpy
 # (tests/test_cli.py holds the two equal).
 SIZES = ("1242x375", "1280x720")
@@ -13,12 +15,12 @@ SIZES = ("1242x375", "1280x720")
 def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     """Add the `bench` subcommand to the command line's subparsers."""
     p = sub.add_parser("bench", help="measure speed, time per stage and peak memory on generated logs")
-    p.add_argument("--frames", type=int, default=200, help="frames per log (default 200)")
+    p.add_argument("--frames", type=positive_int, default=200, help="frames per log (default 200)")
     p.add_argument("--sizes", nargs="+", choices=SIZES, default=list(SIZES))
-    p.add_argument("--long-factor", type=int, default=10, help="also run a log this many times longer (1: skip)")
-    p.add_argument("--repeat", type=int, default=3,
+    p.add_argument("--long-factor", type=positive_int, default=10, help="also run a log this many times longer (1: skip)")
+    p.add_argument("--repeat", type=positive_int, default=3,
                    help="alternate the plain and the .rrd runs this many times; report medians (default 3)")
-    p.add_argument("--long-repeat", type=int, default=1,
+    p.add_argument("--long-repeat", type=positive_int, default=1,
                    help="alternate the plain and the .rrd runs of the long log this many times (default 1)")
     p.add_argument("--json", type=Path, metavar="PATH", help="also write the figures as JSON")
     return p
@@ -26,6 +28,6 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
 
 def handle(args: argparse.Namespace) -> int:
     """Run the benchmark and print the report."""
-    from pedlog.tools.bench import run_bench_command
+    from pedlog.tools.bench import run_bench
 
-    return run_bench_command(args)
+    return run_bench(args.frames, args.sizes, args.long_factor, args.repeat, args.long_repeat, args.json)

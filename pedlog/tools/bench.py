@@ -15,7 +15,6 @@ are written with pedlog.testing.logwriters (mcap_ros2) as JPEG CompressedImage +
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import json
 import math
@@ -376,26 +375,15 @@ def machine_description() -> str:
     return f"{cpu}, {os.cpu_count()} cores, Python {platform.python_version()}"
 
 
-def add_bench_parser(sub: argparse._SubParsersAction) -> None:
-    """Add `pedlog bench` to the command line."""
-    p = sub.add_parser("bench", help="measure speed, time per stage and peak memory on generated logs")
-    p.add_argument("--frames", type=int, default=200, help="frames per log (default 200)")
-    p.add_argument("--sizes", nargs="+", choices=sorted(SIZES), default=sorted(SIZES))
-    p.add_argument("--long-factor", type=int, default=10, help="also run a log this many times longer (1: skip)")
-    p.add_argument("--repeat", type=int, default=3,
-                   help="alternate the plain and the .rrd runs this many times; report medians (default 3)")
-    p.add_argument("--long-repeat", type=int, default=1,
-                   help="alternate the plain and the .rrd runs of the long log this many times (default 1)")
-    p.add_argument("--json", type=Path, metavar="PATH", help="also write the figures as JSON")
-
-
-def run_bench_command(args: argparse.Namespace) -> int:
-    """Run the benchmark and print the report."""
+def run_bench(
+    n_frames: int, sizes: list[str], long_factor: int, repeat: int, long_repeat: int, json_path: Path | None
+) -> int:
+    """Run the benchmark on generated logs of each size, print the report (and write it as JSON); return 0."""
     frames = sample_frames()
     with tempfile.TemporaryDirectory(prefix="pedlog-bench-") as tmp:
         results = [
-            bench_size(Path(tmp), s, args.frames, frames, args.long_factor, args.repeat, args.long_repeat)
-            for s in args.sizes
+            bench_size(Path(tmp), s, n_frames, frames, long_factor, repeat, long_repeat)
+            for s in sizes
         ]
         small = small_message_copy(Path(tmp))
     report = format_report(results, machine_description())
@@ -418,8 +406,8 @@ def run_bench_command(args: argparse.Namespace) -> int:
         f"\ncopying 100,000 small JSON messages takes {small[0]:.2f}x the time of reading them "
         f"({small[1]:.2f}x message by message)"
     )
-    if args.json:
-        args.json.write_text(
+    if json_path is not None:
+        json_path.write_text(
             json.dumps({"machine": machine_description(), "results": results, "small_copy_over_read": small[0],
                         "small_copy_over_read_per_message": small[1]}, indent=2)
         )
