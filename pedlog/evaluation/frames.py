@@ -33,9 +33,7 @@ from pedlog.evaluation.common import (
     match_frame,
 )
 from pedlog.perception.boxes import nms
-from pedlog.perception.detector import Detector
-
-FeetRows = Callable[[float], tuple[float, float]]
+from pedlog.perception.detector import Detector, FeetRows
 
 
 @dataclass
