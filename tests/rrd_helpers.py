@@ -19,11 +19,12 @@ TOPIC = "/cam/front/image/compressed"
 
 
 def rerun_cli() -> str:
-    """Return the rerun binary installed beside this interpreter (or on PATH); skip the test when there is none."""
+    """Return the rerun binary installed beside this interpreter (or on PATH); fail the test when there is none."""
     beside = Path(sys.executable).parent / "rerun"
     found = str(beside) if beside.exists() else shutil.which("rerun")
     if found is None:
-        pytest.skip("the rerun CLI (shipped with rerun-sdk) is not installed")
+        # rerun-sdk is a core dependency and ships the CLI: its absence is a broken install, not an optional part.
+        pytest.fail(f"the rerun CLI is missing (neither {beside} nor on PATH): rerun-sdk ships it; pip install -e .")
     return found
 
 

@@ -346,7 +346,7 @@ def test_extra_channels_attachments_metadata(
 
 
 def test_json_schemas_validate_the_messages(tmp_path: Path, frames: list[np.ndarray], camera: CameraModel) -> None:
-    jsonschema = pytest.importorskip("jsonschema")
+    import jsonschema  # the test extra
     for encoding in ("rgb8", "jpeg"):
         path = tmp_path / f"{encoding}.mcap"
         lw.write_foxglove_json(

@@ -167,7 +167,7 @@ def test_csv_export(annotated: Path, tmp_path: Path) -> None:
 
 
 def test_parquet_export(annotated: Path, tmp_path: Path) -> None:
-    pq = pytest.importorskip("pyarrow.parquet")
+    import pyarrow.parquet as pq  # the test extra
     out = tmp_path / "tracks.parquet"
     assert export(annotated, "parquet", out) == 6
     table = pq.read_table(out)
@@ -221,7 +221,7 @@ def test_kitti_export(annotated: Path, tmp_path: Path) -> None:
 
 
 def test_every_format_reports_the_rows_it_wrote(annotated: Path, tmp_path: Path) -> None:
-    pq = pytest.importorskip("pyarrow.parquet")
+    import pyarrow.parquet as pq  # the test extra
     in_file = {
         "csv": lambda path: len(path.read_text().splitlines()) - 1,  # less the header
         "parquet": lambda path: pq.read_table(path).num_rows,
@@ -284,13 +284,12 @@ def test_newer_major_version_is_refused(tmp_path: Path) -> None:
         tracks_table(path)
 
 
-@pytest.mark.skipif(
-    any(importlib.util.find_spec(m) is None for m in ("nbclient", "nbformat", "ipykernel")),
-    reason="nbclient/nbformat/ipykernel not installed (pip install 'pedlog[test]')",
-)
 def test_review_notebook_executes(annotated: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    import nbformat
+    import nbformat  # nbformat, nbclient and ipykernel are in the test extra
     from nbclient import NotebookClient
+
+    # The kernel is started by name, so a missing ipykernel would fail later as "no such kernel": say what it is.
+    assert importlib.util.find_spec("ipykernel") is not None, "ipykernel (the test extra) is missing: pip install -e '.[test]'"
 
     monkeypatch.setenv("PEDLOG_REVIEW_MCAP", str(annotated))
     monkeypatch.setenv("MPLBACKEND", "Agg")

@@ -357,8 +357,6 @@ def test_an_existing_export_needs_force(pedlog_output: Path, tmp_path: Path, cap
 def test_a_failed_export_leaves_the_old_file_and_no_partial_one(
     tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch, fmt: str, failure: BaseException
 ) -> None:
-    if fmt == "parquet":
-        pytest.importorskip("pyarrow")
     log = annotated_log(tmp_path / "a.mcap", {"/cam/image": [dets([1, 2], [True, True]) for _ in range(5)]})
     out = tmp_path / f"t.{fmt}"
     out.write_text("the previous export\n")

@@ -6,15 +6,14 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch  # the train extra, which CI installs with the test extra
 
-torch = pytest.importorskip("torch", reason="training needs the train extra (pip install -e '.[train]')")
-
-from pedlog.datasets import loaders, windowsets  # noqa: E402
-from pedlog.datasets.window import STRIDE, WIN_H, WIN_W  # noqa: E402
-from pedlog.perception.detector import Detector  # noqa: E402
-from pedlog.training.export import export_onnx  # noqa: E402
-from pedlog.training.model import ExportNet, PedNet  # noqa: E402
-from pedlog.training.validation import fit_temperature  # noqa: E402
+from pedlog.datasets import loaders, windowsets
+from pedlog.datasets.window import STRIDE, WIN_H, WIN_W
+from pedlog.perception.detector import Detector
+from pedlog.training.export import export_onnx
+from pedlog.training.model import ExportNet, PedNet
+from pedlog.training.validation import fit_temperature
 
 
 def _net(seed: int = 0) -> PedNet:
