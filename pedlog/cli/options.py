@@ -3,11 +3,30 @@
 from __future__ import annotations
 
 import argparse
+import math
 from pathlib import Path
 from typing import Any
 
-from pedlog.cmdline import add_verifier_options, positive_float, probability, verifier_choice
+from pedlog.cmdline import add_verifier_options, number_type, positive_int, probability, verifier_choice
 from pedlog.errors import UsageError
+
+# The numeric options' types: argparse names the option in its one-line error ("argument --max-frames: expected a
+# whole number of at least 1, got -5"), exit 2. Each refuses what no run can use, nan and inf included (float()
+# reads both, and a comparison with nan is always false, so every check is written to fail for it).
+positive_number = number_type(float, lambda v: 0 < v < math.inf, "a positive number")
+finite_number = number_type(float, math.isfinite, "a finite number")
+# As pedlog.perception.mounting checks the flags (abs(angle) < 90), but as a usage error before anything is read.
+mounting_angle = number_type(float, lambda v: -90 < v < 90, "an angle in degrees between -90 and 90")
+# The network sees a person 52 px tall; searching for smaller ones upscales every frame by 52 / --min-height, so a
+# few pixels would ask for frames of hundreds of megapixels. 16 px (3.25x) is the smallest pedlog will try.
+MIN_HEIGHT_PX = 16
+min_height = number_type(float, lambda v: MIN_HEIGHT_PX <= v < math.inf, f"a height of at least {MIN_HEIGHT_PX} px")
+# A chunk is held in memory until it is written; pedlog's reader refuses chunks over 1 GiB as corrupt
+# (pedlog.io.mcap_records.MAX_RECORD_BYTES), so its own outputs stay well below that.
+CHUNK_BYTES = (1024, 256 * 1024 * 1024)
+chunk_bytes = number_type(
+    int, lambda v: CHUNK_BYTES[0] <= v <= CHUNK_BYTES[1], f"a size in bytes from {CHUNK_BYTES[0]} to {CHUNK_BYTES[1]}"
+)
 
 
 class Parser(argparse.ArgumentParser):
@@ -23,12 +42,13 @@ def add_run_options(p: argparse.ArgumentParser) -> None:
     """Add the per-log options (camera, detector, events, output, rerun) that `run` and `batch` share."""
     g = p.add_argument_group("camera")
     g.add_argument("--topics", nargs="+", metavar="T", help="camera topics to process (default: every camera channel)")
-    g.add_argument("--camera-height", type=positive_float, metavar="M", help="camera height above the ground (m)")
-    g.add_argument("--camera-pitch", type=float, metavar="DEG", help="camera pitch, positive looking down (degrees)")
-    g.add_argument("--camera-roll", type=float, metavar="DEG", help="camera roll (degrees)")
+    g.add_argument("--camera-height", type=positive_number, metavar="M", help="camera height above the ground (m)")
+    g.add_argument("--camera-pitch", type=mounting_angle, metavar="DEG", help="camera pitch, positive looking down (degrees)")
+    g.add_argument("--camera-roll", type=mounting_angle, metavar="DEG", help="camera roll (degrees)")
     g.add_argument("--camera-file", type=Path, metavar="JSON", help="intrinsics and mounting (see README)")
-    for k in ("fx", "fy", "cx", "cy"):
-        g.add_argument(f"--{k}", type=float, help="intrinsics in pixels (all four together), overriding the log's")
+    for k in ("fx", "fy", "cx", "cy"):  # focal lengths > 0; the principal point may lie outside a cropped image
+        g.add_argument(f"--{k}", type=positive_number if k.startswith("f") else finite_number,
+                       help="intrinsics in pixels (all four together), overriding the log's")
     g.add_argument("--ground-frame", default="base_footprint", help="tf frame of the ground under the vehicle")
     g.add_argument("--time-source", choices=("log", "publish", "header"), default="log",
                    help="which timestamp orders and labels the output (default: log)")
@@ -38,18 +58,19 @@ def add_run_options(p: argparse.ArgumentParser) -> None:
                         "recorded in its metadata; see pedlog/models/MODEL_CARD.md)")
     d.add_argument("--model", type=Path, help="an ONNX model following pedlog's model contract (default: shipped)")
     add_verifier_options(d)
-    d.add_argument("--min-height", type=positive_float, default=50.0, metavar="PX",
-                   help="smallest pedestrian height searched for (px)")
-    d.add_argument("--max-frames", type=int, metavar="N",
+    d.add_argument("--min-height", type=min_height, default=50.0, metavar="PX",
+                   help=f"smallest pedestrian height searched for (px, at least {MIN_HEIGHT_PX})")
+    d.add_argument("--max-frames", type=positive_int, metavar="N",
                    help="process at most N frames per camera (all messages are still copied)")
     e = p.add_argument_group("events")
-    e.add_argument("--range-event", type=positive_float, default=10.0, metavar="M",
+    e.add_argument("--range-event", type=positive_number, default=10.0, metavar="M",
                    help="mark pedestrians closer than M metres")
-    e.add_argument("--ttc-event", type=positive_float, default=2.0, metavar="S",
+    e.add_argument("--ttc-event", type=positive_number, default=2.0, metavar="S",
                    help="mark time to collision below S seconds")
     o = p.add_argument_group("output")
     o.add_argument("--force", action="store_true", help="overwrite an existing output")
-    o.add_argument("--chunk-size", type=int, default=4 * 1024 * 1024, metavar="BYTES")
+    o.add_argument("--chunk-size", type=chunk_bytes, default=4 * 1024 * 1024, metavar="BYTES",
+                   help=f"size of the output's chunks (default 4 MiB; {CHUNK_BYTES[0]} to {CHUNK_BYTES[1]})")
     o.add_argument("--compression", choices=("auto", "none", "lz4", "zstd"), default="auto",
                    help="chunk compression (auto: an indexed input's chunks are copied as they are and pedlog's own "
                         "channels get lz4; an unindexed input is rewritten, none for JPEG/PNG logs and lz4 for raw "
@@ -61,7 +82,7 @@ def add_run_options(p: argparse.ArgumentParser) -> None:
                    help="stream to a running viewer (e.g. rerun+http://127.0.0.1:9876/proxy)")
     r.add_argument("--rerun-web", action="store_true", help="serve the web viewer")
     r.add_argument("--rerun-web-host", default="127.0.0.1", help="address the web viewer binds to (default localhost)")
-    r.add_argument("--rerun-thin", type=int, default=1, metavar="N", help="send every Nth image to rerun (long logs)")
+    r.add_argument("--rerun-thin", type=positive_int, default=1, metavar="N", help="send every Nth image to rerun (long logs)")
     r.add_argument("--rerun-in-process", action="store_true",
                    help="run rerun in pedlog's own process (default: a child process beside the pipeline)")
 
