@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import contextlib
 import enum
 import os
+import signal
 from collections.abc import Callable, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, ThreadPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
@@ -11,6 +13,7 @@ from dataclasses import replace
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from pedlog import signals
 from pedlog.batch.discover import output_complete
 from pedlog.batch.results import LogResult, Status, crashed, display_names, one_line, progress_line
 from pedlog.batch.worker import init_local_worker, run_one
@@ -106,9 +109,13 @@ def _run_local(
     broken: list[tuple[int, RunConfig]] = []
     pool = ProcessPoolExecutor(max_workers=jobs, mp_context=ctx, initializer=init_local_worker, initargs=(threads,))
     try:
-        futures: dict[Future[LogResult], tuple[int, RunConfig]] = {
-            pool.submit(run_one, cfg, threads): (i, cfg) for i, cfg in todo
-        }
+        # submit() starts the workers. They start with the stop signals blocked, so that one sent to the whole group
+        # (Ctrl-C, `timeout`) before their handlers are installed waits instead of printing a traceback; a signal to
+        # this process meanwhile is held until every worker is in the pool's books, then raised.
+        with signals.held(), signals.blocked():
+            futures: dict[Future[LogResult], tuple[int, RunConfig]] = {
+                pool.submit(run_one, cfg, threads): (i, cfg) for i, cfg in todo
+            }
         pending = set(futures)
         while pending:
             done, pending = wait(pending, return_when=FIRST_COMPLETED)
@@ -120,6 +127,11 @@ def _run_local(
                     # A worker died (segfault, out-of-memory kill) and took the pool with it; which log did it is
                     # unknown, so every log it held is rerun below, each in a process of its own.
                     broken.append((i, cfg))
+    except KeyboardInterrupt:
+        _stop_workers()
+        # Their results are not needed, but their clean-up is: wait until every worker has removed its outputs.
+        pool.shutdown(wait=True, cancel_futures=True)
+        raise
     except BaseException:
         pool.shutdown(wait=False, cancel_futures=True)
         raise
@@ -134,21 +146,48 @@ def _run_isolated(
     """Run each log in a one-process pool of its own, `jobs` at a time, so a crash is pinned on its log."""
 
     def one(cfg: RunConfig) -> LogResult:
+        if signals.received() is not None:
+            return LogResult(str(cfg.input), str(cfg.output), Status.FAILED, reason="interrupted")
         with ProcessPoolExecutor(
             max_workers=1, mp_context=ctx, initializer=init_local_worker, initargs=(threads,)
         ) as p:  # type: ignore[arg-type]
             try:
-                return p.submit(run_one, cfg, threads).result()
+                with signals.blocked():  # as in _run_local: the worker starts with the stop signals pending
+                    fut = p.submit(run_one, cfg, threads)
+                if signals.received() is not None:  # the batch stopped while this worker started: it may have been
+                    _stop_workers()  # missed by the main thread's _stop_workers(), and must not run its log
+                return fut.result()
             except BrokenProcessPool:
                 return crashed(cfg, "its worker process died (crashed, or killed for lack of memory)")
 
     with ThreadPoolExecutor(max_workers=jobs) as tp:
         futures = {tp.submit(one, cfg): i for i, cfg in todo}
         pending = set(futures)
-        while pending:
-            done, pending = wait(pending, return_when=FIRST_COMPLETED)
-            for fut in done:
-                finished(futures[fut], fut.result())
+        try:
+            while pending:
+                done, pending = wait(pending, return_when=FIRST_COMPLETED)
+                for fut in done:
+                    finished(futures[fut], fut.result())
+        except KeyboardInterrupt:
+            for fut in pending:
+                fut.cancel()
+            _stop_workers()
+            raise  # leaving the `with` waits for the threads, and so for each worker's clean-up
+
+
+def _stop_workers() -> None:
+    """Send the worker processes the stop signal this process received (Ctrl-C's SIGINT if none was recorded).
+
+    A terminal's Ctrl-C reaches the whole process group, workers included, but `kill PID`, a container's stop or a
+    service manager signals this process alone; a worker that is sent it twice only notes the second.
+    """
+    import multiprocessing
+
+    signum = signals.received() or signal.SIGINT
+    for proc in multiprocessing.active_children():  # this process's children: the pools' workers
+        if proc.pid is not None:
+            with contextlib.suppress(ProcessLookupError):  # it has just ended on its own
+                os.kill(proc.pid, signum)
 
 
 def _import_ray():

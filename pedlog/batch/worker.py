@@ -8,8 +8,9 @@ import traceback
 from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING
 
+from pedlog import signals
 from pedlog.batch.results import LogResult, Status, one_line
-from pedlog.errors import EXIT_INTERRUPTED, PedlogError
+from pedlog.errors import PedlogError
 
 if TYPE_CHECKING:
     from pedlog.pipeline import RunConfig
@@ -17,30 +18,35 @@ if TYPE_CHECKING:
 
 @dataclass
 class _WorkerState:
-    """What the SIGINT handler of a worker process must know about what the process is doing."""
+    """What the stop-signal handler of a worker process must know about what the process is doing."""
 
-    busy: bool = False  # a log is being processed: Ctrl-C must then let the pipeline clean up
-    stopping: bool = False  # Ctrl-C was pressed: logs already queued to this worker are not started
+    busy: bool = False  # a log is being processed: a stop signal must then let the pipeline clean up
 
 
 # Module-level because a signal handler can reach nothing else; one per worker process (each is spawned afresh).
 _state = _WorkerState()
 
 
-def _worker_sigint(_signum: int, _frame: object) -> None:
-    """Handle Ctrl-C in a local worker: interrupt the log being processed, or leave quietly when idle."""
-    _state.stopping = True
+def _worker_signal(signum: int, _frame: object) -> None:
+    """Handle SIGINT / SIGTERM / SIGHUP in a local worker: interrupt the log being processed; when idle, only note it.
+
+    While busy, as in the CLI (pedlog.signals.stop): the first signal raises (the pipeline then removes its temporary
+    outputs) and later ones, while it does, are only noted. One that finds the worker idle is only noted: the worker
+    starts no log after it (run_one), and the parent, which is stopping the batch, ends the process. Raising while idle
+    would end the worker with a traceback in multiprocessing's loop.
+    """
     if _state.busy:
-        raise KeyboardInterrupt
-    # SystemExit ends a multiprocessing worker without the traceback an uncaught KeyboardInterrupt prints.
-    raise SystemExit(EXIT_INTERRUPTED)
+        signals.stop(signum)
+    else:
+        signals.note(signum)
 
 
 def init_local_worker(threads: int) -> None:
-    """Set up a local worker process: quiet Ctrl-C handling and thread pools sized to share the cores."""
-    import signal
-
-    signal.signal(signal.SIGINT, _worker_sigint)
+    """Set up a local worker process: quiet stop-signal handling and thread pools sized to share the cores."""
+    signals.install(_worker_signal)
+    # The parent starts its workers with the stop signals blocked (pedlog.batch.engines): one sent before the
+    # handler above was in place waits, pending, and arrives now.
+    signals.unblock()
     _init_worker(threads)
 
 
@@ -58,20 +64,25 @@ def run_one(cfg: RunConfig, threads: int = 1) -> LogResult:
     _init_worker(threads)
     t0 = time.perf_counter()
     res = LogResult(input=str(cfg.input), output=str(cfg.output), status=Status.FAILED)
-    if _state.stopping:
-        res.reason = "interrupted"
-        return res
-    _state.busy = True
     try:
+        # busy first, then the check: a signal between them is raised (below), never only noted on a log that starts.
+        _state.busy = True
+        if signals.received() is not None:
+            res.reason = "interrupted"
+            return res
         summary = run(replace(cfg, threads=threads))
     except KeyboardInterrupt:
         # The pipeline has removed its temporary output; the parent is stopping the batch and reports it.
         res.reason = "interrupted"
-    except PedlogError as err:
-        res.reason = one_line(str(err))
-    except Exception as err:  # a bug on one log must not stop the batch; the reason says it is one
-        res.reason = one_line(f"internal error: {type(err).__name__}: {err}")
-        res.traceback = traceback.format_exc()
+    except Exception as err:
+        if signals.received() is not None:
+            # An interrupt in disguise: a stop signal inside a C extension surfaces as that extension's own error.
+            res.reason = "interrupted"
+        elif isinstance(err, PedlogError):
+            res.reason = one_line(str(err))
+        else:  # a bug on one log must not stop the batch; the reason says it is one
+            res.reason = one_line(f"internal error: {type(err).__name__}: {err}")
+            res.traceback = traceback.format_exc()
     else:
         res.frames = sum(summary.frames.values())
         res.detections = sum(summary.detections.values())

@@ -2,49 +2,83 @@
 
 Exit status: 0 done; 1 error (nothing written); 2 usage error; 3 done, but the input log was damaged (truncated or
 corrupt): everything readable before the damage was processed and copied, and stderr says what was lost;
-130 interrupted (nothing written). `pedlog batch` has its own meaning for 1 and 3 (see pedlog.cli.batch).
+128 + the signal's number when stopped by SIGINT (Ctrl-C, 130), SIGHUP (129) or SIGTERM (143): one line, nothing
+written. `pedlog batch` has its own meaning for 1 and 3 (see pedlog.cli.batch).
 
 One module per subcommand, each with `add_parser(sub)` and `handle(args)`; a handler imports the machinery it needs
-(pipeline, batch engines, bench) when it runs, so `pedlog --version` and `pedlog --help` stay light.
+(pipeline, batch engines, bench) when it runs, so `pedlog --version` and `pedlog --help` stay light. This module
+imports the subcommands only inside main(), after the stop-signal handlers are in place (pedlog.signals): a signal
+during any import after that still gives the one line.
 """
 
 from __future__ import annotations
 
-import argparse
 import sys
+from types import ModuleType
+from typing import TYPE_CHECKING
 
-from pedlog.cli import batch, bench, export, info, run
-from pedlog.cli.options import Parser
+from pedlog import signals
 from pedlog.errors import EXIT_ERROR, EXIT_INTERRUPTED, EXIT_USAGE, PedlogError
-from pedlog.version import __version__
 
-# In the order `pedlog --help` lists them.
-_COMMANDS = {"info": info, "run": run, "export": export, "batch": batch, "bench": bench}
+if TYPE_CHECKING:
+    import argparse
+
+
+def _commands() -> dict[str, ModuleType]:
+    """Return the subcommands' modules, in the order `pedlog --help` lists them."""
+    from pedlog.cli import batch, bench, export, info, run
+
+    return {"info": info, "run": run, "export": export, "batch": batch, "bench": bench}
 
 
 def build_parser() -> argparse.ArgumentParser:
     """Return the command-line parser."""
+    from pedlog.cli.options import Parser
+    from pedlog.version import __version__
+
     p = Parser(prog="pedlog", description="Pedestrians, range and tracks in recorded drives (MCAP).")
     p.add_argument("--version", action="version", version=f"pedlog {__version__}")
     sub = p.add_subparsers(dest="command", parser_class=Parser)
-    for module in _COMMANDS.values():
+    for module in _commands().values():
         module.add_parser(sub)
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Run the command line; return the exit status."""
+    """Run the command line; return the exit status.
+
+    Takes over SIGINT, SIGTERM and SIGHUP for the rest of the process: each unwinds the command like Ctrl-C.
+    """
     try:
-        args = build_parser().parse_args(argv)
+        signals.install()  # first: the imports below (numpy, onnxruntime, ...) can take seconds
+        parser = build_parser()
+        args = parser.parse_args(argv)
         if args.command is None:
-            build_parser().print_help(sys.stderr)
+            parser.print_help(sys.stderr)
             return EXIT_USAGE
-        return _COMMANDS[args.command].handle(args)
-    except PedlogError as err:
+        status = _commands()[args.command].handle(args)
+    except BaseException as err:  # every exception: one may be a stop signal in disguise (see _failed)
+        return _failed(err)
+    signum = signals.received()
+    if status == EXIT_INTERRUPTED and signum is not None:
+        return signals.exit_code(signum)  # `pedlog batch` reports its interrupt itself, as Ctrl-C's status
+    return status
+
+
+def _failed(err: BaseException) -> int:
+    """Print the one line for an exception that ended the command and return its exit status (or re-raise it)."""
+    signum = signals.received()
+    if signum is not None:
+        # Whatever the exception became: an interrupt inside a C extension's start-up surfaces as its ImportError
+        # (onnxruntime: "initialization failed"), and the outputs were discarded on the way here all the same.
+        print(f"pedlog: interrupted by {signals.signal_name(signum)}; no output written", file=sys.stderr)
+        return signals.exit_code(signum)
+    if isinstance(err, PedlogError):
         print(f"pedlog: error: {err}", file=sys.stderr)
         return err.exit_code
-    except KeyboardInterrupt:
+    if isinstance(err, KeyboardInterrupt):  # raised without a signal (the handlers are installed in the main thread only)
         print("pedlog: interrupted; no output written", file=sys.stderr)
         return EXIT_INTERRUPTED
-    except BrokenPipeError:
+    if isinstance(err, BrokenPipeError):
         return EXIT_ERROR
+    raise err

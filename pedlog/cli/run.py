@@ -6,9 +6,14 @@ import argparse
 import shlex
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
+from pedlog import signals
 from pedlog.cli.options import add_run_options, per_log_config
 from pedlog.errors import EXIT_DAMAGED, EXIT_OK
+
+if TYPE_CHECKING:
+    from pedlog.pipeline import RunSummary
 
 
 def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
@@ -42,6 +47,14 @@ def handle(args: argparse.Namespace) -> int:
         progress=progress,
     )
     summary = run(cfg)
+    # The outputs are complete and in place: a stop signal now would only cut their report short (and could not
+    # honestly say "no output written"), so it is noted and the report finished.
+    with signals.held(release=False):
+        return _report(args, summary)
+
+
+def _report(args: argparse.Namespace, summary: RunSummary) -> int:
+    """Print a finished run's summary, events, skipped frames and damage; write --summary-json; return the status."""
     if summary.removed_stale_temp:
         print(f"pedlog: warning: removed {summary.removed_stale_temp}, left by an earlier run that was killed", file=sys.stderr)
     if args.summary_json:

@@ -1,0 +1,359 @@
+"""Stopping pedlog with SIGTERM, SIGHUP or SIGINT, at any moment: one line, 128 + the signal, nothing left behind.
+
+`timeout`, containers and service managers stop a process with SIGTERM, a closed terminal sends SIGHUP, Ctrl-C SIGINT.
+Each test starts the real command (`python -m pedlog`), waits for a condition that places the signal at a known stage
+(pedlog's handlers installed, numpy or onnxruntime being imported, the temporary output open, the batch's workers
+starting), sends it, and checks the exit status, the single line on stderr, the absence of any traceback, and that the
+output folder holds neither an output nor a temporary file. Conditions are read from /proc (Linux).
+
+Before pedlog's first line runs, Python's own start-up is under Python's defaults (SIGTERM and SIGHUP end the process
+at once, with nothing yet written; SIGINT can print Python's own KeyboardInterrupt): "started" here means pedlog's
+handlers are in place, read from the set of signals the process catches.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import os
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pedlog import signals
+from pedlog.paths import temp_path_for
+from pedlog.testing.logwriters import write_ros2
+from pedlog.types import CameraModel, Transform
+
+pytestmark = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads the process's state from /proc")
+
+W, H, N = 320, 240, 300
+CAM = CameraModel(W, H, 260.0, 260.0, 159.5, 119.5, "plumb_bob", (0.0,) * 5, "cam_optical")
+TF = Transform("base_footprint", "cam_optical", (1.0, 0.0, 1.5), (-0.5, 0.5, -0.5, 0.5))
+DEADLINE_S = 300.0  # how long a condition may take before the test fails (a loaded machine is slow, never this slow)
+
+
+def write_long_log(path: Path) -> Path:
+    """Write 300 JPEG frames of 320x240: seconds of work at the least, so a signal always finds the run going on."""
+    y, x = np.mgrid[:H, :W]
+    frames = (np.stack([x % 256, y % 256, (x + y + 7 * i) % 256], -1).astype(np.uint8) for i in range(N))
+    write_ros2(path, frames, CAM, encoding="jpeg", tf_static=TF)
+    return path
+
+
+@pytest.fixture(scope="module")
+def long_log(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """One long log for every `pedlog run` test."""
+    return write_long_log(tmp_path_factory.mktemp("signals") / "long.mcap")
+
+
+@pytest.fixture(scope="module")
+def two_logs(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A folder of two long logs, for `pedlog batch`."""
+    folder = tmp_path_factory.mktemp("signals_batch")
+    for name in ("a", "b"):
+        write_long_log(folder / f"{name}.mcap")
+    return folder
+
+
+def sha(path: Path) -> str:
+    """Return a file's sha256."""
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+_started: list[subprocess.Popen[str]] = []
+
+
+def pedlog(*argv: str | Path) -> subprocess.Popen[str]:
+    """Start `python -m pedlog ARGV` in a session of its own (so a signal to its group reaches no test process)."""
+    p = subprocess.Popen(
+        [sys.executable, "-m", "pedlog", *map(str, argv)],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
+    )
+    _started.append(p)
+    return p
+
+
+@pytest.fixture(autouse=True)
+def _no_process_outlives_its_test() -> Iterator[None]:
+    """Kill what a failing test leaves running: the process's group holds it and its batch workers."""
+    yield
+    while _started:
+        p = _started.pop()
+        with contextlib.suppress(ProcessLookupError, PermissionError):
+            os.killpg(p.pid, signal.SIGKILL)
+        p.communicate()
+
+
+def wait_for(p: subprocess.Popen[str], condition: Callable[[], bool], what: str) -> None:
+    """Poll `condition` until it holds; fail if the process ends first (with its stderr) or after DEADLINE_S."""
+    deadline = time.monotonic() + DEADLINE_S
+    while not condition():
+        if p.poll() is not None:
+            pytest.fail(f"pedlog ended (exit {p.returncode}) before {what}: {p.communicate()[1]}")
+        if time.monotonic() > deadline:
+            p.kill()
+            pytest.fail(f"pedlog did not reach {what} within {DEADLINE_S:.0f} s")
+        time.sleep(0.002)
+
+
+def _proc(pid: int, name: str) -> str:
+    try:
+        return Path(f"/proc/{pid}/{name}").read_text()
+    except OSError:  # not yet there, or already gone
+        return ""
+
+
+def handlers_installed(pid: int) -> bool:
+    """Say whether the process catches SIGTERM and SIGHUP, which Python leaves at their defaults: pedlog's handlers."""
+    for line in _proc(pid, "status").splitlines():
+        if line.startswith("SigCgt:"):
+            caught = int(line.split()[1], 16)
+            return all(caught >> (s - 1) & 1 for s in (signal.SIGTERM, signal.SIGHUP))
+    return False
+
+
+def mapped(pid: int, library: str) -> bool:
+    """Say whether a shared library whose path contains `library` is loaded into the process (its import has begun)."""
+    return library in _proc(pid, "maps")
+
+
+def has_children(pid: int) -> bool:
+    """Say whether the process has started a child process."""
+    return bool(_proc(pid, f"task/{pid}/children").strip())
+
+
+def stop(p: subprocess.Popen[str], sig: signal.Signals, *, group: bool = False) -> tuple[int, str]:
+    """Send the signal (to the process, or to its whole group as a terminal's Ctrl-C does); return exit code, stderr."""
+    if group:
+        os.killpg(p.pid, sig)
+    else:
+        p.send_signal(sig)
+    _, err = p.communicate(timeout=DEADLINE_S)
+    return p.returncode, err
+
+
+def assert_stopped(code: int, err: str, sig: signal.Signals, out_dir: Path, line: str | None = None) -> None:
+    """Check the exit status (128 + the signal), the one line and no traceback, and that out_dir is empty."""
+    assert "Traceback" not in err, err
+    assert code == 128 + sig, err
+    expected = line or f"pedlog: interrupted by {sig.name}; no output written"
+    assert err.splitlines() == [expected]
+    assert sorted(p.name for p in out_dir.iterdir()) == []  # no output, and no temporary file beside it
+
+
+RUN_SIGNALS = [signal.SIGTERM, signal.SIGHUP, signal.SIGINT]
+
+
+@pytest.mark.parametrize("sig", RUN_SIGNALS, ids=lambda s: s.name)
+def test_a_stop_signal_as_the_output_opens_removes_it(long_log: Path, tmp_path: Path, sig: signal.Signals) -> None:
+    """The signal comes as the temporary output appears (while it is being opened): it is removed, the input kept."""
+    digest = sha(long_log)
+    out = tmp_path / "out.mcap"
+    p = pedlog("run", long_log, "-o", out, "--quiet")
+    wait_for(p, temp_path_for(out).exists, "the temporary output")
+    assert_stopped(*stop(p, sig), sig, tmp_path)
+    assert sha(long_log) == digest
+
+
+def test_sigterm_after_frames_were_written_removes_the_temporary_output(long_log: Path, tmp_path: Path) -> None:
+    """SIGTERM once the run reports progress: the progress lines, then exactly the one line; nothing left."""
+    out = tmp_path / "out.mcap"
+    p = pedlog("run", long_log, "-o", out)
+    assert p.stderr is not None
+    first = p.stderr.readline()  # "<topic>: 50 frames", written after the 50th frame (or "" if pedlog ended)
+    assert first.rstrip().endswith(" 50 frames"), first + p.communicate()[1]
+    assert temp_path_for(out).exists()
+    code, rest = stop(p, signal.SIGTERM)
+    lines = [line for line in rest.splitlines() if not line.endswith(" frames")]  # later progress lines may come first
+    assert_stopped(code, "\n".join(lines), signal.SIGTERM, tmp_path)
+
+
+def test_sigterm_with_a_recording_removes_both_temporary_files(long_log: Path, tmp_path: Path) -> None:
+    """SIGTERM while the rerun child process writes its .rrd: the log's and the recording's temporary files go."""
+    out, rrd = tmp_path / "out.mcap", tmp_path / "out.rrd"
+    p = pedlog("run", long_log, "-o", out, "--rerun-save", rrd, "--quiet")
+    wait_for(p, lambda: temp_path_for(out).exists() and temp_path_for(rrd).exists(), "both temporary files")
+    assert_stopped(*stop(p, signal.SIGTERM), signal.SIGTERM, tmp_path)
+
+
+def _after(seconds: float) -> Callable[[int], bool]:
+    """Return a condition that holds `seconds` after pedlog's handlers were first seen installed."""
+    seen: list[float] = []
+
+    def condition(pid: int) -> bool:
+        if not seen:
+            if not handlers_installed(pid):
+                return False
+            seen.append(time.monotonic())
+        return time.monotonic() - seen[0] >= seconds
+
+    return condition
+
+
+def moment(name: str) -> Callable[[int], bool]:
+    """Return the condition on the process that marks a moment of start-up (see START_CASES)."""
+    if name == "handlers":
+        return handlers_installed
+    if name.startswith("handlers+"):
+        return _after(float(name.removeprefix("handlers+").removesuffix("s")))
+    library = {"numpy": "_multiarray_umath", "onnxruntime": "onnxruntime_pybind11_state"}[name]
+    return lambda pid: mapped(pid, library)
+
+
+# Moments of start-up: right after pedlog installs its handlers (the parser, the subcommand's imports), a little later,
+# and while numpy's and onnxruntime's C extensions load (an interrupt inside onnxruntime's came out as
+# "ImportError: initialization failed" with a traceback, exit 1).
+START_CASES = [
+    *((s, m) for s in RUN_SIGNALS for m in ("handlers", "onnxruntime")),
+    (signal.SIGINT, "numpy"),
+    (signal.SIGTERM, "numpy"),
+    (signal.SIGTERM, "handlers+0.05s"),
+    (signal.SIGINT, "handlers+0.3s"),
+]
+
+
+@pytest.mark.parametrize(("sig", "when"), START_CASES, ids=lambda v: getattr(v, "name", v))
+def test_a_stop_signal_at_start_up_gives_the_one_line(long_log: Path, tmp_path: Path, sig: signal.Signals, when: str) -> None:
+    """A signal during start-up, before any output: the same single line and exit status, never a traceback."""
+    condition = moment(when)
+    p = pedlog("run", long_log, "-o", tmp_path / "out.mcap", "--quiet")
+    wait_for(p, lambda: condition(p.pid), f"the start-up moment {when!r}")
+    assert_stopped(*stop(p, sig), sig, tmp_path)
+
+
+BATCH_LINE = (
+    "pedlog: interrupted; the logs reported done above have complete outputs, the others none: "
+    "run the same command again to do the rest"
+)
+
+
+def batch(logs: Path, out_dir: Path) -> subprocess.Popen[str]:
+    """Start `pedlog batch` over the two logs, both at once."""
+    return pedlog("batch", logs, "-o", out_dir, "--jobs", "2", "--quiet")
+
+
+def temp_outputs(out_dir: Path) -> Callable[[], bool]:
+    """Return a condition: some worker is writing its output (a temporary file is in out_dir)."""
+    return lambda: out_dir.is_dir() and any(p.name.endswith(".pedlog-tmp") for p in out_dir.iterdir())
+
+
+def test_batch_sigterm_to_the_parent_alone_stops_the_workers(two_logs: Path, tmp_path: Path) -> None:
+    """SIGTERM to the batch process only (a container's stop): it passes the signal on, and waits for the clean-up."""
+    out_dir = tmp_path / "out"
+    p = batch(two_logs, out_dir)
+    wait_for(p, temp_outputs(out_dir), "a worker's temporary output")
+    assert_stopped(*stop(p, signal.SIGTERM), signal.SIGTERM, out_dir, BATCH_LINE)
+
+
+def test_batch_ctrl_c_mid_run_stops_every_process(two_logs: Path, tmp_path: Path) -> None:
+    """Ctrl-C reaches the whole process group, workers included: 130, no temporary file."""
+    out_dir = tmp_path / "out"
+    p = batch(two_logs, out_dir)
+    wait_for(p, temp_outputs(out_dir), "a worker's temporary output")
+    assert_stopped(*stop(p, signal.SIGINT, group=True), signal.SIGINT, out_dir, BATCH_LINE)
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=lambda s: s.name)
+def test_batch_signal_while_the_workers_start(two_logs: Path, tmp_path: Path, sig: signal.Signals) -> None:
+    """A signal to the group as the first worker process starts (before its handlers): no traceback from any process."""
+    out_dir = tmp_path / "out"
+    p = batch(two_logs, out_dir)
+    wait_for(p, lambda: has_children(p.pid), "a worker process")
+    assert_stopped(*stop(p, sig, group=True), sig, out_dir, BATCH_LINE)
+
+
+# -- pedlog.signals itself, in this process --------------------------------------------------------------------------
+
+
+@pytest.fixture
+def installed() -> Iterator[None]:
+    """Install pedlog's stop-signal handlers for one test; put pytest's back afterwards."""
+    before = {s: signal.getsignal(s) for s in signals.STOP_SIGNALS}
+    hook = sys.unraisablehook
+    signals.install()
+    yield
+    for s, handler in before.items():
+        signal.signal(s, handler)
+    sys.unraisablehook = hook
+
+
+def _bytecodes(seconds: float = 0.0) -> None:
+    """Run Python code (for `seconds` at the least): a pending signal's handler runs between two of its bytecodes."""
+    deadline = time.monotonic() + seconds
+    for _ in range(10_000):
+        pass
+    while time.monotonic() < deadline:
+        pass
+
+
+def _signal_and_run(sig: signal.Signals) -> None:
+    signal.raise_signal(sig)
+    _bytecodes()
+
+
+@pytest.mark.usefixtures("installed")
+def test_only_the_first_signal_raises() -> None:
+    """The first stop signal raises Interrupted; one during the clean-up that follows is noted, not raised."""
+    with pytest.raises(signals.Interrupted) as caught:
+        _signal_and_run(signal.SIGHUP)
+    assert caught.value.signum == signal.SIGHUP and caught.value.exit_code == 129
+    assert isinstance(caught.value, KeyboardInterrupt)  # every `except KeyboardInterrupt` clean-up applies
+    _signal_and_run(signal.SIGTERM)  # as if sent again while the outputs are being removed: no exception
+    assert signals.received() == signal.SIGHUP
+
+
+def _held_block(**held: bool) -> bool:
+    with signals.held(**held):
+        _signal_and_run(signal.SIGTERM)  # no exception inside the block
+        reached = True
+    return reached
+
+
+@pytest.mark.usefixtures("installed")
+def test_held_signals_are_raised_when_the_block_ends() -> None:
+    with pytest.raises(signals.Interrupted, match="interrupted by SIGTERM"):
+        _held_block()
+
+
+@pytest.mark.usefixtures("installed")
+def test_held_without_release_only_notes_the_signal() -> None:
+    assert _held_block(release=False)
+    _bytecodes()
+    assert signals.received() == signal.SIGTERM
+
+
+class _Finalised:
+    """An object whose __del__ is where the signal's handler runs (an exception there is only printed, normally)."""
+
+    def __del__(self) -> None:
+        _signal_and_run(signal.SIGTERM)
+
+
+def _finalise_and_run() -> None:
+    _Finalised()  # freed at once: its __del__ runs here and loses the Interrupted raised in it
+    _bytecodes(seconds=10.0)  # the signal comes again from a timer thread, in well under a second
+
+
+@pytest.mark.usefixtures("installed")
+def test_an_interrupt_swallowed_by_a_finaliser_is_raised_again(capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(signals.Interrupted):
+        _finalise_and_run()
+    assert "Interrupted" not in capsys.readouterr().err  # not printed as an ignored exception either
+
+
+def test_children_started_inside_blocked_start_with_the_signals_blocked() -> None:
+    """A child started in blocked() has the stop signals blocked (pending until it unblocks them); this thread after."""
+    code = "print(next(l for l in open('/proc/self/status') if l.startswith('SigBlk:')).split()[1])"
+    with signals.blocked():
+        inside = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    outside = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    for s in signals.STOP_SIGNALS:
+        assert int(inside, 16) >> (s - 1) & 1
+        assert not int(outside, 16) >> (s - 1) & 1
