@@ -4,12 +4,14 @@ from __future__ import annotations
 
 import hashlib
 import os
+import re
 import shutil
 import subprocess
 import sys
 import textwrap
 from pathlib import Path
 
+import privileges
 import pytest
 from mcap.reader import make_reader
 from mcap.records import Channel, Schema
@@ -79,27 +81,19 @@ def _records(path: Path) -> dict:
 @pytest.mark.parametrize("indexed", [True, False])
 def test_copy_is_message_for_message_identical(tmp_path: Path, indexed: bool) -> None:
     src = tmp_path / "in.mcap"
-    make_log(src, n=5, **({} if indexed else UNINDEXED))
+    written = make_log(src, n=5, **({} if indexed else UNINDEXED))  # the writer's own record of what it wrote
     before = _sha(src)
     out = copy_log(src, tmp_path / "out.mcap")
     assert _sha(src) == before  # the input is never written to
     assert out.messages_written == 5 * 7
-    a, b = _records(src) if indexed else None, _records(tmp_path / "out.mcap")
-    with LogSource(src) as s:
-        expected = [
-            (c.topic, c.message_encoding, dict(c.metadata), sc.name, sc.encoding, bytes(sc.data), m.log_time,
-             m.publish_time, m.sequence, bytes(m.data))
-            for sc, c, m in s.messages()
-        ]
-        atts = [(x.name, x.media_type, x.data, x.log_time, x.create_time) for x in s.attachments()]
-        meta = [(x.name, x.metadata) for x in s.metadata()]
-    expected.sort(key=lambda r: r[6])  # a scanned log comes in file order; the copies are read back in log time
-    if a is not None:
-        assert a["messages"] == expected
-    assert b["messages"] == expected
+    # The references are what the test wrote and mcap's own reader of the input (which scans an unindexed log),
+    # never LogSource, which reads the input for the copy: a message it lost would be missing from both sides.
+    a, b = _records(src), _records(tmp_path / "out.mcap")
+    assert b["messages"] == a["messages"] and len(a["messages"]) == 5 * 7  # schemas, channels, times, bytes
+    assert [(m[0], m[6], m[7], m[8], m[9]) for m in b["messages"]] == sorted(written.messages, key=lambda r: r[1])
     assert {r[0] for r in b["messages"]} == {"/cam/image_raw", "/cam/camera_info", "/imu", "/chatter"}
-    assert b["attachments"] == atts and len(atts) == 2
-    assert b["metadata"] == meta == [("drive", {"vehicle": "test-car", "route": "loop"})]
+    assert b["attachments"] == a["attachments"] == written.attachments and len(written.attachments) == 2
+    assert b["metadata"] == a["metadata"] == written.metadata == [("drive", {"vehicle": "test-car", "route": "loop"})]
     summary = b["summary"]  # chunked, indexed, with statistics
     assert summary.statistics.message_count == 35 and summary.chunk_indexes and summary.attachment_indexes
     assert len(summary.schemas) == 4  # each schema once
@@ -229,46 +223,72 @@ def test_write_error_is_an_output_error_and_leaves_nothing(tmp_path: Path) -> No
     assert os.listdir(tmp_path) == []
 
 
-@pytest.mark.skipif(os.geteuid() == 0, reason="root may write into read-only folders")
-def test_read_only_folder(tmp_path: Path) -> None:
-    folder = tmp_path / "ro"
-    folder.mkdir()
-    folder.chmod(0o500)
-    try:
-        with pytest.raises(OutputError, match="cannot write the output log: Permission denied"), OutputLog(folder / "o.mcap"):
-            pass
-    finally:
-        folder.chmod(0o700)
+def _write_one_message(log: OutputLog) -> None:
+    with log as out:
+        out.write(out.add_channel("/x", "json", "x", "jsonschema", b"{}"), T0, T0, b"{}")
 
 
-def _rerun_cmd() -> list[str] | None:
-    """Return a command that runs `rerun mcap`, or None when this rerun has no such subcommand."""
-    candidates = [[sys.executable, "-m", "rerun"]]
-    exe = shutil.which("rerun") or str(Path(sys.executable).with_name("rerun"))
-    if Path(exe).exists():
-        candidates.insert(0, [exe])
-    for cmd in candidates:
-        try:
-            res = subprocess.run([*cmd, "mcap", "check", "--help"], capture_output=True, text=True, timeout=60, check=False)
-        except (OSError, subprocess.TimeoutExpired):
-            continue
-        if res.returncode == 0 and "Check an .mcap file" in res.stdout:
-            return cmd
-    return None
+def test_read_only_folder(monkeypatch: pytest.MonkeyPatch) -> None:
+    # CI runs as root, whom folder modes do not stop: the write happens in a child as uid 65534 (privileges.py).
+    with privileges.shared_dir() as d:
+        folder = d / "ro"
+        folder.mkdir()
+        folder.chmod(0o777)
+        out = folder / "o.mcap"
+        privileges.unprivileged(lambda: _write_one_message(OutputLog(out)))  # it can write there: only the mode refuses next
+        assert out.is_file()
+        out.unlink()
+        folder.chmod(0o555)
+        if privileges.how() == "fake":
+            privileges.refuse(monkeypatch, lambda q: q in (folder, out, temp_path_for(out)))
+        # Refused up front, before anything is created, by the checks every output path goes through.
+        with pytest.raises(OutputError, match=rf"^{re.escape(str(out))}: folder {re.escape(str(folder))} is not writable; "):
+            privileges.unprivileged(lambda: OutputLog(out))
+        assert os.listdir(folder) == []
+
+
+def test_folder_made_read_only_after_the_checks(monkeypatch: pytest.MonkeyPatch) -> None:
+    # The folder turns read-only between the checks and the first write (another program, a remount read-only):
+    # creating the temporary file fails, and that is an OutputError naming the output too.
+    with privileges.shared_dir() as d:
+        folder = d / "ro"
+        folder.mkdir()
+        if privileges.how() == "nobody":
+            os.chown(folder, privileges.NOBODY, privileges.NOBODY)  # so that the child itself takes its write bit away
+        out = folder / "o.mcap"
+
+        def checked_then_refused() -> None:
+            log = OutputLog(out)
+            folder.chmod(0o555)
+            if privileges.how() == "fake":
+                privileges.refuse(monkeypatch, lambda q: q.parent == folder)
+            _write_one_message(log)
+
+        with pytest.raises(OutputError, match=rf"^{re.escape(str(out))}: cannot write the output log: Permission denied; "):
+            privileges.unprivileged(checked_then_refused)
+        assert os.listdir(folder) == []
+
+
+def _rerun_exe() -> str:
+    """Return the `rerun` CLI that rerun-sdk installs; rerun-sdk is a core dependency, so its absence fails the test."""
+    beside = Path(sys.executable).with_name("rerun")  # the environment's own, before any other on PATH
+    exe = str(beside) if beside.exists() else shutil.which("rerun")
+    assert exe, "the `rerun` CLI of rerun-sdk (a core dependency) is not installed; run `pip install -e .`"
+    res = subprocess.run([exe, "mcap", "check", "--help"], capture_output=True, text=True, timeout=60, check=False)
+    assert res.returncode == 0, f"{exe} has no `mcap check` (rerun-sdk too old?): {res.stdout}{res.stderr}"
+    return exe
 
 
 @pytest.mark.parametrize("verbatim", [False, True])
 def test_rerun_mcap_check_finds_no_issue(tmp_path: Path, verbatim: bool) -> None:
-    cmd = _rerun_cmd()
-    if cmd is None:
-        pytest.skip("the installed rerun-sdk has no `rerun mcap check` subcommand")
+    exe = _rerun_exe()
     src, out = tmp_path / "in.mcap", tmp_path / "out.mcap"
     make_log(src, n=12, chunk_size=1024)
     if verbatim:  # the input's chunks, plus pedlog's own in chunks that overlap them in time
         copy_log_verbatim(src, out, own=True)
     else:
         copy_log(src, out, chunk_size=1024)  # several chunks per topic, so chunk ordering is checked
-    res = subprocess.run([*cmd, "mcap", "check", "--full", str(out)], capture_output=True, text=True, timeout=120, check=False)
+    res = subprocess.run([exe, "mcap", "check", "--full", str(out)], capture_output=True, text=True, timeout=120, check=False)
     text = res.stdout + res.stderr
     assert res.returncode == 0, text
     # `rerun mcap check` exits 0 either way; a bad topic's row reads PROBLEM, a good one's "ok".
@@ -363,18 +383,22 @@ def test_a_damaged_chunk_is_never_copied(tmp_path: Path) -> None:
     ins = _chunk_records(src)
     with open(src, "rb") as f:
         offs = sorted(ci.chunk_start_offset for ci in make_reader(f).get_summary().chunk_indexes)
+    assert len(offs) >= 3
+    # The last chunk (the chunks do not overlap in time, so it is read last): whether the read stops there or skips
+    # it, every other chunk is copied, and this one is not.
     buf = bytearray(src.read_bytes())
-    buf[offs[1] + 9 + 60] ^= 0xFF  # a byte inside the second chunk's records: its CRC fails
+    buf[offs[-1] + 9 + 60] ^= 0xFF  # a byte inside the last chunk's records: its CRC fails
     src.write_bytes(bytes(buf))
     with LogSource(src) as s, OutputLog(dst, compression="lz4") as out:
         out.declare_input(*s.declared_records())
         copied = [item for item in s.messages_and_chunks() if isinstance(item, RawChunk)]
         for c in copied:
             out.copy_chunk(c)
-        assert s.damage is not None and "damaged chunk" in s.damage
+        damage = s.damage
+    assert damage.startswith(f"{src}: damaged chunk at byte {offs[-1]} (a chunk fails its CRC check")
     outs = _chunk_records(dst)
-    assert outs == [ins[0]] and len(copied) == 1  # the chunks are read in time order; the second stops the read
-    assert _records(dst)["summary"].statistics.message_count == copied[0].message_count > 0
+    assert outs == ins[:-1] and len(copied) == len(ins) - 1
+    assert _records(dst)["summary"].statistics.message_count == sum(c.message_count for c in copied) > 0
 
 
 def test_messages_and_chunks_needs_an_index(tmp_path: Path) -> None:

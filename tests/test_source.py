@@ -7,12 +7,17 @@ Logs are written in each test with the real mcap Writer; ROS 2 messages are CDR-
 from __future__ import annotations
 
 import base64
+import io
 import json
-import os
+import random
+import re
+import stat
 import struct
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import privileges
 import pytest
 from mcap.reader import make_reader
 from mcap.writer import CompressionType, IndexType, Writer
@@ -202,16 +207,19 @@ def test_empty_file_and_directory(tmp_path: Path) -> None:
         LogSource(tmp_path)
 
 
-@pytest.mark.skipif(os.geteuid() == 0, reason="root reads files whatever their permissions")
-def test_permission_denied(tmp_path: Path) -> None:
-    p = tmp_path / "locked.mcap"
-    make_log(p, n=1)
-    p.chmod(0)
-    try:
-        with pytest.raises(InputError, match="permission denied"):
-            LogSource(p)
-    finally:
+def test_permission_denied(monkeypatch: pytest.MonkeyPatch) -> None:
+    # CI runs as root, whom file modes do not stop: the read happens in a child as uid 65534 (privileges.py).
+    with privileges.shared_dir() as d:
+        p = d / "locked.mcap"
+        make_log(p, n=1)
         p.chmod(0o644)
+        privileges.unprivileged(lambda: LogSource(p).close())  # the child reaches and reads it: only the mode refuses next
+        p.chmod(0)
+        if privileges.how() == "fake":
+            privileges.refuse(monkeypatch, lambda q: q == p)
+        with pytest.raises(InputError, match=rf"^{re.escape(str(p))}: permission denied; make the file readable \(pedlog only"):
+            privileges.unprivileged(lambda: LogSource(p))
+        assert stat.S_IMODE(p.stat().st_mode) == 0  # pedlog changed nothing on the input
 
 
 # -- channels -----------------------------------------------------------------------------------------------------
@@ -354,19 +362,25 @@ def test_truncated_unchunked_log_yields_every_complete_message(tmp_path: Path) -
             src.channels()  # and listing the channels of a cut log raises nothing either
 
 
-def _chunk_extents(path: Path) -> list[tuple[int, int]]:
-    """Return (start offset, end offset, message count) of each chunk of a complete log, in file order."""
+def _chunk_extents(path: Path) -> list[tuple[int, int, int]]:
+    """Return (start offset, end offset, message count) of each chunk of a complete log, in file order.
+
+    The records are walked by their framing (opcode, u64 length), so logs without a summary are covered too; mcap's
+    own Chunk reader counts each chunk's messages.
+    """
     from mcap.data_stream import ReadDataStream
     from mcap.records import Chunk, Message
     from mcap.stream_reader import breakup_chunk
 
-    out = []
-    with open(path, "rb") as f:
-        for ci in sorted(make_reader(f).get_summary().chunk_indexes, key=lambda c: c.chunk_start_offset):
-            f.seek(ci.chunk_start_offset + 9)
-            chunk = Chunk.read(ReadDataStream(f))
-            n = sum(isinstance(r, Message) for r in breakup_chunk(chunk))
-            out.append((ci.chunk_start_offset, ci.chunk_start_offset + ci.chunk_length, n))
+    data = path.read_bytes()
+    out, pos = [], 8  # after the leading magic
+    while pos < len(data) - 8:  # up to the closing magic
+        opcode, (length,) = data[pos], struct.unpack_from("<Q", data, pos + 1)
+        if opcode == 0x06:  # a Chunk record
+            chunk = Chunk.read(ReadDataStream(io.BytesIO(data[pos + 9 : pos + 9 + length])))
+            out.append((pos, pos + 9 + length, sum(isinstance(r, Message) for r in breakup_chunk(chunk))))
+        pos += 9 + length
+    assert pos == len(data) - 8, "the records do not end at the closing magic"
     return out
 
 
@@ -394,43 +408,61 @@ def test_cut_inside_magic_is_not_an_mcap(tmp_path: Path) -> None:
         LogSource(_cut(full, tmp_path / "cut.mcap", 5))
 
 
-def _chunk_offsets(path: Path) -> list[int]:
-    with open(path, "rb") as f:
-        return [ci.chunk_start_offset for ci in make_reader(f).get_summary().chunk_indexes]
-
-
 def _patch(path: Path, offset: int, fmt: str, value: int) -> None:
     buf = bytearray(path.read_bytes())
     struct.pack_into(fmt, buf, offset, value)
     path.write_bytes(bytes(buf))
 
 
+def _reseal_summary(path: Path) -> None:
+    """Store the summary CRC that matches the summary as it now stands, as a writer that wrote the edit would.
+
+    A test that edits one summary field (an index entry, an offset) tests that field, not a failed CRC check.
+    """
+    buf = bytearray(path.read_bytes())
+    footer = len(buf) - 8 - 29  # opcode, length, summary_start, summary_offset_start, summary_crc; then the magic
+    assert buf[footer] == 0x02, "no footer where a complete log has it"
+    (summary_start,) = struct.unpack_from("<Q", buf, footer + 9)
+    # The CRC covers the summary section and the footer's fields up to the CRC itself.
+    struct.pack_into("<I", buf, footer + 9 + 16, zlib.crc32(buf[summary_start : footer + 9 + 16]))
+    path.write_bytes(bytes(buf))
+
+
 def test_corrupt_chunk_crc_stops_with_damage(tmp_path: Path) -> None:
     p = tmp_path / "crc.mcap"
     w = make_log(p, n=6, chunk_size=1500, compression=CompressionType.NONE)
-    offs = _chunk_offsets(p)
-    assert len(offs) >= 3
+    extents = _chunk_extents(p)
+    assert len(extents) >= 3
+    # The last chunk: a reader that stops at a damaged chunk and one that skips it give the same messages.
+    start = extents[-1][0]
+    before = sum(n for _s, _e, n in extents[:-1])  # the chunks do not overlap in time: these come first in log time too
     buf = bytearray(p.read_bytes())
-    buf[offs[1] + 9 + 60] ^= 0xFF  # a byte inside the second chunk's records
+    buf[start + 9 + 60] ^= 0xFF  # a byte inside the last chunk's records
     p.write_bytes(bytes(buf))
     with LogSource(p) as src:
+        assert src.indexed
         got = rows(src)
-        assert src.damage is not None and "damaged chunk" in src.damage
-    assert 0 < len(got) < len(w.messages)
-    assert got == by_time(w.messages)[: len(got)]
+        damage = src.damage
+    assert got == by_time(w.messages)[:before] and 1 < before < len(w.messages)
+    assert damage.startswith(f"{p}: damaged chunk at byte {start} (a chunk fails its CRC check (corrupted))")
 
 
 def test_corrupt_chunk_in_unindexed_log(tmp_path: Path) -> None:
     p = tmp_path / "crc.mcap"
     w = make_log(p, n=6, chunk_size=1500, compression=CompressionType.LZ4, **UNINDEXED)
+    extents = _chunk_extents(p)
+    assert len(extents) >= 3
+    start = extents[-1][0]
+    before = sum(n for _s, _e, n in extents[:-1])
     data = bytearray(p.read_bytes())
-    second = data.index(bytes([0x06]), w.ends[0] + 1)  # opcode of a chunk record after the first chunk
-    data[second + 9 + 60] ^= 0xFF
+    data[start + 9 + 60] ^= 0xFF  # a byte inside the last chunk's compressed records
     p.write_bytes(bytes(data))
     with LogSource(p) as src:
+        assert not src.indexed
         got = rows(src)
-        assert src.damage is not None
-    assert got == w.messages[: len(got)]
+        damage = src.damage
+    assert got == w.messages[:before] and 1 < before < len(w.messages)  # file order: every message before it
+    assert damage.startswith(f"{p}: damaged ") and f"at byte {start}" in damage and "a lz4 chunk does not decompress" in damage
 
 
 def test_huge_record_length_is_refused_before_reading(tmp_path: Path) -> None:
@@ -447,26 +479,31 @@ def test_huge_record_length_is_refused_before_reading(tmp_path: Path) -> None:
 def test_absurd_uncompressed_size_is_refused(tmp_path: Path) -> None:
     p = tmp_path / "usize.mcap"
     w = make_log(p, n=4, chunk_size=1500, compression=CompressionType.ZSTD)
-    offs = _chunk_offsets(p)
-    _patch(p, offs[1] + 9 + 16, "<Q", 1 << 42)  # the chunk record's uncompressed_size; its index no longer agrees
+    extents = _chunk_extents(p)
+    start, before = extents[-1][0], sum(n for _s, _e, n in extents[:-1])  # the last chunk
+    _patch(p, start + 9 + 16, "<Q", 1 << 42)  # the chunk record's uncompressed_size; its index no longer agrees
     with LogSource(p) as src:
-        assert not src.indexed and "does not match its index" in src.scan_reason
+        assert not src.indexed and src.scan_reason == f"the chunk at byte {start} does not match its index"
         got = rows(src)
-        assert "uncompressed bytes, more than pedlog accepts" in src.damage
-    assert got == w.messages[: len(got)] and got
+        damage = src.damage
+    assert got == w.messages[:before] and before > 0
+    assert damage.startswith(f"{p}: damaged ") and f"at byte {start}" in damage
+    assert f"a chunk claims {1 << 42} uncompressed bytes, more than pedlog accepts" in damage
 
 
 def test_huge_chunk_data_length_behind_a_good_index(tmp_path: Path) -> None:
     p = tmp_path / "dlen.mcap"
     w = make_log(p, n=4, chunk_size=1500, compression=CompressionType.LZ4)
-    offs = _chunk_offsets(p)
+    extents = _chunk_extents(p)
+    start, before = extents[-1][0], sum(n for _s, _e, n in extents[:-1])  # the last chunk
     # chunk body: start, end, uncompressed_size (8 each), crc (4), compression "lz4" (4 + 3), then the data length
-    _patch(p, offs[1] + 9 + 8 + 8 + 8 + 4 + 4 + 3, "<Q", 1 << 40)
+    _patch(p, start + 9 + 8 + 8 + 8 + 4 + 4 + 3, "<Q", 1 << 40)
     with LogSource(p) as src:
         assert src.indexed  # the index itself is fine: mcap's reader meets the bad length, through pedlog's guard
         got = rows(src)
-        assert "claims 1099511627776 bytes" in src.damage
-    assert got == by_time(w.messages)[: len(got)]
+        damage = src.damage
+    assert got == by_time(w.messages)[:before] and before > 0
+    assert damage.startswith(f"{p}: damaged chunk at byte {start} (a chunk's data claims 1099511627776 bytes, but ")
 
 
 def _bomb_log(path: Path, compression: CompressionType, claim: int, **writer_kw: object) -> int:
@@ -493,6 +530,8 @@ def _bomb_log(path: Path, compression: CompressionType, claim: int, **writer_kw:
     for i in hits:
         struct.pack_into("<Q", raw, i, claim)
     path.write_bytes(bytes(raw))
+    if writer_kw.get("index_types") != IndexType.NONE:
+        _reseal_summary(path)  # the chunk index's claim is an edit of the summary, not bit rot in it
     return start
 
 
@@ -587,6 +626,7 @@ def test_message_index_offset_outside_the_file(tmp_path: Path, bad: int) -> None
     good = ci.message_index_offsets[min(ci.message_index_offsets)]
     at = raw.index(struct.pack("<Q", good), ci.chunk_start_offset + ci.chunk_length + 8)  # in the summary, not a chunk
     _patch(p, at, "<Q", bad)
+    _reseal_summary(p)
     with LogSource(p) as src:
         assert src.indexed
         spans = {c.topic: (c.message_count, c.first_log_time) for c in src.channels()}
@@ -594,13 +634,24 @@ def test_message_index_offset_outside_the_file(tmp_path: Path, bad: int) -> None
     assert spans["/cam/image_raw"] == (3, T0)
 
 
-def test_summary_offset_outside_the_file_is_refused(tmp_path: Path) -> None:
-    """A footer whose summary offset section points past the end: the guarded file refuses the seek; scan instead."""
+def test_summary_offset_outside_the_file_changes_nothing(tmp_path: Path) -> None:
+    """A footer whose summary offset section points past the end: nothing needs that section, so the log reads whole.
+
+    mcap's reader reads the summary from summary_start up to the footer and never seeks to summary_offset_start, so
+    the log stays indexed (log-time order), with no scan and no damage: no message is lost. (A summary whose CRC
+    fails is another case: here the CRC matches.)
+    """
     p = tmp_path / "so.mcap"
     w = make_log(p, n=2)
     _patch(p, w.size - 8 - 20 + 8, "<Q", 2**64 - 1)  # footer: summary_start, then summary_offset_start
+    _reseal_summary(p)  # the CRC covers the field: a writer that wrote it wrong, not a bit flipped after
     with LogSource(p) as src:
-        assert rows(src) == (by_time(w.messages) if src.indexed else w.messages)
+        assert src.indexed and src.scan_reason is None
+        assert rows(src) == by_time(w.messages)
+        assert {c.topic: c.message_count for c in src.channels()} == {
+            "/cam/image_raw": 2, "/cam/camera_info": 2, "/imu": 8, "/chatter": 2,
+        }
+        assert src.damage is None
 
 
 def test_attachment_data_length_overflowing_is_damage(tmp_path: Path) -> None:
@@ -620,12 +671,12 @@ def test_attachment_data_length_overflowing_is_damage(tmp_path: Path) -> None:
 
 def test_garbage_after_magic(tmp_path: Path) -> None:
     p = tmp_path / "garbage.mcap"
-    p.write_bytes(b"\x89MCAP0\r\n" + os.urandom(3000))
+    p.write_bytes(b"\x89MCAP0\r\n" + random.Random(0).randbytes(3000))  # seeded: the same garbage every run
     with LogSource(p) as src:
         assert rows(src) == []
-        assert src.damage is not None
-        src.channels()
-        list(src.attachments())
+        assert src.damage.startswith(f"{p}: damaged at byte 8: ")  # the first record after the magic
+        assert "; 0 complete messages recovered before it, the rest is lost" in src.damage
+        assert src.channels() == [] and list(src.attachments()) == []
 
 
 # -- cameras and calibration ----------------------------------------------------------------------------------------
