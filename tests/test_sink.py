@@ -11,13 +11,13 @@ import sys
 import textwrap
 from pathlib import Path
 
-import privileges
 import pytest
 from mcap.reader import make_reader
 from mcap.records import Channel, Schema
 from mcap.writer import CompressionType, IndexType
 from test_source import T0, UNINDEXED, make_log
 
+import privileges
 from pedlog.errors import OutputError
 from pedlog.io.sink import OutputLog, chunk_copy_supported, temp_path_for
 from pedlog.io.source import LogSource, RawChunk

@@ -17,12 +17,12 @@ import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import privileges
 import pytest
 from mcap.reader import make_reader
 from mcap.writer import CompressionType, IndexType, Writer
 from rosbags.typesys import Stores, get_typestore
 
+import privileges
 from pedlog.errors import InputError
 from pedlog.io.source import LogSource, sibling_calibration_topics
 
