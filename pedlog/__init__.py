@@ -14,10 +14,11 @@ import importlib
 from typing import TYPE_CHECKING, Any
 
 from pedlog.errors import CalibrationError, DecodeError, InputError, ModelError, OutputError, PedlogError, UsageError
-from pedlog.version import __version__
 
-# name -> the module that defines it
+# name -> the module that defines it. The version too: importlib.metadata costs 50-300 ms, and `pedlog` runs this
+# file before its CLI can install the signal handlers (pedlog.signals).
 _LAZY = {
+    "__version__": "pedlog.version",
     "run": "pedlog.pipeline",
     "RunConfig": "pedlog.pipeline",
     "RunSummary": "pedlog.pipeline",
@@ -46,6 +47,7 @@ if TYPE_CHECKING:
     from pedlog.tracking.smoothing import RangeSmoother
     from pedlog.tracking.tracker import Tracker
     from pedlog.types import CameraModel, Detections, Frame, Mounting, Transform
+    from pedlog.version import __version__
 
 
 def __getattr__(name: str) -> Any:
