@@ -3,7 +3,12 @@
 mcap parses the records (`mcap.records`, `mcap.opcode.Opcode`); this module adds only what mcap lacks for a log that
 may be damaged: every length checked against the file and a limit before anything is allocated, chunk decompression
 that stops one byte past the size the chunk claims, the complete records of a chunk that the file cuts off, and the
-byte offset of the record where a damaged stream stops (`Damage`), so that LogSource can say where it stopped.
+byte offset of the record where a damaged stream stops (`Damage`), so that LogSource can say where it stopped, whether
+it can go on after a damaged chunk (`Damage.resumable`) and which of the chunk's records are still good (`Damage.kept`).
+Parsing costs what the real records cost: an opcode 0x00 (invalid in MCAP: zero bytes where a record should start) is
+damage, not a record, and a chunk may hold only a few records of kinds that do not belong in chunks. The summary
+section is checked against its CRC (`summary_crc_ok`) and its schema and channel records can be read one by one with
+their offsets (`summary_records`), so that a damaged summary is told, and named, rather than believed.
 Private to pedlog.io: LogSource is the interface.
 """
 
@@ -28,6 +33,12 @@ MAX_RECORD_BYTES = 1 << 30  # a single record or a chunk's uncompressed data lar
 CHUNK_SLACK = 1024  # a chunk record may exceed its uncompressed-size limit by its header fields (and a little)
 FOOTER_LEN = 9 + 20  # opcode + length + summary_start, summary_offset_start, summary_crc
 COMPRESSIONS = ("", "lz4", "zstd")
+# Records of other kinds than schema, channel and message that one chunk may hold (the spec allows only those three;
+# mcap's reader skips the rest): a chunk of millions of empty unknown records costs a Python loop per record.
+MAX_OTHER_RECORDS_IN_CHUNK = 1024
+# The messages of one chunk that may be held in memory at once (about 300 bytes each as Python objects): a zstd chunk
+# of a million empty messages is a few KiB in the file. Real chunks hold far fewer (4 MiB of 31-byte records: 135,000).
+MAX_MESSAGES_IN_CHUNK = 1_000_000
 # What a damaged byte stream makes mcap, struct, lz4 and zstandard raise; all of it becomes Damage or InputError.
 READ_ERRORS = (
     McapError, ValueError, struct.error, EOFError, KeyError, IndexError, RuntimeError, MemoryError, OverflowError,
@@ -47,12 +58,21 @@ _PARSERS = {Opcode.SCHEMA: Schema.read, Opcode.CHANNEL: Channel.read, Opcode.ATT
 
 
 class Damage(Exception):
-    """The byte stream stops making sense at `offset` (a record's or chunk's start), for the reason `what`."""
+    """The byte stream stops making sense at `offset` (a record's or chunk's start), for the reason `what`.
 
-    def __init__(self, offset: int, what: str) -> None:
+    `resumable`: the damage lies inside a chunk record whose extent is sure (its length fields agree with each other
+    and with the file), so a scan can skip that chunk and go on with the record after it. `kept`: the damage is a
+    record inside a chunk whose data decompressed and passed its CRC, and the `kept` bytes of `data` (the chunk's
+    uncompressed data) before it hold whole, good records.
+    """
+
+    def __init__(self, offset: int, what: str, *, resumable: bool = False, kept: int | None = None) -> None:
         super().__init__(what)
         self.offset = offset
         self.what = what
+        self.resumable = resumable
+        self.kept = kept
+        self.data: bytes | None = None  # the chunk's uncompressed data, when `kept` is set
 
 
 def record_name(opcode: int) -> str:
@@ -140,6 +160,60 @@ def read_footer(f: IO[bytes], size: int) -> Footer | None:
     return Footer.read(_stream(tail[_RECORD_HEAD.size : FOOTER_LEN]))
 
 
+def summary_crc_ok(f: IO[bytes], size: int, footer: Footer) -> bool | None:
+    """Say whether the summary section matches the footer's CRC; None when the writer stored none (0).
+
+    The CRC covers the summary section and the footer up to its summary_crc field (the MCAP spec). Read in 1 MiB
+    pieces: a summary is small, but its start comes from the file.
+    """
+    if footer.summary_crc == 0:
+        return None
+    crc_end = size - len(MAGIC) - FOOTER_LEN + _RECORD_HEAD.size + 16  # opcode, length, summary_start, offset_start
+    if not len(MAGIC) <= footer.summary_start <= crc_end - _RECORD_HEAD.size - 16:
+        return False
+    f.seek(footer.summary_start)
+    crc, left = 0, crc_end - footer.summary_start
+    while left > 0:
+        piece = f.read(min(left, 1 << 20))
+        if not piece:
+            return False
+        crc = zlib.crc32(piece, crc)
+        left -= len(piece)
+    return crc == footer.summary_crc
+
+
+SummaryRecords = dict[tuple[str, int], tuple[int, Schema | Channel]]
+
+
+def summary_records(f: IO[bytes], start: int, end: int, limit: int) -> tuple[SummaryRecords, int | None]:
+    """Return the summary section's schema and channel records by ("schema" | "channel", id), each with its offset.
+
+    Read record by record from `start` to `end` (the footer); the second value is the offset of the first record
+    that does not parse or runs past `end` (None when all do), where a damaged summary stops making sense.
+    """
+    out: SummaryRecords = {}
+    pos = start
+    f.seek(pos)
+    while pos < end:
+        head = f.read(_RECORD_HEAD.size)
+        if len(head) < _RECORD_HEAD.size:
+            return out, pos
+        opcode, length = _RECORD_HEAD.unpack(head)
+        if opcode == 0 or length > min(limit, end - pos - _RECORD_HEAD.size):
+            return out, pos
+        if opcode in (Opcode.SCHEMA, Opcode.CHANNEL):
+            try:
+                rec = parse_record(opcode, f.read(length), pos)
+            except Damage:
+                return out, pos
+            kind = "schema" if opcode == Opcode.SCHEMA else "channel"
+            out.setdefault((kind, rec.id), (pos, rec))
+        else:
+            f.seek(length, io.SEEK_CUR)
+        pos += _RECORD_HEAD.size + length
+    return out, None
+
+
 def chunk_head_at(f: IO[bytes], offset: int) -> tuple[int, int, int] | None:
     """Return (opcode, record length, uncompressed size) of the chunk at offset, None when the file cuts it off."""
     f.seek(offset)
@@ -196,6 +270,7 @@ class ChunkRead:
     body: bytes  # the record after its opcode and length, as it lies in the file (less, when cut off)
     length: int  # the record length that its header claims
     cut: bool  # the file ends before the record does
+    framed: bool = False  # its fields add up to its length exactly: the record's extent is sure (see Damage.resumable)
 
 
 def read_chunk(f: IO[bytes], pos: int, length: int, left: int, limit: int) -> ChunkRead:
@@ -211,17 +286,20 @@ def read_chunk(f: IO[bytes], pos: int, length: int, left: int, limit: int) -> Ch
     if len(body) < _CHUNK_FIXED.size:
         raise Damage(pos, "the file ends inside a chunk header (the recording was cut off)")
     start, end, usize, crc, clen = _CHUNK_FIXED.unpack_from(body)
-    if usize > limit:
-        raise Damage(pos, f"a chunk claims {usize} uncompressed bytes, more than pedlog accepts")
     p = _CHUNK_FIXED.size
-    compression = body[p : p + clen].decode("utf-8", "replace")
-    p += clen
+    name_end = p + clen
+    dlen = struct.unpack_from("<Q", body, name_end)[0] if len(body) >= name_end + 8 else None
+    # Every writer writes exactly these fields; when they add up to the record's length, a damaged byte inside the
+    # chunk cannot have moved the record after it, so a scan may skip this chunk and go on.
+    framed = not cut and dlen is not None and name_end + 8 + dlen == length
+    if usize > limit:
+        raise Damage(pos, f"a chunk claims {usize} uncompressed bytes, more than pedlog accepts", resumable=framed)
+    compression = body[p:name_end].decode("utf-8", "replace")
     if compression not in COMPRESSIONS:
-        raise Damage(pos, f"a chunk uses unsupported compression {compression!r}")
-    if len(body) < p + 8:
+        raise Damage(pos, f"a chunk uses unsupported compression {compression!r}", resumable=framed)
+    if dlen is None:
         raise Damage(pos, "the file ends inside a chunk header (the recording was cut off)")
-    (dlen,) = struct.unpack_from("<Q", body, p)
-    p += 8
+    p = name_end + 8
     if not cut and dlen > len(body) - p:
         msg = f"a chunk's data claims {dlen} bytes, but the chunk holds only {len(body) - p} (corrupted)"
         raise Damage(pos, msg)
@@ -229,7 +307,7 @@ def read_chunk(f: IO[bytes], pos: int, length: int, left: int, limit: int) -> Ch
         compression=compression, data=body[p : p + dlen], message_start_time=start, message_end_time=end,
         uncompressed_crc=crc, uncompressed_size=usize,
     )
-    return ChunkRead(chunk, body, length, cut)
+    return ChunkRead(chunk, body, length, cut, framed)
 
 
 def decompress(compression: str, data: bytes, usize: int) -> bytes:
@@ -249,12 +327,15 @@ def decompress(compression: str, data: bytes, usize: int) -> bytes:
 
 
 def chunk_records(
-    read: ChunkRead, pos: int, index: dict[int, list[tuple[int, int]]] | None = None
+    read: ChunkRead, pos: int, index: dict[int, list[tuple[int, int]]] | None = None, *, max_messages: int | None = None
 ) -> Iterator[Schema | Channel | Message]:
     """Yield the schema, channel and message records of the chunk at pos, checked; a cut-off chunk's whole ones.
 
     A chunk the file cuts off yields the records that are complete, then raises Damage: no CRC can vouch for them.
+    A whole chunk that does not decompress or fails its CRC raises Damage before yielding anything; one whose data
+    passes but holds a bad record yields the records before it, then raises Damage with `kept` and `data` set.
     `index`, when given, gets each message's (log time, offset in the uncompressed data) under its channel id.
+    `max_messages`, for a reader that holds a chunk's messages in memory: more than that many is damage.
     """
     chunk = read.chunk
     usize = chunk.uncompressed_size
@@ -265,53 +346,89 @@ def chunk_records(
             buf = b""
         yield from _records_in(buf, pos, partial=True)
         raise Damage(pos, f"the file ends inside a chunk of {read.length} bytes (the recording was cut off)")
+    framed = read.framed
     try:
         buf = decompress(chunk.compression, chunk.data, usize)
     except READ_ERRORS as err:
-        raise Damage(pos, f"a {chunk.compression} chunk does not decompress ({err})") from err
+        raise Damage(pos, f"a {chunk.compression} chunk does not decompress ({err})", resumable=framed) from err
     if len(buf) > usize:
         msg = f"a {chunk.compression} chunk expands past the {usize} bytes it claims (corrupted, or a decompression bomb)"
-        raise Damage(pos, msg)
+        raise Damage(pos, msg, resumable=framed)
     if len(buf) != usize:
-        raise Damage(pos, f"a chunk decompressed to {len(buf)} bytes instead of {usize}")
+        raise Damage(pos, f"a chunk decompressed to {len(buf)} bytes instead of {usize}", resumable=framed)
     if chunk.uncompressed_crc and zlib.crc32(buf) != chunk.uncompressed_crc:
-        raise Damage(pos, "a chunk fails its CRC check (corrupted)")
-    yield from _records_in(buf, pos, partial=False, index=index)
+        raise Damage(pos, "a chunk fails its CRC check (corrupted)", resumable=framed)
+    try:
+        yield from _records_in(buf, pos, partial=False, index=index, max_messages=max_messages)
+    except Damage as dmg:
+        dmg.resumable = framed
+        dmg.data = buf
+        raise
 
 
 def _records_in(
-    buf: bytes, pos: int, *, partial: bool, index: dict[int, list[tuple[int, int]]] | None = None
+    buf: bytes, pos: int, *, partial: bool, index: dict[int, list[tuple[int, int]]] | None = None,
+    max_messages: int | None = None,
 ) -> Iterator[Schema | Channel | Message]:
-    """Yield the schema, channel and message records in a chunk's data; a record running past the end is damage.
+    """Yield the schema, channel and message records in a chunk's data; a record that cannot be one is damage.
 
-    With `partial` (a cut-off chunk), the records up to the first incomplete one instead.
+    The Damage says where in the data (`kept`: the bytes before the bad record). With `partial` (a cut-off chunk),
+    the records up to the first incomplete one instead.
     """
     p, end = 0, len(buf)
     view = memoryview(buf)
     # Messages are read straight from the chunk's data (one copy of their payload); their length bounds the read.
     whole = io.BytesIO(buf)
     stream = ReadDataStream(whole)
+    others = 0
+    messages = 0
+
+    def bad(what: str) -> Damage:
+        return Damage(pos, f"{what} at byte {p} of its {end} bytes of data", kept=p)
+
     while p < end:
         if end - p < _RECORD_HEAD.size:
             if partial:
                 return
-            raise Damage(pos, "a chunk ends inside a record header (corrupted)")
+            raise bad("a chunk ends inside a record header (corrupted)")
         opcode, length = _RECORD_HEAD.unpack_from(buf, p)
+        if opcode == 0:
+            # Zero bytes where a record should start: opcode 0x00 is invalid in MCAP. Read as records, a run of them
+            # would be 116,000 empty records per MiB (a zstd chunk of zeros is a few bytes per MiB in the file).
+            if partial:
+                return
+            raise bad("a chunk holds zero bytes where a record should start (opcode 0x00 is no MCAP record)")
         if length > end - p - _RECORD_HEAD.size:
             if partial:
                 return
-            raise Damage(pos, f"a record inside the chunk claims {length} bytes, more than the chunk holds (corrupted)")
+            raise bad(f"a record inside the chunk claims {length} bytes, more than the chunk holds (corrupted)")
         body_at = p + _RECORD_HEAD.size
         if opcode == Opcode.MESSAGE:
             if length < _MESSAGE_FIXED:
-                raise Damage(pos, "a message record is shorter than its fixed fields (corrupted)")
+                raise bad("a message record is shorter than its fixed fields (corrupted)")
+            messages += 1
+            if max_messages is not None and messages > max_messages:
+                raise bad(f"a chunk holds more than {max_messages} messages, more than pedlog holds in memory at once")
             whole.seek(body_at)
             rec = Message.read(stream, length)
             if index is not None:
                 index.setdefault(rec.channel_id, []).append((rec.log_time, p))
             yield rec
         elif opcode in (Opcode.SCHEMA, Opcode.CHANNEL):
-            yield parse_record(opcode, bytes(view[body_at : body_at + length]), pos)
+            try:
+                rec = parse_record(opcode, bytes(view[body_at : body_at + length]), pos)
+            except Damage as err:
+                raise bad(err.what) from err
+            yield rec
+        else:
+            others += 1
+            if others > MAX_OTHER_RECORDS_IN_CHUNK:
+                if partial:
+                    return
+                raise bad(
+                    f"a chunk holds more than {MAX_OTHER_RECORDS_IN_CHUNK} records that are not schemas, channels or "
+                    f"messages (opcode {opcode:#04x} here; corrupted)"
+                )
         p = body_at + length
 
 
@@ -322,8 +439,10 @@ class RecordScan:
     """The data records of a log in file order, each with the byte offset of its record (in a chunk: the chunk's).
 
     Iterating reads from after the magic to the footer and raises Damage where the byte stream stops making sense;
-    `in_data` then says whether that was still in the data section. Chunk bodies are skipped unless `chunks`; the
-    summary section's records (which repeat schemas and channels) are skipped.
+    `in_data` then says whether that was still in the data section. A damaged chunk whose extent is sure
+    (Damage.resumable) does not stop it: its good records (if any) come first, then the Damage itself is yielded in
+    place of a record, and the scan goes on after the chunk. Chunk bodies are skipped unless `chunks`; the summary
+    section's records (which repeat schemas and channels) are skipped.
     """
 
     def __init__(self, f: IO[bytes], size: int, limit: int, *, chunks: bool) -> None:
@@ -333,7 +452,7 @@ class RecordScan:
         self._chunks = chunks
         self.in_data = True
 
-    def __iter__(self) -> Iterator[tuple[int, Record]]:
+    def __iter__(self) -> Iterator[tuple[int, Record | Damage]]:
         f, size, limit = self._f, self._size, self._limit
         pos = len(MAGIC)
         f.seek(pos)
@@ -345,6 +464,10 @@ class RecordScan:
                 raise Damage(pos, "the file ends inside a record header (the recording was cut off)")
             opcode, length = _RECORD_HEAD.unpack(head)
             left = size - pos - _RECORD_HEAD.size
+            if opcode == 0:
+                # Zero bytes (a preallocated file's tail, or damage): no record has opcode 0x00, and skipping them as
+                # empty unknown records would cost a loop per 9 bytes.
+                raise Damage(pos, "the file holds zero bytes where a record should start (opcode 0x00 is no MCAP record)")
             if opcode == Opcode.FOOTER:
                 # Check the length before seeking: a huge one does not fit a file offset (ValueError).
                 if length > left:
@@ -358,8 +481,14 @@ class RecordScan:
             if not self.in_data and length <= left:
                 f.seek(length, io.SEEK_CUR)
             elif opcode == Opcode.CHUNK and self._chunks:
-                for rec in chunk_records(read_chunk(f, pos, length, left, limit), pos):
-                    yield pos, rec
+                try:
+                    for rec in chunk_records(read_chunk(f, pos, length, left, limit), pos):
+                        yield pos, rec
+                except Damage as dmg:
+                    if not dmg.resumable:
+                        raise
+                    yield pos, dmg
+                    f.seek(pos + _RECORD_HEAD.size + length)
             elif length > left:
                 raise Damage(pos, f"a {record_name(opcode)} record claims {length} bytes but only {left} are left (cut off)")
             elif length > limit:
@@ -369,3 +498,14 @@ class RecordScan:
             else:  # header, indexes, statistics, data end, unknown: nothing to yield
                 f.seek(length, io.SEEK_CUR)
             pos += _RECORD_HEAD.size + length
+
+
+def salvage_body(data: bytes, index: dict[int, list[tuple[int, int]]]) -> bytes:
+    """Return the body of an uncompressed chunk record holding `data`: a damaged chunk's good records, byte for byte.
+
+    `index` holds the messages' (log time, offset) in `data`, as chunk_records gathered them; the chunk gets their
+    time span and a CRC of its own, so that the output's copy of those records is a valid chunk.
+    """
+    times = [t for entries in index.values() for t, _ in entries]
+    head = _CHUNK_FIXED.pack(min(times, default=0), max(times, default=0), len(data), zlib.crc32(data), 0)
+    return head + struct.pack("<Q", len(data)) + data

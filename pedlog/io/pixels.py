@@ -2,6 +2,21 @@
 
 Sizes are checked before any pixel buffer is allocated, and the C libraries' warnings on stderr are kept off it
 meanwhile (STDERR_LOCK): a damaged image is reported as one DecodeError line, by pedlog.
+
+A JPEG or PNG header states the image's size, and a decoder allocates that size before it reads any pixel data: a
+5 KiB JPEG whose header was forged to say 16000x6000 decodes as a 96-megapixel grey frame (1.8 GB, 23 s). So the
+claimed size is held against what the compressed bytes can possibly code (`check_plausible`), with bounds taken from
+the formats themselves, so that no real image is ever refused:
+- PNG: the pixels are deflated rows (a filter byte, then width x samples x bit depth bits), and deflate cannot
+  compress better than 1032:1 (each 258-byte match costs at least two bits). A flat 16000x6000 grey PNG from
+  cv2.imencode comes to 930 pixels per byte (the bound for it: 1032), a flat colour one to 330 (bound 344), a flat
+  1-bit one to 3851 (bound 8256).
+- Huffman-coded JPEG (baseline, extended, progressive, lossless): every 8x8 block of the full-resolution component
+  codes at least its DC coefficient, one bit at the very least, so at most 512 pixels per byte. cv2.imencode's flat
+  16000x6000 JPEGs come to 64-85 pixels per byte baseline, 170 progressive.
+- Arithmetic-coded JPEG has no such floor (an adaptive coder spends a small fraction of a bit on a flat block); it is
+  held to 4096 pixels per byte, eight times the Huffman floor. Such files are rare; no camera driver writes them.
+The memory a decode takes (its output, and a progressive JPEG's coefficients) is bounded too (MAX_DECODE_BYTES).
 """
 
 from __future__ import annotations
@@ -12,6 +27,7 @@ import re
 import struct
 import threading
 from collections.abc import Iterator
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
@@ -21,6 +37,14 @@ from pedlog.errors import DecodeError
 # Resource limits, checked before any pixel buffer is allocated: a 16k x 6k frame is the largest real camera we expect.
 MAX_SIDE = 16384
 MAX_PIXELS = 100_000_000
+# What decoding one JPEG / PNG may allocate (its output and, for a progressive JPEG, the coefficients libjpeg holds):
+# a 16000x6000 8-bit colour frame, decoded and converted to RGB, takes 576 MB; a 16-bit RGBA PNG of that size would
+# take 1.06 GB, and is refused. With pedlog's own few hundred MB, a run stays under 1 GiB for any image.
+MAX_DECODE_BYTES = 640_000_000
+# The most pixels per compressed byte that each format can code (see the module docstring for where they come from).
+DEFLATE_MAX_RATIO = 1032
+JPEG_HUFFMAN_PIXELS_PER_BYTE = 512
+JPEG_ARITHMETIC_PIXELS_PER_BYTE = 4096
 
 
 def check_size(topic: str, width: int, height: int, what: str) -> None:
@@ -148,6 +172,25 @@ _JPEG_SOF = frozenset(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}  # start-of-frame 
 
 def jpeg_size(data: bytes | memoryview) -> tuple[int, int] | None:
     """Return (width, height) from a JPEG's SOF segment, or None when the header is damaged or lacks one."""
+    head = jpeg_header(data)
+    return None if head is None else (head.width, head.height)
+
+
+@dataclass(frozen=True)
+class ImageHeader:
+    """What a JPEG's SOF or a PNG's IHDR says, before any pixel is decoded."""
+
+    width: int
+    height: int
+    samples: int  # components per pixel (JPEG) or samples per pixel of the colour type (PNG; 1 for a palette)
+    bit_depth: int = 8
+    marker: int = 0  # JPEG: the SOF marker (0xC0 baseline, 0xC2 progressive, 0xC9.. arithmetic)
+    colour_type: int = 0  # PNG
+    coverage: float = 0.0  # JPEG: the components' samples per pixel, after subsampling (3.0 for 4:4:4, 1.5 for 4:2:0)
+
+
+def jpeg_header(data: bytes | memoryview) -> ImageHeader | None:
+    """Return a JPEG's size, components and SOF kind from its SOF segment, or None when the header is damaged."""
     mv = memoryview(data)
     n = len(mv)
     if n < 4 or mv[0] != 0xFF or mv[1] != 0xD8:
@@ -172,18 +215,81 @@ def jpeg_size(data: bytes | memoryview) -> tuple[int, int] | None:
             if i + 9 > n or length < 7:
                 return None
             height, width = struct.unpack_from(">HH", mv, i + 5)
-            return width, height
+            components = mv[i + 9] if i + 9 < n else 0
+            factors = [mv[j] for j in range(i + 11, min(i + 10 + 3 * components, n), 3)]  # (h << 4 | v) each
+            hmax = max((f >> 4 for f in factors), default=1) or 1
+            vmax = max((f & 15 for f in factors), default=1) or 1
+            coverage = sum((f >> 4) * (f & 15) for f in factors) / (hmax * vmax) if factors else float(components)
+            return ImageHeader(width, height, components, mv[i + 4], marker, coverage=coverage)
         i += 2 + length
     return None
 
 
 def png_size(data: bytes | memoryview) -> tuple[int, int] | None:
     """Return (width, height) from a PNG's IHDR chunk, or None when the signature or IHDR is missing."""
+    head = png_header(data)
+    return None if head is None else (head.width, head.height)
+
+
+_PNG_SAMPLES = {0: 1, 2: 3, 3: 1, 4: 2, 6: 4}  # colour type -> samples per pixel in the deflated rows
+
+
+def png_header(data: bytes | memoryview) -> ImageHeader | None:
+    """Return a PNG's size, bit depth and colour type from its IHDR chunk, or None when it is missing."""
     mv = memoryview(data)
     if len(mv) < 24 or bytes(mv[:8]) != b"\x89PNG\r\n\x1a\n" or bytes(mv[12:16]) != b"IHDR":
         return None
     width, height = struct.unpack_from(">II", mv, 16)
-    return width, height
+    depth, colour = (mv[24], mv[25]) if len(mv) >= 26 else (1, 0)
+    return ImageHeader(width, height, _PNG_SAMPLES.get(colour, 1), depth, colour_type=colour)
+
+
+def check_plausible(topic: str, kind: str, head: ImageHeader, nbytes: int) -> None:
+    """Refuse a JPEG / PNG whose header claims more pixels than its bytes can code, or a decode too big to hold.
+
+    The bounds are the formats' own (module docstring): a real image never exceeds them, so one that does has a
+    forged or damaged header, and decoding it would allocate the claimed size for nothing but grey.
+    """
+    w, h = head.width, head.height
+    name = kind.upper()
+    if kind == "png":
+        # The deflated rows hold at least this many bytes: a filter byte and the samples of each row.
+        bits = max(1, min(head.bit_depth, 16)) * head.samples
+        rows = h * (1 + (w * bits + 7) // 8)
+        possible = rows <= DEFLATE_MAX_RATIO * nbytes
+        per_byte = DEFLATE_MAX_RATIO * 8 // bits
+    else:
+        arithmetic = head.marker >= 0xC9
+        per_byte = JPEG_ARITHMETIC_PIXELS_PER_BYTE if arithmetic else JPEG_HUFFMAN_PIXELS_PER_BYTE
+        possible = w * h <= per_byte * nbytes
+    if not possible:
+        msg = (
+            f"{topic}: field 'data' is a suspicious {name}: its header claims {w}x{h} pixels, more than its {nbytes} "
+            f"bytes can code (at most {per_byte} pixels per byte for this {name}); its header is forged or damaged"
+        )
+        raise DecodeError(msg)
+    need = decode_bytes(kind, head)
+    if need > MAX_DECODE_BYTES:
+        msg = (
+            f"{topic}: {name} header claims {w}x{h} pixels, which would take {need // 1_000_000} MB to decode, over "
+            f"pedlog's limit of {MAX_DECODE_BYTES // 1_000_000} MB; refusing to allocate it"
+        )
+        raise DecodeError(msg)
+
+
+def decode_bytes(kind: str, head: ImageHeader) -> int:
+    """Return about what decoding an image allocates: OpenCV's output, libjpeg's coefficients, the RGB copy."""
+    px = head.width * head.height
+    if kind == "png":
+        channels = {0: 1, 2: 3, 3: 3, 4: 4, 6: 4}.get(head.colour_type, 4)  # OpenCV expands palettes, grey+alpha
+        out = px * channels * (2 if head.bit_depth == 16 else 1)
+        coefficients = 0
+    else:
+        channels = max(1, head.samples)
+        out = px * min(channels, 3)
+        # A progressive JPEG's scans refine every coefficient, so libjpeg keeps them all (2 bytes each) until the end.
+        coefficients = int(px * head.coverage * 2) if head.marker in (0xC2, 0xC6, 0xCA, 0xCE) else 0
+    return out + coefficients + px * 3
 
 
 def compressed_kind(fmt: str) -> tuple[str, bool] | None:
@@ -258,12 +364,13 @@ def decode_compressed(data: bytes | memoryview, fmt: str, *, topic: str = "") ->
         msg = f"{topic}: field 'format' is {fmt!r}, which pedlog cannot decode (supported: jpeg, png)"
         raise DecodeError(msg)
     kind, stored_as_rgb = parsed
-    size = jpeg_size(data) if kind == "jpeg" else png_size(data)
-    if size is None:
+    head = jpeg_header(data) if kind == "jpeg" else png_header(data)
+    if head is None:
         msg = f"{topic}: field 'data' is not a valid {kind.upper()} (damaged or missing header, {len(data)} bytes)"
         raise DecodeError(msg)
-    width, height = size
+    width, height = head.width, head.height
     check_size(topic, width, height, f"{kind.upper()} header")
+    check_plausible(topic, kind, head, len(data))
     if kind == "jpeg":
         # libjpeg fills a truncated image with grey and only warns, so require an end-of-image marker after the last
         # start-of-scan. Neither marker can occur inside entropy-coded data (0xFF is always stuffed), an EXIF
@@ -277,8 +384,8 @@ def decode_compressed(data: bytes | memoryview, fmt: str, *, topic: str = "") ->
     if img is None or img.shape[0] != height or img.shape[1] != width:
         msg = f"{topic}: field 'data' is a corrupt {kind.upper()} ({len(data)} bytes, header says {width}x{height})"
         raise DecodeError(msg)
-    if img.dtype == np.uint16:  # 16-bit PNG: same fixed scaling as mono16
-        img = (img >> 8).astype(np.uint8)
+    if img.dtype == np.uint16:  # 16-bit PNG: same fixed scaling as mono16 (shifted in place: no second 16-bit copy)
+        img = np.right_shift(img, 8, out=img).astype(np.uint8)
     elif img.dtype != np.uint8:
         msg = f"{topic}: {kind.upper()} has {img.dtype} pixels, expected 8 or 16 bit"
         raise DecodeError(msg)

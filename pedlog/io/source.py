@@ -1,11 +1,17 @@
 """Open an MCAP log read-only: its channels, camera and calibration channels, and its raw messages in log-time order.
 
 An indexed log's summary is read through mcap's SeekingReader, and its chunks in log-time order, one chunk or a few
-in memory at a time. Logs without a usable summary (unindexed, or cut off when the recorder was killed) are read by a
-linear scan in file order that stops at the first damaged record and says in `LogSource.damage` where it stopped and
-what was recovered. The records themselves are read by pedlog.io.mcap_records, which checks record and chunk sizes
-against the file size and a limit before anything is allocated: a corrupted length field must not turn into a
-multi-gigabyte read.
+in memory at a time. Logs without a usable summary (unindexed, cut off when the recorder was killed, or whose summary
+fails its CRC) are read by a linear scan in file order that stops at the first damaged record and says in
+`LogSource.damage` where it stopped and what was recovered. The records themselves are read by pedlog.io.mcap_records,
+which checks record and chunk sizes against the file size and a limit before anything is allocated: a corrupted
+length field must not turn into a multi-gigabyte read.
+
+Damage is isolated where the log allows it: a chunk that does not decompress or fails its CRC is skipped, and every
+other chunk is still read (through the index, or by the scan when the chunk's length fields agree); a chunk whose
+data passes but holds a bad record keeps the records before it. Where the summary and the data section disagree, the
+data section wins: the schema and channel records found in the chunks replace the summary's. Every such case is
+reported in `damage`, with its byte offset.
 """
 
 from __future__ import annotations
@@ -13,13 +19,13 @@ from __future__ import annotations
 import heapq
 import os
 from collections.abc import Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any
 
 from mcap.opcode import Opcode
 from mcap.reader import make_reader
-from mcap.records import Attachment, Channel, Message, Metadata, Schema, Statistics
+from mcap.records import Attachment, Channel, ChunkIndex, Message, Metadata, Schema, Statistics
 from mcap.summary import Summary
 
 from pedlog.errors import InputError
@@ -29,20 +35,26 @@ from pedlog.io.mcap_records import (
     COMPRESSIONS,
     FOOTER_LEN,
     MAGIC,
+    MAX_MESSAGES_IN_CHUNK,
     MAX_RECORD_BYTES,
     READ_ERRORS,
     Damage,
     GuardedFile,
     RecordScan,
+    SummaryRecords,
     chunk_head_at,
     chunk_records,
     message_index_at,
     read_chunk,
     read_footer,
     read_profile,
+    salvage_body,
+    summary_crc_ok,
+    summary_records,
 )
 
 _SIBLING_CALIBRATION = ("camera_info", "calibration")
+_LISTED_CHUNKS = 3  # damaged chunks named one by one in `damage`; the rest are counted, so the line stays one line
 
 
 @dataclass
@@ -95,6 +107,10 @@ class RawChunk:
     compressed_size: int
     uncompressed_size: int
     message_index: dict[int, list[tuple[int, int]]]
+    # The schema and channel records inside the chunk: where they differ from the summary's, the output's summary
+    # must repeat these (the chunk is copied with them), not the summary's.
+    schemas: list[Schema] = field(default_factory=list)
+    channels: list[Channel] = field(default_factory=list)
 
     @property
     def message_count(self) -> int:
@@ -107,8 +123,13 @@ class LogSource:
 
     def __init__(self, path: str | os.PathLike[str], *, max_record_bytes: int = MAX_RECORD_BYTES) -> None:
         self.path = Path(path)
-        self.damage: str | None = None
         self.scan_reason: str | None = None  # why the log is read by linear scan instead of through its index
+        # What reading found damaged, by what it is (a chunk's offset, the summary, ...): iterating twice over the same
+        # damage (cameras(), then the run) says it once. Ordered as found.
+        self._damage: dict[tuple[Any, ...], str] = {}
+        self._summary_records: SummaryRecords | None = None  # an unchecked summary's records with offsets, to name
+        self._summary_unparsed: int | None = None  # ... and where its records stop parsing
+        self._summary_start = 0
         self._limit = max_record_bytes
         self._file: IO[bytes] | None = None
         self._summary: Summary | None = None
@@ -164,7 +185,12 @@ class LogSource:
         return read_profile(self._file, self._size)
 
     def _read_summary(self) -> tuple[Summary | None, str | None]:
-        """Return the validated summary, or None and why the log must be scanned instead."""
+        """Return the validated summary, or None and why the log must be scanned instead.
+
+        A summary that fails its CRC is not used at all, whatever else holds: its schema and channel records could
+        rename a channel or point it at another schema, and the data section's own records are the truth. The scan
+        then reads the data section alone, and compares the summary's records with it to say where it was damaged.
+        """
         f = self._file
         assert f is not None
         if self._size < 2 * len(MAGIC) + FOOTER_LEN:
@@ -177,6 +203,59 @@ class LogSource:
             return None, "the log has no summary section"
         if summary_start >= self._size:
             return None, f"the footer points at a summary beyond the end of the file (byte {summary_start})"
+        crc_ok = summary_crc_ok(f, self._size, footer)
+        summary, reason = self._summary_or_reason()
+        if crc_ok is False or (crc_ok is None and summary is not None):
+            footer_at = self._size - len(MAGIC) - FOOTER_LEN
+            self._summary_records, self._summary_unparsed = summary_records(f, summary_start, footer_at, self._limit)
+            self._summary_start = summary_start
+        if crc_ok is False:
+            self._note(("summary",), self._summary_damage(None))
+            if summary is not None:
+                return None, f"its summary section (from byte {summary_start}) fails its CRC check (damaged)"
+        elif crc_ok is None and summary is not None:
+            # No CRC to tell a damaged summary: its records are held against those of the chunks that define them.
+            found = self._summary_disagrees(summary)
+            if found is not None:
+                self._note(("summary",), self._summary_damage(found, why="disagrees with the data section"))
+                return None, f"its summary section (from byte {summary_start}) disagrees with the data section"
+        return summary, reason
+
+    def _summary_disagrees(self, summary: Summary) -> str | None:
+        """Say which summary record (and its offset) differs from the data section's; None when none is found.
+
+        Read are the chunks that hold each channel's first message (in file order): the writer put the channel's
+        record (and its schema's) there or before, so for most logs these are the first chunk or two. A chunk that
+        does not read is passed over; what it would have told is checked as the chunks are read (_adopt_records).
+        """
+        f = self._file
+        assert f is not None
+        first: dict[int, ChunkIndex] = {}
+        for ci in summary.chunk_indexes:
+            for cid in ci.message_index_offsets:
+                if cid not in first or ci.chunk_start_offset < first[cid].chunk_start_offset:
+                    first[cid] = ci
+        found: dict[tuple[str, int], Schema | Channel] = {}
+        for ci in sorted({id(c): c for c in first.values()}.values(), key=lambda c: c.chunk_start_offset):
+            off = ci.chunk_start_offset
+            try:
+                f.seek(off + 9)
+                read = read_chunk(f, off, ci.chunk_length - 9, self._size - off - 9, self._limit)
+                for rec in chunk_records(read, off):
+                    if isinstance(rec, Schema | Channel):
+                        found.setdefault(("schema" if isinstance(rec, Schema) else "channel", rec.id), rec)
+            except Damage:
+                continue
+        for (kind, rid), (at, rec) in sorted((self._summary_records or {}).items(), key=lambda kv: kv[1][0]):
+            data = found.get((kind, rid))
+            if data is not None and data != rec:
+                return f"{kind} record for id {rid} at byte {at} differs from the data section's: {_difference(data, rec)}"
+        return None
+
+    def _summary_or_reason(self) -> tuple[Summary | None, str | None]:
+        """Return mcap's reading of the summary when it is usable for indexed reading, else None and why not."""
+        f = self._file
+        assert f is not None
         f.seek(0)  # SeekingReader checks the magic wherever the file stands
         try:
             summary = make_reader(GuardedFile(f, self._size, self._limit)).get_summary()
@@ -193,6 +272,50 @@ class LogSource:
         if problem:
             return None, problem
         return summary, None
+
+    def _summary_damage(self, found: str | None, why: str = "fails its CRC check") -> str:
+        """Describe a damaged summary: where, and (once known) which of its records is wrong."""
+        head = f"its summary section (from byte {self._summary_start}) {why}, so it was not used"
+        if found is not None:
+            return f"{head}: its {found}; the log was read from its data section, whose records won"
+        if self._summary_unparsed is not None:
+            return f"{head}: its records stop parsing at byte {self._summary_unparsed}; the log was read from its data section"
+        return f"{head}; the log was read from its data section"
+
+    def _note(self, key: tuple[Any, ...], text: str, *, replace: bool = True) -> None:
+        """Record one damage (once per key; `replace` lets a later, more precise account of it win)."""
+        if replace or key not in self._damage:
+            self._damage[key] = text
+
+    def damage_note(self) -> str | None:
+        """Return `damage` without the file's name, to add to another error about this log; None when undamaged.
+
+        An error that damage may have caused (no camera channel, no calibration, no /tf_static found) should say so:
+        "...; the log is damaged, which may be why: <note>".
+        """
+        line = self.damage
+        return None if line is None else line[len(f"{self.path}: ") :]
+
+    @property
+    def damage(self) -> str | None:
+        """Return what reading found damaged, as one line that names the file and each byte offset; None if nothing."""
+        if not self._damage:
+            return None
+        parts: list[str] = []
+        chunks = 0
+        last_chunk = -1
+        for key, text in self._damage.items():
+            if key[0] == "chunk":
+                chunks += 1
+                if chunks > _LISTED_CHUNKS:
+                    continue
+                last_chunk = len(parts)
+            parts.append(text)
+        if chunks > _LISTED_CHUNKS:
+            parts.insert(last_chunk + 1, f"{chunks - _LISTED_CHUNKS} more damaged chunks were skipped the same way")
+        if chunks and not any(key[0] == "stop" for key in self._damage):
+            parts.insert(last_chunk + 1 + (chunks > _LISTED_CHUNKS), "every other chunk was read")
+        return f"{self.path}: " + "; ".join(parts)
 
     def _check_chunk_indexes(self, summary: Summary) -> str | None:
         """Return what is wrong with the summary's chunk indexes and the chunks they point at, or None."""
@@ -403,7 +526,8 @@ class LogSource:
         """Yield every message as `messages()` does, each chunk's RawChunk first, when the chunk is opened.
 
         For an indexed log only (`indexed`): the output copies the chunks verbatim and does not copy their messages
-        one by one. A chunk is yielded only once all of it has parsed, so a damaged chunk is never copied.
+        one by one. A chunk is yielded only once all of it has parsed, so a damaged chunk is never copied: it is
+        skipped, or, when only a record inside it is bad, its good records come as a new uncompressed chunk.
         """
         if self._summary is None:
             msg = f"{self.path}: messages_and_chunks() needs an indexed log; this one is read by a scan"
@@ -432,6 +556,7 @@ class LogSource:
         zstandard.decompress, which allocates whatever size the zstd frame header states, and lz4.frame.decompress,
         which has no limit at all, so a small chunk claiming a few KiB could expand to gigabytes before any check.
         The order is mcap's: chunks by (message start time, offset), messages by (log time, chunk offset, position).
+        A damaged chunk is skipped (or only its good records kept) and reported; the index reaches every other one.
         """
         try:
             f = open(self.path, "rb")  # noqa: SIM115 - own handle so that two iterations do not share a position
@@ -449,47 +574,148 @@ class LogSource:
             heap.append((ci.message_start_time, ci.chunk_start_offset, -1, len(heap), ci))
         heapq.heapify(heap)
         seq = len(heap)  # a unique tie-breaker: duplicated chunk indexes must not compare the records themselves
-        n = 0
+        # The records in use: the summary's, replaced by those the chunks hold where they differ (the data section wins).
+        schemas, channels = dict(summary.schemas), dict(summary.channels)
         with f:
             size = os.fstat(f.fileno()).st_size
             try:
                 while heap:
                     _t, off, index, _seq, item = heapq.heappop(heap)
                     if index >= 0:
-                        n += 1
                         yield item
                         continue
-                    f.seek(off + 9)
-                    records: Iterator[Schema | Channel | Message] | list[Schema | Channel | Message]
-                    if raw_chunks:
-                        raw: list[RawChunk] = []
-                        # Parse the whole chunk before it is copied: a record that does not parse is damage.
-                        records = list(self._read_chunk(f, off, item.chunk_length - 9, size - off - 9, raw=raw))
-                        unknown = sorted(set(raw[0].message_index) - set(summary.channels))
-                        if unknown:  # checked before the copy: an output must not hold a message of no channel
-                            raise Damage(off, f"a message refers to channel {unknown[0]}, which the summary lacks")
-                        yield raw[0]
-                    else:
-                        records = self._read_chunk(f, off, item.chunk_length - 9, size - off - 9)
+                    got = self._indexed_chunk(f, item, size, schemas, channels, raw=raw_chunks)
+                    if got is None:
+                        continue
+                    records, raw = got
+                    if raw is not None:
+                        yield raw
                     for i, rec in enumerate(records):
                         if not isinstance(rec, Message):
                             continue
-                        ch = summary.channels.get(rec.channel_id)
-                        if ch is None:
-                            raise Damage(off, f"a message refers to channel {rec.channel_id}, which the summary lacks")
+                        ch = channels[rec.channel_id]  # _indexed_chunk checked that every message's channel is known
                         if keep is not None and ch.topic not in keep:
                             continue
-                        schema = summary.schemas.get(ch.schema_id) if ch.schema_id else None
+                        schema = schemas.get(ch.schema_id) if ch.schema_id else None
                         heapq.heappush(heap, (rec.log_time, off, i, seq, (schema, ch, rec)))
                         seq += 1
-            except Damage as dmg:
-                self.damage = (
-                    f"{self.path}: damaged chunk at byte {dmg.offset} ({dmg.what}); stopped after {n} messages in "
-                    "log-time order, the rest of the log was not read"
-                )
             except OSError as err:
                 msg = f"{self.path}: read error: {err.strerror or err}"
                 raise InputError(msg) from err
+
+    def _indexed_chunk(
+        self, f: IO[bytes], ci: ChunkIndex, size: int, schemas: dict[int, Schema], channels: dict[int, Channel], *,
+        raw: bool,
+    ) -> tuple[list[Schema | Channel | Message], RawChunk | None] | None:
+        """Read one indexed chunk whole: its records, and (with `raw`) its RawChunk; None when it is skipped as damaged.
+
+        The chunk's schema and channel records replace the ones in `schemas` and `channels` where they differ. A
+        chunk whose data passed its CRC but holds a bad record keeps the records before it (with `raw`, as a new
+        uncompressed chunk of those records, byte for byte).
+        """
+        off = ci.chunk_start_offset
+        index: dict[int, list[tuple[int, int]]] = {}
+        records: list[Schema | Channel | Message] = []
+        read = None
+        try:
+            f.seek(off + 9)
+            read = read_chunk(f, off, ci.chunk_length - 9, size - off - 9, self._limit)
+            # One by one: on damage, the records before it are kept. All of them are held at once (the heap), so
+            # their number is bounded.
+            for rec in chunk_records(read, off, index, max_messages=MAX_MESSAGES_IN_CHUNK):
+                records.append(rec)  # noqa: PERF402 - see above
+        except Damage as dmg:
+            if dmg.kept is None or dmg.data is None:
+                self._note(("chunk", off), self._chunk_text(dmg, self._indexed_count(f, ci, size)))
+                return None
+            kept = sum(len(v) for v in index.values())
+            self._note(("chunk", off), self._chunk_text(dmg, self._indexed_count(f, ci, size), kept=kept))
+            data = dmg.data[: dmg.kept]
+        else:
+            data = None
+        problem = self._adopt_records(off, records, schemas, channels, raw=raw)
+        if problem is not None:
+            self._note(("chunk", off), self._chunk_text(Damage(off, problem), self._indexed_count(f, ci, size)))
+            return None
+        if not raw:
+            return records, None
+        defined = {"schemas": [r for r in records if isinstance(r, Schema)],
+                   "channels": [r for r in records if isinstance(r, Channel)]}
+        if data is not None:  # the good records of a damaged chunk, in a chunk of their own
+            if not index:
+                return records, None
+            times = [t for entries in index.values() for t, _ in entries]
+            body = salvage_body(data, index)
+            return records, RawChunk(body, min(times), max(times), "", len(data), len(data), index, **defined)
+        assert read is not None
+        c = read.chunk
+        chunk = RawChunk(read.body, c.message_start_time, c.message_end_time, c.compression, len(c.data),
+                         c.uncompressed_size, index, **defined)
+        return records, chunk
+
+    def _adopt_records(
+        self, off: int, records: list[Schema | Channel | Message], schemas: dict[int, Schema],
+        channels: dict[int, Channel], *, raw: bool,
+    ) -> str | None:
+        """Let a chunk's schema and channel records replace the summary's; return why the chunk is unusable, or None.
+
+        A record that differs from the one in use is damage (the summary's or an earlier chunk's), reported with both
+        offsets. With `raw` the chunk is copied whole, so it may define only ids the summary declares (the output
+        declared those, and gives its own channels the ids above them).
+        """
+        for rec in records:
+            if isinstance(rec, Message):
+                if rec.channel_id not in channels:
+                    return f"a message refers to channel {rec.channel_id}, which neither the summary nor the chunk defines"
+                continue
+            kind, table = ("schema", schemas) if isinstance(rec, Schema) else ("channel", channels)
+            known = table.get(rec.id)  # type: ignore[union-attr]
+            if known == rec:
+                continue
+            if known is None:
+                if raw:
+                    return f"it defines {kind} {rec.id}, which the summary lacks"
+            else:
+                self._note(("record", kind, rec.id), self._disagreement(kind, known, rec, off), replace=False)
+            table[rec.id] = rec  # type: ignore[index]
+        return None
+
+    def _disagreement(self, kind: str, known: Schema | Channel, found: Schema | Channel, off: int) -> str:
+        """Describe a schema or channel record of a chunk that differs from the summary's."""
+        if self._summary_records is None and self._file is not None:
+            with open(self.path, "rb") as f:
+                size = os.fstat(f.fileno()).st_size
+                footer = read_footer(f, size)
+                if footer is not None:
+                    end = size - len(MAGIC) - FOOTER_LEN
+                    self._summary_records, _ = summary_records(f, footer.summary_start, end, self._limit)
+        at = (self._summary_records or {}).get((kind, found.id), (None, None))[0]
+        where = f"the summary's (byte {at})" if at is not None else "the summary's"
+        return (
+            f"the {kind} record for id {found.id} in the chunk at byte {off} differs from {where}: "
+            f"{_difference(found, known)}; the chunk's record was used"
+        )
+
+    def _indexed_count(self, f: IO[bytes], ci: ChunkIndex, size: int) -> int | None:
+        """Return how many messages a chunk holds by its message indexes, None when they cannot tell."""
+        if not ci.message_index_offsets:
+            return None
+        n = 0
+        for offset in ci.message_index_offsets.values():
+            index = message_index_at(f, offset, size, self._limit)
+            if index is None:
+                return None
+            n += len(index.records)
+        return n
+
+    @staticmethod
+    def _chunk_text(dmg: Damage, total: int | None, *, kept: int | None = None) -> str:
+        """Describe a damaged chunk: where, why, and what of it was kept and lost."""
+        head = f"damaged chunk at byte {dmg.offset} ({dmg.what})"
+        if kept:
+            lost = f", the other {total - kept} lost" if total is not None else ", the rest of it lost"
+            return f"{head}: its {kept} messages before the damage were kept{lost}"
+        return f"{head}: skipped, " + (f"its {total} messages are lost" if total is not None else "its messages are lost")
 
     def _scan_messages(self, topics: list[str] | None) -> Iterator[tuple[Schema | None, Channel, Message]]:
         """Yield messages in file order by a linear scan."""
@@ -521,9 +747,11 @@ class LogSource:
     def _scan(
         self, *, chunks: bool, topics: list[str] | None = None, channels: dict[int, Channel] | None = None
     ) -> Iterator[Schema | Channel | Message | Attachment | Metadata]:
-        """Yield the data records in file order; skip chunk bodies unless `chunks`; set `damage` where it stops.
+        """Yield the data records in file order; skip chunk bodies unless `chunks`; note damage where it is met.
 
-        Messages of channels whose topic is not in `topics` are not yielded (schemas and channels always are).
+        Messages of channels whose topic is not in `topics` are not yielded (schemas and channels always are). A
+        damaged chunk whose extent is sure is skipped and the scan goes on; messages on channels that only such a
+        chunk could have defined are counted as lost. Other damage stops the scan.
         """
         try:
             f = open(self.path, "rb")  # noqa: SIM115 - own handle so that scans do not share a position
@@ -531,58 +759,94 @@ class LogSource:
             msg = f"{self.path}: cannot open: {err.strerror or err}"
             raise InputError(msg) from err
         chans = channels if channels is not None else {}
+        schemas: dict[int, Schema] = {}
         keep = set(topics) if topics is not None else None
         n = 0
+        skipped = False  # a damaged chunk was skipped: its channel records may be what later messages lack
+        orphans: dict[int, int] = {}
+        chunk_at, in_chunk = -1, 0  # the chunk the last messages came from, and how many came from it
         with f:
             scan = RecordScan(f, os.fstat(f.fileno()).st_size, self._limit, chunks=chunks)
             try:
                 for pos, rec in scan:
-                    if isinstance(rec, Channel):
+                    if isinstance(rec, Damage):
+                        skipped = True
+                        kept = in_chunk if pos == chunk_at and rec.kept is not None else None
+                        self._note(("chunk", pos), self._chunk_text(rec, None, kept=kept))
+                        continue
+                    if isinstance(rec, Schema):
+                        schemas[rec.id] = rec
+                    elif isinstance(rec, Channel):
                         chans[rec.id] = rec
                     elif isinstance(rec, Message):
+                        if rec.channel_id not in chans:
+                            if not skipped:
+                                raise Damage(pos, f"a message refers to channel {rec.channel_id}, which was never defined")
+                            orphans[rec.channel_id] = orphans.get(rec.channel_id, 0) + 1
+                            self._note(("orphans",), _orphans_text(orphans))
+                            continue
                         n += 1
-                        if not self._wanted(rec, chans, keep, pos):
+                        chunk_at, in_chunk = pos, (in_chunk + 1 if pos == chunk_at else 1)
+                        if keep is not None and chans[rec.channel_id].topic not in keep:
                             continue
                     yield rec
             except Damage as dmg:
                 if not scan.in_data:  # every message had been read; only the index at the end is lost
-                    self.damage = (
-                        f"{self.path}: cut off at byte {dmg.offset} in its summary section ({dmg.what}); "
+                    text = (
+                        f"cut off at byte {dmg.offset} in its summary section ({dmg.what}); "
                         f"all messages before it were recovered"
                     )
+                    self._note(("stop", dmg.offset), text, replace=chunks)
                 elif chunks:
-                    self.damage = (
-                        f"{self.path}: damaged at byte {dmg.offset}: {dmg.what}; "
+                    text = (
+                        f"damaged at byte {dmg.offset}: {dmg.what}; "
                         f"{n} complete messages recovered before it, the rest is lost"
                     )
-                elif self.damage is None:  # a records-only scan cannot count messages; keep a message scan's count
-                    self.damage = f"{self.path}: damaged at byte {dmg.offset}: {dmg.what}; nothing after it was read"
+                    self._note(("stop", dmg.offset), text)
+                else:  # a records-only scan cannot count messages; keep a message scan's count
+                    text = f"damaged at byte {dmg.offset}: {dmg.what}; nothing after it was read"
+                    self._note(("stop", dmg.offset), text, replace=False)
             except OSError as err:
                 msg = f"{self.path}: read error: {err.strerror or err}"
                 raise InputError(msg) from err
+            if chunks:
+                self._check_summary(schemas, chans)
 
-    @staticmethod
-    def _wanted(rec: Message, chans: dict[int, Channel], keep: set[str] | None, pos: int) -> bool:
-        """Say whether a scanned message is yielded; a message of an unknown channel is damage."""
-        ch = chans.get(rec.channel_id)
-        if ch is None:
-            raise Damage(pos, f"a message refers to channel {rec.channel_id}, which was never defined")
-        return keep is None or ch.topic in keep
+    def _check_summary(self, schemas: dict[int, Schema], channels: dict[int, Channel]) -> None:
+        """After a whole scan of the data section, name the record of a CRC-failed summary that disagrees with it."""
+        if self._summary_records is None or "CRC" not in self._damage.get(("summary",), ""):
+            return
+        data: dict[str, dict[int, Schema] | dict[int, Channel]] = {"schema": schemas, "channel": channels}
+        for (kind, rid), (at, rec) in sorted(self._summary_records.items(), key=lambda kv: kv[1][0]):
+            found = data[kind].get(rid)
+            if found == rec:
+                continue
+            if found is None:
+                what = f"{kind} record at byte {at} has id {rid}, which the data section never defines"
+            else:
+                what = f"{kind} record for id {rid} at byte {at} differs from the data section's: {_difference(found, rec)}"
+            self._note(("summary",), self._summary_damage(what))
+            return
 
-    def _read_chunk(
-        self, f: IO[bytes], pos: int, length: int, left: int, raw: list[RawChunk] | None = None
-    ) -> Iterator[Schema | Channel | Message]:
-        """Yield the records of the chunk at pos; recover the complete records of a cut-off chunk, then stop.
 
-        With `raw`, a whole chunk's RawChunk is appended to it once all its records have been yielded.
-        """
-        read = read_chunk(f, pos, length, left, self._limit)
-        index: dict[int, list[tuple[int, int]]] | None = {} if raw is not None else None
-        yield from chunk_records(read, pos, index)
-        if raw is not None and index is not None:
-            c = read.chunk
-            raw.append(RawChunk(read.body, c.message_start_time, c.message_end_time, c.compression, len(c.data),
-                                c.uncompressed_size, index))
+def _difference(data: Schema | Channel, summary: Schema | Channel) -> str:
+    """Say how the summary's record differs from the data section's of the same id, field by field."""
+    out = []
+    for name in ("topic", "name", "encoding", "message_encoding", "schema_id", "metadata", "data"):
+        a, b = getattr(data, name, None), getattr(summary, name, None)
+        if a == b:
+            continue
+        if name == "data":
+            out.append(f"its data differs ({len(b or b'')} bytes against {len(a or b'')})")
+        else:
+            out.append(f"{name} {b!r} where the data section has {a!r}")
+    return ", ".join(out) or "they differ"
+
+
+def _orphans_text(orphans: dict[int, int]) -> str:
+    """Describe the messages dropped for want of a channel record that a skipped chunk held."""
+    counts = ", ".join(f"{n} on channel {cid}" for cid, n in sorted(orphans.items()))
+    return f"messages whose channel record was lost with a damaged chunk are lost too ({counts})"
 
 
 def sibling_calibration_topics(topic: str) -> list[str]:
