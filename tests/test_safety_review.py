@@ -460,3 +460,24 @@ def test_info_escapes_the_damage_line(tmp_path: Path, capsys: pytest.CaptureFixt
 def test_printable_escapes_what_the_terminal_would_act_on(text: str, shown: str) -> None:
     assert printable(text) == shown
     assert printable(shown) == shown  # idempotent: a message escaped where built can be escaped again where printed
+
+
+def test_run_reports_the_logs_strings_escaped(evil_log: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """`pedlog run`'s summary lines (skipped frames name the topic) reach the terminal escaped, one line each."""
+    out = tmp_path / "out.mcap"
+    # Two frames 1e-12 s apart share one header stamp: the second is skipped, and its line names the hostile topic.
+    write_ros2(evil_log, [pattern(0), pattern(1)], CAM, topic=EVIL_TOPIC, camera_info_topic=EVIL_INFO_TOPIC,
+               frame_id=EVIL_FRAME_ID, fps=1e12)
+    rc, _, err = pedlog(["run", str(evil_log), "-o", str(out), "--camera-height", "1.5", "--time-source", "header"], capsys)
+    assert rc == 0, err
+    assert not any(c in err for c in RAW_HOSTILE), err
+    skipped = [ln for ln in err.splitlines() if ln.startswith("  skipped ")]
+    assert skipped == [f"  skipped 1 frame(s) of {EVIL_TOPIC_SHOWN}: {printable(EVIL_TOPIC)}: header time did not "
+                       "advance (went backwards or repeated)"], err
+
+
+def test_errors_quoting_a_logs_topic_are_escaped(evil_log: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """An error naming a hostile topic (no mounting found for it) is still one escaped line."""
+    rc, _, err = pedlog(["run", str(evil_log), "-o", str(tmp_path / "out.mcap")], capsys)
+    assert rc == 1 and len(err.splitlines()) == 1 and err.startswith("pedlog: error: "), err
+    assert not any(c in err for c in RAW_HOSTILE) and EVIL_TOPIC_SHOWN in err, err

@@ -19,6 +19,7 @@ from typing import TYPE_CHECKING
 
 from pedlog import signals
 from pedlog.errors import EXIT_ERROR, EXIT_INTERRUPTED, EXIT_USAGE, PedlogError
+from pedlog.review.terminal import printable
 
 if TYPE_CHECKING:
     import argparse
@@ -74,7 +75,7 @@ def _failed(err: BaseException) -> int:
         print(f"pedlog: interrupted by {signals.signal_name(signum)}; no output written", file=sys.stderr)
         return signals.exit_code(signum)
     if isinstance(err, PedlogError):
-        print(f"pedlog: error: {err}", file=sys.stderr)
+        print(f"pedlog: error: {printable(str(err))}", file=sys.stderr)  # messages quote log strings: escaped
         return err.exit_code
     if isinstance(err, KeyboardInterrupt):  # raised without a signal (the handlers are installed in the main thread only)
         print("pedlog: interrupted; no output written", file=sys.stderr)

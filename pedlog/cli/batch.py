@@ -19,6 +19,7 @@ from typing import TYPE_CHECKING
 from pedlog.cli.options import add_run_options, per_log_config
 from pedlog.cmdline import positive_int
 from pedlog.errors import EXIT_INTERRUPTED, OutputError, UsageError
+from pedlog.review.terminal import printable
 
 if TYPE_CHECKING:
     from pedlog.pipeline import RunConfig
@@ -88,7 +89,7 @@ def handle(args: argparse.Namespace) -> int:
 
     def progress(line: str) -> None:
         if not args.quiet:
-            print(line, file=sys.stderr, flush=True)
+            print(printable(line), file=sys.stderr, flush=True)  # lines name logs and quote their errors: escaped
 
     try:
         results = run_batch(
@@ -106,7 +107,8 @@ def handle(args: argparse.Namespace) -> int:
         )
         print(msg, file=sys.stderr)
         return EXIT_INTERRUPTED
-    print(format_table(results), flush=True)
+    # Each row escaped on its own: a log's name or error with a newline in it cannot forge a row.
+    print("\n".join(printable(row) for row in format_table(results).splitlines()), flush=True)
     if args.summary_json:
         args.summary_json.write_text(json.dumps([asdict(r) for r in results], indent=2))
     return exit_status(results)

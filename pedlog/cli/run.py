@@ -11,6 +11,7 @@ from typing import TYPE_CHECKING
 from pedlog import signals
 from pedlog.cli.options import add_run_options, per_log_config
 from pedlog.errors import EXIT_DAMAGED, EXIT_OK
+from pedlog.review.terminal import printable
 
 if TYPE_CHECKING:
     from pedlog.pipeline import RunSummary
@@ -33,7 +34,7 @@ def handle(args: argparse.Namespace) -> int:
 
     def progress(line: str) -> None:
         if not args.quiet:
-            print(line, file=sys.stderr, flush=True)
+            print(printable(line), file=sys.stderr, flush=True)  # lines name the log's topics: escaped
 
     cfg = RunConfig(
         input=args.log,
@@ -56,25 +57,26 @@ def handle(args: argparse.Namespace) -> int:
 def _report(args: argparse.Namespace, summary: RunSummary) -> int:
     """Print a finished run's summary, events, skipped frames and damage; write --summary-json; return the status."""
     if summary.removed_stale_temp:
-        print(f"pedlog: warning: removed {summary.removed_stale_temp}, left by an earlier run that was killed", file=sys.stderr)
+        stale = printable(summary.removed_stale_temp)
+        print(f"pedlog: warning: removed {stale}, left by an earlier run that was killed", file=sys.stderr)
     if args.summary_json:
         args.summary_json.write_text(summary.to_json())
     if not args.quiet:
         frames = sum(summary.frames.values())
         dets = sum(summary.detections.values())
         print(
-            f"wrote {summary.output}: {frames} frames, {dets} detections, {summary.messages_copied} input messages "
+            f"wrote {printable(summary.output)}: {frames} frames, {dets} detections, {summary.messages_copied} input messages "
             f"copied, {len(summary.events)} events, {summary.seconds:.1f} s "
             f"({frames / max(summary.seconds, 1e-9):.1f} frames/s)",
             file=sys.stderr,
         )
         for ev in summary.events:
-            print(f"  event: {describe_event(ev)}", file=sys.stderr)
+            print(f"  event: {printable(describe_event(ev))}", file=sys.stderr)
         for topic, reasons in summary.skipped.items():
             for reason, n in reasons.items():
-                print(f"  skipped {n} frame(s) of {topic}: {reason}", file=sys.stderr)
+                print(f"  skipped {n} frame(s) of {printable(topic)}: {printable(reason)}", file=sys.stderr)
     if summary.damage:
-        print(f"pedlog: warning: {summary.damage}", file=sys.stderr)
+        print(f"pedlog: warning: {printable(summary.damage)}", file=sys.stderr)
         return EXIT_DAMAGED
     return EXIT_OK
 
