@@ -13,7 +13,7 @@ import os
 import struct
 import zlib
 from pathlib import Path
-from typing import IO
+from typing import IO, NoReturn
 
 from mcap.opcode import Opcode
 from mcap.records import Attachment, Channel, ChunkIndex, Message, MessageIndex, Schema
@@ -21,7 +21,7 @@ from mcap.writer import CompressionType, IndexType, Writer
 
 from pedlog.errors import OutputError
 from pedlog.io.source import RawChunk
-from pedlog.paths import TEMP_SUFFIX, KeptOnCleanExit, check_output_path, fsync_dir, temp_path_for
+from pedlog.paths import TEMP_SUFFIX, KeptOnCleanExit, TempFile, check_output_path, temp_path_for
 
 try:  # the compressors mcap's writer uses; it imports them the same way
     import lz4.frame
@@ -239,6 +239,13 @@ class _FastWriter(Writer):
         self._Writer__flush()
         self._Writer__chunk_indices.append(index)
         stats.chunk_count += 1
+        # The chunk carries its own schema and channel records; where they differ from the ones declared from the
+        # input's summary (a damaged summary), the output's summary must repeat the chunk's, as the input's data
+        # section has them. LogSource lets a copied chunk define only ids that were declared.
+        for table, records in ((self._Writer__schemas, chunk.schemas), (self._Writer__channels, chunk.channels)):
+            for rec in records:
+                if rec.id in table and table[rec.id] != rec:
+                    table[rec.id] = rec
 
     def add_message(self, channel_id: int, log_time: int, data: bytes, publish_time: int, sequence: int = 0) -> None:
         chunk = self._Writer__chunk_builder if self._fast else None
@@ -289,12 +296,14 @@ class OutputLog(KeptOnCleanExit):
         profile: str = "",
     ) -> None:
         self.path = Path(path)
-        self.temp_path = temp_path_for(self.path)
+        self._temp = TempFile(self.path, "output log")  # created and locked by open(), for this run alone
+        self.temp_path = self._temp.temp
         self.compression = resolve_compression(compression, image_payload)
         self.chunk_size = int(chunk_size)
         self.profile = profile
         self.messages_written = 0
-        # A temp file that a killed earlier run (SIGKILL, power loss) left behind; it is removed when writing starts.
+        # A temp file that a killed earlier run (SIGKILL, power loss) left behind; open() takes it over (emptied) if
+        # its lock is free, and refuses if another run still holds it.
         self.stale_temp: Path | None = self.temp_path if (self.temp_path.exists() or self.temp_path.is_symlink()) else None
         self._file: IO[bytes] | None = None
         self._writer: Writer | None = None
@@ -313,17 +322,15 @@ class OutputLog(KeptOnCleanExit):
     # -- lifecycle --------------------------------------------------------------------------------------------------
 
     def open(self) -> OutputLog:
-        """Start writing to the temporary file (removing one a killed run left behind)."""
-        if self.temp_path.exists() or self.temp_path.is_symlink():
-            self.stale_temp = self.temp_path
-            try:
-                self.temp_path.unlink()
-            except OSError as err:
-                msg = f"{self.temp_path}: cannot remove the stale temporary file of an earlier run: {err.strerror or err}"
-                raise OutputError(msg) from err
+        """Start writing to the locked temporary file (taking over one a killed run left behind)."""
         try:
-            # "xb": never follow something that appeared under the temp name since the check above
-            self._file = open(self.temp_path, "xb")  # noqa: SIM115 - closed in close()/abort()
+            fd = self._temp.take()  # OutputError when another run is writing this output
+        except OSError as err:
+            self._fail(err)
+        self.stale_temp = self._temp.stale
+        try:
+            # closefd=False: the descriptor, and with it the lock, stays open until the rename in close()
+            self._file = os.fdopen(fd, "wb", closefd=False)
             self._writer = _FastWriter(
                 self._file,
                 chunk_size=self.chunk_size,
@@ -347,30 +354,23 @@ class OutputLog(KeptOnCleanExit):
         try:
             self._writer.finish()
             self._file.flush()
-            os.fsync(self._file.fileno())
-            self._file.close()
+            self._file.close()  # the descriptor stays open (closefd=False); commit() fsyncs and renames
             self._file = None
             self._writer = None
-            os.replace(self.temp_path, self.path)
-            fsync_dir(self.path.parent)
+            self._temp.commit()
         except OSError as err:
             self._fail(err)
 
     def abort(self) -> None:
-        """Drop the partial output: close and delete the temporary file."""
+        """Drop the partial output: close and delete the temporary file (only if this run holds it)."""
         self._writer = None
         if self._file is not None:
             with contextlib.suppress(OSError):  # the file is being thrown away; a failing close changes nothing
                 self._file.close()
             self._file = None
-        try:
-            self.temp_path.unlink()
-        except FileNotFoundError:
-            pass
-        except OSError:
-            pass  # best effort: the next run names and removes it as stale_temp
+        self._temp.discard()
 
-    def _fail(self, err: OSError) -> None:
+    def _fail(self, err: OSError) -> NoReturn:
         """Drop the partial output and raise OutputError naming the path."""
         self.abort()
         reason = err.strerror or str(err)

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import contextlib
 import csv
-import os
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -17,7 +16,7 @@ from typing import IO, Any
 
 from pedlog.errors import InputError, OutputError, UsageError
 from pedlog.io.source import LogSource
-from pedlog.paths import check_output_path, fsync_dir, same_file, temp_path_for
+from pedlog.paths import TempFile, check_outputs
 from pedlog.review.annotate import PEDESTRIAN_ARRAY
 from pedlog.review.reader import TABLE_COLUMNS, _decode, frame_rows
 from pedlog.review.terminal import printable
@@ -54,20 +53,19 @@ class _Table:
 @contextlib.contextmanager
 def _replacing(out_path: Path, *, binary: bool) -> Iterator[IO[Any]]:
     """Open a temporary file beside out_path; when the block ends cleanly fsync and rename it onto out_path, else delete it."""
-    tmp = temp_path_for(out_path)
-    tmp.unlink(missing_ok=True)  # one that a killed export left behind
+    # Locked for this export alone (pedlog.paths.TempFile): another export or run writing the same name is refused, and
+    # one that a killed export left behind is taken over.
+    tmp = TempFile(out_path, "export")
+    fd = tmp.take()
     try:
-        # "x": never write through something that appeared under the temporary name since it was removed
-        with open(tmp, "xb") if binary else open(tmp, "x", newline="", encoding="utf-8") as f:
+        # closefd=False: the descriptor, and with it the lock, stays open until the rename
+        with open(fd, "wb", closefd=False) if binary else open(fd, "w", newline="", encoding="utf-8", closefd=False) as f:
             yield f
             f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, out_path)
+        tmp.commit()
     except BaseException:  # KeyboardInterrupt too: no partial file is left, under either name
-        with contextlib.suppress(OSError):  # best effort: the next export to this name removes it
-            tmp.unlink()
+        tmp.discard()
         raise
-    fsync_dir(out_path.parent)
 
 
 def write_csv(rows: list[dict[str, Any]], out_path: Path) -> int:
@@ -206,10 +204,9 @@ def _check_output(out_path: Path, path: Path, *, force: bool) -> None:
     if not out_path.parent.is_dir():
         msg = f"{out_path}: folder {out_path.parent} does not exist; create it first"
         raise OutputError(msg)
-    check_output_path(out_path, force=True, input_path=path, what="export")
-    if same_file(temp_path_for(out_path), path):  # the stale temporary file would be removed before writing
-        msg = f"{path}: is the temporary file name of the export {out_path.name}; give another output path"
-        raise OutputError(msg)
+    # Also refused there: an input under the export's temporary name (it is emptied when writing starts), a FIFO or
+    # device, and a name that another pedlog run is writing.
+    check_outputs({"export": out_path}, [path], force=True)
     if (out_path.exists() or out_path.is_symlink()) and not force:
         msg = f"{out_path} exists; remove it or pass force (--force) to overwrite"
         raise OutputError(msg)

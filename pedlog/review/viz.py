@@ -20,7 +20,7 @@ from typing import IO
 import numpy as np
 
 from pedlog.errors import OutputError, UsageError
-from pedlog.paths import KeptOnCleanExit, check_output_path, temp_path_for
+from pedlog.paths import KeptOnCleanExit, TempFile, check_output_path
 from pedlog.review.annotate import label, track_color
 from pedlog.types import Detections, Frame
 
@@ -159,7 +159,7 @@ class RerunSink(KeptOnCleanExit):
         # The .rrd is written under a temporary name beside it and renamed at close(): a failed run leaves no
         # half-written recording under the name the user gave (abort() removes it).
         self._save: Path | None = Path(save) if save is not None else None
-        self._partial: Path | None = None
+        self._partial: TempFile | None = None  # the locked .rrd being written, until close() renames it
         self._rec = rr.RecordingStream(application_id, recording_id=uuid.uuid4())
         # rerun would add its own wall-clock 'log_time' timeline; ours is the recording's log time.
         self._rec.set_log_time_enabled(False)
@@ -192,9 +192,16 @@ class RerunSink(KeptOnCleanExit):
         if save is not None:
             save = Path(save)
             check_output_path(save, force=True, what="rerun recording")  # a library caller may overwrite
-            self._partial = temp_path_for(save)
-            self._partial.unlink(missing_ok=True)  # one a killed run left behind
-            sinks.append(rr.FileSink(self._partial))
+            # Created and locked here, in the process that writes and renames it (the rerun child, by default): a
+            # second run saving to the same .rrd refuses; one a killed run left behind is taken over.
+            self._partial = TempFile(save, "rerun recording")
+            try:
+                self._partial.take()
+            except OSError as err:
+                self._partial = None
+                msg = f"{save}: cannot write the rerun recording ({err.strerror or err}); check the folder"
+                raise OutputError(msg) from err
+            sinks.append(rr.FileSink(self._partial.temp))  # rerun opens the same (locked) file by its name
         urls = []
         if spawn:
             try:
@@ -489,13 +496,12 @@ class RerunSink(KeptOnCleanExit):
         finally:
             self._stop_server()
         if self._partial is not None and self._save is not None:
+            partial, self._partial = self._partial, None
             try:
-                os.replace(self._partial, self._save)
+                partial.commit()  # fsync, rename onto the name, release the lock; discards it on failure
             except OSError as err:
-                self._discard()
                 msg = f"{self._save}: cannot write the rerun recording ({err.strerror or err}); check the folder"
                 raise OutputError(msg) from err
-            self._partial = None
 
     def abort(self) -> None:
         """Stop without keeping the recording: the .rrd is not written (its partial file is removed)."""
@@ -510,7 +516,7 @@ class RerunSink(KeptOnCleanExit):
 
     def _discard(self) -> None:
         if self._partial is not None:
-            self._partial.unlink(missing_ok=True)
+            self._partial.discard()
             self._partial = None
 
 
