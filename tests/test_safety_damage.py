@@ -23,7 +23,7 @@ import pytest
 import zstandard
 from mcap.data_stream import RecordBuilder
 from mcap.reader import make_reader
-from mcap.records import Chunk
+from mcap.records import Channel, Chunk, Message, Schema
 from mcap.writer import CompressionType, IndexType
 from mcap.writer import Writer as McapWriter
 from mcap_ros2.writer import Writer as Ros2Writer
@@ -452,6 +452,46 @@ def test_a_chunk_of_zeros_alone_is_one_damage_not_millions_of_records(monkeypatc
         list(mcap_records.chunk_records(read, 0))
     assert dmg.value.kept == 0 and dmg.value.resumable
     assert head.count == 1
+
+
+def test_a_large_honest_chunk_of_zeros_is_never_held_whole() -> None:
+    """256 MiB of zero bytes after a few real records, in a zstd chunk whose size and CRC are honest (a 20 KiB
+    record): the zeros are streamed through in pieces, only the records before them are held, and those are kept."""
+    import tracemalloc
+
+    head = RecordBuilder()
+    Schema(id=1, name="x", encoding="jsonschema", data=b"{}").write(head)
+    Channel(id=1, topic="/imu", message_encoding="json", schema_id=1, metadata={}).write(head)
+    for i in range(3):
+        Message(channel_id=1, sequence=i, log_time=T0 + i, publish_time=T0 + i, data=b"{}").write(head)
+    records = head.end()
+    zeros = b"\0" * (1 << 20)
+    usize = len(records) + 256 * len(zeros)
+    crc = zlib.crc32(records)
+    cobj = zstandard.ZstdCompressor().compressobj(size=usize)
+    data = cobj.compress(records)
+    for _ in range(256):
+        crc = zlib.crc32(zeros, crc)
+        data += cobj.compress(zeros)
+    data += cobj.flush()
+    builder = RecordBuilder()
+    Chunk(compression="zstd", data=data, message_start_time=T0, message_end_time=T0 + 2, uncompressed_crc=crc,
+          uncompressed_size=usize).write(builder)
+    record = builder.end()
+    assert usize > mcap_records.PRESCAN_BYTES and len(record) < 64 << 10
+    got: list[object] = []
+    tracemalloc.start()
+    try:
+        f = io.BytesIO(record)
+        f.seek(9)
+        read = mcap_records.read_chunk(f, 0, len(record) - 9, len(record) - 9, 1 << 30)
+        with pytest.raises(mcap_records.Damage, match=rf"zero bytes where a record .* at byte {len(records)} of its") as e:
+            got.extend(mcap_records.chunk_records(read, 0))
+        _, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    assert e.value.kept == len(records) and [type(r).__name__ for r in got] == ["Schema", "Channel", *["Message"] * 3]
+    assert peak < 32 << 20, f"peak {peak / 2**20:.0f} MiB traced: the chunk's data was held whole"
 
 
 def test_a_chunk_of_more_messages_than_memory_allows_keeps_the_first_ones(

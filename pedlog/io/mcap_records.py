@@ -6,7 +6,9 @@ that stops one byte past the size the chunk claims, the complete records of a ch
 byte offset of the record where a damaged stream stops (`Damage`), so that LogSource can say where it stopped, whether
 it can go on after a damaged chunk (`Damage.resumable`) and which of the chunk's records are still good (`Damage.kept`).
 Parsing costs what the real records cost: an opcode 0x00 (invalid in MCAP: zero bytes where a record should start) is
-damage, not a record, and a chunk may hold only a few records of kinds that do not belong in chunks. The summary
+damage, not a record, and a chunk may hold only a few records of kinds that do not belong in chunks; a compressed
+chunk of more than 64 MiB is streamed through once in 4 MiB pieces (CRC, record framing) so that only the data its
+good records need is ever held whole (an honest zstd chunk of 1 GiB of zeros is a few KiB in the file). The summary
 section is checked against its CRC (`summary_crc_ok`) and its schema and channel records can be read one by one with
 their offsets (`summary_records`), so that a damaged summary is told, and named, rather than believed.
 Private to pedlog.io: LogSource is the interface.
@@ -39,6 +41,10 @@ MAX_OTHER_RECORDS_IN_CHUNK = 1024
 # The messages of one chunk that may be held in memory at once (about 300 bytes each as Python objects): a zstd chunk
 # of a million empty messages is a few KiB in the file. Real chunks hold far fewer (4 MiB of 31-byte records: 135,000).
 MAX_MESSAGES_IN_CHUNK = 1_000_000
+# A compressed chunk larger than this is first streamed through in pieces (CRC and record framing) before its data
+# is held whole: an honest zstd chunk of 1 GiB of zero bytes is a few KiB in the file.
+PRESCAN_BYTES = 64 << 20
+_PIECE = 4 << 20
 # What a damaged byte stream makes mcap, struct, lz4 and zstandard raise; all of it becomes Damage or InputError.
 READ_ERRORS = (
     McapError, ValueError, struct.error, EOFError, KeyError, IndexError, RuntimeError, MemoryError, OverflowError,
@@ -326,6 +332,88 @@ def decompress(compression: str, data: bytes, usize: int) -> bytes:
     return data
 
 
+def _pieces(compression: str, data: bytes, usize: int) -> Iterator[bytes]:
+    """Yield a compressed chunk's data decompressed in pieces of at most 4 MiB, at most usize + 1 bytes in all."""
+    left = usize + 1
+    if compression == "zstd":
+        with zstandard.ZstdDecompressor().stream_reader(data) as reader:
+            while left > 0:
+                piece = reader.read(min(_PIECE, left))
+                if not piece:
+                    return
+                left -= len(piece)
+                yield piece
+        return
+    d = lz4.frame.LZ4FrameDecompressor()
+    piece = d.decompress(data, max_length=min(_PIECE, left))
+    while piece:
+        left -= len(piece)
+        yield piece
+        if d.eof or left <= 0:
+            return
+        piece = d.decompress(b"", max_length=min(_PIECE, left))
+
+
+@dataclass
+class _Prescan:
+    """What streaming through a chunk's data told: its size and CRC, and where its records stop making sense."""
+
+    size: int = 0
+    crc: int = 0
+    bad_at: int | None = None  # the offset of the first record that _records_in would refuse
+    what: str = ""
+
+
+def _prescan(compression: str, data: bytes, usize: int, max_messages: int | None) -> _Prescan:
+    """Stream through a chunk's data once: its CRC, its size, and the first bad record's offset (headers only).
+
+    The checks are _records_in's framing checks (zero opcode, a record past the end, a short message, too many
+    records of other kinds or messages); what they cannot see (a schema or channel that does not parse) the parse of
+    the data before `bad_at` still finds.
+    """
+    out = _Prescan()
+    carry = b""  # the last bytes before the piece at hand: a record header may straddle pieces
+    at = 0  # the offset of the next record header
+    others = messages = 0
+    for piece in _pieces(compression, data, usize):
+        base = out.size
+        out.size += len(piece)
+        out.crc = zlib.crc32(piece, out.crc)
+        while out.bad_at is None and at + _RECORD_HEAD.size <= out.size:
+            if at < base:  # the header began before this piece (at > base - 9: it would have been read then)
+                head = (carry + piece)[at - (base - len(carry)) :][: _RECORD_HEAD.size]
+            else:
+                head = piece[at - base : at - base + _RECORD_HEAD.size]
+            opcode, length = _RECORD_HEAD.unpack(head)
+            what = ""
+            if opcode == 0:
+                what = "a chunk holds zero bytes where a record should start (opcode 0x00 is no MCAP record)"
+            elif length > usize - at - _RECORD_HEAD.size:
+                what = f"a record inside the chunk claims {length} bytes, more than the chunk holds (corrupted)"
+            elif opcode == Opcode.MESSAGE:
+                messages += 1
+                if length < _MESSAGE_FIXED:
+                    what = "a message record is shorter than its fixed fields (corrupted)"
+                elif max_messages is not None and messages > max_messages:
+                    what = f"a chunk holds more than {max_messages} messages, more than pedlog holds in memory at once"
+            elif opcode not in (Opcode.SCHEMA, Opcode.CHANNEL):
+                others += 1
+                if others > MAX_OTHER_RECORDS_IN_CHUNK:
+                    what = (
+                        f"a chunk holds more than {MAX_OTHER_RECORDS_IN_CHUNK} records that are not schemas, channels "
+                        f"or messages (opcode {opcode:#04x} here; corrupted)"
+                    )
+            if what:
+                out.bad_at, out.what = at, what
+            else:
+                at += _RECORD_HEAD.size + length
+        n = _RECORD_HEAD.size
+        carry = piece[-n:] if len(piece) >= n else (carry + piece)[-n:]
+    if out.bad_at is None and at < out.size == usize:
+        out.bad_at, out.what = at, "a chunk ends inside a record header (corrupted)"
+    return out
+
+
 def chunk_records(
     read: ChunkRead, pos: int, index: dict[int, list[tuple[int, int]]] | None = None, *, max_messages: int | None = None
 ) -> Iterator[Schema | Channel | Message]:
@@ -347,19 +435,31 @@ def chunk_records(
         yield from _records_in(buf, pos, partial=True)
         raise Damage(pos, f"the file ends inside a chunk of {read.length} bytes (the recording was cut off)")
     framed = read.framed
+    scan = None
     try:
-        buf = decompress(chunk.compression, chunk.data, usize)
+        if chunk.compression and usize > PRESCAN_BYTES:
+            scan = _prescan(chunk.compression, chunk.data, usize, max_messages)
+            size, crc = scan.size, scan.crc
+            # Only what the records before the first bad one need is held whole (all of it, for a good chunk).
+            keep = usize if scan.bad_at is None else scan.bad_at
+            buf = decompress(chunk.compression, chunk.data, keep)[:keep] if size == usize else b""
+        else:
+            buf = decompress(chunk.compression, chunk.data, usize)
+            size, crc = len(buf), None
     except READ_ERRORS as err:
         raise Damage(pos, f"a {chunk.compression} chunk does not decompress ({err})", resumable=framed) from err
-    if len(buf) > usize:
+    if size > usize:
         msg = f"a {chunk.compression} chunk expands past the {usize} bytes it claims (corrupted, or a decompression bomb)"
         raise Damage(pos, msg, resumable=framed)
-    if len(buf) != usize:
-        raise Damage(pos, f"a chunk decompressed to {len(buf)} bytes instead of {usize}", resumable=framed)
-    if chunk.uncompressed_crc and zlib.crc32(buf) != chunk.uncompressed_crc:
+    if size != usize:
+        raise Damage(pos, f"a chunk decompressed to {size} bytes instead of {usize}", resumable=framed)
+    if chunk.uncompressed_crc and (zlib.crc32(buf) if crc is None else crc) != chunk.uncompressed_crc:
         raise Damage(pos, "a chunk fails its CRC check (corrupted)", resumable=framed)
     try:
         yield from _records_in(buf, pos, partial=False, index=index, max_messages=max_messages)
+        if scan is not None and scan.bad_at is not None:
+            p = scan.bad_at
+            raise Damage(pos, f"{scan.what} at byte {p} of its {usize} bytes of data", kept=p)
     except Damage as dmg:
         dmg.resumable = framed
         dmg.data = buf
