@@ -651,10 +651,6 @@ def test_a_damaged_first_chunk_of_an_indexed_log_still_runs(tmp_path: Path, caps
     assert summary is not None and summary["frames"] == {IMAGE: 12 - frame_count(lost)}
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="needs pipeline/cameras.py to say the log is damaged (the change is in the io helper's report on issue 15)",
-)
 @pytest.mark.parametrize("lost", ["channels", "tf_static"])
 def test_what_damage_took_is_reported_as_damage(tmp_path: Path, capsys: pytest.CaptureFixture[str], lost: str) -> None:
     """A run that finds no camera (its channel records were in the damaged chunk) or no mounting (/tf_static was)

@@ -44,6 +44,17 @@ class CameraRun:
 
 def open_cameras(cfg: RunConfig, src: LogSource) -> dict[int, CameraRun]:
     """Set up every camera the run processes, by input channel id; raise when a camera cannot be used."""
+    try:
+        return _open_cameras(cfg, src)
+    except InputError as err:  # no camera, calibration or mounting (CalibrationError): damage may have taken it
+        note = src.damage_note()
+        if note is None:
+            raise
+        msg = f"{err}; the log is damaged, which may be why: {note}"
+        raise type(err)(msg) from err
+
+
+def _open_cameras(cfg: RunConfig, src: LogSource) -> dict[int, CameraRun]:
     cams = src.cameras(cfg.topics)
     if not cams:
         msg = (
