@@ -190,16 +190,38 @@ class TempFile:
 
     def take(self) -> int:
         """Create and lock the temporary file; return its descriptor. OSError for the system's refusals."""
-        for _ in range(_TAKE_TRIES):
-            fd = self._try_take()
-            if fd is not None:
-                self.fd = fd
-                return fd
+        try:
+            for _ in range(_TAKE_TRIES):
+                if self._try_take():
+                    assert self.fd is not None
+                    return self.fd
+        except BaseException:
+            if self.fd is None:
+                self._sweep()
+            raise
         msg = f"{self.temp}: kept being replaced while pedlog tried to take it; is another program writing there?"
         raise OutputError(msg)
 
-    def _try_take(self) -> int | None:
-        """One attempt: the locked descriptor, or None when the name changed under us (try again)."""
+    def _sweep(self) -> None:
+        """Remove the file an interrupted take() may have created before it held it, unless a live run holds it.
+
+        A stop signal raises between any two steps, also just after the file was created and before its descriptor
+        was kept; the file is then unlocked (its descriptor, if lost, holds no lock), and is removed here.
+        """
+        if fcntl is None:
+            return
+        with contextlib.suppress(OSError):
+            fd = os.open(self.temp, os.O_RDONLY | os.O_NOFOLLOW | os.O_NONBLOCK | os.O_CLOEXEC)
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)  # BlockingIOError: a live run's; it stays
+                now, mine = os.lstat(self.temp), os.fstat(fd)
+                if (now.st_dev, now.st_ino) == (mine.st_dev, mine.st_ino):
+                    self.temp.unlink()  # while locked: no other run can be taking this very file meanwhile
+            finally:
+                os.close(fd)
+
+    def _try_take(self) -> bool:
+        """One attempt: True once self.fd is the locked file, False when the name changed under us (try again)."""
         try:
             before = os.lstat(self.temp)
         except FileNotFoundError:
@@ -209,7 +231,7 @@ class TempFile:
             with contextlib.suppress(FileNotFoundError):
                 self.temp.unlink()
             self.stale = self.temp
-            return None
+            return False
         if before is not None and not stat.S_ISREG(before.st_mode):
             msg = (f"{self.temp}: is {file_kind(before.st_mode)}, in the way of the {self.what}'s temporary file; "
                    f"remove it or choose another path")
@@ -218,36 +240,32 @@ class TempFile:
         try:
             fd = os.open(self.temp, flags | (os.O_EXCL if before is None else 0), 0o666)
         except FileExistsError:
-            return None  # created since we looked
+            return False  # created since we looked
         except OSError as err:
             if err.errno == errno.ELOOP:
-                return None  # a symlink appeared under the name since we looked; the next look removes it
+                return False  # a symlink appeared under the name since we looked; the next look removes it
             raise
         try:
             self._lock(fd)
             now = os.lstat(self.temp)
             mine = os.fstat(fd)
+            if (now.st_dev, now.st_ino) != (mine.st_dev, mine.st_ino) or not stat.S_ISREG(mine.st_mode):
+                # The name is another file now (a newer run's), or something else appeared under it between the
+                # look and the open (the next look says what): look again.
+                os.close(fd)
+                return False
+            if before is not None:
+                # Its lock was free: the run that wrote it is gone. Emptied, not unlinked, so that the name stays ours.
+                os.ftruncate(fd, 0)
+                self.stale = self.temp
+            self.fd = fd  # kept before returning: from here on discard() removes the file, whatever interrupts
+            return True
         except FileNotFoundError:
             os.close(fd)
-            return None  # renamed onto its output or removed by the run that held it: the name is free now
+            return False  # renamed onto its output or removed by the run that held it: the name is free now
         except BaseException:
             os.close(fd)
             raise
-        if (now.st_dev, now.st_ino) != (mine.st_dev, mine.st_ino):
-            os.close(fd)
-            return None  # the name is another file now (a newer run's); look again
-        if not stat.S_ISREG(mine.st_mode):
-            os.close(fd)
-            return None  # something else appeared under the name between the look and the open; the look says what
-        if before is not None:
-            # Its lock was free: the run that wrote it is gone. Emptied, not unlinked, so that the name stays ours.
-            try:
-                os.ftruncate(fd, 0)
-            except BaseException:
-                os.close(fd)
-                raise
-            self.stale = self.temp
-        return fd
 
     def _lock(self, fd: int) -> None:
         if fcntl is None:

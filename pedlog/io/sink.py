@@ -325,10 +325,7 @@ class OutputLog(KeptOnCleanExit):
         """Start writing to the locked temporary file (taking over one a killed run left behind)."""
         try:
             fd = self._temp.take()  # OutputError when another run is writing this output
-        except OSError as err:
-            self._fail(err)
-        self.stale_temp = self._temp.stale
-        try:
+            self.stale_temp = self._temp.stale
             # closefd=False: the descriptor, and with it the lock, stays open until the rename in close()
             self._file = os.fdopen(fd, "wb", closefd=False)
             self._writer = _FastWriter(
@@ -345,6 +342,9 @@ class OutputLog(KeptOnCleanExit):
             self._writer.start(profile=self.profile, library="pedlog")
         except OSError as err:
             self._fail(err)
+        except BaseException:
+            self.abort()  # a stop signal while opening: __exit__ will not run, and nothing may stay behind
+            raise
         return self
 
     def close(self) -> None:

@@ -56,8 +56,8 @@ def _replacing(out_path: Path, *, binary: bool) -> Iterator[IO[Any]]:
     # Locked for this export alone (pedlog.paths.TempFile): another export or run writing the same name is refused, and
     # one that a killed export left behind is taken over.
     tmp = TempFile(out_path, "export")
-    fd = tmp.take()
     try:
+        fd = tmp.take()
         # closefd=False: the descriptor, and with it the lock, stays open until the rename
         with open(fd, "wb", closefd=False) if binary else open(fd, "w", newline="", encoding="utf-8", closefd=False) as f:
             yield f
