@@ -5,7 +5,7 @@ from __future__ import annotations
 import functools
 from collections import Counter
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 from pedlog.errors import CalibrationError, InputError, UsageError
 from pedlog.io import decode
@@ -17,6 +17,9 @@ from pedlog.tracking.events import EventDetector
 from pedlog.tracking.smoothing import RangeSmoother
 from pedlog.tracking.tracker import Tracker
 from pedlog.types import CameraModel, Mounting, Transform
+
+# Relative difference of width / height ratios taken as the same aspect ratio (a rounded downscale: 1242x375 -> 621x188).
+ASPECT_TOLERANCE = 0.01
 
 
 @dataclass
@@ -37,9 +40,41 @@ class CameraRun:
     feet_rows: Callable[[float], tuple[float, float]] | None = field(default=None, init=False, repr=False)
 
     def __post_init__(self) -> None:
+        self._set_feet_rows()
+
+    def _set_feet_rows(self) -> None:
         # One partial per camera: the detector caches its row bands per (equal) constraint.
         if self.camera is not None and self.mounting is not None:
             self.feet_rows = functools.partial(geometry.feet_rows, self.camera, self.mounting)
+
+    def fit_camera(self, width: int, height: int, warn: Callable[[str], None]) -> None:
+        """Make the intrinsics match an image of width x height, or raise CalibrationError when they cannot.
+
+        A calibration for another size of the same aspect ratio (a camera_info recorded at full resolution over
+        downscaled images) is scaled, with a warning: fx, cx by the width ratio, fy, cy by the height ratio, as
+        image_proc's resize does. Another aspect ratio is a different image geometry: refused. A calibration with no
+        size (0 x 0, which some drivers publish) takes the images' size, with a warning.
+        """
+        cam = self.camera
+        if cam is None or (cam.width, cam.height) == (width, height):
+            return
+        where = f"{self.channel.topic}: calibration {cam.source or cam.frame_id or '?'}"
+        if cam.width <= 0 or cam.height <= 0:
+            warn(f"pedlog: warning: {where} gives no image size ({cam.width}x{cam.height}); taking the images' {width}x{height}")
+            self.camera = replace(cam, width=width, height=height)
+        elif abs(cam.width * height - width * cam.height) <= ASPECT_TOLERANCE * cam.width * height:
+            sx, sy = width / cam.width, height / cam.height
+            warn(f"pedlog: warning: {where} is for {cam.width}x{cam.height} images but they are {width}x{height}: "
+                 f"scaled by {sx:.4g} x {sy:.4g}")
+            self.camera = replace(cam, width=width, height=height, fx=cam.fx * sx, fy=cam.fy * sy, cx=cam.cx * sx,
+                                  cy=cam.cy * sy)
+        else:
+            msg = (
+                f"{where} is for {cam.width}x{cam.height} images but they are {width}x{height}, another aspect ratio; "
+                "give this camera's intrinsics with --camera-file or --fx --fy --cx --cy"
+            )
+            raise CalibrationError(msg)
+        self._set_feet_rows()
 
 
 def open_cameras(cfg: RunConfig, src: LogSource) -> dict[int, CameraRun]:

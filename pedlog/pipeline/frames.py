@@ -32,6 +32,7 @@ class FrameStages:
     def __call__(self, cr: CameraRun, item: CameraFrame) -> None:
         """Process one frame of camera `cr` and write what came of it."""
         frame, t = item.frame, item.time_ns
+        cr.fit_camera(frame.image.shape[1], frame.image.shape[0], self.say)
         dets = self._perceive(frame, cr, t)
         cr.frames += 1
         cr.detections += len(dets)
