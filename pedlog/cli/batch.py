@@ -19,6 +19,7 @@ from typing import TYPE_CHECKING
 from pedlog.cli.options import add_run_options, per_log_config
 from pedlog.cmdline import positive_int
 from pedlog.errors import EXIT_INTERRUPTED, OutputError, UsageError
+from pedlog.paths import check_outputs, write_atomic
 from pedlog.review.terminal import printable
 
 if TYPE_CHECKING:
@@ -84,6 +85,9 @@ def handle(args: argparse.Namespace) -> int:
         except OSError as err:
             msg = f"{d}: cannot create the folder: {err.strerror or err}"
             raise OutputError(msg) from err
+    # The report is rewritten by every run of the batch (a resumed batch is the same command again), so an existing one
+    # needs no --force; every other rule holds (never an input, never a FIFO or device, the folder must exist).
+    check_outputs({"summary JSON": args.summary_json}, list(logs), force=True)
     base = run_config_from_args(args, shlex.join(["pedlog", *sys.argv[1:]]))
     cfgs = plan(logs, outdir, base, args.rerun_save_dir)
 
@@ -110,5 +114,5 @@ def handle(args: argparse.Namespace) -> int:
     # Each row escaped on its own: a log's name or error with a newline in it cannot forge a row.
     print("\n".join(printable(row) for row in format_table(results).splitlines()), flush=True)
     if args.summary_json:
-        args.summary_json.write_text(json.dumps([asdict(r) for r in results], indent=2))
+        write_atomic(args.summary_json, json.dumps([asdict(r) for r in results], indent=2), what="summary JSON")
     return exit_status(results)

@@ -11,6 +11,7 @@ from typing import TYPE_CHECKING
 from pedlog import signals
 from pedlog.cli.options import add_run_options, per_log_config
 from pedlog.errors import EXIT_DAMAGED, EXIT_OK
+from pedlog.paths import check_input_path, check_outputs, write_atomic
 from pedlog.review.terminal import printable
 
 if TYPE_CHECKING:
@@ -47,6 +48,12 @@ def handle(args: argparse.Namespace) -> int:
         command_line=shlex.join(["pedlog", *sys.argv[1:]]),
         progress=progress,
     )
+    # Every file this run writes, checked together before any work (the pipeline checks its own two again).
+    check_input_path(args.log)
+    check_outputs(
+        {"output log": args.output, "rerun recording": args.rerun_save, "summary JSON": args.summary_json},
+        [args.log], force=args.force,
+    )
     summary = run(cfg)
     # The outputs are complete and in place: a stop signal now would only cut their report short (and could not
     # honestly say "no output written"), so it is noted and the report finished.
@@ -60,7 +67,7 @@ def _report(args: argparse.Namespace, summary: RunSummary) -> int:
         stale = printable(summary.removed_stale_temp)
         print(f"pedlog: warning: removed {stale}, left by an earlier run that was killed", file=sys.stderr)
     if args.summary_json:
-        args.summary_json.write_text(summary.to_json())
+        write_atomic(args.summary_json, summary.to_json(), what="summary JSON")
     if not args.quiet:
         frames = sum(summary.frames.values())
         dets = sum(summary.detections.values())

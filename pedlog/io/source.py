@@ -52,6 +52,7 @@ from pedlog.io.mcap_records import (
     summary_crc_ok,
     summary_records,
 )
+from pedlog.paths import check_input_path
 
 _SIBLING_CALIBRATION = ("camera_info", "calibration")
 _LISTED_CHUNKS = 3  # damaged chunks named one by one in `damage`; the rest are counted, so the line stays one line
@@ -145,6 +146,7 @@ class LogSource:
         if p.is_dir():
             msg = f"{p}: is a directory, not an MCAP file; give the .mcap file itself (a rosbag2 folder holds one)"
             raise InputError(msg)
+        check_input_path(p)  # a FIFO, socket or device would block or never end: refused before opening
         try:
             self._file = open(p, "rb")  # noqa: SIM115 - closed in close()
         except FileNotFoundError as err:

@@ -10,10 +10,8 @@ from collections.abc import Callable
 from dataclasses import asdict
 from typing import Protocol
 
-from pedlog.errors import OutputError
 from pedlog.io.sink import OutputLog
 from pedlog.io.source import LogSource
-from pedlog.paths import check_output_path, same_file
 from pedlog.perception.detector import Detector
 from pedlog.pipeline.cameras import CameraRun
 from pedlog.pipeline.config import RunConfig, RunSummary
@@ -117,11 +115,6 @@ def open_viz(cfg: RunConfig) -> Viz | None:
     """Open the rerun sinks the run asked for, or return None."""
     if not (cfg.rerun_save or cfg.rerun_spawn or cfg.rerun_connect or cfg.rerun_web):
         return None
-    if cfg.rerun_save is not None:
-        check_output_path(cfg.rerun_save, force=cfg.force, input_path=cfg.input, what="rerun recording")
-        if same_file(cfg.rerun_save, cfg.output):
-            msg = f"{cfg.rerun_save}: is also the output log; give the rerun recording a path of its own"
-            raise OutputError(msg)
     options = {
         "save": cfg.rerun_save, "spawn": cfg.rerun_spawn, "connect": cfg.rerun_connect, "serve_web": cfg.rerun_web,
         "web_host": cfg.rerun_web_host, "thin": cfg.rerun_thin,

@@ -14,6 +14,7 @@ from collections.abc import Callable, Iterable
 from pedlog.io.pixels import STDERR_LOCK
 from pedlog.io.sink import OutputLog, chunk_copy_supported
 from pedlog.io.source import LogSource
+from pedlog.paths import check_input_path, check_outputs
 from pedlog.perception.detector import Detector
 from pedlog.pipeline import outputs
 from pedlog.pipeline.cameras import CameraRun, open_cameras
@@ -26,6 +27,8 @@ from pedlog.pipeline.stream import CameraFrame, CopyChunk, CopyMessage, SkippedF
 def run(cfg: RunConfig) -> RunSummary:
     """Process one log end to end and return what happened; raises PedlogError for a user's mistake."""
     cfg.check()
+    check_input_path(cfg.input)
+    check_outputs({"output log": cfg.output, "rerun recording": cfg.rerun_save}, [cfg.input], force=cfg.force)
     t_start = time.perf_counter()
     clock = cfg.clock if cfg.clock is not None else NoClock()
     say = _progress(cfg.progress)
