@@ -20,17 +20,7 @@ from mcap_ros1.decoder import DecoderFactory as Ros1DecoderFactory
 from mcap_ros2.decoder import DecoderFactory as Ros2DecoderFactory
 
 from pedlog.errors import DecodeError
-
-# MAX_PIXELS ... png_size moved to pedlog.io.pixels (issue 14). Re-exported here (`as` marks a re-export) only until
-# pipeline/runner.py, review/info.py, testing/fuzz.py and tests/test_fuzz.py import them from there; then drop them.
-from pedlog.io.pixels import MAX_PIXELS as MAX_PIXELS
-from pedlog.io.pixels import MAX_SIDE as MAX_SIDE
-from pedlog.io.pixels import RAW_ENCODINGS as RAW_ENCODINGS
-from pedlog.io.pixels import STDERR_LOCK as STDERR_LOCK
 from pedlog.io.pixels import check_size, decode_compressed, decode_raw
-from pedlog.io.pixels import compressed_kind as compressed_kind
-from pedlog.io.pixels import jpeg_size as jpeg_size
-from pedlog.io.pixels import png_size as png_size
 from pedlog.types import CameraModel, Frame, Transform
 
 
