@@ -18,7 +18,7 @@ from pedlog.errors import InputError, OutputError, UsageError
 from pedlog.io.source import LogSource
 from pedlog.paths import TempFile, check_outputs
 from pedlog.review.annotate import PEDESTRIAN_ARRAY
-from pedlog.review.reader import TABLE_COLUMNS, _decode, frame_rows
+from pedlog.review.reader import TABLE_COLUMNS, decode_message, frame_rows, json_topics, open_output
 from pedlog.review.terminal import printable
 
 FORMATS = ("csv", "parquet", "mot", "kitti")
@@ -134,24 +134,13 @@ def _write_lines(lines: list[str], out_path: Path) -> int:
 
 def _read_table(path: Path) -> _Table:
     """Read the detections of an annotated MCAP up to any damage; raise InputError for a log without pedlog output."""
-    if not path.is_file():
-        msg = f"{path}: no such file; give the annotated MCAP that pedlog wrote"
-        raise InputError(msg)
-    # LogSource, not mcap's reader: the same bounded decompression and damage handling as pedlog's input side.
-    try:
-        src = LogSource(path)
-    except InputError as err:
-        why = str(err).removeprefix(f"{path}: ")
-        msg = f"{path}: not a readable MCAP file ({why}); give the annotated MCAP that pedlog wrote"
-        raise InputError(msg) from err
     table = _Table()
-    with src:
-        # Only the channels that carry pedestrians: a drive log holds far more image bytes than JSON.
-        topics = sorted({c.topic for c in src.channels() if c.schema_name == PEDESTRIAN_ARRAY and c.message_encoding == "json"})
+    with open_output(path) as src:
+        topics = json_topics(src, PEDESTRIAN_ARRAY)
         if not topics:
             raise InputError(_no_pedlog_output(path, src))
         for _schema, channel, message in src.messages(topics):
-            obj = _decode(path, channel.topic, message.log_time, message.data)
+            obj = decode_message(path, channel.topic, message.log_time, message.data)
             try:
                 image_topic = obj["image_topic"]
                 # frame_rows numbers a message that lacks frame_index by the topic's frames so far

@@ -48,32 +48,41 @@ SERIES_FIELDS = ("range_m", "range_sigma_m", "track_range_m", "track_range_sigma
 _MAJOR = SCHEMA_VERSION.split(".")[0]
 
 
-def read_messages(path: str | Path, schema_name: str) -> Iterator[tuple[str, int, dict[str, Any]]]:
-    """Yield (topic, log_time_ns, message) for every JSON message of one pedlog schema, in log-time order."""
-    path = Path(path)
+def open_output(path: Path) -> LogSource:
+    """Open an annotated MCAP for reading; raise InputError naming the file when it is missing or not an MCAP."""
     if not path.is_file():
         msg = f"{path}: no such file; give the annotated MCAP that pedlog wrote"
         raise InputError(msg)
     # LogSource, not mcap's reader: the same bounded decompression and damage handling as pedlog's input side.
     try:
-        src = LogSource(path)
+        return LogSource(path)
     except InputError as err:
         reason = str(err).removeprefix(f"{path}: ")
         msg = f"{path}: not a readable MCAP file ({reason}); give the annotated MCAP that pedlog wrote"
         raise InputError(msg) from err
-    with src:
-        # Only read the channels that carry this schema; a drive log holds far more image bytes than JSON.
-        topics = sorted({c.topic for c in src.channels() if c.schema_name == schema_name and c.message_encoding == "json"})
+
+
+def json_topics(src: LogSource, schema_name: str) -> list[str]:
+    """Return the topics whose channels carry one of pedlog's JSON schemas (a drive log holds far more image bytes)."""
+    return sorted({c.topic for c in src.channels() if c.schema_name == schema_name and c.message_encoding == "json"})
+
+
+def read_messages(path: str | Path, schema_name: str) -> Iterator[tuple[str, int, dict[str, Any]]]:
+    """Yield (topic, log_time_ns, message) for every JSON message of one pedlog schema, in log-time order."""
+    path = Path(path)
+    with open_output(path) as src:
+        topics = json_topics(src, schema_name)
         if not topics:
             return
         for _schema, channel, message in src.messages(topics):
-            yield channel.topic, message.log_time, _decode(path, channel.topic, message.log_time, message.data)
+            yield channel.topic, message.log_time, decode_message(path, channel.topic, message.log_time, message.data)
         if src.damage:
-            msg = f"{path}: {src.damage}; the annotated MCAP is damaged, run pedlog again to rewrite it"
+            msg = f"{path}: {src.damage_note()}; the annotated MCAP is damaged, run pedlog again to rewrite it"
             raise InputError(msg)
 
 
-def _decode(path: Path, topic: str, log_time: int, data: bytes) -> dict[str, Any]:
+def decode_message(path: Path, topic: str, log_time: int, data: bytes) -> dict[str, Any]:
+    """Parse one of pedlog's JSON messages; raise InputError for invalid JSON or another major schema version."""
     try:
         obj = json.loads(data)
     except (UnicodeDecodeError, json.JSONDecodeError) as err:
