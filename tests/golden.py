@@ -84,12 +84,10 @@ def fingerprint(path: Path) -> dict[str, Any]:
                     values.pop(key, None)
                 values = {k: json.dumps(_round(json.loads(v))) if k in ("cameras", "events") else v for k, v in values.items()}
             metadata.append([m.name, values])
-    for entry in channels.values():
-        entry["times"] = entry["times"].hexdigest()
-        entry["data"] = entry["data"].hexdigest() if entry["data"] else None
     for topic, entry in channels.items():
-        if topic.endswith(PEDLOG_SUFFIXES) or topic == EVENTS_TOPIC:
-            entry["data"] = None
+        own = topic.endswith(PEDLOG_SUFFIXES) or topic == EVENTS_TOPIC  # held by count, times and pedestrians instead
+        entry["times"] = entry["times"].hexdigest()
+        entry["data"] = None if own else entry["data"].hexdigest()
     return {
         "channels": dict(sorted(channels.items())),
         "attachments": [list(a) for a in attachments],

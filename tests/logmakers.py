@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from collections.abc import Iterable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -198,3 +199,26 @@ def write_foxglove_sdk(
                 log_time=t_ns,
             )
     return Path(path)
+
+
+def rewrite_mcap(src: Path, dst: Path, *, profile: str = "", **writer_kw: Any) -> Path:
+    """Copy every message of an MCAP, in file order, into a new file written by mcap's own Writer(**writer_kw).
+
+    The tests use it to get the same log in another physical form (no chunks, or chunks without an index).
+    """
+    from mcap.reader import make_reader
+    from mcap.writer import Writer
+
+    with open(src, "rb") as f, open(dst, "wb") as g:
+        w = Writer(g, **writer_kw)
+        w.start(profile=profile)
+        sids: dict[int, int] = {}
+        cids: dict[int, int] = {}
+        for schema, ch, m in make_reader(f).iter_messages(log_time_order=False):
+            if schema.id not in sids:
+                sids[schema.id] = w.register_schema(schema.name, schema.encoding, schema.data)
+            if ch.id not in cids:
+                cids[ch.id] = w.register_channel(ch.topic, ch.message_encoding, sids[schema.id])
+            w.add_message(cids[ch.id], m.log_time, m.data, m.publish_time, m.sequence)
+        w.finish()
+    return dst

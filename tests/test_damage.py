@@ -18,9 +18,9 @@ import numpy as np
 import pytest
 import zstandard
 from mcap.reader import make_reader
-from mcap.writer import Writer as McapWriter
 from mcap_ros2.writer import Writer as Ros2Writer
 
+from logmakers import rewrite_mcap
 from pedlog import cli
 from pedlog.io.sink import temp_path_for
 from pedlog.perception.detector import default_model_path
@@ -211,18 +211,7 @@ def test_unindexed_log_is_read_by_linear_scan(tmp_path: Path, capsys: pytest.Cap
     """A log written without chunks or index (mcap Writer, use_chunking=False) is processed fully: exit 0."""
     src = good_log(tmp_path / "src.mcap", n=5)
     log = tmp_path / "plain.mcap"
-    with open(src, "rb") as f, open(log, "wb") as g:
-        reader = make_reader(f)
-        w = McapWriter(g, use_chunking=False, use_statistics=False, use_summary_offsets=False)
-        w.start()
-        sids, cids = {}, {}
-        for schema, ch, m in reader.iter_messages(log_time_order=False):
-            if schema.id not in sids:
-                sids[schema.id] = w.register_schema(schema.name, schema.encoding, schema.data)
-            if ch.id not in cids:
-                cids[ch.id] = w.register_channel(ch.topic, ch.message_encoding, sids[schema.id])
-            w.add_message(cids[ch.id], m.log_time, m.data, m.publish_time, m.sequence)
-        w.finish()
+    rewrite_mcap(src, log, use_chunking=False, use_statistics=False, use_summary_offsets=False)
     out = tmp_path / "out.mcap"
     rc, err, summary = run_log(log, out, capsys)
     assert rc == 0, err

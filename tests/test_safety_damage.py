@@ -28,6 +28,7 @@ from mcap.writer import CompressionType, IndexType
 from mcap.writer import Writer as McapWriter
 from mcap_ros2.writer import Writer as Ros2Writer
 
+from logmakers import rewrite_mcap
 from pedlog import cli
 from pedlog.errors import DecodeError
 from pedlog.io import mcap_records, pixels
@@ -104,20 +105,10 @@ def write_log(
 
 def unindexed_copy(src: Path, dst: Path, chunk_size: int = 3000) -> Path:
     """Copy a log message by message with mcap's Writer: chunked, but no index, no summary, no statistics."""
-    with open(src, "rb") as f, open(dst, "wb") as g:
-        w = McapWriter(g, chunk_size=chunk_size, compression=CompressionType.LZ4, index_types=IndexType.NONE,
-                       repeat_channels=False, repeat_schemas=False, use_statistics=False, use_summary_offsets=False)
-        w.start(profile="ros2")
-        sids: dict[int, int] = {}
-        cids: dict[int, int] = {}
-        for schema, ch, m in make_reader(f).iter_messages(log_time_order=False):
-            if schema.id not in sids:
-                sids[schema.id] = w.register_schema(schema.name, schema.encoding, schema.data)
-            if ch.id not in cids:
-                cids[ch.id] = w.register_channel(ch.topic, ch.message_encoding, sids[schema.id])
-            w.add_message(cids[ch.id], m.log_time, m.data, m.publish_time, m.sequence)
-        w.finish()
-    return dst
+    return rewrite_mcap(
+        src, dst, profile="ros2", chunk_size=chunk_size, compression=CompressionType.LZ4, index_types=IndexType.NONE,
+        repeat_channels=False, repeat_schemas=False, use_statistics=False, use_summary_offsets=False,
+    )
 
 
 # -- reading logs back with the test's own tools (mcap's reader, a record walker) ------------------------------------
