@@ -307,7 +307,9 @@ def test_usage_errors_exit_2(tmp_path: Path, capsys: pytest.CaptureFixture) -> N
 HEAVY = ("cv2", "numpy", "onnxruntime", "mcap", "rerun")
 
 
-@pytest.mark.parametrize("argv", [["--version"], ["--help"], ["run", "--help"], ["batch", "--help"], ["bench", "--help"]])
+@pytest.mark.parametrize(
+    "argv", [["--version"], ["--help"], *([c, "--help"] for c in ("info", "run", "events", "export", "batch", "bench"))]
+)
 def test_version_and_help_import_no_heavy_module(argv: list[str]) -> None:
     """The subcommands import their machinery when they run, so the parser alone loads none of it."""
     code = (

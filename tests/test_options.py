@@ -71,7 +71,7 @@ def batch_argv(option: str, value: str, tmp: Path) -> list[str]:
 def test_run_refuses_a_bad_number(option: str, value: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     assert main(run_argv(option, value, tmp_path)) == 2
     line = _one_usage_line(capsys, option, value)
-    assert line.startswith("pedlog: error: pedlog run: ") and line.endswith("(see pedlog run --help)")
+    assert line.startswith("pedlog: error: argument ") and line.endswith("(see pedlog run --help)")
     assert list(tmp_path.iterdir()) == []  # refused before anything is read or written
 
 

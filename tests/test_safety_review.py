@@ -26,6 +26,7 @@ from mcap.reader import make_reader
 from mcap.writer import CompressionType, Writer
 
 from pedlog import cli
+from pedlog.cli.export import left_out
 from pedlog.errors import InputError, UsageError
 from pedlog.paths import temp_path_for
 from pedlog.review import annotate
@@ -143,6 +144,15 @@ def expected_mot_rows(log: Path) -> int:
     return sum(1 for r in tracks_table(log) if r["track_id"] is not None and r["confirmed"])
 
 
+def expected_left_out(log: Path, fmt: str) -> str:
+    """Return the end of the rows line: what MOT leaves out, counted from the reader (tests/test_exports_cli.py words it)."""
+    if fmt != "mot":
+        return ""
+    rows = tracks_table(log)
+    tentative = sum(1 for r in rows if r["track_id"] is not None and not r["confirmed"])
+    return left_out(tentative, sum(1 for r in rows if r["track_id"] is None))
+
+
 # -- export: a log pedlog never processed ----------------------------------------------------------------------------
 
 
@@ -189,7 +199,7 @@ def test_export_of_an_output_says_how_many_rows_it_wrote(
     assert n > 1  # the sample's pedestrians are found: a count of 0 or 1 would not test the line
     out = tmp_path / f"tracks.{fmt}"
     rc, _, err = pedlog(["export", str(pedlog_output), "--format", fmt, "-o", str(out)], capsys)
-    assert rc == 0 and err == f"wrote {n} rows to {out}\n"
+    assert rc == 0 and err == f"wrote {n} rows to {out}{expected_left_out(pedlog_output, fmt)}\n"
     written = len(csv_rows(out)) if fmt == "csv" else len(out.read_text().splitlines())
     assert written == n and no_temp_left(out)
 
@@ -210,7 +220,7 @@ def test_export_of_an_output_cut_in_its_summary_exports_every_row_and_warns(
         r"before it were recovered; exported what was readable before it",
         warning,
     ), warning
-    assert rows_line == f"wrote {n} rows to {out}"
+    assert rows_line == f"wrote {n} rows to {out}{expected_left_out(pedlog_output, fmt)}"
     written = len(csv_rows(out)) if fmt == "csv" else len(out.read_text().splitlines())
     assert written == n
 
@@ -299,8 +309,8 @@ def test_a_mot_export_without_confirmed_tracks_says_why_it_is_empty(
     rc, _, err = pedlog(["export", str(log), "--format", "mot", "-o", str(out)], capsys)
     assert rc == 0
     assert err == (
-        f"pedlog: warning: wrote 0 rows to {out}: none of the 3 detections in 2 processed frames is on a confirmed track "
-        "(mot holds tracked ones only)\n"
+        f"pedlog: warning: wrote 0 rows to {out}: none of the 3 detections in 2 processed frames is on a confirmed track; "
+        "left out 2 detections on tentative tracks (--all-tracks keeps them) and 1 on no track\n"
     )
     assert out.read_text() == ""
 

@@ -27,17 +27,26 @@ if TYPE_CHECKING:
 
 def _commands() -> dict[str, ModuleType]:
     """Return the subcommands' modules, in the order `pedlog --help` lists them."""
-    from pedlog.cli import batch, bench, export, info, run
+    from pedlog.cli import batch, bench, events, export, info, run
 
-    return {"info": info, "run": run, "export": export, "batch": batch, "bench": bench}
+    return {"info": info, "run": run, "events": events, "export": export, "batch": batch, "bench": bench}
 
 
 def build_parser() -> argparse.ArgumentParser:
     """Return the command-line parser."""
-    from pedlog.cli.options import Parser
+    from pedlog.cli.options import Parser, examples
     from pedlog.version import __version__
 
-    p = Parser(prog="pedlog", description="Pedestrians, range and tracks in recorded drives (MCAP).")
+    epilog = examples(
+        "pedlog info drive.mcap",
+        "pedlog run drive.mcap -o drive.annotated.mcap --rerun-save drive.rrd",
+        "pedlog events drive.annotated.mcap",
+        "pedlog export drive.annotated.mcap --format csv -o tracks.csv",
+        "pedlog batch drives/ -o annotated/",
+    )
+    epilog += "\n\nexit status: 0 done; 1 error; 2 usage error; 3 done, but the input was damaged; 130 interrupted"
+    p = Parser(prog="pedlog", description="Pedestrians, range and tracks in recorded drives (MCAP). "
+               "`pedlog COMMAND --help` describes each command.", epilog=epilog)
     p.add_argument("--version", action="version", version=f"pedlog {__version__}")
     sub = p.add_subparsers(dest="command", parser_class=Parser)
     for module in _commands().values():

@@ -16,7 +16,7 @@ from dataclasses import asdict
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from pedlog.cli.options import add_run_options, per_log_config
+from pedlog.cli.options import add_run_options, examples, per_log_config, run_option_groups
 from pedlog.cmdline import positive_int
 from pedlog.errors import EXIT_INTERRUPTED, OutputError, UsageError
 from pedlog.paths import check_outputs, write_atomic
@@ -29,21 +29,39 @@ if TYPE_CHECKING:
 ENGINES = ("local", "ray")
 
 
+EXAMPLES = examples(
+    "pedlog batch drives/ -o annotated/",
+    "pedlog batch 'drives/2024-*.mcap' -o annotated/ --jobs 2 --rerun-save-dir rrd/",
+    "pedlog batch drives/ -o annotated/ --engine ray --ray-address auto --summary-json batch.json",
+)
+
+
 def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     """Add the `batch` subcommand (with every per-log option of `pedlog run`) to the command line's subparsers."""
-    p = sub.add_parser("batch", help="run over many logs in parallel (local processes or Ray)")
-    p.add_argument("inputs", nargs="+", metavar="INPUT", help=".mcap files, folders (searched recursively) or globs")
-    p.add_argument("-o", "--output-dir", type=Path, required=True, metavar="OUTDIR",
+    p = sub.add_parser(
+        "batch", help="run over many logs in parallel (local processes or Ray)",
+        description="Run `pedlog run` over many logs, several at once. A log that fails is reported and the others go "
+                    "on; a log whose output is already complete is skipped, so running the same command again "
+                    "finishes an interrupted batch. Each log's options are those of `pedlog run`.",
+        epilog=EXAMPLES,
+    )
+    groups = run_option_groups(p)
+    groups["input"].add_argument("inputs", nargs="+", metavar="INPUT",
+                                 help=".mcap files, folders (searched recursively) or globs")
+    o = groups["outputs"]
+    o.add_argument("-o", "--output-dir", type=Path, required=True, metavar="OUTDIR",
                    help="where OUTDIR/<stem>.annotated.mcap go (created if missing)")
-    p.add_argument("--engine", choices=ENGINES, default="local", help="local processes (default) or Ray tasks")
-    p.add_argument("--jobs", type=positive_int, metavar="N", help="logs at once (default: cores // --threads)")
-    p.add_argument("--threads", type=positive_int, metavar="N",
-                   help="detector threads per log (default: local cores // jobs; ray 1)")
-    p.add_argument("--ray-address", metavar="ADDR", help="join this Ray cluster (default: start a local one)")
-    p.add_argument("--rerun-save-dir", type=Path, metavar="DIR", help="also save OUTDIR-named .rrd recordings here")
-    p.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
-    p.add_argument("--summary-json", type=Path, metavar="PATH", help="also write every log's result as JSON")
-    add_run_options(p)
+    o.add_argument("--summary-json", type=Path, metavar="PATH", help="also write every log's result as JSON")
+    o.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
+    groups["rerun"].add_argument("--rerun-save-dir", type=Path, metavar="DIR",
+                                 help="save one .rrd recording per log here, named like its output")
+    perf = groups["performance"]
+    perf.add_argument("--engine", choices=ENGINES, default="local", help="local processes or Ray tasks")
+    perf.add_argument("--jobs", type=positive_int, metavar="N", help="logs at once (default: cores // --threads)")
+    perf.add_argument("--threads", type=positive_int, metavar="N",
+                      help="detector threads per log (default: local cores // jobs; ray 1)")
+    perf.add_argument("--ray-address", metavar="ADDR", help="join this Ray cluster (default: start a local one)")
+    add_run_options(groups, single_log=False)
     return p
 
 
@@ -55,7 +73,9 @@ def run_config_from_args(args: argparse.Namespace, command_line: str) -> RunConf
     # Absolute, so that every worker (on any Ray node) finds the same files.
     options["camera_file"] = args.camera_file.resolve() if args.camera_file else None
     options["model"] = args.model.resolve() if args.model else None
-    return RunConfig(input=Path(), output=Path(), **options, command_line=command_line)
+    return RunConfig(
+        input=Path(), output=Path(), **options, rerun_in_process=args.rerun_in_process, command_line=command_line
+    )
 
 
 def handle(args: argparse.Namespace) -> int:
@@ -70,7 +90,7 @@ def handle(args: argparse.Namespace) -> int:
     ):
         if value:
             hint = "; use --rerun-save-dir DIR for one .rrd per log" if flag == "--rerun-save" else ""
-            msg = f"pedlog batch: {flag} is for a single log (pedlog run){hint}"
+            msg = f"{flag} is for a single log (pedlog run){hint}"
             raise UsageError(msg)
     outdir: Path = args.output_dir
     if outdir.exists() and not outdir.is_dir():

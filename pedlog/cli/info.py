@@ -6,13 +6,19 @@ import argparse
 import json
 from pathlib import Path
 
+from pedlog.cli.options import examples
 from pedlog.errors import EXIT_DAMAGED, EXIT_OK
 
 
 def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     """Add the `info` subcommand to the command line's subparsers."""
-    p = sub.add_parser("info", help="list channels, cameras and calibration of a log")
-    p.add_argument("log", type=Path)
+    p = sub.add_parser(
+        "info", help="list channels, cameras and calibration of a log",
+        description="Summarise a log: its channels with message counts and rates, and the cameras pedlog can run on "
+                    "with their resolution, encoding and calibration.",
+        epilog=examples("pedlog info drive.mcap", "pedlog info drive.mcap --json"),
+    )
+    p.add_argument("log", type=Path, help="an MCAP log (an input, or an output of pedlog run)")
     p.add_argument("--json", action="store_true", help="print JSON instead of a table")
     return p
 

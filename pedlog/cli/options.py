@@ -29,59 +29,132 @@ chunk_bytes = number_type(
 )
 
 
+class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """argparse's help with each option's default shown; descriptions wrapped, the examples kept as written."""
+
+    def _get_help_string(self, action: argparse.Action) -> str | None:
+        """Return the option's help with "(default: X)" added, unless it has no default to show or says it itself."""
+        text = action.help or ""
+        # None and False are "not given" (store_true flags, options the run fills in from the log): nothing to show.
+        if action.default is None or action.default is False or "default" in text:
+            return text
+        return super()._get_help_string(action)
+
+    def _fill_text(self, text: str, width: int, indent: str) -> str:
+        """Wrap each paragraph of a description, but keep a paragraph of indented lines (examples) as it is."""
+        wrap = super()._fill_text
+        filled = []
+        for para in text.split("\n\n"):
+            lines = para.splitlines()
+            raw = any(line.startswith(" ") for line in lines)
+            filled.append("\n".join(indent + line for line in lines) if raw else wrap(para, width, indent))
+        return "\n\n".join(filled)
+
+
 class Parser(argparse.ArgumentParser):
     """argparse that raises UsageError instead of exiting, so every error takes the same one-line path."""
 
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        kwargs.setdefault("formatter_class", HelpFormatter)
+        super().__init__(*args, **kwargs)
+
     def error(self, message: str) -> None:  # type: ignore[override]
-        """Raise the usage error as a UsageError that names --help."""
-        msg = f"{self.prog}: {message} (see {self.prog} --help)"
+        """Raise the usage error as a UsageError that names --help (the CLI prints it after its own "pedlog:")."""
+        msg = f"{message} (see {self.prog} --help)"
         raise UsageError(msg)
 
 
-def add_run_options(p: argparse.ArgumentParser) -> None:
-    """Add the per-log options (camera, detector, events, output, rerun) that `run` and `batch` share."""
-    g = p.add_argument_group("camera")
+def examples(*lines: str) -> str:
+    """Return a help epilog listing example command lines."""
+    return "examples:\n" + "\n".join(f"  {line}" for line in lines)
+
+
+# The events' defaults, as RunConfig's (tests/test_cli_help.py holds them equal); --help says them.
+RANGE_EVENT_M = 10.0
+TTC_EVENT_S = 2.0
+
+# The option groups of `run` and `batch`, in the order --help shows them; each subcommand adds its own options to them.
+GROUPS = {
+    "input": "input",
+    "detection": "detection",
+    "mounting": "geometry and mounting",
+    "events": "tracking and events",
+    "outputs": "outputs",
+    "rerun": "rerun",
+    "performance": "performance",
+}
+GROUP_DESCRIPTIONS = {
+    "mounting": "Intrinsics come from the log's CameraInfo / CameraCalibration unless --fx/--fy/--cx/--cy or "
+                "--camera-file give them; the mounting from --camera-height/--camera-pitch/--camera-roll, a "
+                "--camera-file, or /tf_static from --ground-frame to the camera's frame.",
+    "events": "Tracks are kept per camera and their range smoothed with a Kalman filter. Events are on by default: "
+              f"a pedestrian closer than --range-event ({RANGE_EVENT_M:g} m) or with a time to collision under "
+              f"--ttc-event ({TTC_EVENT_S:g} s) is an event, written to /pedlog/events and listed in the run's "
+              "summary (list them later with `pedlog events OUT.mcap`).",
+}
+
+
+def run_option_groups(p: argparse.ArgumentParser) -> dict[str, argparse._ArgumentGroup]:
+    """Create the option groups of `run` / `batch` on p, in --help's order, and return them by key (GROUPS)."""
+    return {key: p.add_argument_group(title, GROUP_DESCRIPTIONS.get(key)) for key, title in GROUPS.items()}
+
+
+def add_run_options(groups: dict[str, argparse._ArgumentGroup], *, single_log: bool = True) -> None:
+    """Add the per-log options (input, detection, mounting, events, outputs, rerun) that `run` and `batch` share.
+
+    With single_log=False (batch) the rerun options that take one viewer or one .rrd are hidden from --help; they
+    still parse, so that batch can refuse them with a line that says what to use instead.
+    """
+    g = groups["input"]
     g.add_argument("--topics", nargs="+", metavar="T", help="camera topics to process (default: every camera channel)")
+    g.add_argument("--time-source", choices=("log", "publish", "header"), default="log",
+                   help="which timestamp orders the frames and drives the tracker's clock")
+    g.add_argument("--max-frames", type=positive_int, metavar="N",
+                   help="process at most N frames per camera (all messages are still copied)")
+    d = groups["detection"]
+    d.add_argument("--detector-threshold", type=probability, default=None, metavar="P",
+                   help="final pedestrian score a detection needs (default: the model's validated operating point, "
+                        "recorded in its metadata; see pedlog/models/MODEL_CARD.md)")
+    d.add_argument("--model", type=Path, metavar="ONNX",
+                   help="an ONNX model following pedlog's model contract (default: the shipped one)")
+    add_verifier_options(d)
+    d.add_argument("--min-height", type=min_height, default=50.0, metavar="PX",
+                   help=f"smallest pedestrian height searched for, in pixels (at least {MIN_HEIGHT_PX})")
+    g = groups["mounting"]
     g.add_argument("--camera-height", type=positive_number, metavar="M", help="camera height above the ground (m)")
     g.add_argument("--camera-pitch", type=mounting_angle, metavar="DEG", help="camera pitch, positive looking down (degrees)")
     g.add_argument("--camera-roll", type=mounting_angle, metavar="DEG", help="camera roll (degrees)")
     g.add_argument("--camera-file", type=Path, metavar="JSON", help="intrinsics and mounting (see README)")
-    for k in ("fx", "fy", "cx", "cy"):  # focal lengths > 0; the principal point may lie outside a cropped image
-        g.add_argument(f"--{k}", type=positive_number if k.startswith("f") else finite_number,
-                       help="intrinsics in pixels (all four together), overriding the log's")
-    g.add_argument("--ground-frame", default="base_footprint", help="tf frame of the ground under the vehicle")
-    g.add_argument("--time-source", choices=("log", "publish", "header"), default="log",
-                   help="which timestamp orders and labels the output (default: log)")
-    d = p.add_argument_group("detector")
-    d.add_argument("--detector-threshold", type=probability, default=None, metavar="P",
-                   help="final pedestrian score a detection needs (default: the model's validated operating point, "
-                        "recorded in its metadata; see pedlog/models/MODEL_CARD.md)")
-    d.add_argument("--model", type=Path, help="an ONNX model following pedlog's model contract (default: shipped)")
-    add_verifier_options(d)
-    d.add_argument("--min-height", type=min_height, default=50.0, metavar="PX",
-                   help=f"smallest pedestrian height searched for (px, at least {MIN_HEIGHT_PX})")
-    d.add_argument("--max-frames", type=positive_int, metavar="N",
-                   help="process at most N frames per camera (all messages are still copied)")
-    e = p.add_argument_group("events")
-    e.add_argument("--range-event", type=positive_number, default=10.0, metavar="M",
+    # Focal lengths > 0; the principal point may lie outside a cropped image.
+    for k, what in (("fx", "focal length along x"), ("fy", "focal length along y"), ("cx", "principal point x"),
+                    ("cy", "principal point y")):
+        g.add_argument(f"--{k}", type=positive_number if k.startswith("f") else finite_number, metavar="PX",
+                       help=f"{what} in pixels" + (" (--fx, --fy, --cx, --cy go together and override the log's "
+                                                   "intrinsics)" if k == "cy" else ""))
+    g.add_argument("--ground-frame", default="base_footprint", metavar="FRAME",
+                   help="tf frame of the ground under the vehicle")
+    e = groups["events"]
+    e.add_argument("--range-event", type=positive_number, default=RANGE_EVENT_M, metavar="M",
                    help="mark pedestrians closer than M metres")
-    e.add_argument("--ttc-event", type=positive_number, default=2.0, metavar="S",
-                   help="mark time to collision below S seconds")
-    o = p.add_argument_group("output")
+    e.add_argument("--ttc-event", type=positive_number, default=TTC_EVENT_S, metavar="S",
+                   help="mark a time to collision below S seconds")
+    o = groups["outputs"]
     o.add_argument("--force", action="store_true", help="overwrite an existing output")
     o.add_argument("--chunk-size", type=chunk_bytes, default=4 * 1024 * 1024, metavar="BYTES",
-                   help=f"size of the output's chunks (default 4 MiB; {CHUNK_BYTES[0]} to {CHUNK_BYTES[1]})")
+                   help=f"size of the output's chunks in bytes (default: 4 MiB; {CHUNK_BYTES[0]} to {CHUNK_BYTES[1]})")
     o.add_argument("--compression", choices=("auto", "none", "lz4", "zstd"), default="auto",
                    help="chunk compression (auto: an indexed input's chunks are copied as they are and pedlog's own "
                         "channels get lz4; an unindexed input is rewritten, none for JPEG/PNG logs and lz4 for raw "
                         "images; none/lz4/zstd rewrite every chunk)")
-    r = p.add_argument_group("rerun")
-    r.add_argument("--rerun-save", type=Path, metavar="PATH.rrd", help="save a rerun recording")
-    r.add_argument("--rerun-spawn", action="store_true", help="spawn a rerun viewer")
+    r = groups["rerun"]
+    one = (lambda text: text) if single_log else (lambda _text: argparse.SUPPRESS)
+    r.add_argument("--rerun-save", type=Path, metavar="PATH.rrd", help=one("save a rerun recording"))
+    r.add_argument("--rerun-spawn", action="store_true", help=one("spawn a rerun viewer"))
     r.add_argument("--rerun-connect", metavar="URL",
                    help="stream to a running viewer (e.g. rerun+http://127.0.0.1:9876/proxy)")
-    r.add_argument("--rerun-web", action="store_true", help="serve the web viewer")
-    r.add_argument("--rerun-web-host", default="127.0.0.1", help="address the web viewer binds to (default localhost)")
+    r.add_argument("--rerun-web", action="store_true", help=one("serve the web viewer"))
+    r.add_argument("--rerun-web-host", default="127.0.0.1", metavar="HOST",
+                   help=one("address the web viewer binds to"))
     r.add_argument("--rerun-thin", type=positive_int, default=1, metavar="N", help="send every Nth image to rerun (long logs)")
     r.add_argument("--rerun-in-process", action="store_true",
                    help="run rerun in pedlog's own process (default: a child process beside the pipeline)")

@@ -9,7 +9,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from pedlog import signals
-from pedlog.cli.options import add_run_options, per_log_config
+from pedlog.cli.options import add_run_options, examples, per_log_config, run_option_groups
 from pedlog.errors import EXIT_DAMAGED, EXIT_OK
 from pedlog.paths import check_input_path, check_outputs, write_atomic
 from pedlog.review.terminal import printable
@@ -18,14 +18,30 @@ if TYPE_CHECKING:
     from pedlog.pipeline import RunSummary
 
 
+EXAMPLES = examples(
+    "pedlog run drive.mcap -o drive.annotated.mcap",
+    "pedlog run drive.mcap -o out.mcap --rerun-save out.rrd --force",
+    "pedlog run drive.mcap -o out.mcap --topics /cam_front/image_raw --camera-height 1.65 --camera-pitch 2",
+    "pedlog run drive.mcap -o out.mcap --range-event 15 --ttc-event 3 --max-frames 500",
+)
+
+
 def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     """Add the `run` subcommand to the command line's subparsers."""
-    p = sub.add_parser("run", help="detect, range and track pedestrians; write an annotated MCAP")
-    p.add_argument("log", type=Path)
-    p.add_argument("-o", "--output", type=Path, required=True, metavar="OUT.mcap")
-    p.add_argument("--quiet", action="store_true", help="no progress or summary on stderr")
-    p.add_argument("--summary-json", type=Path, metavar="PATH", help="also write the run summary as JSON")
-    add_run_options(p)
+    p = sub.add_parser(
+        "run", help="detect, range and track pedestrians; write an annotated MCAP",
+        description="Detect pedestrians in every frame of a log's cameras, estimate their range, track them and write "
+                    "an annotated copy of the log (and optionally a rerun recording). Progress goes to stderr: a bar "
+                    "on a terminal, a line every few percent otherwise.",
+        epilog=EXAMPLES,
+    )
+    groups = run_option_groups(p)
+    groups["input"].add_argument("log", type=Path, help="the MCAP log to process")
+    o = groups["outputs"]
+    o.add_argument("-o", "--output", type=Path, required=True, metavar="OUT.mcap", help="the annotated copy to write")
+    o.add_argument("--summary-json", type=Path, metavar="PATH", help="also write the run summary as JSON")
+    o.add_argument("--quiet", action="store_true", help="no progress or summary on stderr")
+    add_run_options(groups)
     return p
 
 

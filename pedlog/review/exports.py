@@ -39,6 +39,8 @@ class ExportResult:
     detections: int  # detections in those frames; mot and kitti keep only the tracked (confirmed) ones as rows
     damage: str | None = None  # the input's damage (LogSource.damage): the rows before it were exported, the rest lost
     note: str | None = None  # why no row was written, when none was
+    tentative: int = 0  # mot and kitti: detections on tentative (unconfirmed) tracks left out (confirmed_only)
+    untracked: int = 0  # mot and kitti: detections on no track at all, left out (the formats need a track id)
 
 
 @dataclass
@@ -102,6 +104,7 @@ def write_parquet(rows: list[dict[str, Any]], out_path: Path) -> int:
 
 
 def _tracked(rows: list[dict[str, Any]], confirmed_only: bool) -> list[dict[str, Any]]:
+    """Return the rows that mot and kitti hold (tracked, and confirmed unless not confirmed_only), by frame and id."""
     keep = [r for r in rows if r["track_id"] is not None and (r["confirmed"] or not confirmed_only)]
     return sorted(keep, key=lambda r: (r["frame_index"], r["track_id"]))
 
@@ -177,7 +180,7 @@ def _select_topic(table: _Table, topic: str | None, path: Path) -> list[dict[str
     listed = ", ".join(printable(t) for t in topics)  # the log's topics, quoted in a message for the terminal
     if topic is None:
         if len(topics) > 1:
-            msg = f"{path} has detections from several cameras ({listed}); choose one image topic to export (--topic)"
+            msg = f"{path} has pedlog output from several cameras ({listed}); choose one with --topic TOPIC"
             raise UsageError(msg)
         return table.rows
     if topic not in topics:
@@ -208,7 +211,7 @@ def _empty_note(fmt: str, frames: int, detections: int, confirmed_only: bool) ->
     if detections == 0:
         return f"none of the {frames} processed frames has a detection"
     tracked = "on a confirmed track" if confirmed_only else "on a track"
-    return f"none of the {detections} detections in {frames} processed frames is {tracked} ({fmt} holds tracked ones only)"
+    return f"none of the {detections} detections in {frames} processed frames is {tracked}"
 
 
 def export_log(
@@ -255,7 +258,11 @@ def export_log(
         msg = f"{out_path}: cannot write ({err.strerror or err})"
         raise OutputError(msg) from err
     note = None if written else _empty_note(fmt, frames, len(rows), confirmed_only)
-    return ExportResult(out_path, written, frames, len(rows), table.damage, note)
+    tentative = untracked = 0
+    if fmt in ("mot", "kitti"):
+        untracked = sum(r["track_id"] is None for r in rows)
+        tentative = sum(r["track_id"] is not None and not r["confirmed"] for r in rows) if confirmed_only else 0
+    return ExportResult(out_path, written, frames, len(rows), table.damage, note, tentative, untracked)
 
 
 def export(
