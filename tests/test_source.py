@@ -203,7 +203,7 @@ def test_empty_file_and_directory(tmp_path: Path) -> None:
     (tmp_path / "empty.mcap").write_bytes(b"")
     with pytest.raises(InputError, match=r"empty\.mcap: file is empty"):
         LogSource(tmp_path / "empty.mcap")
-    with pytest.raises(InputError, match="is a directory"):
+    with pytest.raises(InputError, match=r"is a folder without a rosbag2 metadata\.yaml; give the \.mcap file itself"):
         LogSource(tmp_path)
 
 

@@ -23,7 +23,7 @@ _GLOB_CHARS = frozenset("*?[")
 
 
 def discover_logs(inputs: Iterable[str | os.PathLike[str]], exclude: Path | None = None) -> list[Path]:
-    """Expand files, folders (every *.mcap inside, recursively) and globs into absolute log paths, in a stable order.
+    """Expand files, folders (every *.mcap inside, recursively; a rosbag2 folder is one log) and globs into logs.
 
     Order: the inputs as given, each folder's or glob's files sorted; a log named twice is kept once. Files under
     `exclude` (the output folder) and hidden files (`.name`: temporary files, macOS `._name` forks) found inside
@@ -71,8 +71,17 @@ def discover_logs(inputs: Iterable[str | os.PathLike[str]], exclude: Path | None
 
 
 def _mcaps_in(folder: Path) -> list[Path]:
-    """Return every *.mcap file under `folder` (any case of the suffix, recursively), sorted."""
-    return sorted(q for q in folder.rglob("*") if q.suffix.lower() == ".mcap" and q.is_file())
+    """Return every log under `folder`, sorted: each rosbag2 folder as one log, every other *.mcap file (any case)."""
+    from pedlog.io.rosbag2 import is_bag_folder
+
+    if is_bag_folder(folder):
+        return [folder]
+    bags = sorted(q.parent for q in folder.rglob("metadata.yaml") if is_bag_folder(q.parent))
+    loose = [
+        q for q in folder.rglob("*")
+        if q.suffix.lower() == ".mcap" and q.is_file() and not any(_is_within(q, b) for b in bags)
+    ]
+    return sorted([*bags, *loose])
 
 
 def _is_within(p: Path, folder: Path | None) -> bool:
@@ -91,14 +100,15 @@ def output_names(logs: Sequence[Path]) -> dict[Path, str]:
     Collisions are found case-insensitively (macOS and Windows folders are) and every colliding log gets a hash, so a
     name depends only on the log's own path and on which other logs share its stem, never on the order given.
     """
-    stems = Counter(p.stem.casefold() for p in logs)
+    stem = {p: p.name if p.is_dir() else p.stem for p in logs}  # a rosbag2 folder is named for itself
+    stems = Counter(s.casefold() for s in stem.values())
     names: dict[Path, str] = {}
     for p in logs:
-        if stems[p.stem.casefold()] > 1:
+        if stems[stem[p].casefold()] > 1:
             digest = hashlib.sha1(os.fsencode(str(p.resolve()))).hexdigest()[:8]
-            names[p] = f"{p.stem}-{digest}"
+            names[p] = f"{stem[p]}-{digest}"
         else:
-            names[p] = p.stem
+            names[p] = stem[p]
     return names
 
 

@@ -16,6 +16,8 @@ from pedlog.errors import UsageError
 positive_number = number_type(float, lambda v: 0 < v < math.inf, "a positive number")
 finite_number = number_type(float, math.isfinite, "a finite number")
 # As pedlog.perception.mounting checks the flags (abs(angle) < 90), but as a usage error before anything is read.
+# --start / --end: seconds from the log's first message (RunConfig checks end > start).
+seconds = number_type(float, lambda v: 0 <= v < math.inf, "a number of seconds of at least 0")
 mounting_angle = number_type(float, lambda v: -90 < v < 90, "an angle in degrees between -90 and 90")
 # The network sees a person 52 px tall; searching for smaller ones upscales every frame by 52 / --min-height, so a
 # few pixels would ask for frames of hundreds of megapixels. 16 px (3.25x) is the smallest pedlog will try.
@@ -111,6 +113,12 @@ def add_run_options(groups: dict[str, argparse._ArgumentGroup], *, single_log: b
                    help="which timestamp orders the frames and drives the tracker's clock")
     g.add_argument("--max-frames", type=positive_int, metavar="N",
                    help="process at most N frames per camera (all messages are still copied)")
+    g.add_argument("--start", type=seconds, metavar="S",
+                   help="process frames from S seconds after the log's first message (earlier ones are copied only)")
+    g.add_argument("--end", type=seconds, metavar="S",
+                   help="process frames before S seconds after the log's first message (later ones are copied only)")
+    g.add_argument("--every", type=positive_int, default=1, metavar="N",
+                   help="process every Nth frame of each camera (the others are copied, not annotated)")
     d = groups["detection"]
     d.add_argument("--detector-threshold", type=probability, default=None, metavar="P",
                    help="final pedestrian score a detection needs (default: the model's validated operating point, "
@@ -179,6 +187,9 @@ def per_log_config(args: argparse.Namespace) -> dict[str, Any]:
         "verifier": verifier_choice(args),
         "min_height_px": args.min_height,
         "max_frames": args.max_frames,
+        "start_s": args.start,
+        "end_s": args.end,
+        "every": args.every,
         "time_source": args.time_source,
         "chunk_size": args.chunk_size,
         "compression": args.compression,

@@ -10,6 +10,7 @@ from typing import TYPE_CHECKING
 
 from pedlog import signals
 from pedlog.cli.options import add_run_options, examples, per_log_config, run_option_groups
+from pedlog.cmdline import positive_int
 from pedlog.errors import EXIT_DAMAGED, EXIT_OK
 from pedlog.paths import check_input_path, check_outputs, write_atomic
 from pedlog.review.terminal import printable
@@ -42,6 +43,8 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     o.add_argument("--summary-json", type=Path, metavar="PATH", help="also write the run summary as JSON")
     o.add_argument("--quiet", action="store_true", help="no progress or summary on stderr")
     add_run_options(groups)
+    groups["performance"].add_argument("--threads", type=positive_int, metavar="N",
+                                       help="onnxruntime threads for the detector (default: every core)")
     return p
 
 
@@ -61,14 +64,17 @@ def handle(args: argparse.Namespace) -> int:
         rerun_spawn=args.rerun_spawn,
         rerun_web=args.rerun_web,
         rerun_in_process=args.rerun_in_process,
+        threads=args.threads,
         command_line=shlex.join(["pedlog", *sys.argv[1:]]),
         progress=progress,
     )
     # Every file this run writes, checked together before any work (the pipeline checks its own two again).
+    from pedlog.io.rosbag2 import resolve_log
+
     check_input_path(args.log)
     check_outputs(
         {"output log": args.output, "rerun recording": args.rerun_save, "summary JSON": args.summary_json},
-        [args.log], force=args.force,
+        [resolve_log(args.log)], force=args.force,  # a rosbag2 folder: its .mcap is what must not be overwritten
     )
     summary = run(cfg)
     # The outputs are complete and in place: a stop signal now would only cut their report short (and could not

@@ -52,6 +52,7 @@ from pedlog.io.mcap_records import (
     summary_crc_ok,
     summary_records,
 )
+from pedlog.io.rosbag2 import bag_log
 from pedlog.paths import check_input_path
 
 _SIBLING_CALIBRATION = ("camera_info", "calibration")
@@ -143,9 +144,8 @@ class LogSource:
     def _open(self) -> None:
         """Open the file, check the magic and decide between indexed reading and a linear scan."""
         p = self.path
-        if p.is_dir():
-            msg = f"{p}: is a directory, not an MCAP file; give the .mcap file itself (a rosbag2 folder holds one)"
-            raise InputError(msg)
+        if p.is_dir():  # a rosbag2 folder: the one .mcap file its metadata.yaml lists (or a one-line refusal)
+            self.path = p = bag_log(p)
         check_input_path(p)  # a FIFO, socket or device would block or never end: refused before opening
         try:
             self._file = open(p, "rb")  # noqa: SIM115 - closed in close()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -36,6 +37,11 @@ class RunConfig:
     min_height_px: float = 50.0
     threads: int | None = None  # onnxruntime intra-op threads (None: all cores); batch sets it per worker
     max_frames: int | None = None
+    # The time range processed, in seconds from the log's first message (log time); frames outside it, and all but
+    # every `every`-th frame of each camera inside it, are copied but not annotated.
+    start_s: float | None = None
+    end_s: float | None = None
+    every: int = 1
     time_source: str = "log"
     chunk_size: int = 4 * 1024 * 1024
     compression: str = "auto"
@@ -58,6 +64,26 @@ class RunConfig:
         if self.time_source not in TIME_SOURCES:
             msg = f"--time-source must be one of {', '.join(TIME_SOURCES)}, not {self.time_source!r}"
             raise UsageError(msg)
+        self._check_frames()
+
+    def _check_frames(self) -> None:
+        """Raise UsageError for a time range, frame step or thread count no run can use (end > start >= 0, >= 1)."""
+        for name, value in (("--start", self.start_s), ("--end", self.end_s)):
+            # `not 0 <= v < inf` also refuses NaN, for which every comparison is false.
+            if value is not None and (not isinstance(value, int | float) or isinstance(value, bool)
+                                      or not 0 <= value < math.inf):
+                msg = f"{name} must be a number of seconds from the log's start, at least 0, not {value!r}"
+                raise UsageError(msg)
+        start = self.start_s or 0.0
+        if self.end_s is not None and not self.end_s > start:
+            msg = f"--end ({self.end_s:g} s) must be after --start ({start:g} s)"
+            raise UsageError(msg)
+        for name, count in (("--every", self.every), ("--threads", self.threads)):
+            if count is None and name == "--threads":
+                continue  # onnxruntime's default: every core
+            if not isinstance(count, int) or isinstance(count, bool) or count < 1:
+                msg = f"{name} must be a whole number of at least 1, not {count!r}"
+                raise UsageError(msg)
 
 
 @dataclass

@@ -11,7 +11,9 @@ import contextlib
 import time
 from collections.abc import Callable, Iterable
 
+from pedlog.errors import InputError
 from pedlog.io.pixels import STDERR_LOCK
+from pedlog.io.rosbag2 import resolve_log
 from pedlog.io.sink import OutputLog, chunk_copy_supported
 from pedlog.io.source import LogSource
 from pedlog.paths import check_input_path, check_outputs
@@ -21,18 +23,19 @@ from pedlog.pipeline.cameras import CameraRun, open_cameras
 from pedlog.pipeline.clock import Clock, NoClock
 from pedlog.pipeline.config import RunConfig, RunSummary
 from pedlog.pipeline.frames import FrameStages
-from pedlog.pipeline.stream import CameraFrame, CopyChunk, CopyMessage, SkippedFrame, StreamItem, stream
+from pedlog.pipeline.stream import CameraFrame, CopyChunk, CopyMessage, Selection, SkippedFrame, StreamItem, stream
 
 
 def run(cfg: RunConfig) -> RunSummary:
     """Process one log end to end and return what happened; raises PedlogError for a user's mistake."""
     cfg.check()
     check_input_path(cfg.input)
-    check_outputs({"output log": cfg.output, "rerun recording": cfg.rerun_save}, [cfg.input], force=cfg.force)
+    log = resolve_log(cfg.input)  # a rosbag2 folder's one .mcap: the file that no output may be
+    check_outputs({"output log": cfg.output, "rerun recording": cfg.rerun_save}, [log], force=cfg.force)
     t_start = time.perf_counter()
     clock = cfg.clock if cfg.clock is not None else NoClock()
     say = _progress(cfg.progress)
-    with LogSource(cfg.input) as src:
+    with LogSource(log) as src:
         runs = open_cameras(cfg, src)
         detector = Detector(
             cfg.model, threshold=cfg.detector_threshold, min_height_px=cfg.min_height_px, threads=cfg.threads,
@@ -49,8 +52,8 @@ def run(cfg: RunConfig) -> RunSummary:
                     out.declare_input(*src.declared_records())
                 stages = FrameStages(detector, out, outputs.add_channels(out, runs), viz, clock, say)
                 kinds = {cid: cr.channel.kind for cid, cr in runs.items()}
-                items = stream(src, kinds, chunks=verbatim, max_frames=cfg.max_frames, time_source=cfg.time_source,
-                               prefetch=cfg.prefetch, clock=clock)
+                items = stream(src, kinds, chunks=verbatim, selection=_selection(cfg, src, say),
+                               time_source=cfg.time_source, prefetch=cfg.prefetch, clock=clock)
                 # closing(): an error in the loop stops the read-ahead thread at once, not when garbage is collected.
                 with contextlib.closing(items), clock.loop():
                     copied = _dispatch(items, runs, stages, out, clock)
@@ -67,6 +70,28 @@ def run(cfg: RunConfig) -> RunSummary:
             if viz is not None:
                 viz.abort()  # after close(), nothing; otherwise the recording is discarded with the output log
     return summary
+
+
+def _selection(cfg: RunConfig, src: LogSource, say: Callable[[str], None]) -> Selection:
+    """Turn --start / --end (seconds from the log's first message) into log times; refuse a start past the log's end."""
+    if cfg.start_s is None and cfg.end_s is None:
+        return Selection(every=cfg.every, max_frames=cfg.max_frames)
+    used = [c for c in src.channels() if c.message_count]
+    first = min((c.first_log_time for c in used), default=0)
+    span_s = (max((c.last_log_time for c in used), default=0) - first) * 1e-9
+    if cfg.start_s is not None and cfg.start_s > span_s:
+        msg = (
+            f"{cfg.input}: --start {cfg.start_s:g} s is past the log's end (its messages span {span_s:.3f} s); "
+            "give a smaller --start"
+        )
+        raise InputError(msg)
+    if cfg.end_s is not None and cfg.end_s > span_s:
+        say(f"pedlog: warning: --end {cfg.end_s:g} s is past the log's end ({span_s:.3f} s); processing to the end")
+    return Selection(
+        start_ns=first + round(cfg.start_s * 1e9) if cfg.start_s is not None else None,
+        end_ns=first + round(cfg.end_s * 1e9) if cfg.end_s is not None else None,
+        every=cfg.every, max_frames=cfg.max_frames,
+    )
 
 
 def _dispatch(items: Iterable[StreamItem], runs: dict[int, CameraRun], stages: FrameStages, out: OutputLog, clock: Clock) -> int:

@@ -1,8 +1,9 @@
 """The log as a typed stream of items: what to copy to the output, and the camera frames to process (or why not).
 
-One generator owns the reading, the one image decoder, the read-ahead thread (pedlog.pipeline.prefetch), --max-frames
-and the time-order rule, so the run's loop only dispatches. A camera message becomes a CameraFrame or a SkippedFrame
-until its camera has had --max-frames frames; after that it is not decoded at all (it is still copied).
+One generator owns the reading, the one image decoder, the read-ahead thread (pedlog.pipeline.prefetch), the choice of
+frames (--start / --end, --every, --max-frames) and the time-order rule, so the run's loop only dispatches. A camera
+message becomes a CameraFrame or a SkippedFrame when it is chosen: inside the time range, the every-th of its camera's
+messages there, and before its camera has had --max-frames frames. Any other is not decoded at all (it is still copied).
 """
 
 from __future__ import annotations
@@ -60,13 +61,40 @@ class SkippedFrame:
 StreamItem = CopyChunk | CopyMessage | CameraFrame | SkippedFrame
 
 
+@dataclass(frozen=True)
+class Selection:
+    """Which camera messages are processed: log times in [start_ns, end_ns) (None: open), every `every`-th of each
+    camera's messages in that range (the first one included), at most `max_frames` frames per camera."""
+
+    start_ns: int | None = None
+    end_ns: int | None = None
+    every: int = 1
+    max_frames: int | None = None
+
+    def in_range(self, log_time: int) -> bool:
+        """Tell whether a message's log time lies in the time range."""
+        return (self.start_ns is None or log_time >= self.start_ns) and (self.end_ns is None or log_time < self.end_ns)
+
+
 @dataclass
 class _Camera:
-    """What the stream keeps per camera: its kind, the frames it handed out, and the time of the last one."""
+    """What the stream keeps per camera: its kind, its messages seen and chosen, the frames it handed out."""
 
     kind: str
+    position: int = 0  # messages of the camera so far: the frame's index, its position in the channel
+    in_range: int = 0  # messages of the camera inside the time range so far: what --every counts
     frames: int = 0  # what --max-frames counts: frames handed out for processing, not messages decoded
     last_time: int | None = None
+
+    def chosen(self, log_time: int, sel: Selection) -> bool:
+        """Count one message of this camera; tell whether it is to be decoded and processed."""
+        self.position += 1
+        if not sel.in_range(log_time):
+            return False
+        self.in_range += 1
+        if (self.in_range - 1) % sel.every:
+            return False
+        return sel.max_frames is None or self.frames < sel.max_frames
 
 
 def stream(
@@ -74,7 +102,7 @@ def stream(
     kinds: dict[int, str],
     *,
     chunks: bool,
-    max_frames: int | None,
+    selection: Selection,
     time_source: str,
     prefetch: int,
     clock: Clock,
@@ -84,6 +112,7 @@ def stream(
     `kinds` maps each camera's channel id to its kind ('image', 'compressed_image', ...). With `chunks`, each input
     chunk comes first as a CopyChunk and no message is copied on its own. With `prefetch`, reading and decoding run
     that many items ahead on a worker thread; close the generator (contextlib.closing) to stop it at once on an error.
+    `selection` says which camera messages are decoded and processed; the others are only copied.
     """
     cameras = {cid: _Camera(kind) for cid, kind in kinds.items()}
     decoder = decode.MessageDecoder()
@@ -94,12 +123,15 @@ def stream(
             return None
         schema, channel, message = record
         cam = cameras.get(channel.id)
-        if cam is None or (max_frames is not None and cam.frames >= max_frames):
+        if cam is None:
             return None
-        return _frame(decoder, cam, time_source, schema, channel, message)
+        index = cam.position
+        if not cam.chosen(message.log_time, selection):
+            return None
+        return _frame(decoder, cam, time_source, schema, channel, message, index)
 
     # Reading ahead pays only where there is decoding to overlap; otherwise the thread hand-off is pure overhead.
-    if prefetch <= 0 or not kinds or max_frames == 0:
+    if prefetch <= 0 or not kinds or selection.max_frames == 0:
         yield from _items(_inline(records, take, clock), chunks)
         return
     with Prefetcher(records, take, depth=prefetch) as pre:
@@ -112,12 +144,14 @@ def stream(
 
 
 def _frame(
-    decoder: decode.MessageDecoder, cam: _Camera, time_source: str, schema: Schema | None, channel: Channel, message: Message
+    decoder: decode.MessageDecoder, cam: _Camera, time_source: str, schema: Schema | None, channel: Channel,
+    message: Message, index: int,
 ) -> CameraFrame | SkippedFrame:
-    """Decode one camera message and hold it to the time-order rule: its time must advance on its camera."""
+    """Decode one camera message (the index-th of its channel) and hold it to the time-order rule: its time must
+    advance on its camera."""
     try:
         obj = decoder.decode(schema, channel, message.data)
-        frame = decode.frame_from(cam.kind, obj, channel.topic, message.log_time, message.publish_time, cam.frames)
+        frame = decode.frame_from(cam.kind, obj, channel.topic, message.log_time, message.publish_time, index)
     except DecodeError as err:
         return SkippedFrame(channel.id, str(err))
     t = frame.time(time_source)
