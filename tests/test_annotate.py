@@ -37,9 +37,9 @@ TOPIC = "/cam/front/image_raw"
 
 
 def make_frame(index: int = 0, topic: str = TOPIC) -> Frame:
-    """Return a tiny frame; the pixels are never looked at by annotate."""
+    """Return a small frame that holds make_dets' pedestrians; annotate looks only at its size (shapes are clipped)."""
     t = T0 + index * 50_000_000
-    return Frame(topic, np.zeros((8, 8, 3), np.uint8), t, t + 1, t - 5, frame_id="cam_front", index=index)
+    return Frame(topic, np.zeros((100, 160, 3), np.uint8), t, t + 1, t - 5, frame_id="cam_front", index=index)
 
 
 def make_dets(

@@ -36,13 +36,14 @@ class FrameStages:
         dets = self._perceive(frame, cr, t)
         cr.frames += 1
         cr.detections += len(dets)
-        # The outputs carry the image message's own log and publish times, whatever the time source.
-        lt, pt = frame.log_time, frame.publish_time
+        # The outputs carry the image message's own log and publish times, and its header stamp, whatever the time
+        # source (which is the tracker's clock): viewers pair annotations with their image by either.
+        lt, pt, stamp = frame.log_time, frame.publish_time, annotate.image_stamp(frame)
         out, clock = self.out, self.clock
         with clock("write"):
-            out.write(cr.out_ids["pedestrians"], lt, pt, annotate.encode_json(annotate.pedestrian_array(frame, dets, t)))
-            out.write(cr.out_ids["annotations"], lt, pt, annotate.image_annotations(frame, dets, t))
-            out.write(cr.out_ids["ranges"], lt, pt, annotate.range_series(frame, dets, t))
+            out.write(cr.out_ids["pedestrians"], lt, pt, annotate.encode_json(annotate.pedestrian_array(frame, dets, stamp)))
+            out.write(cr.out_ids["annotations"], lt, pt, annotate.image_annotations(frame, dets, stamp))
+            out.write(cr.out_ids["ranges"], lt, pt, annotate.range_series(frame, dets, stamp))
             for ev in cr.events.update(frame, dets, t):
                 out.write(self.events_id, lt, pt, annotate.encode_json(ev))
         if self.viz is not None:

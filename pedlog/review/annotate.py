@@ -73,6 +73,15 @@ def timestamp(time_ns: int) -> dict[str, int]:
     return {"sec": sec, "nsec": nsec}
 
 
+def image_stamp(frame: Frame) -> int:
+    """Return the time to stamp a frame's output messages with: its header stamp, or its log time when it has none.
+
+    Viewers pair annotations with their image by the image's header stamp (Lichtblick's "sync annotations"), whatever
+    clock the tracker ran on (--time-source).
+    """
+    return frame.header_stamp if frame.header_stamp is not None else frame.log_time
+
+
 def track_color(track_id: int | None, confirmed: bool = True) -> tuple[float, float, float]:
     """Return a stable RGB colour (0..1) for a track id; grey for untracked or unconfirmed detections."""
     if track_id is None or track_id < 0 or not confirmed:
@@ -216,12 +225,21 @@ def _color(rgb: tuple[float, float, float], alpha: float = 1.0) -> Color:
 
 
 def image_annotations(frame: Frame, dets: Detections, time_ns: int) -> bytes:
-    """Return a serialized foxglove.ImageAnnotations: box, part points, head-to-feet line and a label per pedestrian."""
+    """Return a serialized foxglove.ImageAnnotations: box, part points, head-to-feet line and a label per pedestrian.
+
+    Every shape is clipped to the image (a box or a foot past its edge is drawn on the edge): viewers draw past it
+    onto the panel otherwise. The PedestrianArray keeps the unclipped values.
+    """
     stamp = Timestamp(seconds=timestamp(time_ns)["sec"], nanos=timestamp(time_ns)["nsec"])
     msg = ImageAnnotations(timestamp=stamp)
+    height, width = frame.image.shape[:2]
+
+    def inside(x: float, y: float) -> tuple[float, float]:
+        return min(max(x, 0.0), float(width)), min(max(y, 0.0), float(height))
+
     for i, row in enumerate(_rows(dets)):
         rgb = track_color(row.track_id, row.confirmed)
-        x1, y1, x2, y2 = (float(v) for v in dets.xyxy[i])
+        (x1, y1), (x2, y2) = (inside(float(x), float(y)) for x, y in dets.xyxy[i].reshape(2, 2))
         msg.points.add(
             timestamp=stamp,
             type=PointsAnnotation.LINE_LOOP,
@@ -229,7 +247,7 @@ def image_annotations(frame: Frame, dets: Detections, time_ns: int) -> bytes:
             outline_color=_color(rgb),
             thickness=2.0,
         )
-        parts = [(float(x), float(y)) for x, y in dets.parts[i] if math.isfinite(x) and math.isfinite(y)]
+        parts = [inside(float(x), float(y)) for x, y in dets.parts[i] if math.isfinite(x) and math.isfinite(y)]
         if len(parts) == 3:
             head, left, right = (Point2(x=x, y=y) for x, y in parts)
             msg.points.add(
@@ -251,7 +269,7 @@ def image_annotations(frame: Frame, dets: Detections, time_ns: int) -> bytes:
             )
         msg.texts.add(
             timestamp=stamp,
-            position=Point2(x=x1, y=max(y1 - 4.0, 12.0)),  # bottom-left of the text, just above the box
+            position=Point2(x=x1, y=min(max(y1 - 4.0, 12.0), float(height))),  # bottom-left of the text, above the box
             text=label(row.track_id, row.shown_range),
             font_size=14.0,
             text_color=_color((1.0, 1.0, 1.0)),

@@ -37,6 +37,14 @@ from pedlog.types import Detections
 PRIOR_SPAN_M = PERSON_HEIGHT_M - HEAD_POINT_BELOW_TOP_M - ANKLE_HEIGHT_M
 PRIOR_LOG_SIGMA = PERSON_HEIGHT_SIGMA_M / PRIOR_SPAN_M
 
+# Measurements a filter must have taken in (since it started or restarted) before its track reports a range rate and
+# a time to collision. A filter starts with its velocity unknown (init_velocity_sigma_mps, 3 m/s); at 10 frames/s and
+# 5% range noise at 10 m its velocity sigma is still 2.8 m/s after 2 measurements (the start-up prior speaking: what
+# tentative tracks of two detections reported) and has halved, to 1.4 m/s, after 5, falling below 1 m/s after 7. Five
+# is where the rate starts to be the pedestrian's; the time to collision also needs the closing to stand out of that
+# uncertainty (see update()).
+MIN_RATE_UPDATES = 5
+
 # Measurement function H (2, 4): the detection measures position only, z = H x = [x, z].
 _H = np.array([[1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0]])
 
@@ -47,6 +55,7 @@ class _TrackFilter:
     t_ns: int  # time the filter state refers to
     last_seen_ns: int  # time of its last accepted or rejected measurement
     rejected: int = 0  # measurements rejected in a row by the innovation gate
+    updates: int = 1  # measurements taken in since the filter started (the first one included)
 
 
 @dataclass
@@ -105,12 +114,13 @@ class RangeSmoother:
         gate_nis: float = 25.0,
         max_rejected: int = 3,
         min_closing_speed_mps: float = 0.1,
+        min_rate_updates: int = MIN_RATE_UPDATES,
         learn_stature: bool = True,
     ) -> None:
         """Set the process noise, the start-up velocity sigma, the lateral error used when dets carry none, the
         innovation gate (NIS above gate_nis is skipped, max_rejected in a row restarts the filter), how long a
-        filter outlives its last measurement, the closing speed below which ttc_s is NaN, and whether each track
-        learns its person's height (see the module docstring)."""
+        filter outlives its last measurement, the closing speed below which ttc_s is NaN, the measurements a filter
+        needs before its rate is reported, and whether each track learns its person's height (module docstring)."""
         self.accel_sigma_mps2 = float(accel_sigma_mps2)
         self.init_velocity_sigma_mps = float(init_velocity_sigma_mps)
         self.bearing_sigma_rad = float(bearing_sigma_rad)
@@ -119,6 +129,7 @@ class RangeSmoother:
         self.gate_nis = float(gate_nis)
         self.max_rejected = int(max_rejected)
         self.min_closing_speed_mps = float(min_closing_speed_mps)
+        self.min_rate_updates = int(min_rate_updates)
         self.learn_stature = bool(learn_stature)
         self._filters: dict[int, _TrackFilter] = {}
         self._stature: dict[int, _Stature] = {}
@@ -188,11 +199,16 @@ class RangeSmoother:
     def update(self, dets: Detections, t_ns: int) -> Detections:
         """Return dets with track_range_m, track_range_sigma_m, range_rate_mps (negative = closing), ttc_s (n,).
 
-        Needs track_id, position_m and range_sigma_m; NaN for detections without a track id or a filter.
+        Needs track_id, position_m and range_sigma_m; NaN for detections without a track id or a filter. The range
+        rate is reported only for confirmed tracks (dets.confirmed; all tracks when dets carry none) whose filter has
+        taken in min_rate_updates measurements; the time to collision only while such a track closes faster than
+        min_closing_speed_mps and than its rate's own one-sigma uncertainty, so a track that barely closes (its
+        rate's sign still noise) gets none rather than one flickering between none and minutes.
         """
         n = len(dets)
         out = {k: np.full(n, np.nan) for k in ("track_range_m", "track_range_sigma_m", "range_rate_mps", "ttc_s")}
         ids = dets.track_id if dets.track_id is not None else np.full(n, -1, np.int64)
+        confirmed = dets.confirmed if dets.confirmed is not None else np.ones(n, bool)
         pos = dets.position_m if dets.position_m is not None else np.full((n, 2), np.nan)
         sig = dets.range_sigma_m if dets.range_sigma_m is not None else np.full(n, np.nan)
         lat = dets.extra.get("lateral_sigma_m")
@@ -245,6 +261,7 @@ class RangeSmoother:
                 self._filters[tid] = self._new_filter(z, r, t_ns)
                 continue
             tf.rejected = 0
+            tf.updates += 1
             tf.kf.update(z, R=r)
 
         # 3. New tracks start a filter at their first usable measurement.
@@ -259,7 +276,8 @@ class RangeSmoother:
         for tid in [k for k in self._stature if k not in self._filters and k not in measured]:
             del self._stature[tid]  # never got a filter (no usable position): nothing to keep
 
-        # 5. Report range r = |(x, z)|, its sigma sqrt(J P J^T) with J = (x/r, z/r, 0, 0), rate dr/dt = (x vx + z vz)/r.
+        # 5. Report range r = |(x, z)|, its sigma sqrt(J P J^T) with J = (x/r, z/r, 0, 0), rate dr/dt = (x vx + z vz)/r
+        #    with its sigma from the rate's Jacobian (d/dx = (vx - x rate / r) / r, likewise z; d/dvx = x / r, ...).
         for tid, idx in rows.items():
             tf = self._filters.get(tid)
             if tf is None:
@@ -270,10 +288,13 @@ class RangeSmoother:
                 continue
             jac = np.array([x / rng, zf / rng, 0.0, 0.0])
             rate = (x * vx + zf * vz) / rng
-            ttc = rng / -rate if -rate >= self.min_closing_speed_mps else np.nan
+            j_rate = np.array([(vx - x * rate / rng) / rng, (vz - zf * rate / rng) / rng, x / rng, zf / rng])
+            rate_sigma = float(np.sqrt(max(j_rate @ tf.kf.P @ j_rate, 0.0)))
+            closing = -rate >= max(self.min_closing_speed_mps, rate_sigma)
             for i in idx:
                 out["track_range_m"][i] = rng
                 out["track_range_sigma_m"][i] = float(np.sqrt(max(jac @ tf.kf.P @ jac, 0.0)))
-                out["range_rate_mps"][i] = rate
-                out["ttc_s"][i] = ttc
+                if bool(confirmed[i]) and tf.updates >= self.min_rate_updates:
+                    out["range_rate_mps"][i] = rate
+                    out["ttc_s"][i] = rng / -rate if closing else np.nan
         return dets.with_fields(**out)
