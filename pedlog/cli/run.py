@@ -37,7 +37,7 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
         epilog=EXAMPLES,
     )
     groups = run_option_groups(p)
-    groups["input"].add_argument("log", type=Path, help="the MCAP log to process")
+    groups["input"].add_argument("log", type=Path, help="the MCAP log to process (or a rosbag2 folder holding one)")
     o = groups["outputs"]
     o.add_argument("-o", "--output", type=Path, required=True, metavar="OUT.mcap", help="the annotated copy to write")
     o.add_argument("--summary-json", type=Path, metavar="PATH", help="also write the run summary as JSON")
