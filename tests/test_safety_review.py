@@ -256,7 +256,9 @@ def test_export_of_a_corrupt_pedlog_chunk_writes_the_empty_table_and_warns_twice
     rc, _, err = pedlog(["export", str(bad), "--format", "csv", "-o", str(out)], capsys)
     assert rc == 3
     damage, empty = err.splitlines()
-    assert damage.startswith(f"pedlog: warning: {bad}: damaged chunk at byte {offset} (a lz4 chunk does not decompress")
+    # Whether the flipped byte breaks the lz4 stream or only its CRC depends on the bytes pedlog wrote there: either.
+    head = f"pedlog: warning: {bad}: damaged chunk at byte {offset} ("
+    assert damage.startswith((f"{head}a lz4 chunk does not decompress", f"{head}a chunk fails its CRC check"))
     assert damage.endswith("; exported what was readable before it")
     assert empty == f"pedlog: warning: wrote 0 rows to {out}: no processed frame was read (no pedlog.PedestrianArray message)"
     assert out.read_text().splitlines() == [",".join(TABLE_COLUMNS)]
