@@ -44,11 +44,12 @@ class FrameStages:
             out.write(cr.out_ids["pedestrians"], lt, pt, annotate.encode_json(annotate.pedestrian_array(frame, dets, stamp)))
             out.write(cr.out_ids["annotations"], lt, pt, annotate.image_annotations(frame, dets, stamp))
             out.write(cr.out_ids["ranges"], lt, pt, annotate.range_series(frame, dets, stamp))
-            for ev in cr.events.update(frame, dets, t):
+            events = cr.events.update(frame, dets, t)
+            for ev in events:
                 out.write(self.events_id, lt, pt, annotate.encode_json(ev))
         if self.viz is not None:
             with clock("rerun"):
-                self.viz.log_frame(frame, dets, t)
+                self.viz.log_frame(frame, dets, t, events)
         if cr.frames % PROGRESS_EVERY == 0:
             self.say(f"{cr.channel.topic}: {cr.frames} frames")
 

@@ -6,7 +6,7 @@ import json
 import shlex
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import asdict
 from typing import Protocol
 
@@ -25,8 +25,8 @@ class Viz(Protocol):
 
     web_url: str | None
 
-    def log_frame(self, frame: Frame, dets: Detections, time_ns: int) -> None:
-        """Log one processed frame."""
+    def log_frame(self, frame: Frame, dets: Detections, time_ns: int, events: Sequence[dict] = ()) -> None:
+        """Log one processed frame and the events that fired on it."""
         ...
 
     def close(self) -> None:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import colorsys
 import math
 import os
 import shutil
@@ -13,6 +14,7 @@ import tempfile
 import time
 import urllib.parse
 import uuid
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO
@@ -21,7 +23,7 @@ import numpy as np
 
 from pedlog.errors import OutputError, UsageError
 from pedlog.paths import KeptOnCleanExit, TempFile, check_output_path
-from pedlog.review.annotate import label, track_color
+from pedlog.review.annotate import GREY, track_color
 from pedlog.types import Detections, Frame
 
 try:
@@ -33,10 +35,15 @@ except ImportError:  # rerun-sdk is a core dependency; a broken or stripped inst
     rr = None
     rrb = None
 
-KEYPOINTS = ("head", "left_foot", "right_foot")
+# The keypoints' names, as the viewer shows them when one is hovered (they are never drawn as text on the image).
+KEYPOINTS = ("head", "left foot", "right foot")
 # Head to each foot: the two lines rerun draws between a pedestrian's keypoints.
 KEYPOINT_CONNECTIONS = ((0, 1), (0, 2))
 DEFAULT_GRPC_PORT = 9876  # rerun's own default, where a spawned viewer listens
+TTC_HORIZON_S = 10.0  # time to collision is plotted only below this; longer ones say nothing a reviewer acts on
+EVENT_COLOR = (230, 40, 40)
+# Box outlines in UI points (negative radii in rerun): tentative tracks thinner than confirmed ones.
+BOX_RADIUS = {True: -1.5, False: -0.75}
 
 
 def _entity(topic: str) -> str:
@@ -63,8 +70,44 @@ def blob_column(blobs: list[bytes]) -> object:
 
 
 def _rgb8(track_id: int | None, confirmed: bool) -> tuple[int, int, int]:
-    r, g, b = track_color(track_id, confirmed)
+    """Return a track's colour in the viewer: its own hue whether confirmed or not, darker while tentative.
+
+    The viewer writes a label in its box's colour on a pale (or, in its dark theme, dark) plate: the grey that the
+    output log's annotations give tentative tracks was grey on grey there. A tentative track keeps the hue it will
+    have once confirmed, with the saturation up and the value down so that its label reads on either plate; its
+    outline is thinner and its label says "?".
+    """
+    if track_id is None or track_id < 0:
+        r, g, b = GREY
+    elif confirmed:
+        r, g, b = track_color(track_id, True)
+    else:
+        h, _, _ = colorsys.rgb_to_hsv(*track_color(track_id, True))
+        r, g, b = colorsys.hsv_to_rgb(h, 0.9, 0.7)
     return round(r * 255), round(g * 255), round(b * 255)
+
+
+def box_label(track_id: int | None, confirmed: bool, range_m: float | None) -> str:
+    """Return the short text drawn at a box, e.g. '#7 12.3m' ('#7?' while tentative); short, so it does not wrap."""
+    ident = "" if track_id is None else f"#{track_id}" + ("" if confirmed else "?")
+    dist = "" if range_m is None else f"{range_m:.1f}m"  # no space before the unit: it never wraps onto a line alone
+    return " ".join(p for p in (ident, dist) if p) or "?"
+
+
+def _class_label(track_id: int | None, confirmed: bool) -> str:
+    """Return what the viewer shows for a hovered pedestrian: 'track 7', 'track 7 (tentative)' or 'untracked'."""
+    if track_id is None:
+        return "untracked"
+    return f"track {track_id}" if confirmed else f"track {track_id} (tentative)"
+
+
+def event_text(event: dict) -> str:
+    """Return one line for an event in the viewer's event log, e.g. 'track 7: range 9.8 m, under 10 m'."""
+    if event.get("kind") == "ttc_below":
+        what, unit = "time to collision", "s"
+    else:
+        what, unit = "range", "m"
+    return f"track {event.get('track_id')}: {what} {float(event['value']):.1f} {unit}, under {float(event['threshold']):g} {unit}"
 
 
 @dataclass
@@ -114,6 +157,7 @@ class _FrameRows:
     colors: list[np.ndarray] = field(default_factory=list)
     labels: list[str] = field(default_factory=list)
     parts: list[np.ndarray] = field(default_factory=list)
+    radii: list[np.ndarray] = field(default_factory=list)
 
 
 class RerunSink(KeptOnCleanExit):
@@ -122,7 +166,9 @@ class RerunSink(KeptOnCleanExit):
     Sinks (any combination, at least one): `save` an .rrd file, `spawn` a native viewer, `connect` to a viewer's gRPC
     URL, `serve_web` a gRPC server plus web viewer (both bound to `web_host`, localhost unless told otherwise; it
     stops at close(), so a caller that wants people to keep watching waits before closing; `web_url` says where).
-    `thin` logs only every Nth frame's image per camera; detections and ranges are logged for every frame.
+    `thin` logs only every Nth frame's image per camera; detections and ranges are logged for every frame. Time to
+    collision is plotted only below `ttc_horizon_s`. Events passed to log_frame go to an event log per camera
+    ('events/CAMERA', a row in the time panel to jump from) and as markers on its range or TTC plot.
     Timelines: 'log_time' (the image message's MCAP log time), 'frame' (its index in the channel) and 'time' (the time
     pedlog's output messages carry, `time_ns`). The .rrd appears under its name only at close(); abort() (or leaving
     a `with` block by an exception) discards it. pedlog.review.viz_process runs this sink in a child process.
@@ -141,6 +187,7 @@ class RerunSink(KeptOnCleanExit):
         grpc_port: int = DEFAULT_GRPC_PORT,
         web_port: int = 9090,
         flush_every: int = 30,
+        ttc_horizon_s: float = TTC_HORIZON_S,
     ) -> None:
         if rr is None:
             msg = "the rerun viewer output needs rerun-sdk: pip install 'pedlog[rerun]'"
@@ -151,7 +198,11 @@ class RerunSink(KeptOnCleanExit):
         if not (save or spawn or connect or serve_web):
             msg = "the rerun output needs a destination: save to an .rrd file, spawn a viewer, connect or serve_web"
             raise UsageError(msg)
+        if not (isinstance(ttc_horizon_s, int | float) and 0 < ttc_horizon_s < math.inf):
+            msg = f"ttc_horizon_s must be a positive number of seconds, got {ttc_horizon_s!r}"
+            raise UsageError(msg)
         self.thin = int(thin)
+        self.ttc_horizon_s = float(ttc_horizon_s)
         self.flush_every = max(1, int(flush_every))
         self.web_url: str | None = None  # where the web viewer can be opened, when serve_web
         self._server: subprocess.Popen[bytes] | None = None  # the `rerun --serve-web` process, when serve_web
@@ -169,7 +220,7 @@ class RerunSink(KeptOnCleanExit):
             self._stop_server()  # never leave a server of ours running behind a failed start
             self._discard()
             raise
-        self._cameras: list[str] = []  # entity roots in the order first seen, for the blueprint
+        self._cameras: dict[str, tuple[str, float]] = {}  # entity root -> (topic, aspect), in the order first seen
         self._images_seen: dict[str, int] = {}
         self._context_key: dict[str, tuple] = {}  # per camera: the (track, colour) slots of the last context logged
         self._series: dict[str, _Series] = {}
@@ -299,34 +350,70 @@ class RerunSink(KeptOnCleanExit):
                 time.sleep(0.05)
 
     def _camera(self, frame: Frame) -> str:
-        """Return the camera's entity root, announcing it (keypoint skeleton, blueprint) on first sight."""
+        """Return the camera's entity root, announcing it (blueprint) on first sight."""
         cam = _entity(frame.topic)
         if cam not in self._cameras:
-            self._cameras.append(cam)
+            h, w = frame.image.shape[:2]
+            self._cameras[cam] = (frame.topic, w / h if h and w else 4 / 3)
+            # The keypoints' names come from the annotation context and show on hover; drawn as text on every
+            # pedestrian they covered each other and the box's label. Static: it holds at every time.
+            self._rec.log(f"{cam}/pedestrians", rr.Points2D.from_fields(show_labels=False), static=True)
             self._send_blueprint()
         return cam
 
     def _send_blueprint(self) -> None:
-        rows = [
-            rrb.Horizontal(
-                rrb.Spatial2DView(origin=cam, contents=["$origin/image/**", "$origin/pedestrians/**"], name=cam),
-                rrb.Vertical(
-                    rrb.TimeSeriesView(origin=f"{cam}/range", name=f"{cam} range (m)"),
-                    rrb.TimeSeriesView(origin=f"{cam}/ttc", name=f"{cam} TTC (s)"),
-                    row_shares=[2, 1],
-                ),
-                column_shares=[3, 2],
+        tabs = [self._camera_layout(cam, topic, aspect) for cam, (topic, aspect) in self._cameras.items()]
+        layout = tabs[0] if len(tabs) == 1 else rrb.Tabs(*tabs, name="cameras")
+        # The blueprint and selection panels start collapsed (a click opens them): the image gets the width. The time
+        # panel stays open: its rows show where the events are, and a click there jumps to one.
+        self._rec.send_blueprint(
+            rrb.Blueprint(
+                layout,
+                rrb.BlueprintPanel(state="collapsed"),
+                rrb.SelectionPanel(state="collapsed"),
+                rrb.TimePanel(state="expanded"),
+                collapse_panels=False,
             )
-            for cam in self._cameras
-        ]
-        layout = rows[0] if len(rows) == 1 else rrb.Tabs(*rows)
-        self._rec.send_blueprint(rrb.Blueprint(layout, collapse_panels=False))
+        )
 
-    def log_frame(self, frame: Frame, dets: Detections, time_ns: int) -> None:
-        """Log one processed frame: its image (every `thin`th), boxes, keypoints and range samples per track.
+    def _camera_layout(self, cam: str, topic: str, aspect: float) -> object:
+        """Return one camera's views: the image large, range and TTC plots and the event log beside or below it."""
+        image = rrb.Spatial2DView(origin=cam, contents=["$origin/image/**", "$origin/pedestrians/**"], name=topic)
+        horizon = self.ttc_horizon_s
+        plots = [
+            # No legend: one entry per series of every track covered the plot. Each line has its track's colour (the
+            # box's), and hovering one names it.
+            rrb.TimeSeriesView(origin=f"{cam}/range", name="range (m)", plot_legend=rrb.PlotLegend(visible=False)),
+            rrb.TimeSeriesView(
+                origin=f"{cam}/ttc",
+                name=f"time to collision (s), under {horizon:g} s",
+                axis_y=rrb.ScalarAxis(range=(0.0, horizon), zoom_lock=True),
+                plot_legend=rrb.PlotLegend(visible=False),
+            ),
+            # Time and text only: the entity path (the camera's) and the level (always WARN) took the row's width.
+            rrb.TextLogView(
+                origin=f"events/{cam}",
+                name="events",
+                columns=rrb.archetypes.TextLogColumns(
+                    text_log_columns=[
+                        rrb.encodings.TextLogColumn("EntityPath", visible=False),
+                        rrb.encodings.TextLogColumn("LogLevel", visible=False),
+                        rrb.encodings.TextLogColumn("Body"),
+                    ]
+                ),
+            ),
+        ]
+        if aspect >= 2.0:
+            # A wide image (1242x375 and the like) fills the width; the plots go in a row under it.
+            return rrb.Vertical(image, rrb.Horizontal(*plots, column_shares=[2, 2, 1]), row_shares=[3, 2], name=topic)
+        return rrb.Horizontal(image, rrb.Vertical(*plots, row_shares=[3, 2, 2]), column_shares=[5, 2], name=topic)
+
+    def log_frame(self, frame: Frame, dets: Detections, time_ns: int, events: Sequence[dict] = ()) -> None:
+        """Log one processed frame: its image (every `thin`th), boxes, keypoints, range samples per track, and the
+        pedlog.Event messages that fired on it.
 
         Encoded images, boxes and keypoints are buffered and sent in columns every `flush_every` frames (and at
-        close); raw images and annotation contexts are logged at once.
+        close); raw images, annotation contexts and events are logged at once.
         """
         cam = self._camera(frame)
         rows = self._rows.setdefault(cam, _FrameRows())
@@ -344,9 +431,24 @@ class RerunSink(KeptOnCleanExit):
 
         self._buffer_pedestrians(cam, rows, frame, dets, time_ns)
         self._buffer_series(cam, frame, dets, time_ns)
+        if events:
+            self._log_events(cam, frame, time_ns, events)
         self._frames_since_flush += 1
         if self._frames_since_flush >= self.flush_every:
             self.flush()
+
+    def _log_events(self, cam: str, frame: Frame, time_ns: int, events: Sequence[dict]) -> None:
+        """Log events as lines of the camera's event log and as markers on its range or TTC plot, at the frame's time."""
+        self._set_time(frame, time_ns)
+        for ev in events:
+            self._rec.log(f"events/{cam}", rr.TextLog(event_text(ev), level=rr.TextLogLevel.WARN))
+            plot = "ttc" if ev.get("kind") == "ttc_below" else "range"
+            path = f"{cam}/{plot}/events"
+            if path not in self._styled:
+                self._styled.add(path)
+                style = rr.SeriesPoints(colors=[EVENT_COLOR], names=["event"], markers=["cross"], marker_sizes=[6.0])
+                self._rec.log(path, style, static=True)
+            self._rec.log(path, rr.Scalars(float(ev["value"])))
 
     def _set_time(self, frame: Frame, time_ns: int) -> None:
         rec = self._rec
@@ -382,7 +484,7 @@ class RerunSink(KeptOnCleanExit):
             context = rr.AnnotationContext(
                 [
                     rr.ClassDescription(
-                        info=rr.AnnotationInfo(id=i, label=label(tids[i], None), color=tuple(colors[i])),
+                        info=rr.AnnotationInfo(id=i, label=_class_label(tids[i], conf[i]), color=tuple(colors[i])),
                         keypoint_annotations=[rr.AnnotationInfo(id=k, label=name) for k, name in enumerate(KEYPOINTS)],
                         keypoint_connections=KEYPOINT_CONNECTIONS,
                     )
@@ -394,8 +496,9 @@ class RerunSink(KeptOnCleanExit):
         rows.counts.append(n)
         rows.xyxy.append(np.asarray(dets.xyxy, np.float32).reshape(n, 4))
         rows.colors.append(colors)
-        rows.labels.extend(label(tids[i], ranges[i]) for i in range(n))
+        rows.labels.extend(box_label(tids[i], conf[i], ranges[i]) for i in range(n))
         rows.parts.append(np.asarray(dets.parts, np.float32).reshape(n * 3, 2))
+        rows.radii.append(np.array([BOX_RADIUS[c] for c in conf], np.float32))
 
     def _send_rows(self, cam: str, rows: _FrameRows) -> None:
         """Send a camera's buffered images and pedestrians in columns (one call per entity)."""
@@ -414,6 +517,7 @@ class RerunSink(KeptOnCleanExit):
                 centers=(xyxy[:, :2] + xyxy[:, 2:]) / 2,
                 half_sizes=(xyxy[:, 2:] - xyxy[:, :2]) / 2,
                 colors=colors,
+                radii=np.concatenate(rows.radii),
                 labels=rows.labels,
                 class_ids=slots,
             ).partition(counts)
@@ -439,12 +543,15 @@ class RerunSink(KeptOnCleanExit):
             confirmed = bool(dets.confirmed[i]) if dets.confirmed is not None else True
             smoothed = _at(dets.track_range_m, i)
             sigma = _at(dets.track_range_sigma_m, i)
+            ttc = _at(dets.ttc_s, i)
             samples = {
                 f"{cam}/range/track_{tid}/measured": _at(dets.range_m, i),
                 f"{cam}/range/track_{tid}/smoothed": smoothed,
                 f"{cam}/range/track_{tid}/upper": smoothed + sigma,
                 f"{cam}/range/track_{tid}/lower": smoothed - sigma,
-                f"{cam}/ttc/track_{tid}": _at(dets.ttc_s, i),
+                # Only below the horizon (a gap above it): one long TTC of a track that barely closes would otherwise
+                # set the plot's scale, and the seconds that matter would be squashed at its bottom.
+                f"{cam}/ttc/track_{tid}": ttc if 0.0 <= ttc <= self.ttc_horizon_s else math.nan,
             }
             for path, value in samples.items():
                 if not math.isfinite(value):
@@ -456,13 +563,18 @@ class RerunSink(KeptOnCleanExit):
                 s.values.append(value)
 
     def _style(self, path: str, tid: int, confirmed: bool) -> None:
-        """Log the static look of one series: the track's colour; points for measurements, lines for the filter."""
+        """Log the static look of one series: the track's colour; points for measurements, lines for the filter.
+
+        The names are what hovering a series shows ('track 7 smoothed', 'track 7 +1 sigma'); the plots draw no
+        legend, which with four series per track covered them.
+        """
         self._styled.add(path)
         color = _rgb8(tid, True)  # series keep the track's colour even while it is still unconfirmed
-        name = f"track {tid} " + path.rsplit("/", 1)[-1]
-        if path.endswith("/measured"):
+        kind = path.rsplit("/", 1)[-1]
+        name = {"upper": f"track {tid} +1 sigma", "lower": f"track {tid} -1 sigma"}.get(kind, f"track {tid} {kind}")
+        if kind == "measured":
             style = rr.SeriesPoints(colors=[color], names=[name], marker_sizes=[2.0])
-        elif path.endswith(("/upper", "/lower")):
+        elif kind in ("upper", "lower"):
             style = rr.SeriesLines(colors=[(*color, 110)], names=[name], widths=[0.5])
         else:
             style = rr.SeriesLines(colors=[color], names=[f"track {tid}" if "/ttc/" in path else name], widths=[1.5])

@@ -24,6 +24,7 @@ import struct
 import subprocess
 import sys
 import threading
+from collections.abc import Sequence
 from pathlib import Path
 from typing import IO
 
@@ -118,6 +119,10 @@ def check_options(options: dict[str, object]) -> None:
         raise UsageError(msg)
     if not any(options.get(k) for k in ("save", "spawn", "connect", "serve_web")):
         msg = "the rerun output needs a destination: save to an .rrd file, spawn a viewer, connect or serve_web"
+        raise UsageError(msg)
+    horizon = options.get("ttc_horizon_s", 10.0)
+    if not (isinstance(horizon, int | float) and not isinstance(horizon, bool) and 0 < horizon < float("inf")):
+        msg = f"ttc_horizon_s must be a positive number of seconds, got {horizon!r}"
         raise UsageError(msg)
     if options.get("save") is not None:
         check_output_path(Path(options["save"]), force=True, what="rerun recording")  # type: ignore[arg-type]
@@ -228,13 +233,13 @@ class RerunProcess(KeptOnCleanExit):
         self._check()
         return self._web_url
 
-    def log_frame(self, frame: Frame, dets: Detections, time_ns: int) -> None:
-        """Queue one processed frame for the child (see RerunSink.log_frame)."""
+    def log_frame(self, frame: Frame, dets: Detections, time_ns: int, events: Sequence[dict] = ()) -> None:
+        """Queue one processed frame and its events (pedlog.Event dicts) for the child (see RerunSink.log_frame)."""
         if self._finished:
             msg = "the rerun output is closed"
             raise OutputError(msg)
         self._check()
-        self._queue.put(("frame", {"time_ns": int(time_ns)}, frame, dets))
+        self._queue.put(("frame", {"time_ns": int(time_ns), "events": list(events)}, frame, dets))
 
     def close(self) -> None:
         """Send what is queued, wait until the child has written the recording, and raise what went wrong in it."""
@@ -310,7 +315,7 @@ def _serve(inp: IO[bytes], replies: IO[bytes]) -> int:
         while True:
             kind, body, frame, dets = receive()
             if kind == "frame" and frame is not None and dets is not None:
-                sink.log_frame(frame, dets, int(body["time_ns"]))  # type: ignore[arg-type]
+                sink.log_frame(frame, dets, int(body["time_ns"]), body.get("events") or ())  # type: ignore[arg-type]
             elif kind == "close":
                 sink.close()
                 reply("closed")
