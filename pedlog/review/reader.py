@@ -193,3 +193,13 @@ def track_series(rows: list[dict[str, Any]]) -> dict[tuple[str, int], dict[str, 
             series[name] = np.array([math.nan if r[name] is None else r[name] for r in track_rows], dtype=float)
         out[key] = series
     return out
+
+
+def confirmed_tracks(
+    series: dict[tuple[str, int], dict[str, np.ndarray]], limit: int | None = None
+) -> list[tuple[str, int]]:
+    """Return the keys of track_series' tracks that were confirmed at some frame, longest first (at most `limit`)."""
+    keys = [key for key, s in series.items() if bool(s["confirmed"].any())]
+    # Most detections first; ties by topic and id, so that the order is the same on every run.
+    keys.sort(key=lambda key: (-len(series[key]["time_s"]), key))
+    return keys if limit is None else keys[:limit]
