@@ -101,7 +101,7 @@ def test_channel_kinds_are_strings_that_read_as_their_values() -> None:
     kind = classify("sensor_msgs/msg/Image", "cdr")
     assert kind is ChannelKind.IMAGE
     assert kind == "image" and f"{kind}" == "image" and json.dumps({"kind": kind}) == '{"kind": "image"}'
-    assert KINDS == ("image", "compressed_image", "camera_info", "tf") == tuple(ChannelKind)
+    assert KINDS == ("image", "compressed_image", "compressed_video", "camera_info", "tf") == tuple(ChannelKind)
 
 
 # ---------------------------------------------------------------------------------------------------------------------

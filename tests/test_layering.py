@@ -55,6 +55,8 @@ OWNED_LIBRARIES: dict[str, tuple[str, ...]] = {
     "filterpy": ("pedlog.tracking.smoothing",),
     "torch": ("pedlog.training.",),
     "ray": ("pedlog.batch.engines",),
+    # PyAV: decoding in pedlog.io.video, encoding in the test logs' writer.
+    "av": ("pedlog.io.video", "pedlog.testing.videologs"),
 }
 
 

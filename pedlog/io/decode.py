@@ -21,6 +21,7 @@ from mcap_ros2.decoder import DecoderFactory as Ros2DecoderFactory
 
 from pedlog.errors import DecodeError
 from pedlog.io.pixels import check_size, decode_compressed, decode_raw
+from pedlog.io.video import VideoPacket
 from pedlog.types import CameraModel, Frame, Transform
 
 
@@ -29,12 +30,13 @@ class ChannelKind(enum.StrEnum):
 
     IMAGE = "image"
     COMPRESSED_IMAGE = "compressed_image"
+    COMPRESSED_VIDEO = "compressed_video"  # foxglove.CompressedVideo: decoded by pedlog.io.video
     CAMERA_INFO = "camera_info"
     TF = "tf"
 
 
 KINDS = tuple(k.value for k in ChannelKind)
-CAMERA_KINDS = (ChannelKind.IMAGE, ChannelKind.COMPRESSED_IMAGE)
+CAMERA_KINDS = (ChannelKind.IMAGE, ChannelKind.COMPRESSED_IMAGE, ChannelKind.COMPRESSED_VIDEO)
 
 # genpy (mcap_ros1's vendored ROS 1 decoder) logs an error on logger "rosout" when a string field is not UTF-8; with
 # no handler configured anywhere, logging's last-resort handler prints it on stderr, an extra line beside pedlog's
@@ -47,10 +49,12 @@ _ROS_KINDS = {
     "sensor_msgs/CameraInfo": ChannelKind.CAMERA_INFO,
     "tf2_msgs/TFMessage": ChannelKind.TF,
     "tf/tfMessage": ChannelKind.TF,
+    "foxglove_msgs/CompressedVideo": ChannelKind.COMPRESSED_VIDEO,  # ROS 2 foxglove_msgs/msg/CompressedVideo
 }
 _FOXGLOVE_KINDS = {
     "foxglove.RawImage": ChannelKind.IMAGE,
     "foxglove.CompressedImage": ChannelKind.COMPRESSED_IMAGE,
+    "foxglove.CompressedVideo": ChannelKind.COMPRESSED_VIDEO,
     "foxglove.CameraCalibration": ChannelKind.CAMERA_INFO,
     "foxglove.FrameTransform": ChannelKind.TF,
     "foxglove.FrameTransforms": ChannelKind.TF,
@@ -252,6 +256,19 @@ def frame_from(kind: str, obj: Any, topic: str, log_time: int, publish_time: int
         return Frame(topic, image, log_time, publish_time, stamp, frame_id, enc, compressed=bytes(data), index=index)
     msg = f"{topic}: frame_from got kind {str(kind)!r}; expected 'image' or 'compressed_image'"
     raise DecodeError(msg)
+
+
+def video_packet_from(
+    obj: Any, topic: str, log_time: int, publish_time: int, index: int = 0, *, show: bool = True
+) -> VideoPacket:
+    """Turn a decoded CompressedVideo message (foxglove protobuf / JSON, ROS 2 foxglove_msgs) into a VideoPacket.
+
+    `index` is its position in the channel; `show` False decodes it only for the pictures after it (pedlog.io.video).
+    """
+    stamp, frame_id = _header(obj)
+    fmt = str(_get(obj, "format", default="") or "")
+    data = bytes(_bytes_field(obj, topic))
+    return VideoPacket(topic, fmt, data, log_time, publish_time, stamp, frame_id, index=index, show=show)
 
 
 def _floats(obj: Any, topic: str, names: tuple[str, ...], n: int | None) -> tuple[float, ...]:

@@ -858,7 +858,7 @@ def sibling_calibration_topics(topic: str) -> list[str]:
         t = t[: -len("/compressed")]
     parent, _, last = t.rpartition("/")
     out = []
-    if last.startswith("image"):  # image_raw, image_rect, image_rect_color, image (foxglove), ...
+    if last.startswith(("image", "video")):  # image_raw, image_rect, image_rect_color, image (foxglove), video, ...
         out += [f"{parent}/{name}" for name in _SIBLING_CALIBRATION]
     out += [f"{t}/{name}" for name in _SIBLING_CALIBRATION]
     return out

@@ -23,7 +23,7 @@ from pedlog.pipeline.cameras import CameraRun, open_cameras
 from pedlog.pipeline.clock import Clock, NoClock
 from pedlog.pipeline.config import RunConfig, RunSummary
 from pedlog.pipeline.frames import FrameStages
-from pedlog.pipeline.stream import CameraFrame, CopyChunk, CopyMessage, Selection, SkippedFrame, StreamItem, stream
+from pedlog.pipeline.stream import CameraFrame, CopyChunk, CopyMessage, Notice, Selection, SkippedFrame, StreamItem, stream
 
 
 def run(cfg: RunConfig) -> RunSummary:
@@ -56,7 +56,7 @@ def run(cfg: RunConfig) -> RunSummary:
                                time_source=cfg.time_source, prefetch=cfg.prefetch, clock=clock)
                 # closing(): an error in the loop stops the read-ahead thread at once, not when garbage is collected.
                 with contextlib.closing(items), clock.loop():
-                    copied = _dispatch(items, runs, stages, out, clock)
+                    copied = _dispatch(items, runs, stages, out, clock, say)
                     if viz is not None and not cfg.rerun_web:
                         # Before the output log is renamed into place: a recording that fails fails the run.
                         with clock("rerun_close"):  # waiting for the rerun process to finish the recording
@@ -94,7 +94,10 @@ def _selection(cfg: RunConfig, src: LogSource, say: Callable[[str], None]) -> Se
     )
 
 
-def _dispatch(items: Iterable[StreamItem], runs: dict[int, CameraRun], stages: FrameStages, out: OutputLog, clock: Clock) -> int:
+def _dispatch(
+    items: Iterable[StreamItem], runs: dict[int, CameraRun], stages: FrameStages, out: OutputLog, clock: Clock,
+    say: Callable[[str], None],
+) -> int:
     """Send each item where it goes; return the number of input messages copied."""
     copied = 0
     for item in items:
@@ -111,6 +114,8 @@ def _dispatch(items: Iterable[StreamItem], runs: dict[int, CameraRun], stages: F
                 copied += item.chunk.message_count
             case SkippedFrame():
                 runs[item.channel_id].skipped[item.reason] += 1
+            case Notice():
+                say(item.line)
     return copied
 
 

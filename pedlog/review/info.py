@@ -6,7 +6,7 @@ from collections.abc import Set
 from typing import Any
 
 from pedlog.errors import DecodeError
-from pedlog.io import decode, pixels
+from pedlog.io import decode, pixels, video
 from pedlog.io.source import CameraChannel, LogSource
 from pedlog.review.terminal import printable
 
@@ -52,6 +52,8 @@ def _camera(source: LogSource, cam: CameraChannel) -> dict[str, Any]:
         "calibration_topic": cam.calibration_topic,
         "problem": None,
     }
+    if cam.kind == decode.ChannelKind.COMPRESSED_VIDEO:
+        return {**out, **_video(source, cam)}
     first = source.first_message(cam.topic)
     if first is None:
         out["problem"] = "no messages"
@@ -81,6 +83,27 @@ def _camera(source: LogSource, cam: CameraChannel) -> dict[str, Any]:
     return out
 
 
+def _video(source: LogSource, cam: CameraChannel) -> dict[str, Any]:
+    """Describe a video channel: its codec, and its size from its first keyframe (decoded alone)."""
+    problems: list[str] = []
+
+    def packets() -> Any:
+        dec = decode.MessageDecoder()
+        for schema, channel, message in source.topic_messages(cam.topic):
+            try:
+                yield decode.video_packet_from(dec.decode(schema, channel, message.data), cam.topic, message.log_time,
+                                               message.publish_time)
+            except DecodeError as err:
+                problems.append(str(err))
+                return
+
+    fmt, size, problem = video.describe(packets())
+    return {
+        "encoding": fmt, "width": size[0] if size else None, "height": size[1] if size else None,
+        "problem": problems[0] if problems else (f"{cam.topic}: {problem}" if problem else None),
+    }
+
+
 def _field(obj: Any, name: str) -> Any:
     """Return a field of a decoded message (object attribute or JSON key), None when absent."""
     if isinstance(obj, dict):
@@ -106,7 +129,8 @@ def format_table(summary: dict[str, Any]) -> str:
     lines += _table(["topic", "schema", "encoding", "messages", "rate_hz", "kind"], rows, right={3, 4})
     lines.append("")
     if not summary["cameras"]:
-        lines.append("cameras: none (no sensor_msgs Image/CompressedImage or foxglove RawImage/CompressedImage channel)")
+        lines.append("cameras: none (no sensor_msgs Image/CompressedImage or foxglove RawImage/CompressedImage/"
+                     "CompressedVideo channel)")
         return "\n".join(lines)
     cam_rows = []
     for c in summary["cameras"]:

@@ -44,6 +44,8 @@ TTC_HORIZON_S = 10.0  # time to collision is plotted only below this; longer one
 EVENT_COLOR = (230, 40, 40)
 # Box outlines in UI points (negative radii in rerun): tentative tracks thinner than confirmed ones.
 BOX_RADIUS = {True: -1.5, False: -0.75}
+# A Frame whose `encoding` is one of these carries its video packet in `compressed`: logged as a VideoStream sample.
+VIDEO_CODECS = {"h264": "H264", "h265": "H265", "vp9": "VP9", "av1": "AV1"}
 
 
 def _entity(topic: str) -> str:
@@ -158,6 +160,9 @@ class _FrameRows:
     labels: list[str] = field(default_factory=list)
     parts: list[np.ndarray] = field(default_factory=list)
     radii: list[np.ndarray] = field(default_factory=list)
+    samples: list[bytes] = field(default_factory=list)  # video packets, as recorded, for `video_entity`
+    sample_times: _Times = field(default_factory=_Times)
+    video_entity: str = ""
 
 
 class RerunSink(KeptOnCleanExit):
@@ -166,7 +171,9 @@ class RerunSink(KeptOnCleanExit):
     Sinks (any combination, at least one): `save` an .rrd file, `spawn` a native viewer, `connect` to a viewer's gRPC
     URL, `serve_web` a gRPC server plus web viewer (both bound to `web_host`, localhost unless told otherwise; it
     stops at close(), so a caller that wants people to keep watching waits before closing; `web_url` says where).
-    `thin` logs only every Nth frame's image per camera; detections and ranges are logged for every frame. Time to
+    `thin` logs only every Nth frame's image per camera; detections and ranges are logged for every frame. A video
+    channel's packets are logged as VideoStream samples, every one of them (a decoder needs them all): there `thin`
+    thins the boxes and keypoints instead. Time to
     collision is plotted only below `ttc_horizon_s`. Events passed to log_frame go to an event log per camera
     ('events/CAMERA', a row in the time panel to jump from) and as markers on its range or TTC plot.
     Timelines: 'log_time' (the image message's MCAP log time), 'frame' (its index in the channel) and 'time' (the time
@@ -226,6 +233,9 @@ class RerunSink(KeptOnCleanExit):
         self._series: dict[str, _Series] = {}
         self._rows: dict[str, _FrameRows] = {}  # per camera: frames buffered until the next flush
         self._styled: set[str] = set()
+        self._video: dict[str, tuple[str, tuple[int, int]]] = {}  # per camera: the video entity in use and its size
+        self._video_codecs: set[str] = set()  # video entities whose codec was logged
+        self._video_first: dict[str, tuple[int, int]] = {}  # per camera: the size of its first picture
         self._frames_since_flush = 0
         self._closed = False
 
@@ -419,7 +429,11 @@ class RerunSink(KeptOnCleanExit):
         rows = self._rows.setdefault(cam, _FrameRows())
         seen = self._images_seen.get(cam, 0)
         self._images_seen[cam] = seen + 1
-        if seen % self.thin == 0:
+        video = frame.compressed is not None and frame.encoding in VIDEO_CODECS
+        if video:
+            self._buffer_sample(cam, rows, frame, time_ns)
+            rows = self._rows[cam]  # a new picture size sent what was buffered: new rows
+        elif seen % self.thin == 0:
             if frame.compressed is not None:
                 # Passed through undecoded: the viewer decodes JPEG / PNG itself, and the .rrd stays small.
                 rows.blobs.append(frame.compressed)
@@ -429,7 +443,8 @@ class RerunSink(KeptOnCleanExit):
                 self._set_time(frame, time_ns)
                 self._rec.log(f"{cam}/image", rr.Image(frame.image, color_model="RGB"))
 
-        self._buffer_pedestrians(cam, rows, frame, dets, time_ns)
+        if not video or seen % self.thin == 0:
+            self._buffer_pedestrians(cam, rows, frame, dets, time_ns)
         self._buffer_series(cam, frame, dets, time_ns)
         if events:
             self._log_events(cam, frame, time_ns, events)
@@ -449,6 +464,34 @@ class RerunSink(KeptOnCleanExit):
                 style = rr.SeriesPoints(colors=[EVENT_COLOR], names=["event"], markers=["cross"], marker_sizes=[6.0])
                 self._rec.log(path, style, static=True)
             self._rec.log(path, rr.Scalars(float(ev["value"])))
+
+    def _buffer_sample(self, cam: str, rows: _FrameRows, frame: Frame, time_ns: int) -> None:
+        """Buffer one video packet, passed through as recorded; a new picture size goes to an entity of its own.
+
+        rerun decodes one entity's samples as one stream, which must keep its resolution: the first size plays at
+        CAM/image, another at CAM/image/WxH, and the entity left is cleared there, so one picture shows at a time.
+        """
+        size = (int(frame.image.shape[1]), int(frame.image.shape[0]))
+        entity, old = self._video.get(cam, (f"{cam}/image", size))
+        if size != old:
+            first = self._video_first.setdefault(cam, old)
+            new = f"{cam}/image" if size == first else f"{cam}/image/{size[0]}x{size[1]}"
+            self._send_rows(cam, rows)  # the samples so far go to the entity they belong to
+            rows = self._rows[cam]
+            self._set_time(frame, time_ns)
+            self._rec.log(entity, rr.Clear(recursive=False))
+            entity = new
+        self._video_first.setdefault(cam, size)
+        self._video[cam] = (entity, size)
+        if entity not in self._video_codecs:
+            self._video_codecs.add(entity)
+            self._rec.log(entity, rr.VideoStream(codec=VIDEO_CODECS[frame.encoding]), static=True)
+        if rows.video_entity not in ("", entity):
+            self._send_rows(cam, rows)
+            rows = self._rows[cam]
+        rows.video_entity = entity
+        rows.samples.append(bytes(frame.compressed or b""))
+        rows.sample_times.add_time(frame, time_ns)
 
     def _set_time(self, frame: Frame, time_ns: int) -> None:
         rec = self._rec
@@ -501,7 +544,13 @@ class RerunSink(KeptOnCleanExit):
         rows.radii.append(np.array([BOX_RADIUS[c] for c in conf], np.float32))
 
     def _send_rows(self, cam: str, rows: _FrameRows) -> None:
-        """Send a camera's buffered images and pedestrians in columns (one call per entity)."""
+        """Send a camera's buffered images, video samples and pedestrians in columns (one call per entity)."""
+        if rows.samples:
+            self._rec.send_columns(
+                rows.video_entity,
+                indexes=rows.sample_times.indexes(),
+                columns=rr.VideoStream.columns(sample=blob_column(rows.samples)),
+            )
         if rows.blobs:
             self._rec.send_columns(
                 f"{cam}/image",

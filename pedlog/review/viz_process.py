@@ -43,7 +43,6 @@ from pedlog.types import Detections, Frame
 PIPE_BYTES = 1 << 20
 QUEUE_FRAMES = 32  # frames in flight to the child before log_frame waits (bounds the parent's memory)
 START_TIMEOUT_S = 60.0  # waiting for the child's sinks (a spawned viewer, a web server) to be up
-_NO_PIXELS = np.zeros((0, 0, 3), np.uint8)  # what replaces a decoded image the child will not look at
 _STOP = object()  # tells the writer thread to close the pipe
 
 
@@ -71,6 +70,7 @@ def encode(kind: str, body: dict[str, object] | None = None, frame: Frame | None
             # The sink passes JPEG / PNG bytes through and looks at the pixels only when there are none.
             "image": None if frame.compressed is not None else _array(frame.image, buffers),
             "compressed": None if frame.compressed is None else len(frame.compressed),
+            "size": [int(frame.image.shape[0]), int(frame.image.shape[1])],  # a video sample's picture size
         }
         if frame.compressed is not None:
             buffers.append(bytes(frame.compressed))
@@ -102,7 +102,9 @@ def decode(stream: IO[bytes]) -> tuple[str, dict[str, object], Frame | None, Det
     frame = dets = None
     if "frame" in head:
         f = head["frame"]
-        image = array(f["image"]) if f["image"] is not None else _NO_PIXELS
+        # Without its pixels, an encoded frame's image is an empty array of its size (H, W, 0): no bytes, the size.
+        size = f.get("size") or [0, 0]
+        image = array(f["image"]) if f["image"] is not None else np.empty((*size, 0), np.uint8)
         compressed = next(buffers) if f["compressed"] is not None else None
         frame = Frame(f["topic"], image, f["log_time"], f["publish_time"], f["header_stamp"], f["frame_id"],
                       f["encoding"], compressed, f["index"])
