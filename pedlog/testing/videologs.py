@@ -11,7 +11,8 @@ Times: packet k (in decode order) is logged (and published) at start_ns + k/fps,
 
 4:2:0 video needs even sizes: an odd-sized frame is padded by repeating its last row / column, and the calibration
 then gives the padded size (the intrinsics are those of the original pixels, unchanged). `cut` cuts the packet of that
-index (decode order) to half its bytes, as a recorder that lost the end of a message would.
+index (decode order) to half its bytes, as a recorder that lost the end of a message would; `skip_first` leaves out the
+first packets, as a recording started mid-GOP (all of a GOP's: a stream whose keyframe never comes).
 """
 
 from __future__ import annotations
@@ -144,9 +145,12 @@ class _Timed:
 
 
 def _timed(
-    frames: Iterable[np.ndarray], fmt: str, fps: float, start_ns: int, cut: int | None, **encode: Any
+    frames: Iterable[np.ndarray], fmt: str, fps: float, start_ns: int, cut: int | None, skip_first: int = 0,
+    **encode: Any,
 ) -> Iterator[_Timed]:
     for k, p in enumerate(encode_video(frames, fmt, fps=fps, **encode)):
+        if k < skip_first:  # a recording that started after these packets
+            continue
         pkt = Packet(p.data[: len(p.data) // 2], p.keyframe, p.pts) if k == cut else p
         yield _Timed(pkt, start_ns + round(k * 1e9 / fps), start_ns + round(p.pts * 1e9 / fps), k)
 
@@ -203,7 +207,7 @@ def write_video_protobuf(
     """Write a foxglove.CompressedVideo log with mcap_protobuf's writer; return the number of packets written.
 
     `format_name` overrides the `format` string recorded (to write a stream pedlog cannot know); `encode` goes to
-    encode_video (b_frames, gop, crf).
+    encode_video (b_frames, gop, crf) and `skip_first`.
     """
     from foxglove_schemas_protobuf.CameraCalibration_pb2 import CameraCalibration
     from foxglove_schemas_protobuf.CompressedVideo_pb2 import CompressedVideo
