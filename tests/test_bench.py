@@ -30,6 +30,10 @@ def test_bench_prints_fps_stages_memory_and_ratios(tmp_path: Path, capsys: pytes
     assert "fps of the plain runs" in text and "small_copy_over_read_per_message" in figures
     assert len(r["long_rrd_extra_cost_runs"]) == 2 and "s once +" in text
     assert all(isinstance(r[k], float) for k in ("rrd_fixed_s", "rrd_ms_per_frame", "rrd_per_frame_share"))
+    v = r["video"]  # the same frames as H.264 video, beside the JPEG log
+    assert v["frames"] == 6 and v["fps"] > 0 and v["decode_floor_fps"] > 0 and v["end_to_end_over_decode_floor"] > 1.0
+    assert 0 < v["log_bytes"] < v["jpeg_log_bytes"] and v["ms_per_frame"]["decode"] > 0
+    assert "1242x375 as H.264 video" in text and "x the floor" in text
 
 
 def test_rrd_cost_split_recovers_a_fixed_and_a_per_frame_cost() -> None:

@@ -59,8 +59,10 @@ def _messages(path: Path) -> list[tuple[str, str, int, int, bytes]]:
 
 
 def _run(src: Path, out: Path, *extra: str) -> int:
-    flags = ["--camera-height", "1.5"]
-    if "ros2" in src.name:  # no calibration channel: the intrinsics come from the flags
+    flags = []
+    if src.name.startswith(("ros2", "foxglove_sdk")):  # no /tf_static: the mounting comes from the flags
+        flags += ["--camera-height", "1.5"]
+    if src.name.startswith("ros2"):  # no calibration channel: the intrinsics come from the flags too
         flags += ["--fx", "110", "--fy", "110", "--cx", "63.5", "--cy", "47.5"]
     return main(["run", str(src), "-o", str(out), "--force", *flags, *extra])
 
@@ -80,9 +82,13 @@ def test_every_packet_gets_its_annotations_and_every_record_is_copied(
     assert [(m[2], m[3]) for m in b if m[0] == ANNOTATIONS] == packets
     summary = json.loads((tmp_path / "s.json").read_text())
     assert summary["frames"] == {VIDEO_TOPIC: N} and summary["skipped"] == {}
-    if flavour != "ros2":  # calibrated by the channel beside the video, mounted by /tf_static where there is one
-        cams = json.loads(_metadata(out)["cameras"])
-        assert cams[VIDEO_TOPIC]["camera"]["source"] == CALIBRATION_TOPIC
+    cams = json.loads(_metadata(out)["cameras"])[VIDEO_TOPIC]
+    # Calibrated by the channel beside the video (paired by frame_id), mounted by /tf_static where there is one.
+    assert cams["camera"]["source"] == ("--fx/--fy/--cx/--cy" if flavour == "ros2" else CALIBRATION_TOPIC)
+    if flavour in ("protobuf", "json"):
+        assert "/tf_static" in cams["mounting"]["source"] and cams["mounting"]["height_m"] == pytest.approx(1.5)
+    else:
+        assert cams["mounting"]["source"] == "flags"
 
 
 def _metadata(path: Path) -> dict[str, str]:

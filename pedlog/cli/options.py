@@ -163,7 +163,8 @@ def add_run_options(groups: dict[str, argparse._ArgumentGroup], *, single_log: b
     r.add_argument("--rerun-web", action="store_true", help=one("serve the web viewer"))
     r.add_argument("--rerun-web-host", default="127.0.0.1", metavar="HOST",
                    help=one("address the web viewer binds to"))
-    r.add_argument("--rerun-thin", type=positive_int, default=1, metavar="N", help="send every Nth image to rerun (long logs)")
+    r.add_argument("--rerun-thin", type=positive_int, default=1, metavar="N",
+                   help="send every Nth image to rerun (long logs); of a video channel, every packet and every Nth frame's boxes")
     r.add_argument("--rerun-in-process", action="store_true",
                    help="run rerun in pedlog's own process (default: a child process beside the pipeline)")
 

@@ -93,8 +93,8 @@ def _open_cameras(cfg: RunConfig, src: LogSource) -> dict[int, CameraRun]:
     cams = src.cameras(cfg.topics)
     if not cams:
         msg = (
-            f"{cfg.input}: no camera channels (sensor_msgs Image/CompressedImage or foxglove RawImage/CompressedImage) "
-            f"found; see `pedlog info {cfg.input}`"
+            f"{cfg.input}: no camera channels (sensor_msgs Image/CompressedImage, foxglove RawImage/CompressedImage/"
+            f"CompressedVideo) found; see `pedlog info {cfg.input}`"
         )
         raise InputError(msg)
     decoder = decode.MessageDecoder()

@@ -49,7 +49,8 @@ def open_output(cfg: RunConfig, src: LogSource, runs: dict[int, CameraRun], verb
 
 def _payload_kind(runs: dict[int, CameraRun]) -> str:
     """Tell the sink whether the bulk of the log is already-compressed images (then chunks are not compressed)."""
-    return "compressed" if all(cr.channel.kind == "compressed_image" for cr in runs.values()) else "raw"
+    encoded = ("compressed_image", "compressed_video")
+    return "compressed" if all(cr.channel.kind in encoded for cr in runs.values()) else "raw"
 
 
 def add_channels(out: OutputLog, runs: dict[int, CameraRun]) -> int:

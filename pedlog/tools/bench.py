@@ -6,11 +6,14 @@ the first stage of the detector alone), seconds per frame for each stage (read a
 they run ahead, so the stages then add up to more than the wall time), the ratio of end-to-end time to only reading
 and decoding the same JPEGs (the floor), the extra cost of saving an .rrd (medians of alternating runs; rerun in its
 child process, and in the pipeline's own for comparison), peak memory for a log and for one ten times longer, and how
-fast the non-camera channels are copied compared with reading them. The pipeline's stages are timed by this module's
-StageClock, which each benchmark run passes in (RunConfig.clock); a plain `pedlog run` times nothing.
+fast the non-camera channels are copied compared with reading them. The same frames stored as H.264 video
+(foxglove.CompressedVideo) are measured beside the JPEG log: their decode floor, end to end, and the ratio of the two.
+The pipeline's stages are timed by this module's StageClock, which each benchmark run passes in (RunConfig.clock); a
+plain `pedlog run` times nothing.
 
 The frames come from the bundled sample log (real pedestrians, elevated camera), resized to each benchmark size; the logs
-are written with pedlog.testing.logwriters (mcap_ros2) as JPEG CompressedImage + CameraInfo + /tf_static.
+are written with pedlog.testing.logwriters (mcap_ros2) as JPEG CompressedImage + CameraInfo + /tf_static, and with
+pedlog.testing.videologs (mcap_protobuf, x264 at its default quality) as video.
 """
 
 from __future__ import annotations
@@ -32,8 +35,10 @@ import numpy as np
 
 from pedlog.io import decode
 from pedlog.io.source import LogSource
+from pedlog.io.video import VideoDecoder
 from pedlog.sample import SAMPLE_LOG
 from pedlog.testing.logwriters import write_ros2
+from pedlog.testing.videologs import write_video_protobuf
 from pedlog.types import CameraModel, Transform
 
 # Level cameras like a car's: KITTI's colour camera, and a 1280x720 camera with a 90 degree field of view.
@@ -113,6 +118,48 @@ def build_log(path: Path, size: str, n: int, frames: list[np.ndarray]) -> None:
     tf = Transform("base_footprint", "cam", (0.0, 0.0, height), LEVEL_OPTICAL, static=True)
     write_ros2(path, gen(), camera, topic="/cam/image_raw/compressed", camera_info_topic="/cam/camera_info",
                encoding="jpeg", fps=10.0, frame_id="cam", tf_static=tf, jpeg_quality=90, compression="none")
+
+
+def build_video_log(path: Path, size: str, n: int, frames: list[np.ndarray]) -> None:
+    """Write the same frames as build_log's as one H.264 foxglove.CompressedVideo stream (x264's defaults, 10 fps)."""
+    camera, height = SIZES[size]
+    fitted = [_fit(f, camera.width, camera.height) for f in frames]
+    cycle = fitted + fitted[-2:0:-1]
+    tf = Transform("base_footprint", "cam", (0.0, 0.0, height), LEVEL_OPTICAL, static=True)
+    write_video_protobuf(path, (cycle[i % len(cycle)] for i in range(n)), camera, frame_id="cam", tf_static=tf,
+                         fps=10.0)
+
+
+def video_decode_floor(path: Path) -> float:
+    """Return the seconds to read every packet of a video log and decode it to RGB pictures, and nothing else."""
+    dec = decode.MessageDecoder()
+    t0 = time.perf_counter()
+    with LogSource(path) as src:
+        (cam,) = src.cameras()
+        video = VideoDecoder(cam.topic)
+        for schema, channel, message in src.topic_messages(cam.topic):
+            video.push(decode.video_packet_from(dec.decode(schema, channel, message.data), channel.topic,
+                                                message.log_time, message.publish_time))
+        video.flush()
+    return time.perf_counter() - t0
+
+
+def bench_video(tmp: Path, size: str, n: int, frames: list[np.ndarray], jpeg_log: Path) -> dict:
+    """Measure the video copy of a benchmark log beside the JPEG one: its decode floor, end to end, their ratio."""
+    log = tmp / f"{size}.video.mcap"
+    build_video_log(log, size, n, frames)
+    floor = video_decode_floor(log)
+    run = _run_child(log, tmp / f"{size}.video.out.mcap")
+    return {
+        "frames": run["frames"],
+        "fps": run["frames"] / run["seconds"],
+        "decode_floor_fps": run["frames"] / floor,
+        "end_to_end_over_decode_floor": run["seconds"] / floor,
+        "ms_per_frame": {k: 1000 * v / max(run["frames"], 1) for k, v in sorted(run["stages"].items())},
+        "log_bytes": log.stat().st_size,
+        "jpeg_log_bytes": jpeg_log.stat().st_size,
+        "peak_rss_mb": run["peak_rss_mb"],
+    }
 
 
 def decode_floor(path: Path) -> float:
@@ -255,6 +302,8 @@ def bench_size(
         "fps_first_stage_only": one_stage["frames"] / one_stage["seconds"],
         "ms_per_frame_first_stage_only": {k: 1000 * v / one_stage["frames"] for k, v in sorted(one_stage["stages"].items())},
         "peak_rss_mb": plain["peak_rss_mb"],
+        # The same frames stored as H.264 video (foxglove.CompressedVideo): the decode floor and end to end.
+        "video": bench_video(tmp, size, n, frames, log),
     }
     if long_factor > 1:
         long_log = tmp / f"{size}-long.mcap"
@@ -402,6 +451,14 @@ def run_bench(
                 f"{r['rrd_fixed_s']:.2f} s once + {r['rrd_ms_per_frame']:.2f} ms a frame "
                 f"({100 * r['rrd_per_frame_share']:.0f}% of a frame)"
             )
+    for r in results:
+        v = r["video"]
+        print(
+            f"{r['size']} as H.264 video ({v['log_bytes'] / 1e6:.1f} MB against {v['jpeg_log_bytes'] / 1e6:.1f} MB of "
+            f"JPEG): {v['fps']:.1f} frames/s end to end (JPEG {r['fps']:.1f}), decode floor {v['decode_floor_fps']:.0f} "
+            f"frames/s (JPEG {r['decode_floor_fps']:.0f}), end to end {v['end_to_end_over_decode_floor']:.2f}x the floor "
+            f"(JPEG {r['end_to_end_over_decode_floor']:.2f}x), decode {v['ms_per_frame'].get('decode', 0.0):.2f} ms a frame"
+        )
     print(
         f"\ncopying 100,000 small JSON messages takes {small[0]:.2f}x the time of reading them "
         f"({small[1]:.2f}x message by message)"
