@@ -178,3 +178,33 @@ def test_rerun_gets_every_packet_as_a_video_sample_and_thinned_boxes(tmp_path: P
     assert not any("EncodedImage" in cols for _, _, cols in listed)  # passed through as video, not as images
     boxes = sum(rows for rows, e, cols in listed if e == f"{cam}/pedestrians" and "Boxes2D:half_sizes" in cols)
     assert boxes == (N + 2) // 3  # --rerun-thin 3 thins the annotations: frames 0, 3, 6, 9
+
+
+def test_a_new_picture_size_plays_on_an_entity_of_its_own(tmp_path: Path) -> None:
+    from pedlog.io.video import VideoDecoder, VideoPacket
+    from pedlog.review.viz import RerunSink
+    from pedlog.testing.videologs import encode_video
+    from pedlog.types import Detections
+
+    raw = list(encode_video(_frames(4) + [pattern(i, 64, 80) for i in range(3)] + _frames(2), "h264"))
+    dec = VideoDecoder(VIDEO_TOPIC)
+    frames = []
+    for k, p in enumerate(raw):
+        frames += dec.push(VideoPacket(VIDEO_TOPIC, "h264", p.data, 10**18 + k * 10**8, 10**18 + k * 10**8, None))
+    frames += dec.flush()
+    assert len(frames) == 9
+    rrd = tmp_path / "sizes.rrd"
+    with RerunSink(save=rrd, flush_every=4) as sink:
+        for k, f in enumerate(frames):
+            f.index = k
+            sink.log_frame(f, Detections(np.zeros((0, 4)), np.zeros(0), np.zeros((0, 3, 2))), f.log_time)
+    assert run_cli("rrd", "verify", str(rrd)).returncode == 0
+    cam = "/" + _entity(VIDEO_TOPIC)
+    listed = chunks(rrd)
+
+    def samples(entity: str) -> int:
+        return sum(rows for rows, e, cols in listed if e == entity and "VideoStream:sample" in cols)
+
+    assert (samples(f"{cam}/image"), samples(f"{cam}/image/80x64")) == (6, 3)  # back to the first size: its entity
+    clears = [e for _, e, cols in listed if "Clear:is_recursive" in cols]
+    assert sorted(clears) == [f"{cam}/image", f"{cam}/image/80x64"]  # each entity left is cleared as the other starts
