@@ -22,8 +22,6 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from pedlog.evaluation import frames as evalframes
-from pedlog.evaluation.common import load_kitti
 from pedlog.io.source import LogSource
 from pedlog.pipeline.clock import NoClock
 from pedlog.pipeline.stream import CameraFrame, SkippedFrame, stream
@@ -31,10 +29,31 @@ from pedlog.testing.videologs import VIDEO_TOPIC, write_video_protobuf
 from pedlog.types import CameraModel
 
 
-def _camera(calib: np.ndarray | None, width: int, height: int) -> CameraModel | None:
-    if calib is None:
+def _images(kitti: Path) -> list[Path]:
+    """Return the folder's labelled images, in the order pedlog.evaluation.frames reads them (by label name)."""
+    out = []
+    for label in sorted((kitti / "label_2").glob("*.txt")):
+        found = [p for p in (kitti / "image_2" / f"{label.stem}{ext}" for ext in (".png", ".jpg")) if p.exists()]
+        if not found:
+            msg = f"{kitti / 'image_2'}: no image for label {label.name}"
+            raise SystemExit(msg)
+        out.append(found[0])
+    return out
+
+
+def _camera(calib: Path, width: int, height: int) -> CameraModel | None:
+    """Return the intrinsics of a KITTI calib file's P2 (the colour camera), None without one."""
+    if not calib.exists():
         return None
-    return CameraModel(width, height, float(calib[0, 0]), float(calib[1, 1]), float(calib[0, 2]), float(calib[1, 2]))
+    for line in calib.read_text().splitlines():
+        if line.startswith("P2:"):
+            p = np.array([float(v) for v in line.split()[1:13]]).reshape(3, 4)
+            return CameraModel(width, height, float(p[0, 0]), float(p[1, 1]), float(p[0, 2]), float(p[1, 2]))
+    return None
+
+
+def _rgb(path: Path) -> np.ndarray:
+    return cv2.cvtColor(cv2.imread(str(path), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
 
 
 def decode_log(path: Path) -> tuple[list[CameraFrame], list[str]]:
@@ -56,12 +75,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--crf", type=int, default=23, help="x264's constant rate factor (23 is its default)")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
-    truths = load_kitti(args.kitti)
-    originals = [evalframes.read_rgb(t.image) for t in truths]
+    images = _images(args.kitti)
+    originals = [_rgb(p) for p in images]
     args.out.mkdir(parents=True, exist_ok=True)
     log = args.out / "video.mcap"
     h, w = originals[0].shape[:2]
-    write_video_protobuf(log, originals, _camera(truths[0].calib, w, h), crf=args.crf, fps=10.0)
+    camera = _camera(args.kitti / "calib" / f"{images[0].stem}.txt", w, h)
+    write_video_protobuf(log, originals, camera, crf=args.crf, fps=10.0)
     decoded, skipped = decode_log(log)
     if len(decoded) != len(originals) or skipped:
         print(f"decoded {len(decoded)} of {len(originals)} frames; skipped: {skipped}", file=sys.stderr)
@@ -69,19 +89,19 @@ def main(argv: list[str] | None = None) -> int:
     root = args.out / "decoded"
     (root / "image_2").mkdir(parents=True, exist_ok=True)
     psnr = []
-    for t, orig, item in zip(truths, originals, decoded, strict=True):
+    for path, orig, item in zip(images, originals, decoded, strict=True):
         oh, ow = orig.shape[:2]
         img = item.frame.image[:oh, :ow]  # the encoder's padding off
         mse = float(np.mean((img.astype(np.float64) - orig) ** 2))
         psnr.append(10 * np.log10(255**2 / max(mse, 1e-9)))
-        cv2.imwrite(str(root / "image_2" / f"{t.image.stem}.png"), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
+        cv2.imwrite(str(root / "image_2" / f"{path.stem}.png"), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
     for sub in ("label_2", "calib"):
         link = root / sub
         if not link.exists() and (args.kitti / sub).exists():
             os.symlink((args.kitti / sub).resolve(), link)
     ev, dv = evaluate(args.kitti), evaluate(root)
     video_bytes = log.stat().st_size
-    jpeg_bytes = sum(t.image.stat().st_size for t in truths)
+    jpeg_bytes = sum(p.stat().st_size for p in images)
     rows = [{"detector": a["detector"], "lamr_jpeg": round(a["lamr"], 4), "lamr_video": round(b["lamr"], 4),
              "difference": round(b["lamr"] - a["lamr"], 4)} for a, b in zip(ev, dv, strict=True)]
     report = {"frames": len(originals), "crf": args.crf, "psnr_db_mean": round(float(np.mean(psnr)), 2),
