@@ -208,3 +208,15 @@ def test_a_new_picture_size_plays_on_an_entity_of_its_own(tmp_path: Path) -> Non
     assert (samples(f"{cam}/image"), samples(f"{cam}/image/80x64")) == (6, 3)  # back to the first size: its entity
     clears = [e for _, e, cols in listed if "Clear:is_recursive" in cols]
     assert sorted(clears) == [f"{cam}/image", f"{cam}/image/80x64"]  # each entity left is cleared as the other starts
+
+
+@pytest.mark.parametrize(("flags", "kept"), [(["--every", "3"], [0, 3, 6, 9]), (["--max-frames", "4"], [0, 1, 2, 3])])
+def test_every_and_max_frames_choose_pictures_while_every_packet_is_decoded(
+    tmp_path: Path, flags: list[str], kept: list[int], capsys: pytest.CaptureFixture
+) -> None:
+    src = _write("protobuf", tmp_path / "in.mcap", gop=12)  # one keyframe: every picture needs the packets before it
+    out = tmp_path / "out.mcap"
+    assert _run(src, out, *flags, "--summary-json", str(tmp_path / "s.json")) == 0, capsys.readouterr().err
+    video = [m for m in _messages(src) if m[0] == VIDEO_TOPIC]
+    assert [m[2] for m in _messages(out) if m[0] == PEDESTRIANS] == [video[k][2] for k in kept]
+    assert json.loads((tmp_path / "s.json").read_text())["skipped"] == {}  # the others were not chosen: no skips

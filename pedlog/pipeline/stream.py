@@ -23,6 +23,7 @@ from pedlog.pipeline.clock import Clock
 from pedlog.pipeline.prefetch import Prefetcher
 from pedlog.types import Frame
 
+
 class _End:
     """The record after the log's last: the video decoders are flushed there."""
 
