@@ -70,7 +70,7 @@ def encode(kind: str, body: dict[str, object] | None = None, frame: Frame | None
             # The sink passes JPEG / PNG bytes through and looks at the pixels only when there are none.
             "image": None if frame.compressed is not None else _array(frame.image, buffers),
             "compressed": None if frame.compressed is None else len(frame.compressed),
-            "size": [int(frame.image.shape[0]), int(frame.image.shape[1])],  # a video sample's picture size
+            "size": [int(frame.image.shape[0]), int(frame.image.shape[1])],  # an encoded frame's picture size
         }
         if frame.compressed is not None:
             buffers.append(bytes(frame.compressed))
