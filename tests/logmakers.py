@@ -222,3 +222,33 @@ def rewrite_mcap(src: Path, dst: Path, *, profile: str = "", **writer_kw: Any) -
             w.add_message(cids[ch.id], m.log_time, m.data, m.publish_time, m.sequence)
         w.finish()
     return dst
+
+
+def merge_mcaps(srcs: Iterable[Path], dst: Path, *, profile: str = "ros2") -> Path:
+    """Write the messages of several MCAPs into one, in log-time order, with mcap's own Writer (e.g. a two-camera rig).
+
+    Channels are kept apart by topic; a schema is registered once per (name, encoding, data).
+    """
+    from mcap.reader import make_reader
+    from mcap.writer import Writer
+
+    messages = []
+    for src in srcs:
+        with open(src, "rb") as f:
+            for schema, ch, m in make_reader(f).iter_messages(log_time_order=False):
+                messages.append((m.log_time, schema, ch, m))
+    messages.sort(key=lambda t: t[0])
+    with open(dst, "wb") as g:
+        w = Writer(g)
+        w.start(profile=profile)
+        sids: dict[tuple[str, str, bytes], int] = {}
+        cids: dict[str, int] = {}
+        for _t, schema, ch, m in messages:
+            key = (schema.name, schema.encoding, bytes(schema.data))
+            if key not in sids:
+                sids[key] = w.register_schema(schema.name, schema.encoding, schema.data)
+            if ch.topic not in cids:
+                cids[ch.topic] = w.register_channel(ch.topic, ch.message_encoding, sids[key])
+            w.add_message(cids[ch.topic], m.log_time, m.data, m.publish_time, m.sequence)
+        w.finish()
+    return dst

@@ -4,12 +4,13 @@ from __future__ import annotations
 
 import glob
 import hashlib
+import json
 import os
 from collections import Counter
 from collections.abc import Iterable, Sequence
 from dataclasses import replace
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 from pedlog.errors import InputError
 
@@ -17,6 +18,7 @@ if TYPE_CHECKING:
     from pedlog.pipeline import RunConfig
 
 OUTPUT_SUFFIX = ".annotated.mcap"
+SIDECAR_SUFFIX = ".pedlog.json"  # LOG.pedlog.json beside LOG.mcap: run options for that log alone
 RERUN_SUFFIX = ".rrd"
 # Glob characters: an input holding one that is not an existing path is expanded by pedlog (quoted or Windows shells).
 _GLOB_CHARS = frozenset("*?[")
@@ -126,6 +128,49 @@ def output_complete(path: Path) -> bool:
             return has_meta and src.damage is None
     except Exception:  # anything unreadable is simply not a finished output; it is redone
         return False
+
+
+def output_options(path: Path) -> str | None:
+    """Return the options digest recorded in a finished output's metadata record, or None when it has none."""
+    from pedlog.io.source import LogSource
+
+    try:
+        with LogSource(path) as src:
+            for m in src.metadata():
+                if m.name == "pedlog" and "pedlog_version" in m.metadata:
+                    return m.metadata.get("options_sha256")
+    except Exception:  # unreadable: not a finished output (output_complete says so too)
+        return None
+    return None
+
+
+def output_resumable(cfg: RunConfig) -> bool:
+    """Tell whether a batch may keep cfg's existing output: finished, and made with the same options (digest)."""
+    return output_complete(cfg.output) and output_options(cfg.output) == cfg.options_digest()
+
+
+def sidecar_path(log: Path) -> Path:
+    """Return where a log's sidecar of per-log options is: LOG.pedlog.json beside LOG.mcap."""
+    return log.with_name(log.stem + SIDECAR_SUFFIX)
+
+
+def read_sidecar(log: Path) -> tuple[Path, dict[str, Any]] | None:
+    """Return a log's sidecar path and its JSON object, None when it has none; raise InputError for a bad one."""
+    path = sidecar_path(log)
+    if not path.exists():
+        return None
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError) as err:
+        msg = f"{path}: cannot read the log's sidecar of options ({err}); fix or remove it"
+        raise InputError(msg) from err
+    except json.JSONDecodeError as err:
+        msg = f"{path}: the log's sidecar is not valid JSON (line {err.lineno}: {err.msg}); fix or remove it"
+        raise InputError(msg) from err
+    if not isinstance(data, dict):
+        msg = f'{path}: the log\'s sidecar must be a JSON object of run options, e.g. {{"camera_height": 1.5}}'
+        raise InputError(msg)
+    return path, data
 
 
 def plan(logs: Sequence[Path], outdir: Path, base: RunConfig, rerun_save_dir: Path | None = None) -> list[RunConfig]:

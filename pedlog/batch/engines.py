@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from pedlog import signals
-from pedlog.batch.discover import output_complete
+from pedlog.batch.discover import output_resumable
 from pedlog.batch.results import LogResult, Status, crashed, display_names, one_line, progress_line
 from pedlog.batch.worker import init_local_worker, run_one
 from pedlog.errors import UsageError
@@ -73,8 +73,9 @@ def run_batch(
     results: dict[int, LogResult] = {}
     todo: list[tuple[int, RunConfig]] = []
     for i, cfg in enumerate(cfgs):
-        if not cfg.force and output_complete(cfg.output) and (cfg.rerun_save is None or cfg.rerun_save.exists()):
-            results[i] = LogResult(str(cfg.input), str(cfg.output), Status.SKIPPED, reason=f"output exists: {cfg.output}")
+        if not cfg.force and output_resumable(cfg) and (cfg.rerun_save is None or cfg.rerun_save.exists()):
+            reason = f"output exists, made with the same options: {cfg.output}"
+            results[i] = LogResult(str(cfg.input), str(cfg.output), Status.SKIPPED, reason=reason)
             say(progress_line(len(results), total, shown[i], results[i]))
             continue
         if cfg.output.exists() or cfg.output.is_symlink() or (cfg.rerun_save is not None and cfg.rerun_save.exists()):

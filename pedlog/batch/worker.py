@@ -9,6 +9,7 @@ from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING
 
 from pedlog import signals
+from pedlog.batch.discover import output_complete, output_options
 from pedlog.batch.results import LogResult, Status, one_line
 from pedlog.errors import PedlogError
 
@@ -70,6 +71,8 @@ def run_one(cfg: RunConfig, threads: int = 1) -> LogResult:
         if signals.received() is not None:
             res.reason = "interrupted"
             return res
+        # An earlier output that the batch redoes (not resumed): say so when other options made it.
+        changed = output_complete(cfg.output) and output_options(cfg.output) != cfg.options_digest()
         summary = run(replace(cfg, threads=threads))
     except KeyboardInterrupt:
         # The pipeline has removed its temporary output; the parent is stopping the batch and reports it.
@@ -88,6 +91,8 @@ def run_one(cfg: RunConfig, threads: int = 1) -> LogResult:
         res.detections = sum(summary.detections.values())
         res.status = Status.DAMAGED if summary.damage else Status.DONE
         res.reason = one_line(summary.damage or "")
+        if changed:
+            res.reason = "; ".join(r for r in ("redone: its output was made with other options", res.reason) if r)
     finally:
         _state.busy = False
     res.seconds = time.perf_counter() - t0

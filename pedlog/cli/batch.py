@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from pedlog.cli.options import add_run_options, examples, per_log_config, run_option_groups
+from pedlog.cli.sidecar import add_override_mounting, apply_sidecars
 from pedlog.cmdline import positive_int
 from pedlog.errors import EXIT_INTERRUPTED, OutputError, UsageError
 from pedlog.paths import check_outputs, write_atomic
@@ -62,6 +63,7 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
                       help="detector threads per log (default: local cores // jobs; ray 1)")
     perf.add_argument("--ray-address", metavar="ADDR", help="join this Ray cluster (default: start a local one)")
     add_run_options(groups, single_log=False)
+    add_override_mounting(groups["mounting"])
     return p
 
 
@@ -73,6 +75,7 @@ def run_config_from_args(args: argparse.Namespace, command_line: str) -> RunConf
     # Absolute, so that every worker (on any Ray node) finds the same files.
     options["camera_file"] = args.camera_file.resolve() if args.camera_file else None
     options["model"] = args.model.resolve() if args.model else None
+    options["override_mounting"] = args.override_mounting  # the mounting flags are a fallback unless this is set
     return RunConfig(
         input=Path(), output=Path(), **options, rerun_in_process=args.rerun_in_process, command_line=command_line
     )
@@ -110,6 +113,7 @@ def handle(args: argparse.Namespace) -> int:
     check_outputs({"summary JSON": args.summary_json}, list(logs), force=True)
     base = run_config_from_args(args, shlex.join(["pedlog", *sys.argv[1:]]))
     cfgs = plan(logs, outdir, base, args.rerun_save_dir)
+    cfgs = apply_sidecars(cfgs, args)  # LOG.pedlog.json beside a log sets its own options; checked before any log runs
 
     def progress(line: str) -> None:
         if not args.quiet:

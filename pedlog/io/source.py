@@ -732,6 +732,16 @@ class LogSource:
                 ch = channels[rec.channel_id]
                 yield (schemas.get(ch.schema_id) if ch.schema_id else None), ch, rec
 
+    def chunk_compressions(self) -> dict[str, int] | None:
+        """Return how many chunks the index lists per compression ("none": uncompressed), None for a log read by scan."""
+        if self._summary is None:
+            return None
+        counts: dict[str, int] = {}
+        for ci in self._summary.chunk_indexes:
+            name = ci.compression or "none"
+            counts[name] = counts.get(name, 0) + 1
+        return counts
+
     def attachments(self) -> Iterator[Attachment]:
         """Yield the log's attachments in file order."""
         for rec in self._scan(chunks=False):

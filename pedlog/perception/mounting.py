@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 import math
 from collections import deque
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -110,38 +111,151 @@ def mounting_from_transforms(
     return Mounting(height_m=height, pitch_rad=pitch, roll_rad=roll, source=source)
 
 
-def load_camera_file(path: str | Path) -> tuple[CameraModel | None, Mounting | None]:
-    """Read a per-camera JSON file; return its intrinsics and its mounting (either None when the file has none).
+# A camera file's per-camera section, and how its keys name a camera: a topic as it is, or "frame_id:NAME".
+CAMERAS_KEY = "cameras"
+FRAME_ID_PREFIX = "frame_id:"
+TOPIC_PREFIX = "topic:"
+_YAML_SUFFIXES = (".yaml", ".yml")
+# cv2.undistortPoints takes up to 14 coefficients; the fisheye model exactly 4 (geometry.undistort_points).
+_MAX_DISTORTION = 14
+_FISHEYE_MODELS = ("equidistant", "kannala_brandt")
 
-    Keys: fx fy cx cy width height (all or none), distortion_model, distortion (list), frame_id; height_m, pitch_deg,
-    roll_deg, pitch_sigma_deg, height_sigma_m (height_m makes a mounting; angles default to 0). Keys starting with "_"
-    are comments.
+
+@dataclass(frozen=True)
+class CameraFileEntry:
+    """One camera's parameters from a camera file: its intrinsics and its mounting (either may be None)."""
+
+    camera: CameraModel | None
+    mounting: Mounting | None
+
+
+@dataclass(frozen=True)
+class CameraFile:
+    """A camera file: parameters for every camera (its top level) and per topic or frame id (its "cameras" object)."""
+
+    where: str  # the file's path (or the sidecar that held it), for messages and sources
+    default: CameraFileEntry | None  # the top-level keys (the single-camera format): cameras no entry names
+    entries: dict[str, CameraFileEntry]  # "cameras": {"/cam/left": {...}, "frame_id:t265_fisheye1": {...}}
+
+    def entry_for(self, topic: str, frame_id: str) -> tuple[str | None, CameraFileEntry | None]:
+        """Return the key and entry that apply to a camera: its topic's, else its frame id's, else the default."""
+        for key in (topic, TOPIC_PREFIX + topic):
+            if key in self.entries:
+                return key, self.entries[key]
+        for key, entry in self.entries.items():
+            if key.startswith(FRAME_ID_PREFIX) and _names(key, topic, frame_id):
+                return key, entry
+        return None, self.default
+
+    def unmatched(self, cameras: list[tuple[str, str]]) -> list[str]:
+        """Return the keys of "cameras" that name none of these (topic, frame_id) cameras."""
+        return [k for k in self.entries if not any(_names(k, topic, frame_id) for topic, frame_id in cameras)]
+
+
+def _names(key: str, topic: str, frame_id: str) -> bool:
+    """Tell whether a camera file's key names the camera of this topic and frame id."""
+    if key.startswith(FRAME_ID_PREFIX):
+        wanted = _norm_frame(frame_id)
+        return bool(wanted) and _norm_frame(key[len(FRAME_ID_PREFIX):]) == wanted
+    return key in (topic, TOPIC_PREFIX + topic)
+
+
+def load_camera_file(path: str | Path) -> tuple[CameraModel | None, Mounting | None]:
+    """Read a single-camera file; return its intrinsics and its mounting (either None when the file has none)."""
+    cf = read_camera_file(path)
+    if cf.default is None:
+        msg = f"camera file {cf.where}: has only per-camera entries under {CAMERAS_KEY!r}, no parameters for every camera"
+        raise CalibrationError(msg)
+    return cf.default.camera, cf.default.mounting
+
+
+def read_camera_file(path: str | Path) -> CameraFile:
+    """Read a camera file (JSON, or YAML when named .yaml / .yml): its parameters for every camera and per camera.
+
+    Keys (at the top level for every camera, or in an entry of "cameras" keyed by topic or "frame_id:NAME"): fx fy cx
+    cy width height (all or none), distortion_model, distortion (list), frame_id; height_m, pitch_deg, roll_deg,
+    pitch_sigma_deg, height_sigma_m (height_m makes a mounting; angles default to 0). Keys starting with "_" are
+    comments.
     """
     p = Path(path)
     try:
-        data = json.loads(p.read_text(encoding="utf-8"))
+        text = p.read_text(encoding="utf-8")
     except FileNotFoundError as err:
-        msg = f"camera file {p}: not found; give {CAMERA_FILE_FLAG} an existing JSON file"
+        msg = f"camera file {p}: not found; give {CAMERA_FILE_FLAG} an existing JSON or YAML file"
         raise CalibrationError(msg) from err
     except (OSError, UnicodeDecodeError) as err:
         msg = f"camera file {p}: cannot be read ({err})"
         raise CalibrationError(msg) from err
-    except json.JSONDecodeError as err:
-        msg = f"camera file {p}: not valid JSON (line {err.lineno}: {err.msg}); only JSON camera files are supported"
-        raise CalibrationError(msg) from err
+    if p.suffix.lower() in _YAML_SUFFIXES:
+        import yaml  # only for YAML camera files
+
+        try:
+            data = yaml.safe_load(text)
+        except yaml.YAMLError as err:
+            mark = getattr(err, "problem_mark", None)
+            where = f"line {mark.line + 1}: " if mark is not None else ""
+            msg = f"camera file {p}: not valid YAML ({where}{getattr(err, 'problem', None) or err})"
+            raise CalibrationError(msg) from err
+    else:
+        try:
+            data = json.loads(text)
+        except json.JSONDecodeError as err:
+            msg = (
+                f"camera file {p}: not valid JSON (line {err.lineno}: {err.msg}); "
+                "name a YAML file .yaml or .yml"
+            )
+            raise CalibrationError(msg) from err
+    return camera_file_from(data, str(p))
+
+
+def camera_file_from(data: object, where: str) -> CameraFile:
+    """Check a camera file's parsed contents (named `where` in messages) and return them as a CameraFile."""
     if not isinstance(data, dict):
-        msg = f"camera file {p}: expected a JSON object with keys {', '.join(CAMERA_FILE_KEYS)}, height_m, ..."
+        msg = (
+            f"camera file {where}: expected a JSON object (YAML mapping) with keys {', '.join(CAMERA_FILE_KEYS)}, "
+            f"height_m, ... or {CAMERAS_KEY!r}"
+        )
         raise CalibrationError(msg)
+    entries: dict[str, CameraFileEntry] = {}
+    per_camera = data.get(CAMERAS_KEY)
+    if per_camera is not None:
+        if not isinstance(per_camera, dict) or not per_camera:
+            msg = (
+                f"camera file {where}: {CAMERAS_KEY!r} must map topics or \"{FRAME_ID_PREFIX}NAME\" to objects of "
+                f"camera keys, got {per_camera!r}"
+            )
+            raise CalibrationError(msg)
+        for key, value in per_camera.items():
+            name = str(key)
+            if not name or name in (FRAME_ID_PREFIX, TOPIC_PREFIX) or not isinstance(value, dict):
+                msg = (
+                    f"camera file {where}: {CAMERAS_KEY} entry {name!r} must be a topic or \"{FRAME_ID_PREFIX}NAME\" "
+                    "with an object of camera keys"
+                )
+                raise CalibrationError(msg)
+            entries[name] = _entry(value, f"{where} [{name}]", allow_empty=False)
+    top = {k: v for k, v in data.items() if k != CAMERAS_KEY}
+    default = _entry(top, where, allow_empty=bool(entries))
+    return CameraFile(where=where, default=default, entries=entries)
+
+
+def _entry(data: dict, where: str, *, allow_empty: bool) -> CameraFileEntry | None:
+    """Check one camera's keys; return its intrinsics and mounting (None when it has neither and may be empty)."""
     known = set(CAMERA_FILE_KEYS) | set(_CAMERA_FILE_OPTIONAL) | set(_MOUNTING_FILE_KEYS)
-    unknown = sorted(k for k in data if k not in known and not str(k).startswith("_"))
+    unknown = sorted(str(k) for k in data if k not in known and not str(k).startswith("_"))
     if unknown:
-        msg = f"camera file {p}: unknown key(s) {', '.join(unknown)}; known keys: {', '.join(sorted(known))}"
+        msg = (
+            f"camera file {where}: unknown key(s) {', '.join(unknown)}; known keys: {', '.join(sorted(known))} "
+            f"(and {CAMERAS_KEY!r} at the top level)"
+        )
         raise CalibrationError(msg)
+    if allow_empty and not any(k in known for k in data):
+        return None
 
     def number(key: str) -> float:
         val = data[key]
         if isinstance(val, bool) or not isinstance(val, (int, float)) or not math.isfinite(val):
-            msg = f"camera file {p}: {key} must be a finite number, got {val!r}"
+            msg = f"camera file {where}: {key} must be a finite number, got {val!r}"
             raise CalibrationError(msg)
         return float(val)
 
@@ -150,13 +264,13 @@ def load_camera_file(path: str | Path) -> tuple[CameraModel | None, Mounting | N
     if present:
         missing = [k for k in CAMERA_FILE_KEYS if k not in data]
         if missing:
-            msg = f"camera file {p}: has {', '.join(present)} but lacks {', '.join(missing)}; intrinsics need all six"
+            msg = f"camera file {where}: has {', '.join(present)} but lacks {', '.join(missing)}; intrinsics need all six"
             raise CalibrationError(msg)
         dist = data.get("distortion", [])
         if not isinstance(dist, list) or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in dist):
-            msg = f"camera file {p}: distortion must be a list of numbers, got {dist!r}"
+            msg = f"camera file {where}: distortion must be a list of numbers, got {dist!r}"
             raise CalibrationError(msg)
-        model = data.get("distortion_model", "plumb_bob" if dist else "")
+        model = str(data.get("distortion_model", "plumb_bob" if dist else ""))
         camera = CameraModel(
             width=int(number("width")),
             height=int(number("height")),
@@ -164,42 +278,50 @@ def load_camera_file(path: str | Path) -> tuple[CameraModel | None, Mounting | N
             fy=number("fy"),
             cx=number("cx"),
             cy=number("cy"),
-            distortion_model=str(model),
+            distortion_model=model,
             distortion=tuple(float(v) for v in dist),
             frame_id=str(data.get("frame_id", "")),
-            source=str(p),
+            source=where,
         )
         problem = camera.problem()
         if problem is None and (camera.width <= 0 or camera.height <= 0):
             problem = f"image size must be positive (width={camera.width}, height={camera.height})"
+        if problem is None and model in _FISHEYE_MODELS and len(dist) != 4:
+            problem = f"{model} distortion needs 4 coefficients (k1 k2 k3 k4), got {len(dist)}"
+        if problem is None and len(dist) > _MAX_DISTORTION:
+            problem = f"{len(dist)} distortion coefficients, at most {_MAX_DISTORTION} are supported"
         if problem:
-            msg = f"camera file {p}: {problem}"
+            msg = f"camera file {where}: {problem}"
             raise CalibrationError(msg)
     mounting = None
     if "height_m" in data:
         height = number("height_m")
         if height <= 0:
-            msg = f"camera file {p}: height_m must be positive (metres above the ground), got {height:g}"
+            msg = f"camera file {where}: height_m must be positive (metres above the ground), got {height:g}"
             raise CalibrationError(msg)
         kw = {}
         if "pitch_sigma_deg" in data:
             kw["pitch_sigma_rad"] = math.radians(number("pitch_sigma_deg"))
         if "height_sigma_m" in data:
             kw["height_sigma_m"] = number("height_sigma_m")
+        for key in ("pitch_deg", "roll_deg"):
+            if key in data and abs(number(key)) >= 90:
+                msg = f"camera file {where}: {key} must be an angle in degrees between -90 and 90, got {number(key):g}"
+                raise CalibrationError(msg)
         mounting = Mounting(
             height_m=height,
             pitch_rad=math.radians(number("pitch_deg")) if "pitch_deg" in data else 0.0,
             roll_rad=math.radians(number("roll_deg")) if "roll_deg" in data else 0.0,
-            source=str(p),
+            source=where,
             **kw,
         )
     elif any(k in data for k in _MOUNTING_FILE_KEYS):
-        msg = f"camera file {p}: has a pitch or roll but no height_m; add height_m (metres above the ground)"
+        msg = f"camera file {where}: has a pitch or roll but no height_m; add height_m (metres above the ground)"
         raise CalibrationError(msg)
     if camera is None and mounting is None:
-        msg = f"camera file {p}: has neither intrinsics ({', '.join(CAMERA_FILE_KEYS)}) nor height_m"
+        msg = f"camera file {where}: has neither intrinsics ({', '.join(CAMERA_FILE_KEYS)}) nor height_m"
         raise CalibrationError(msg)
-    return camera, mounting
+    return CameraFileEntry(camera, mounting)
 
 
 def resolve_mounting(
@@ -210,9 +332,16 @@ def resolve_mounting(
     file_mounting: Mounting | None = None,
     tf_mounting: Mounting | None = None,
     what: str = "the camera",
+    flags_override: bool = True,
 ) -> Mounting:
-    """Combine the mounting sources, flags first, then the camera file, then /tf_static; raise if no height."""
+    """Combine the mounting sources, flags first, then the camera file, then /tf_static; raise if no height.
+
+    With flags_override False (batch without --override-mounting) the flags are only a fallback: a camera with a
+    mounting from its camera file or /tf_static keeps it whole.
+    """
     base = file_mounting or tf_mounting
+    if not flags_override and base is not None:
+        return base
     if height_m is None and base is None:
         msg = (
             f"no mounting height for {what}: give {HEIGHT_FLAG} METRES, a {CAMERA_FILE_FLAG} JSON with height_m, "

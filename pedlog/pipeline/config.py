@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import MISSING, asdict, dataclass, field, fields
 from pathlib import Path
+from typing import Any
 
 from pedlog.errors import UsageError
 from pedlog.pipeline.clock import Clock
@@ -26,6 +28,9 @@ class RunConfig:
     camera_pitch_deg: float | None = None
     camera_roll_deg: float | None = None
     camera_file: Path | None = None
+    camera_file_data: dict[str, Any] | None = None  # a camera file's contents given inline (a batch sidecar's)
+    override_mounting: bool = True  # the mounting flags win over a camera file or /tf_static (False: only a fallback)
+    sidecar: Path | None = None  # the batch sidecar (LOG.pedlog.json) that set some of these options
     fx: float | None = None
     fy: float | None = None
     cx: float | None = None
@@ -84,6 +89,39 @@ class RunConfig:
             if not isinstance(count, int) or isinstance(count, bool) or count < 1:
                 msg = f"{name} must be a whole number of at least 1, not {count!r}"
                 raise UsageError(msg)
+
+    def options_digest(self) -> str:
+        """Return a hash of the options that shape the output log, so that a batch resumes only what they made.
+
+        Only options set to other than their defaults count (an option added later leaves older digests as they
+        were); files (camera file, model, verifier) count by their contents, not their names. Where the input and the
+        outputs are, how the run is shown or timed and how many threads it takes do not count.
+        """
+        options: dict[str, Any] = {}
+        for f in fields(self):
+            if f.name in _NOT_OPTIONS or (f.name.startswith("rerun_") and f.name != "rerun_thin"):
+                continue
+            value = getattr(self, f.name)
+            default = f.default_factory() if f.default_factory is not MISSING else f.default
+            if value == default:
+                continue
+            options[f.name] = _file_digest(value) if isinstance(value, Path) else value
+        text = json.dumps(options, sort_keys=True, default=str)
+        return hashlib.sha256(text.encode()).hexdigest()
+
+
+# RunConfig fields that do not change what the output log holds.
+_NOT_OPTIONS = frozenset(
+    {"input", "output", "force", "sidecar", "threads", "prefetch", "command_line", "progress", "clock"}
+)
+
+
+def _file_digest(path: Path) -> str:
+    """Return "sha256:HEX" of a file's contents, or the path itself when it cannot be read (the run will say why)."""
+    try:
+        return "sha256:" + hashlib.sha256(path.read_bytes()).hexdigest()
+    except OSError:
+        return str(path)
 
 
 @dataclass

@@ -104,6 +104,7 @@ def _metadata(cfg: RunConfig, detector: Detector, runs: dict[int, CameraRun], su
         "detector_threshold": str(detector.threshold),
         "verifier_sha256": detector.verifier.sha256 if detector.verifier is not None else "",
         "time_source": cfg.time_source,
+        "options_sha256": cfg.options_digest(),  # a batch resumes an output only when its options are the same
         "cameras": json.dumps(cams, default=float),
         "command_line": cfg.command_line or shlex.join(sys.argv),
         "events": json.dumps(summary.events),
