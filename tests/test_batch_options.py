@@ -7,8 +7,8 @@ import shutil
 from pathlib import Path
 
 import pytest
-from golden import sample_jpegs
 
+from golden import sample_jpegs
 from pedlog.cli import main
 from pedlog.io.source import LogSource
 from pedlog.sample import __file__ as sample_init
