@@ -16,9 +16,8 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
         "info", help="list channels, cameras, calibration and mounting of a log",
         description="Summarise a log: its channels with message counts and rates, and the cameras pedlog can run on "
                     "with their resolution, encoding, calibration and mounting (and where each comes from, as a run "
-                    "with the "
-                    "same camera options would take them); times, chunks, attachments and metadata; on an output of "
-                    "pedlog run, its model, frames annotated, tracks and events.",
+                    "with the same camera options would take them); times, chunks, attachments and metadata; on an "
+                    "output of pedlog run, its model, frames annotated, tracks and events.",
         epilog=examples("pedlog info drive.mcap", "pedlog info drive.mcap --json",
                         "pedlog info drive.mcap --camera-file rig.json --camera-height 1.4"),
     )
