@@ -23,7 +23,9 @@ the person's own left foot) and, for a second-stage model, ``pedlog.role`` ("ver
 ``pedlog.operating_threshold``, the score threshold chosen on the model's validation windows, used when no threshold
 is given (that of the verifier when there is one); ``pedlog.part_gain`` and ``pedlog.part_shift``, a calibration of
 the reported head and feet rows fitted on held-out frames (``pedlog.training.calibrate_parts``; the final stage's
-applies). Whatever a model's order, pedlog reports ``left_foot`` as the foot
+applies); ``pedlog.score_slope`` and ``pedlog.score_offset``, a calibration of the final score fitted on full-frame
+validation detections (``pedlog.training.calibrate_scores``: reported = sigmoid(slope * logit(s) + offset); the
+threshold is in reported units). Whatever a model's order, pedlog reports ``left_foot`` as the foot
 on the image's left.
 
 A verifier follows the same contract and the same window geometry as the first stage. It is not slid over the frame:
@@ -77,6 +79,12 @@ class ModelContract:
     # y' = mid + part_shift * span + part_gain * (y - mid), mid and span those of the head and the feet mid-point.
     part_gain: float = 1.0
     part_shift: float = 0.0
+    # Calibration of the final score, fitted on full-frame validation detections (pedlog.training.calibrate_scores):
+    # reported = sigmoid(score_slope * logit(s) + score_offset), s the network's own score. Window-level temperature
+    # scaling leaves detections piled up at 0.99-1.00; this makes a reported 0.9 mean about 90% of such detections are
+    # pedestrians. Monotonic (slope > 0), so ranking, NMS and refinement are unchanged.
+    score_slope: float = 1.0
+    score_offset: float = 0.0
 
     @property
     def geometry(self) -> tuple[float, ...]:
@@ -144,6 +152,10 @@ def read_contract(path: Path, meta: dict[str, str]) -> ModelContract:
         c = replace(c, part_gain=_meta_number(path, meta, "part_gain", 0.5, 2.0))
     if "pedlog.part_shift" in meta:
         c = replace(c, part_shift=_meta_number(path, meta, "part_shift", -0.5, 0.5))
+    if "pedlog.score_slope" in meta:
+        c = replace(c, score_slope=_meta_number(path, meta, "score_slope", 1e-3, 1e3))
+    if "pedlog.score_offset" in meta:
+        c = replace(c, score_offset=_meta_number(path, meta, "score_offset", -1e3, 1e3))
     if meta.get("pedlog.role", "").strip() == "verifier":
         raw = meta.get("pedlog.proposal_threshold", "")
         try:

@@ -224,6 +224,27 @@ class Detector:
         if threshold is None and self.final_contract.operating_threshold is not None:
             self.threshold = self.final_contract.operating_threshold
 
+    # -- scores --------------------------------------------------------------------------------------------------
+
+    def calibrated(self, score: np.ndarray) -> np.ndarray:
+        """Map the final stage's own scores to reported ones (its pedlog.score_slope / score_offset; identity if none)."""
+        c = self.final_contract
+        score = np.asarray(score, np.float32)
+        if c.score_slope == 1.0 and c.score_offset == 0.0:
+            return score
+        s = np.clip(score.astype(np.float64), 1e-7, 1 - 1e-7)
+        z = c.score_slope * np.log(s / (1 - s)) + c.score_offset
+        return (1.0 / (1.0 + np.exp(-z))).astype(np.float32)
+
+    def raw_threshold(self, threshold: float) -> float:
+        """Return the final stage's own score that `threshold` (in reported units) corresponds to."""
+        c = self.final_contract
+        if (c.score_slope == 1.0 and c.score_offset == 0.0) or threshold <= 0.0:
+            return float(threshold)
+        t = min(max(float(threshold), 1e-7), 1 - 1e-7)
+        z = (np.log(t / (1 - t)) - c.score_offset) / c.score_slope
+        return float(1.0 / (1.0 + np.exp(-z)))
+
     # -- loading -------------------------------------------------------------------------------------------------
 
     @staticmethod
@@ -422,7 +443,12 @@ class Detector:
         This is the first stage alone. With `with_windows` the candidates also carry their window crops (what a
         second-stage model rescores); `threshold` overrides the detector's own.
         """
-        thr = self.threshold if threshold is None else float(threshold)
+        # The threshold is in reported units: a first stage that is the final stage compares its own scores with the
+        # raw score it corresponds to.
+        if threshold is not None:
+            thr = float(threshold)
+        else:
+            thr = self.raw_threshold(self.threshold) if self.verifier is None else self.threshold
         image = self._check_image(image)
         c = self._contract
         h0, w0 = image.shape[:2]
@@ -507,7 +533,7 @@ class Detector:
             parts = calibrate_parts(parts, final.part_gain, final.part_shift)
             fitted, ok = fitted_boxes(parts)
             xyxy = np.where(ok[:, None], fitted, xyxy).astype(np.float32)
-        return Detections(xyxy, score, image_order_feet(parts))
+        return Detections(xyxy, self.calibrated(score), image_order_feet(parts))
 
     @property
     def final_contract(self) -> ModelContract:
@@ -614,7 +640,7 @@ class Detector:
         if len(cand.score) == 0 or cand.windows is None:
             return cand
         score, parts_px = v.score_windows(cand.windows)
-        ok = score >= self.threshold
+        ok = score >= self.raw_threshold(self.threshold)
         if not ok.any():
             return Candidates.empty()
         c = self._contract

@@ -8,6 +8,8 @@ the windows the detector scores at run time are exactly the windows it was train
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import torch
 from torch import nn
@@ -15,28 +17,33 @@ from torch import nn
 from pedlog.datasets.window import WIN_H, WIN_W
 
 
-def _block(cin: int, cout: int, k: int, stride: int) -> nn.Sequential:
+def _block(cin: int, cout: int, k: int, stride: int, fused: bool = False) -> nn.Sequential:
+    # fused: batch norm already folded into the convolution's bias (a network read back from an exported ONNX model).
+    if fused:
+        return nn.Sequential(nn.Conv2d(cin, cout, k, stride=stride, bias=True), nn.Identity(), nn.ReLU(inplace=True))
     return nn.Sequential(nn.Conv2d(cin, cout, k, stride=stride, bias=False), nn.BatchNorm2d(cout), nn.ReLU(inplace=True))
 
 
 class PedNet(nn.Module):
     """Image (N,3,H,W) float RGB 0..255 -> pedestrian probability (N,1,h,w) and parts (N,6,h,w) in window units."""
 
-    def __init__(self, width: float = 1.0, dropout: float = 0.3) -> None:
+    def __init__(self, width: float = 1.0, dropout: float = 0.3, fused: bool = False) -> None:
         super().__init__()
         c = [max(8, round(v * width)) for v in (12, 24, 32, 48, 64)]
+        self.fused = fused
         self.trunk = nn.Sequential(
-            _block(3, c[0], 3, 2),  # 72x40 -> 35x19
-            _block(c[0], c[1], 3, 2),  # -> 17x9
-            _block(c[1], c[2], 3, 2),  # -> 8x4
-            _block(c[2], c[3], 3, 1),  # -> 6x2
+            _block(3, c[0], 3, 2, fused),  # 72x40 -> 35x19
+            _block(c[0], c[1], 3, 2, fused),  # -> 17x9
+            _block(c[1], c[2], 3, 2, fused),  # -> 8x4
+            _block(c[2], c[3], 3, 1, fused),  # -> 6x2
         )
         with torch.no_grad():
             fh, fw = self.trunk(torch.zeros(1, 3, WIN_H, WIN_W)).shape[2:]
         # The paper's fully connected layer, as a conv over the whole 6x2 map.
         self.fc = nn.Sequential(nn.Conv2d(c[3], c[4], (fh, fw)), nn.ReLU(inplace=True), nn.Dropout(dropout))
         self.cls = nn.Conv2d(c[4], 2, 1)  # pedestrian / background logits (softmax)
-        self.normalise_input = True  # x/128 - 1 inside the graph until fold_input_normalisation()
+        # x/128 - 1 inside the graph until fold_input_normalisation(); a fused network has it folded already.
+        self.normalise_input = not fused
         self.reg = nn.Conv2d(c[4], 6, 1)  # head, left foot, right foot (x, y) as fractions of the window
 
     def features(self, x: torch.Tensor) -> torch.Tensor:
@@ -49,7 +56,10 @@ class PedNet(nn.Module):
         """Fold x/128 - 1 into the first convolution (exact: it is unpadded), saving a pass over every pixel.
 
         W * (x/128 - 1) = (W/128) * x - sum(W): scale the weights, and add a bias of minus their sum per output channel.
+        A network that has it folded (a fused one) is left as it is.
         """
+        if not self.normalise_input:
+            return
         conv = self.trunk[0][0]
         folded = nn.Conv2d(conv.in_channels, conv.out_channels, conv.kernel_size, stride=conv.stride, bias=True)
         with torch.no_grad():
@@ -62,6 +72,34 @@ class PedNet(nn.Module):
         """Return (logits (N,2,h,w), parts (N,6,h,w))."""
         f = self.features(x)
         return self.cls(f), self.reg(f)
+
+    @staticmethod
+    def from_onnx(path: Path) -> tuple[PedNet, float]:
+        """Read an exported model back as a fused network (to fine-tune it): return it and its score temperature.
+
+        The export folds batch norm and the input normalisation into the convolutions, so the network comes back
+        without batch norm layers; its initializers are, in graph order, the four trunk convolutions' weights and
+        biases, then the fully connected layer, the class and the part heads.
+        """
+        import onnx  # training extra
+        from onnx import numpy_helper
+
+        m = onnx.load(str(path))
+        inits = {i.name: numpy_helper.to_array(i) for i in m.graph.initializer}
+        convs = [n for n in m.graph.node if n.op_type == "Conv"]
+        weights = [(inits[n.input[1]], inits[n.input[2]]) for n in convs]
+        width = weights[0][0].shape[0] / 12
+        net = PedNet(width=width, fused=True)
+        targets = [net.trunk[i][0] for i in range(4)] + [net.fc[0], net.cls, net.reg]
+        if len(targets) != len(weights):
+            msg = f"{path}: expected {len(targets)} convolutions, found {len(weights)}"
+            raise ValueError(msg)
+        with torch.no_grad():
+            for conv, (w, b) in zip(targets, weights, strict=True):
+                conv.weight.copy_(torch.from_numpy(w.copy()))
+                conv.bias.copy_(torch.from_numpy(b.copy()))
+        meta = {p.key: p.value for p in m.metadata_props}
+        return net, float(meta.get("pedlog.temperature", "1"))
 
 
 class ExportNet(nn.Module):

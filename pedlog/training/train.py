@@ -30,7 +30,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import cv2
@@ -38,10 +38,10 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from pedlog.datasets import loaders
+from pedlog.datasets import driving, loaders
 from pedlog.datasets.loaders import NegativeFrame, PartCrop
 from pedlog.datasets.window import STRIDE, WIN_H, WIN_W
-from pedlog.datasets.windowsets import IGNORE, WindowSet, flip, make_windows, regression_windows
+from pedlog.datasets.windowsets import IGNORE, Jitter, WindowSet, flip, make_windows, regression_windows
 from pedlog.evaluation.windows import miss_rate_at_fppw
 from pedlog.training.calibrate_parts import calibrate
 from pedlog.training.export import export_onnx
@@ -175,6 +175,18 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                     help="Market windows per epoch placed within +-35%% scale / +-10 px with part targets only (no class)")
     ap.add_argument("--feet-order", choices=("anatomical", "image"), default="anatomical",
                     help="image: the left-foot target is the foot on the image's left (unambiguous from behind)")
+    ap.add_argument("--init", type=Path, default=None,
+                    help="fine-tune this exported ONNX model (read back fused, pedlog.training.model.PedNet.from_onnx) "
+                         "instead of starting from random weights; --width is then the model's")
+    ap.add_argument("--camvid-pos", type=int, default=0,
+                    help="windows per epoch on CamVid's training-sequence pedestrians (parts from their masks)")
+    ap.add_argument("--paste-pos", type=int, default=0,
+                    help="windows per epoch of Market people pasted into CamVid frames where the ground puts them")
+    ap.add_argument("--object-neg", type=int, default=0,
+                    help="negative windows per epoch on CamVid's poles, sign posts and trees at pedestrian sizes")
+    ap.add_argument("--hard-repeat", type=int, default=1,
+                    help="a verifier's proposals that --init already scores >= 0.5 (its false positives) appear this "
+                         "many times per epoch")
     ap.add_argument("--seed", type=int, default=1501)
     return ap.parse_args(argv)
 
@@ -188,6 +200,9 @@ class TrainingData:
     negatives: list[NegativeFrame]
     val: WindowSet
     hard: np.ndarray  # (n, 72, 40, 3) uint8: a verifier's first-stage proposals; empty for a first stage
+    driving: list[driving.DrivingFrame] = field(default_factory=list)  # CamVid training-sequence frames
+    people: list[driving.DrivingPerson] = field(default_factory=list)  # their single, whole pedestrians
+    height_row: tuple[float, float] = (0.0, 0.0)  # person height against feet row on those frames
 
 
 def build_data(args: argparse.Namespace, t0: float) -> TrainingData:
@@ -206,7 +221,25 @@ def build_data(args: argparse.Namespace, t0: float) -> TrainingData:
         scales = tuple(args.proposal_scales)
         hard = mine_proposals(args.proposals, negs, args.proposal_threshold, scales, args.hard_max)
         print(f"first-stage proposals on negative frames: {len(hard)} train ({time.time() - t0:.0f}s)", flush=True)
-    return TrainingData(market, inria, negs, val, hard)
+        if args.init is not None and args.hard_repeat > 1:
+            hard = _repeat_false_positives(args.init, hard, args.hard_repeat)
+    data = TrainingData(market, inria, negs, val, hard)
+    if args.camvid_pos or args.paste_pos or args.object_neg:
+        data.driving = driving.load_frames(args.data, driving.TRAIN_SEQUENCES)
+        data.people = driving.load_people(data.driving)
+        data.height_row = driving.fit_height_row(data.driving, data.people)
+        print(f"CamVid training frames: {len(data.driving)}, {len(data.people)} single pedestrians; height = "
+              f"{data.height_row[0]:.3f} x (feet row - {data.height_row[1]:.1f}) ({time.time() - t0:.0f}s)", flush=True)
+    return data
+
+
+def _repeat_false_positives(model: Path, hard: np.ndarray, times: int) -> np.ndarray:
+    """Repeat the proposals that `model` (the network being fine-tuned) scores >= 0.5: the cascade's false positives."""
+    net, _ = PedNet.from_onnx(model)
+    score, _ = predict(net, hard)
+    fp = hard[score >= 0.5]
+    print(f"  {len(fp)} of {len(hard)} proposals score >= 0.5 with {model.name}: repeated {times}x", flush=True)
+    return np.concatenate([hard, *([fp] * (times - 1))]) if len(fp) else hard
 
 
 @dataclass
@@ -222,9 +255,14 @@ class Optimisation:
 
 def start_optimisation(args: argparse.Namespace, pool: int) -> Optimisation:
     """Build the network, AdamW and a one-cycle schedule sized for --epochs epochs of windows plus `pool` hard ones."""
-    net = PedNet(width=args.width)
+    if args.init is not None:
+        net, _ = PedNet.from_onnx(args.init)
+        args.width = net.trunk[0][0].out_channels / 12
+    else:
+        net = PedNet(width=args.width)
     opt = torch.optim.AdamW(net.parameters(), lr=args.lr, weight_decay=1e-4)
-    steps_per_epoch = (args.market + args.inria + args.neg + pool + args.reg_only) // args.batch
+    extra = args.camvid_pos + args.paste_pos + args.object_neg
+    steps_per_epoch = (args.market + args.inria + args.neg + pool + args.reg_only + extra) // args.batch
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=args.lr, total_steps=args.epochs * steps_per_epoch + 10)
     return Optimisation(net, opt, sched, 0.0 if args.no_parts else args.reg_weight)
 
@@ -238,6 +276,19 @@ def epoch_windows(args: argparse.Namespace, d: TrainingData, hard: np.ndarray, r
         extra = regression_windows(d.market, d.negatives, args.reg_only, rng)
         flip(extra, rng.random(len(extra.y)) < 0.5)
         ws = WindowSet.concat([ws, extra])
+    parts: list[WindowSet] = [ws]
+    jit = Jitter()
+    if args.camvid_pos > 0 and d.people:
+        x, p = driving.person_windows(d.driving, d.people, args.camvid_pos, rng, jit)
+        parts.append(WindowSet(x, np.ones(len(x), np.int64), p, np.ones(len(x), bool)))
+    if args.paste_pos > 0 and d.driving:
+        x, p = driving.pasted_windows(d.driving, d.market, args.paste_pos, rng, jit, d.height_row)
+        pasted = WindowSet(x, np.ones(len(x), np.int64), p, np.ones(len(x), bool))
+        flip(pasted, rng.random(len(x)) < 0.5)
+        parts.append(pasted)
+    if args.object_neg > 0 and d.driving:
+        parts.append(WindowSet.negatives(driving.object_windows(d.driving, args.object_neg, rng)))
+    ws = WindowSet.concat(parts) if len(parts) > 1 else ws
     blur_some(ws, rng)
     return ws
 
@@ -290,7 +341,9 @@ def save_checkpoint(net: PedNet, args: argparse.Namespace, history: list[dict[st
     ckpt = args.out.with_suffix(".pt")
     ckpt.parent.mkdir(parents=True, exist_ok=True)
     options = {k: str(v) for k, v in vars(args).items()}
-    torch.save({"state": net.state_dict(), "width": args.width, "history": history, "args": options}, ckpt)
+    torch.save(
+        {"state": net.state_dict(), "width": args.width, "fused": net.fused, "history": history, "args": options}, ckpt
+    )
 
 
 def train(
