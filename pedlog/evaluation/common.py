@@ -16,6 +16,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from pedlog.errors import InputError
@@ -154,6 +155,40 @@ def load_pennfudan(root: Path, min_height: float = 50.0) -> list[FrameTruth]:
     return out
 
 
+def load_camvid(
+    root: Path, sequences: tuple[str, ...] = ("0006R0",), scale: float = 2.0, min_height: float = 50.0
+) -> list[FrameTruth]:
+    """Load CamVid frames of some sequences (images/, labels/) as validation frames, each to be read at `scale`.
+
+    The truth is what the masks give: a blob of pedestrian pixels that is one whole upright person counts
+    (pedlog.datasets.driving.person_boxes) when it is >= min_height tall at `scale`; groups, fragments, cyclists,
+    unlabelled pixels and smaller people are ignore regions. 0006R0 is CamVid's validation sequence (every choice is
+    made there); Seq05VD is its test sequence.
+    """
+    from pedlog.datasets.driving import person_boxes  # the evaluation's only use of the training data's rules
+
+    images = sorted((root / "images").glob("*.jpg"))
+    if not images:
+        msg = f"{root}: no images/*.jpg; expected CamVid's layout images/ + labels/"
+        raise InputError(msg)
+    out = []
+    for img in images:
+        if img.stem.split("_")[0] not in sequences:
+            continue
+        label = cv2.imread(str(root / "labels" / (img.stem + ".png")), cv2.IMREAD_GRAYSCALE)
+        if label is None:
+            msg = f"{root / 'labels'}: no label image for {img.name}"
+            raise InputError(msg)
+        people, other = person_boxes(label, min_px=1)
+        people, other = people * scale, other * scale
+        tall = (people[:, 3] - people[:, 1]) >= min_height
+        out.append(FrameTruth(img, people[tall], np.concatenate([people[~tall], other]), meta={"scale": scale}))
+    if not out:
+        msg = f"{root}: no CamVid frames of the sequences {', '.join(sequences)}"
+        raise InputError(msg)
+    return out
+
+
 def _arr(rows: list[list[float]]) -> np.ndarray:
     return np.asarray(rows, np.float64).reshape(-1, 4)
 
@@ -269,6 +304,25 @@ class Curve:
         """Return the geometric mean of the miss rate at the reference FPPIs (9 points, 1e-2..1 by default)."""
         mr = np.array([self.miss_at(float(r)) for r in refs])
         return float(np.exp(np.mean(np.log(np.maximum(mr, 1e-10)))))
+
+
+def bootstrap_lamr(
+    matches: list[FrameMatch], rounds: int = 1000, level: float = 0.90, seed: int = 0
+) -> tuple[float, float]:
+    """Return the bootstrap `level` interval of the log-average miss rate, resampling images with replacement."""
+    if not matches:
+        return float("nan"), float("nan")
+    rng = np.random.default_rng(seed)
+    vals = []
+    for _ in range(rounds):
+        pick = rng.integers(len(matches), size=len(matches))
+        c = curve([matches[i] for i in pick])
+        if c.n_truth:
+            vals.append(c.log_average_miss_rate())
+    if not vals:
+        return float("nan"), float("nan")
+    lo, hi = np.percentile(vals, [50 * (1 - level), 50 * (1 + level)])
+    return float(lo), float(hi)
 
 
 def curve(matches: list[FrameMatch]) -> Curve:

@@ -26,8 +26,10 @@ from pedlog.errors import PedlogError
 from pedlog.evaluation.common import (
     FrameMatch,
     FrameTruth,
+    bootstrap_lamr,
     curve,
     level_camera_feet_rows,
+    load_camvid,
     load_kitti,
     load_pennfudan,
     match_frame,
@@ -49,28 +51,33 @@ class Result:
     mr_at_1: float
     threshold_at_0_1: float
     ms_per_frame: float
+    lamr_lo: float = float("nan")  # bootstrap 90% interval, resampling images (--bootstrap)
+    lamr_hi: float = float("nan")
 
     def row(self) -> str:
         """Format as a table row."""
+        ci = f"{self.lamr_lo:.3f}-{self.lamr_hi:.3f}" if self.lamr_lo == self.lamr_lo else "-"
         return (
             f"{self.dataset:<10} {self.detector:<40} {self.images:>6} {self.pedestrians:>6} "
-            f"{self.lamr:>7.3f} {self.mr_at_0_1:>9.3f} {self.mr_at_1:>7.3f} {self.threshold_at_0_1:>9.3f} "
+            f"{self.lamr:>7.3f} {ci:>13} {self.mr_at_0_1:>9.3f} {self.mr_at_1:>7.3f} {self.threshold_at_0_1:>9.3f} "
             f"{self.ms_per_frame:>9.1f}"
         )
 
 
 HEADER = (
-    f"{'dataset':<10} {'detector':<40} {'images':>6} {'peds':>6} {'LAMR':>7} {'MR@0.1fp':>9} {'MR@1fp':>7} "
-    f"{'thr@0.1fp':>9} {'ms/frame':>9}"
+    f"{'dataset':<10} {'detector':<40} {'images':>6} {'peds':>6} {'LAMR':>7} {'90% interval':>13} {'MR@0.1fp':>9} "
+    f"{'MR@1fp':>7} {'thr@0.1fp':>9} {'ms/frame':>9}"
 )
 
 
-def read_rgb(path: Path) -> np.ndarray:
-    """Read an image file as (H, W, 3) uint8 RGB."""
+def read_rgb(path: Path, scale: float = 1.0) -> np.ndarray:
+    """Read an image file as (H, W, 3) uint8 RGB, resized by `scale` (bilinear) when it is not 1."""
     img = cv2.imread(str(path), cv2.IMREAD_COLOR)
     if img is None:
         msg = f"cannot decode image {path}"
         raise PedlogError(msg)
+    if scale != 1.0:
+        img = cv2.resize(img, None, fx=scale, fy=scale, interpolation=cv2.INTER_LINEAR)
     return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
 
 
@@ -129,17 +136,19 @@ def evaluate(
     detect: Callable[[np.ndarray, FrameTruth], tuple[np.ndarray, np.ndarray]],
     dataset: str,
     min_height: float = 50.0,
+    bootstrap: int = 0,
 ) -> Result:
-    """Run `detect` on every frame and summarise its miss rate against FPPI."""
+    """Run `detect` on every frame and summarise its miss rate against FPPI (with a bootstrap interval if asked)."""
     matches: list[FrameMatch] = []
     spent = 0.0
     for fr in frames:
-        img = read_rgb(fr.image)
+        img = read_rgb(fr.image, float(fr.meta.get("scale", 1.0)))  # type: ignore[arg-type]
         t0 = time.perf_counter()
         boxes, scores = detect(img, fr)
         spent += time.perf_counter() - t0
         matches.append(match_frame(boxes, scores, fr.boxes, fr.ignore, min_height=min_height))
     c = curve(matches)
+    lo, hi = bootstrap_lamr(matches, bootstrap) if bootstrap > 0 else (float("nan"), float("nan"))
     return Result(
         dataset,
         name,
@@ -150,6 +159,8 @@ def evaluate(
         c.miss_at(1.0),
         c.threshold_at(0.1),
         1000 * spent / max(len(frames), 1),
+        lo,
+        hi,
     )
 
 
@@ -162,6 +173,11 @@ def main(argv: list[str] | None = None) -> int:
     )
     ap.add_argument("--kitti", type=Path, help="KITTI object folder with image_2/, label_2/ and optional calib/")
     ap.add_argument("--pennfudan", type=Path, help="Penn-Fudan folder with images/ and annotations/")
+    ap.add_argument("--camvid", type=Path,
+                    help="CamVid folder (images/, labels/): its validation sequence 0006R0 at 2x, where choices are made")
+    ap.add_argument("--camvid-sequences", nargs="+", default=["0006R0"], help="CamVid sequences to evaluate")
+    ap.add_argument("--bootstrap", type=int, default=1000,
+                    help="bootstrap rounds for the LAMR's 90%% interval, resampling images (0: none)")
     ap.add_argument("--model", type=Path, default=None, help="ONNX model (default: the shipped pedlog model)")
     ap.add_argument("--hog", action="store_true", help="also evaluate OpenCV's HOG people detector")
     ap.add_argument("--threshold", type=float, default=0.05, help="lowest detector score kept (traces the curve)")
@@ -172,8 +188,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", action="store_true", help="print JSON instead of a table")
     add_verifier_options(ap, evaluation=True)
     args = ap.parse_args(argv)
-    if args.kitti is None and args.pennfudan is None:
-        ap.error("give --kitti DIR and/or --pennfudan DIR")
+    if args.kitti is None and args.pennfudan is None and args.camvid is None:
+        ap.error("give --kitti DIR, --pennfudan DIR and/or --camvid DIR")
     try:
         results = run(args)
     except PedlogError as err:
@@ -208,7 +224,10 @@ def run(args: argparse.Namespace) -> list[Result]:
         sets.append(("kitti", load_kitti(args.kitti, args.min_height)))
     if args.pennfudan is not None:
         sets.append(("pennfudan", load_pennfudan(args.pennfudan, args.min_height)))
+    if args.camvid is not None:
+        sets.append(("camvid-val", load_camvid(args.camvid, tuple(args.camvid_sequences), 2.0, args.min_height)))
     h = args.camera_height
+    nb = args.bootstrap
 
     def with_detector(d: Detector, ground: bool) -> Callable[[np.ndarray, FrameTruth], tuple[np.ndarray, np.ndarray]]:
         def run_one(img: np.ndarray, fr: FrameTruth) -> tuple[np.ndarray, np.ndarray]:
@@ -236,14 +255,16 @@ def run(args: argparse.Namespace) -> list[Result]:
         frames = all_frames[: args.limit] if args.limit else all_frames
         has_geometry = any(fr.calib is not None for fr in frames)
         for d in detectors:
-            out.append(evaluate(d.name, frames, with_detector(d, ground=False), dataset, args.min_height))
+            out.append(evaluate(d.name, frames, with_detector(d, ground=False), dataset, args.min_height, nb))
             if has_geometry:
-                out.append(evaluate(d.name + " +ground", frames, with_detector(d, ground=True), dataset, args.min_height))
+                out.append(
+                    evaluate(d.name + " +ground", frames, with_detector(d, ground=True), dataset, args.min_height, nb)
+                )
         if hog is not None:
-            out.append(evaluate("opencv-hog", frames, hog_plain, dataset, args.min_height))
+            out.append(evaluate("opencv-hog", frames, hog_plain, dataset, args.min_height, nb))
             if has_geometry:
                 # (its ms/frame is the filter's only: HOG ran once per frame, above)
-                out.append(evaluate("opencv-hog +ground filter", frames, hog_ground, dataset, args.min_height))
+                out.append(evaluate("opencv-hog +ground filter", frames, hog_ground, dataset, args.min_height, nb))
     return out
 
 

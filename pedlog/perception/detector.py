@@ -174,6 +174,7 @@ class Detector:
         refine_steps: int = 1,
         part_calibration: bool = True,
         refine_flip: bool = True,
+        score_calibration: bool = True,
     ) -> None:
         """Load a model (default: the shipped one) and, with `verifier`, a second stage that rescores its proposals.
 
@@ -182,7 +183,8 @@ class Detector:
         None takes the operating point in the final stage's metadata (``pedlog.operating_threshold``), else 0.5.
         `part_calibration` applies the final stage's ``pedlog.part_gain`` / ``pedlog.part_shift`` to the head and
         feet that detect() reports (off only to fit them). `refine_flip` also scores the mirror image of each
-        refinement window (see refine()).
+        refinement window (see refine()). `score_calibration` maps the final stage's scores through its
+        ``pedlog.score_slope`` / ``pedlog.score_offset`` (off only to fit them; the threshold is then in raw units).
         """
         if scale_step <= 1.0:
             msg = f"scale_step must be > 1 (got {scale_step:g})"
@@ -200,6 +202,7 @@ class Detector:
         self.refine_steps = int(refine_steps)
         self.part_calibration = bool(part_calibration)
         self.refine_flip = bool(refine_flip)
+        self.score_calibration = bool(score_calibration)
         self._session = self._open(self.path, threads)
         self._contract = read_contract(self.path, self._session.get_modelmeta().custom_metadata_map)
         self._check_shapes()
@@ -230,7 +233,7 @@ class Detector:
         """Map the final stage's own scores to reported ones (its pedlog.score_slope / score_offset; identity if none)."""
         c = self.final_contract
         score = np.asarray(score, np.float32)
-        if c.score_slope == 1.0 and c.score_offset == 0.0:
+        if not self.score_calibration or (c.score_slope == 1.0 and c.score_offset == 0.0):
             return score
         s = np.clip(score.astype(np.float64), 1e-7, 1 - 1e-7)
         z = c.score_slope * np.log(s / (1 - s)) + c.score_offset
@@ -239,7 +242,7 @@ class Detector:
     def raw_threshold(self, threshold: float) -> float:
         """Return the final stage's own score that `threshold` (in reported units) corresponds to."""
         c = self.final_contract
-        if (c.score_slope == 1.0 and c.score_offset == 0.0) or threshold <= 0.0:
+        if not self.score_calibration or (c.score_slope == 1.0 and c.score_offset == 0.0) or threshold <= 0.0:
             return float(threshold)
         t = min(max(float(threshold), 1e-7), 1 - 1e-7)
         z = (np.log(t / (1 - t)) - c.score_offset) / c.score_slope
