@@ -25,7 +25,8 @@ is given (that of the verifier when there is one); ``pedlog.part_gain`` and ``pe
 the reported head and feet rows fitted on held-out frames (``pedlog.training.calibrate_parts``; the final stage's
 applies); ``pedlog.score_slope`` and ``pedlog.score_offset``, a calibration of the final score fitted on full-frame
 validation detections (``pedlog.training.calibrate_scores``: reported = sigmoid(slope * logit(s) + offset); the
-threshold is in reported units). Whatever a model's order, pedlog reports ``left_foot`` as the foot
+threshold is in reported units), or ``pedlog.score_table``, the same as a monotonic table of [logit(s), reported].
+Whatever a model's order, pedlog reports ``left_foot`` as the foot
 on the image's left.
 
 A verifier follows the same contract and the same window geometry as the first stage. It is not slid over the frame:
@@ -38,6 +39,7 @@ How the detector searches a frame with such a model is told in ``pedlog.percepti
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass, replace
 from importlib import resources
 from pathlib import Path
@@ -85,6 +87,14 @@ class ModelContract:
     # pedestrians. Monotonic (slope > 0), so ranking, NMS and refinement are unchanged.
     score_slope: float = 1.0
     score_offset: float = 0.0
+    # Or a monotonic table (pedlog.score_table, JSON [[logit(s), reported], ...], both strictly increasing) from
+    # isotonic regression, interpolated linearly; it takes precedence over slope / offset.
+    score_table: tuple[tuple[float, float], ...] | None = None
+
+    @property
+    def score_calibrated(self) -> bool:
+        """Whether the final score is mapped at all."""
+        return self.score_table is not None or self.score_slope != 1.0 or self.score_offset != 0.0
 
     @property
     def geometry(self) -> tuple[float, ...]:
@@ -117,6 +127,22 @@ def _meta_number(path: Path, meta: dict[str, str], key: str, lo: float, hi: floa
         msg = f"{path}: metadata pedlog.{key}={raw!r} must lie in [{lo:g}, {hi:g}]"
         raise ModelError(msg)
     return value
+
+
+def _score_table(path: Path, raw: str) -> tuple[tuple[float, float], ...]:
+    """Parse pedlog.score_table: at least two [logit, reported] pairs, both columns strictly increasing, reported in (0, 1)."""
+    try:
+        rows = json.loads(raw)
+        table = tuple((float(z), float(p)) for z, p in rows)
+    except (ValueError, TypeError) as err:
+        msg = f"{path}: metadata pedlog.score_table is not a JSON list of [logit, score] pairs"
+        raise ModelError(msg) from err
+    z = np.array([t[0] for t in table])
+    p = np.array([t[1] for t in table])
+    if len(table) < 2 or not (np.all(np.diff(z) > 0) and np.all(np.diff(p) > 0) and p[0] > 0 and p[-1] < 1):
+        msg = f"{path}: metadata pedlog.score_table must hold >= 2 pairs, both columns strictly increasing, scores in (0, 1)"
+        raise ModelError(msg)
+    return table
 
 
 def read_contract(path: Path, meta: dict[str, str]) -> ModelContract:
@@ -156,6 +182,8 @@ def read_contract(path: Path, meta: dict[str, str]) -> ModelContract:
         c = replace(c, score_slope=_meta_number(path, meta, "score_slope", 1e-3, 1e3))
     if "pedlog.score_offset" in meta:
         c = replace(c, score_offset=_meta_number(path, meta, "score_offset", -1e3, 1e3))
+    if "pedlog.score_table" in meta:
+        c = replace(c, score_table=_score_table(path, meta["pedlog.score_table"]))
     if meta.get("pedlog.role", "").strip() == "verifier":
         raw = meta.get("pedlog.proposal_threshold", "")
         try:

@@ -121,6 +121,12 @@ def _feet_limits(feet_rows: FeetRows, heights: np.ndarray) -> tuple[np.ndarray, 
     return pairs.min(axis=1), pairs.max(axis=1)
 
 
+def _logit(score: np.ndarray) -> np.ndarray:
+    """Return log(s / (1 - s)) of scores clipped off 0 and 1 (float32 scores saturate there), as float64."""
+    s = np.clip(np.asarray(score, np.float64), 1e-7, 1 - 1e-7)
+    return np.log(s / (1 - s))
+
+
 def _odds_weights(score: np.ndarray) -> np.ndarray:
     """Row-normalised weights in proportion to each score's odds s / (1 - s) (n, k); scores are clipped off 0 and 1.
 
@@ -230,22 +236,29 @@ class Detector:
     # -- scores --------------------------------------------------------------------------------------------------
 
     def calibrated(self, score: np.ndarray) -> np.ndarray:
-        """Map the final stage's own scores to reported ones (its pedlog.score_slope / score_offset; identity if none)."""
+        """Map the final stage's own scores to reported ones (its score calibration; identity if it has none)."""
         c = self.final_contract
         score = np.asarray(score, np.float32)
-        if not self.score_calibration or (c.score_slope == 1.0 and c.score_offset == 0.0):
+        if not self.score_calibration or not c.score_calibrated:
             return score
-        s = np.clip(score.astype(np.float64), 1e-7, 1 - 1e-7)
-        z = c.score_slope * np.log(s / (1 - s)) + c.score_offset
-        return (1.0 / (1.0 + np.exp(-z))).astype(np.float32)
+        z = _logit(score)
+        if c.score_table is not None:
+            zs, ps = (np.array(col) for col in zip(*c.score_table, strict=True))
+            # Beyond the table's ends the scores would tie; a vanishing slope keeps their order.
+            return (np.interp(z, zs, ps) + 1e-6 * np.tanh(z / 50.0)).astype(np.float32)
+        return (1.0 / (1.0 + np.exp(-(c.score_slope * z + c.score_offset)))).astype(np.float32)
 
     def raw_threshold(self, threshold: float) -> float:
         """Return the final stage's own score that `threshold` (in reported units) corresponds to."""
         c = self.final_contract
-        if not self.score_calibration or (c.score_slope == 1.0 and c.score_offset == 0.0) or threshold <= 0.0:
+        if not self.score_calibration or not c.score_calibrated or threshold <= 0.0:
             return float(threshold)
         t = min(max(float(threshold), 1e-7), 1 - 1e-7)
-        z = (np.log(t / (1 - t)) - c.score_offset) / c.score_slope
+        if c.score_table is not None:
+            zs, ps = (np.array(col) for col in zip(*c.score_table, strict=True))
+            z = float(np.interp(t, ps, zs))
+        else:
+            z = (np.log(t / (1 - t)) - c.score_offset) / c.score_slope
         return float(1.0 / (1.0 + np.exp(-z)))
 
     # -- loading -------------------------------------------------------------------------------------------------

@@ -11,10 +11,12 @@ matched (IoU 0.5; detections on groups, cyclists and unlabelled pixels are ignor
 
     reported = sigmoid(slope * z + offset)                      (Platt 1999; monotonic, so ranking is unchanged)
 
-The expected calibration error (10 equal-width bins) is reported cross-fitted: the fit on the first half of the frames
-is scored on the second half and the reverse, so the figure is not the fit's own data. The default threshold is the
-reported score that maximises F1 on the validation detections. `--write` records slope, offset and that threshold in
-the final stage's ONNX metadata (pedlog.score_slope, pedlog.score_offset, pedlog.operating_threshold).
+or, where it calibrates better, an isotonic (pool-adjacent-violators) map of z, interpolated. The expected calibration
+error (10 equal-width bins) is reported cross-fitted: the fit on the first half of the frames is scored on the second
+half and the reverse, so the figure is not the fit's own data; the method with the lower figure is kept. The default
+threshold is the reported score that maximises F1 on the validation detections. `--write` records the map and that
+threshold in the final stage's ONNX metadata (pedlog.score_slope and pedlog.score_offset, or pedlog.score_table; and
+pedlog.operating_threshold).
 
     python -m pedlog.training.calibrate_scores                 # the shipped cascade: fit and print
     python -m pedlog.training.calibrate_scores --write         # ... and record it in pedlog-verifier.onnx
@@ -93,9 +95,42 @@ def fit_platt(raw: np.ndarray, label: np.ndarray, ridge: float = 1e-3) -> tuple[
     return a, b
 
 
+def fit_isotonic(raw: np.ndarray, label: np.ndarray, floor: float = 0.005) -> tuple[tuple[float, float], ...]:
+    """Fit a monotonic map logit(raw) -> P(pedestrian) by pool-adjacent-violators; return its table of block means.
+
+    Each block's (mean logit, share true) is a point; shares are kept inside [floor, 1 - floor] and made strictly
+    increasing (by a hair where PAV leaves equal neighbours), so the map interpolated between them never ties two
+    scores that the network ranked apart.
+    """
+    order = np.argsort(logit(raw), kind="stable")
+    z, y = logit(raw)[order], label[order].astype(np.float64)
+    blocks: list[list[float]] = []  # [sum z, sum y, count]
+    for zi, yi in zip(z, y, strict=True):
+        blocks.append([zi, yi, 1.0])
+        while len(blocks) > 1 and blocks[-2][1] / blocks[-2][2] >= blocks[-1][1] / blocks[-1][2]:
+            b = blocks.pop()
+            blocks[-1] = [blocks[-1][0] + b[0], blocks[-1][1] + b[1], blocks[-1][2] + b[2]]
+    zs = np.array([b[0] / b[2] for b in blocks])
+    ps = np.clip(np.array([b[1] / b[2] for b in blocks]), floor, 1 - floor)
+    for i in range(1, len(ps)):
+        ps[i] = max(ps[i], ps[i - 1] + 1e-4)
+        zs[i] = max(zs[i], zs[i - 1] + 1e-4)
+    if len(zs) == 1:
+        zs, ps = np.r_[zs - 1, zs + 1], np.r_[ps, ps + 1e-4]
+    ps = np.minimum(ps, 1 - floor / 2)
+    return tuple((float(a), float(b)) for a, b in zip(zs, ps, strict=True))
+
+
 def apply(raw: np.ndarray, a: float, b: float) -> np.ndarray:
-    """Return the calibrated scores."""
+    """Return the Platt-calibrated scores."""
     return 1.0 / (1.0 + np.exp(-(a * logit(raw) + b)))
+
+
+def apply_table(raw: np.ndarray, table: tuple[tuple[float, float], ...]) -> np.ndarray:
+    """Return the table-calibrated scores (as pedlog.perception.detector.Detector.calibrated maps them)."""
+    zs, ps = (np.array(col) for col in zip(*table, strict=True))
+    z = logit(raw)
+    return np.interp(z, zs, ps) + 1e-6 * np.tanh(z / 50.0)
 
 
 def reliability(p: np.ndarray, label: np.ndarray, bins: int = BINS) -> tuple[list[dict[str, float]], float]:
@@ -125,38 +160,77 @@ def best_f1_threshold(p: np.ndarray, label: np.ndarray, n_truth: int) -> tuple[f
     return float(p[order][i]), float(prec[i]), float(rec[i])
 
 
-def write_calibration(path: Path, a: float, b: float, threshold: float) -> None:
-    """Set pedlog.score_slope / score_offset / operating_threshold in an ONNX model's metadata (weights untouched)."""
+CALIBRATION_KEYS = ("pedlog.score_slope", "pedlog.score_offset", "pedlog.score_table", "pedlog.operating_threshold")
+
+
+def write_calibration(path: Path, fit: Calibration) -> None:
+    """Record a calibration and its threshold in an ONNX model's metadata (the weights are untouched)."""
     import onnx  # training extra
 
-    keys = ("pedlog.score_slope", "pedlog.score_offset", "pedlog.operating_threshold")
     m = onnx.load(str(path))
-    keep = [(p.key, p.value) for p in m.metadata_props if p.key not in keys]
+    keep = [(p.key, p.value) for p in m.metadata_props if p.key not in CALIBRATION_KEYS]
+    if fit.method == "isotonic":
+        new = [("pedlog.score_table", json.dumps([[round(z, 5), round(p, 5)] for z, p in fit.table]))]
+    else:
+        new = [("pedlog.score_slope", f"{fit.slope:.6f}"), ("pedlog.score_offset", f"{fit.offset:.6f}")]
     del m.metadata_props[:]
-    for k, v in [*keep, (keys[0], f"{a:.6f}"), (keys[1], f"{b:.6f}"), (keys[2], f"{threshold:.6f}")]:
+    for k, v in [*keep, *new, ("pedlog.operating_threshold", f"{fit.threshold:.6f}")]:
         m.metadata_props.add(key=k, value=v)
     onnx.save(m, str(path))
 
 
-def report(s: Scored) -> tuple[dict[str, object], float, float, float]:
-    """Fit on all validation detections, cross-fit the ECE over the two halves; return the report, a, b, threshold."""
-    a, b = fit_platt(s.raw, s.label)
+@dataclass
+class Calibration:
+    """A fitted score calibration: its method (platt / isotonic), parameters and the default threshold."""
+
+    method: str
+    slope: float
+    offset: float
+    table: tuple[tuple[float, float], ...]
+    threshold: float
+
+    def apply(self, raw: np.ndarray) -> np.ndarray:
+        """Return the calibrated scores."""
+        return apply_table(raw, self.table) if self.method == "isotonic" else apply(raw, self.slope, self.offset)
+
+
+def _fit(method: str, raw: np.ndarray, label: np.ndarray) -> Calibration:
+    if method == "isotonic":
+        return Calibration(method, 1.0, 0.0, fit_isotonic(raw, label), 0.5)
+    a, b = fit_platt(raw, label)
+    return Calibration(method, a, b, (), 0.5)
+
+
+def report(s: Scored) -> tuple[dict[str, object], Calibration]:
+    """Fit both methods, cross-fit each one's ECE over the two halves of the frames, keep the lower; report it.
+
+    The choice between Platt and isotonic is made here, on the validation detections' cross-fitted ECE.
+    """
     half = s.frame < s.n_frames // 2
-    cross = np.zeros(len(s.raw))
-    for part in (half, ~half):
-        ca, cb = fit_platt(s.raw[~part], s.label[~part])
-        cross[part] = apply(s.raw[part], ca, cb)
-    table, ece = reliability(cross, s.label)
     _, ece_raw = reliability(np.asarray(s.raw, np.float64), s.label)
-    p = apply(s.raw, a, b)
-    thr, prec, rec = best_f1_threshold(p, s.label, s.n_truth)
-    out = {
+    out: dict[str, object] = {
         "detections": len(s.raw), "true": int(s.label.sum()), "people": s.n_truth, "frames": s.n_frames,
-        "slope": a, "offset": b, "ece_raw": ece_raw, "ece_cross_fitted": ece, "reliability_cross_fitted": table,
-        "threshold": thr, "precision_at_threshold": prec, "recall_at_threshold": rec,
-        "raw_score_range": [float(s.raw.min()), float(s.raw.max())] if len(s.raw) else [],
+        "ece_raw": ece_raw, "raw_score_range": [float(s.raw.min()), float(s.raw.max())] if len(s.raw) else [],
     }
-    return out, a, b, thr
+    best: tuple[float, str, list[dict[str, float]]] | None = None
+    for method in ("platt", "isotonic"):
+        cross = np.zeros(len(s.raw))
+        for part in (half, ~half):
+            cross[part] = _fit(method, s.raw[~part], s.label[~part]).apply(s.raw[part])
+        table, ece = reliability(cross, s.label)
+        out[f"ece_cross_fitted_{method}"] = ece
+        if best is None or ece < best[0]:
+            best = (ece, method, table)
+    assert best is not None
+    fit = _fit(best[1], s.raw, s.label)
+    thr, prec, rec = best_f1_threshold(fit.apply(s.raw), s.label, s.n_truth)
+    fit.threshold = thr
+    out.update({
+        "method": fit.method, "slope": fit.slope, "offset": fit.offset, "table": fit.table,
+        "ece_cross_fitted": best[0], "reliability_cross_fitted": best[2],
+        "threshold": thr, "precision_at_threshold": prec, "recall_at_threshold": rec,
+    })
+    return out, fit
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -173,14 +247,19 @@ def main(argv: list[str] | None = None) -> int:
     det = Detector(args.model, threshold=0.05, verifier=verifier_choice(args), score_calibration=False)
     frames = load_camvid(args.data / "camvid", tuple(args.sequences), 2.0, MIN_HEIGHT)
     scored = collect(det, frames)
-    out, a, b, thr = report(scored)
+    out, fit = report(scored)
+    thr = fit.threshold
     if args.json:
         print(json.dumps(out, indent=2))
     else:
         print(f"{out['detections']} validation detections ({out['true']} on {out['people']} people, "
               f"{out['frames']} frames); raw scores {out['raw_score_range']}")
-        print(f"reported = sigmoid({a:.4f} * logit(s) + {b:+.4f}); ECE raw {out['ece_raw']:.3f}, "
-              f"calibrated (cross-fitted) {out['ece_cross_fitted']:.3f}")
+        print(f"ECE raw {out['ece_raw']:.3f}; cross-fitted: Platt {out['ece_cross_fitted_platt']:.3f}, isotonic "
+              f"{out['ece_cross_fitted_isotonic']:.3f}; kept {fit.method}")
+        if fit.method == "platt":
+            print(f"reported = sigmoid({fit.slope:.4f} * logit(s) + {fit.offset:+.4f})")
+        else:
+            print("reported = interpolation of [logit(s), share true]: " + ", ".join(f"[{z:.2f}, {p:.3f}]" for z, p in fit.table))
         print("bin        n  mean score  share true")
         for r in out["reliability_cross_fitted"]:  # type: ignore[union-attr]
             print(f"{r['bin']:<8} {r['n']:>4} {r['mean_score']:>10.3f} {r['share_true']:>11.3f}")
@@ -188,7 +267,7 @@ def main(argv: list[str] | None = None) -> int:
               f"recall {out['recall_at_threshold']:.3f})")
     if args.write:
         final = det.verifier.path if det.verifier is not None else det.path
-        write_calibration(final, a, b, thr)
+        write_calibration(final, fit)
         print(f"recorded in {final}")
     return 0
 

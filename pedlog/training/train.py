@@ -170,6 +170,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ap.add_argument("--proposal-threshold", type=float, default=0.3)
     ap.add_argument("--proposal-scales", type=float, nargs="+", default=list(VAL_PROPOSAL_SCALES),
                     help="the negative frames are resized by these factors before the first stage proposes on them")
+    ap.add_argument("--proposal-every", type=int, default=1,
+                    help="mine the proposals on every Nth training negative frame only (the mining's cost)")
     ap.add_argument("--hue", type=float, default=0.0, help="rotate the hue of half the windows by up to this (deg)")
     ap.add_argument("--reg-only", type=int, default=0,
                     help="Market windows per epoch placed within +-35%% scale / +-10 px with part targets only (no class)")
@@ -219,7 +221,7 @@ def build_data(args: argparse.Namespace, t0: float) -> TrainingData:
     hard = np.zeros((0, WIN_H, WIN_W, 3), np.uint8)
     if args.proposals is not None:
         scales = tuple(args.proposal_scales)
-        hard = mine_proposals(args.proposals, negs, args.proposal_threshold, scales, args.hard_max)
+        hard = mine_proposals(args.proposals, negs[:: args.proposal_every], args.proposal_threshold, scales, args.hard_max)
         print(f"first-stage proposals on negative frames: {len(hard)} train ({time.time() - t0:.0f}s)", flush=True)
         if args.init is not None and args.hard_repeat > 1:
             hard = _repeat_false_positives(args.init, hard, args.hard_repeat)
