@@ -40,6 +40,8 @@ class DrivingFrame:
     image: np.ndarray
     label: np.ndarray
     forbidden: np.ndarray  # (H+1, W+1) int32
+    ground: np.ndarray | None = None  # (n, 2) row, col of road / pavement pixels on a grid, filled on first use
+    objects: list[np.ndarray] | None = None  # connected-component stats of poles, signs, trees, filled on first use
 
 
 @dataclass
@@ -172,14 +174,15 @@ def pasted_windows(
     a, horizon = height_row
     xs = np.zeros((n, WIN_H, WIN_W, 3), np.uint8)
     parts = np.zeros((n, 6), np.float32)
+    ground = [_ground_pixels(f) for f in frames]
+    usable = [k for k, g in enumerate(ground) if len(g)]
     i = 0
-    while i < n:
-        f = frames[int(rng.integers(len(frames)))]
-        ys, xx = np.nonzero((f.label == ROAD) | (f.label == PAVEMENT))
-        if not len(ys):
-            continue
-        j = int(rng.integers(len(ys)))
-        fy, fx = float(ys[j]), float(xx[j])
+    for _ in range(n * 50):
+        if i == n or not usable:
+            break
+        k = usable[int(rng.integers(len(usable)))]
+        f, g = frames[k], ground[k]
+        fy, fx = (float(v) for v in g[int(rng.integers(len(g)))])
         height = a * (fy - horizon) * float(np.exp(rng.normal(0, 0.1)))
         if not 20 <= height <= 300:
             continue
@@ -203,7 +206,28 @@ def pasted_windows(
         win, p = market_positive(market[int(rng.integers(len(market)))], bg, rng, jit)
         xs[i], parts[i] = win, p.reshape(-1)
         i += 1
-    return xs, parts
+    return xs[:i], parts[:i]
+
+
+def _ground_pixels(f: DrivingFrame, step: int = 3) -> np.ndarray:
+    """Return (row, col) of the frame's road and pavement pixels on a grid of `step` px (cached on the frame)."""
+    if f.ground is None:
+        lab = f.label[::step, ::step]
+        ys, xs = np.nonzero((lab == ROAD) | (lab == PAVEMENT))
+        f.ground = np.stack([ys * step, xs * step], axis=1)
+    return f.ground
+
+
+def _object_blobs(f: DrivingFrame) -> list[np.ndarray]:
+    """Return the stats (x, y, w, h, area) of the frame's upright poles, trees and its signs (cached on the frame)."""
+    if f.objects is None:
+        f.objects = []
+        for cls in (POLE, SIGN, TREE):
+            k, _, stats, _ = cv2.connectedComponentsWithStats((f.label == cls).astype(np.uint8), connectivity=8)
+            f.objects.extend(
+                st for st in stats[1:k] if (st[3] >= 16 and st[3] >= 1.5 * st[2]) or (cls == SIGN and st[3] >= 8)
+            )
+    return f.objects
 
 
 def object_windows(frames: list[DrivingFrame], n: int, rng: np.random.Generator) -> np.ndarray:
@@ -215,9 +239,7 @@ def object_windows(frames: list[DrivingFrame], n: int, rng: np.random.Generator)
     """
     blobs: list[tuple[int, np.ndarray]] = []
     for i, f in enumerate(frames):
-        for cls in (POLE, SIGN, TREE):
-            k, _, stats, _ = cv2.connectedComponentsWithStats((f.label == cls).astype(np.uint8), connectivity=8)
-            blobs.extend((i, s) for s in stats[1:k] if (s[3] >= 16 and s[3] >= 1.5 * s[2]) or (cls == SIGN and s[3] >= 8))
+        blobs.extend((i, st) for st in _object_blobs(f))
     out = np.zeros((n, WIN_H, WIN_W, 3), np.uint8)
     got = 0
     for _ in range(n * 20):
