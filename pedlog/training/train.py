@@ -339,13 +339,14 @@ def validate(net: PedNet, val: WindowSet) -> dict[str, float]:
 
 
 def save_checkpoint(net: PedNet, args: argparse.Namespace, history: list[dict[str, float]]) -> None:
-    """Write the weights, width, history and options beside --out, as OUT.pt (what `export` re-exports)."""
+    """Write the weights, width, history and options beside --out, as OUT.pt (what `export` re-exports) and OUT.eN.pt."""
     ckpt = args.out.with_suffix(".pt")
     ckpt.parent.mkdir(parents=True, exist_ok=True)
     options = {k: str(v) for k, v in vars(args).items()}
-    torch.save(
-        {"state": net.state_dict(), "width": args.width, "fused": net.fused, "history": history, "args": options}, ckpt
-    )
+    state = {"state": net.state_dict(), "width": args.width, "fused": net.fused, "history": history, "args": options}
+    torch.save(state, ckpt)
+    # Each epoch's weights too (OUT.eN.pt), so that the epoch can be chosen on validation frames afterwards.
+    torch.save(state, ckpt.with_suffix(f".e{len(history) - 1}.pt"))
 
 
 def train(
