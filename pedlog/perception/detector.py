@@ -246,7 +246,7 @@ class Detector:
             zs, ps = (np.array(col) for col in zip(*c.score_table, strict=True))
             # Beyond the table's ends the scores would tie; a vanishing slope keeps their order.
             return (np.interp(z, zs, ps) + 1e-6 * np.tanh(z / 50.0)).astype(np.float32)
-        return (1.0 / (1.0 + np.exp(-(c.score_slope * z + c.score_offset)))).astype(np.float32)
+        return (0.5 * (1.0 + np.tanh(0.5 * (c.score_slope * z + c.score_offset)))).astype(np.float32)
 
     def raw_threshold(self, threshold: float) -> float:
         """Return the final stage's own score that `threshold` (in reported units) corresponds to."""

@@ -76,18 +76,33 @@ def logit(s: np.ndarray) -> np.ndarray:
     return np.log(s / (1 - s))
 
 
+def sigmoid(z: np.ndarray) -> np.ndarray:
+    """Return 1 / (1 + exp(-z)) without overflow."""
+    return 0.5 * (1.0 + np.tanh(0.5 * np.asarray(z, np.float64)))
+
+
 def fit_platt(raw: np.ndarray, label: np.ndarray, ridge: float = 1e-3) -> tuple[float, float]:
-    """Fit P(pedestrian) = sigmoid(a * logit(raw) + b) by Newton's method on the log-loss; return (a, b)."""
+    """Fit P(pedestrian) = sigmoid(a * logit(raw) + b) by damped Newton steps on the log-loss; return (a, b)."""
     z = logit(raw)
     x = np.stack([z, np.ones_like(z)], axis=1)
-    w = np.array([1.0, 0.0])
+    y = np.asarray(label, np.float64)
+
+    def loss(w: np.ndarray) -> float:
+        t = x @ w
+        return float(np.sum(np.logaddexp(0.0, t) - y * t) + 0.5 * ridge * w @ w)
+
+    prior = float(np.clip(y.mean(), 1e-3, 1 - 1e-3)) if len(y) else 0.5
+    w = np.array([0.0, np.log(prior / (1 - prior))])  # start from the base rate: Newton from far away overshoots
     for _ in range(100):
-        p = 1.0 / (1.0 + np.exp(-(x @ w)))
-        grad = x.T @ (p - label) + ridge * w
+        p = sigmoid(x @ w)
+        grad = x.T @ (p - y) + ridge * w
         hess = (x * (p * (1 - p))[:, None]).T @ x + ridge * np.eye(2)
         step = np.linalg.solve(hess, grad)
-        w -= step
-        if np.abs(step).max() < 1e-9:
+        t, before = 1.0, loss(w)
+        while loss(w - t * step) > before and t > 1e-6:  # halve until the loss falls
+            t /= 2
+        w = w - t * step
+        if np.abs(t * step).max() < 1e-9:
             break
     a, b = float(w[0]), float(w[1])
     if a <= 0:  # a score that does not rank at all: keep the identity rather than invert it
@@ -123,7 +138,7 @@ def fit_isotonic(raw: np.ndarray, label: np.ndarray, floor: float = 0.005) -> tu
 
 def apply(raw: np.ndarray, a: float, b: float) -> np.ndarray:
     """Return the Platt-calibrated scores."""
-    return 1.0 / (1.0 + np.exp(-(a * logit(raw) + b)))
+    return sigmoid(a * logit(raw) + b)
 
 
 def apply_table(raw: np.ndarray, table: tuple[tuple[float, float], ...]) -> np.ndarray:

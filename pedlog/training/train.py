@@ -189,6 +189,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ap.add_argument("--hard-repeat", type=int, default=1,
                     help="a verifier's proposals that --init already scores >= 0.5 (its false positives) appear this "
                          "many times per epoch")
+    ap.add_argument("--no-calibrate-parts", action="store_true",
+                    help="skip the head and feet calibration at the end (run pedlog.training.calibrate_parts later)")
     ap.add_argument("--seed", type=int, default=1501)
     return ap.parse_args(argv)
 
@@ -217,11 +219,20 @@ def build_data(args: argparse.Namespace, t0: float) -> TrainingData:
     vn = loaders.load_negatives(args.data, "val")
     print(f"train: {len(market)} market, {len(inria)} inria, {len(negs)} negative frames; "
           f"val: {len(vm)}, {len(vi)}, {len(vn)} ({time.time() - t0:.0f}s)", flush=True)
-    val = validation_windows(vm, vi, vn, args.proposals, args.proposal_threshold)
+    val = validation_windows(vm, vi, vn, args.proposals, args.proposal_threshold, args.threads)
     hard = np.zeros((0, WIN_H, WIN_W, 3), np.uint8)
     if args.proposals is not None:
         scales = tuple(args.proposal_scales)
-        hard = mine_proposals(args.proposals, negs[:: args.proposal_every], args.proposal_threshold, scales, args.hard_max)
+        cache = args.out.with_suffix(".proposals.npy")
+        if cache.exists():  # a restarted run of the same recipe: the first stage's proposals do not change
+            hard = np.load(cache)
+        else:
+            hard = mine_proposals(
+                args.proposals, negs[:: args.proposal_every], args.proposal_threshold, scales, args.hard_max,
+                args.threads,
+            )
+            cache.parent.mkdir(parents=True, exist_ok=True)
+            np.save(cache, hard)
         print(f"first-stage proposals on negative frames: {len(hard)} train ({time.time() - t0:.0f}s)", flush=True)
         if args.init is not None and args.hard_repeat > 1:
             hard = _repeat_false_positives(args.init, hard, args.hard_repeat)
@@ -400,7 +411,7 @@ def calibrate_exported_parts(args: argparse.Namespace) -> None:
     """Fit the head and feet calibration of the exported detector, record it in --out and print the report."""
     # The calibration belongs to the whole detector (a verifier's: with its first stage), fitted on CamVid's
     # training-sequence pedestrians and recorded in the exported file (pedlog.training.calibrate_parts).
-    if args.out.suffix != ".onnx":
+    if args.out.suffix != ".onnx" or args.no_calibrate_parts:
         return
     first, second = (args.proposals, args.out) if args.proposals is not None else (args.out, None)
     for line in calibrate(args.data, first, second, write=True):

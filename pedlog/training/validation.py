@@ -22,10 +22,11 @@ OPERATING_FPPW = 3e-4  # the validation false-positive rate per window the defau
 
 
 def mine_proposals(
-    model: Path, frames: list[NegativeFrame], threshold: float, scales: tuple[float, ...], limit: int
+    model: Path, frames: list[NegativeFrame], threshold: float, scales: tuple[float, ...], limit: int,
+    threads: int | None = None,
 ) -> np.ndarray:
     """Return the windows a first-stage ONNX model proposes on person-free frames (what a verifier must reject)."""
-    det = Detector(model, threshold=threshold)
+    det = Detector(model, threshold=threshold, threads=threads)
     found: list[np.ndarray] = []
     for f in frames:
         h, w = f.image.shape[:2]
@@ -55,6 +56,7 @@ def validation_windows(
     negatives: list[NegativeFrame],
     proposals: Path | None = None,
     proposal_threshold: float = 0.3,
+    threads: int | None = None,
 ) -> WindowSet:
     """Return the fixed validation windows (seed 7) that training reports on and export calibrates on.
 
@@ -64,7 +66,7 @@ def validation_windows(
     val = make_windows(market, inria, negatives, 3000, 1000, 30000, np.random.default_rng(7), n_misaligned=5000)
     if proposals is None:
         return val
-    vhard = mine_proposals(proposals, negatives, proposal_threshold, VAL_PROPOSAL_SCALES, 20000)
+    vhard = mine_proposals(proposals, negatives, proposal_threshold, VAL_PROPOSAL_SCALES, 20000, threads)
     print(f"first-stage proposals on validation frames: {len(vhard)}", flush=True)
     return WindowSet.concat([val, WindowSet.negatives(vhard)])
 

@@ -1,0 +1,279 @@
+"""Score calibration (pedlog.training.calibrate_scores, the detector's pedlog.score_* metadata), the driving-scene
+windows (pedlog.datasets.driving), the CamVid validation frames and the bootstrap interval (pedlog.evaluation.common),
+and fine-tuning from an exported model (PedNet.from_onnx)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import onnx
+import pytest
+import torch
+
+from pedlog.datasets import driving
+from pedlog.datasets.window import WIN_H, WIN_W
+from pedlog.datasets.windowsets import Jitter
+from pedlog.errors import ModelError
+from pedlog.evaluation.common import FrameMatch, bootstrap_lamr, curve, load_camvid
+from pedlog.perception.detector import Detector
+from pedlog.training import calibrate_scores as cs
+from pedlog.training.export import export_onnx
+from pedlog.training.model import ExportNet, PedNet
+
+
+def _net(seed: int) -> PedNet:
+    torch.manual_seed(seed)
+    return PedNet().eval()
+
+
+def _set_meta(path: Path, **items: str) -> None:
+    m = onnx.load(str(path))
+    for k, v in items.items():
+        m.metadata_props.add(key=f"pedlog.{k}", value=v)
+    onnx.save(m, str(path))
+
+
+# -- fitting -----------------------------------------------------------------------------------------------------
+
+
+def test_platt_recovers_a_known_logistic_map() -> None:
+    rng = np.random.default_rng(0)
+    z = rng.normal(2.0, 3.0, 20000)
+    truth = 1 / (1 + np.exp(-(0.4 * z - 1.0)))
+    label = (rng.random(len(z)) < truth).astype(np.int64)
+    a, b = cs.fit_platt(1 / (1 + np.exp(-z)), label)
+    assert a == pytest.approx(0.4, abs=0.03) and b == pytest.approx(-1.0, abs=0.08)
+
+
+def test_isotonic_map_is_strictly_increasing_and_calibrates_an_overconfident_score() -> None:
+    rng = np.random.default_rng(1)
+    raw = rng.uniform(0.9, 1.0, 4000)  # all "confident"
+    label = (rng.random(len(raw)) < (raw - 0.9) * 6).astype(np.int64)  # but true only 0-60% of the time
+    table = cs.fit_isotonic(raw, label)
+    zs, ps = np.array(table).T
+    assert np.all(np.diff(zs) > 0) and np.all(np.diff(ps) > 0) and 0 < ps[0] and ps[-1] < 1
+    _, ece_raw = cs.reliability(raw, label)
+    _, ece = cs.reliability(cs.apply_table(raw, table), label)
+    assert ece_raw > 0.3 and ece < 0.03
+    p = cs.apply_table(raw, table)
+    order = np.argsort(raw)
+    assert np.all(np.diff(p[order]) >= 0)  # the ranking is kept
+
+
+def test_reliability_table_and_ece_by_hand() -> None:
+    p = np.array([0.05, 0.05, 0.95, 0.95])
+    label = np.array([0, 0, 1, 0])
+    rows, ece = cs.reliability(p, label)
+    assert [r["n"] for r in rows] == [2, 2]
+    assert ece == pytest.approx(0.5 * 0.05 + 0.5 * abs(0.95 - 0.5))
+
+
+def test_best_f1_threshold_picks_the_score_that_balances_precision_and_recall() -> None:
+    p = np.array([0.9, 0.8, 0.7, 0.6, 0.5])
+    label = np.array([1, 1, 0, 1, 0])
+    thr, prec, rec = cs.best_f1_threshold(p, label, n_truth=4)
+    assert thr == pytest.approx(0.6) and prec == pytest.approx(0.75) and rec == pytest.approx(0.75)
+
+
+def test_report_keeps_the_method_with_the_lower_cross_fitted_ece() -> None:
+    rng = np.random.default_rng(3)
+    raw = rng.uniform(0.9, 1.0, 3000)
+    label = (rng.random(len(raw)) < (raw - 0.9) * 6).astype(np.int64)
+    s = cs.Scored(raw, label, np.arange(len(raw)) % 100, int(label.sum()) + 10, 100)
+    out, fit = cs.report(s)
+    assert out["method"] == fit.method
+    assert out["ece_cross_fitted"] == min(out["ece_cross_fitted_platt"], out["ece_cross_fitted_isotonic"])
+    assert 0 < fit.threshold < 1
+
+
+# -- the detector ------------------------------------------------------------------------------------------------
+
+
+def test_detector_reports_calibrated_scores_and_reads_its_threshold_in_them(tmp_path: Path) -> None:
+    path = tmp_path / "m.onnx"
+    export_onnx(_net(0), path, parts=True, history=[], args={}, name="m")
+    img = (np.random.default_rng(2).random((160, 120, 3)) * 255).astype(np.uint8)
+    raw = Detector(path, threshold=0.0, refine_steps=0).detect(img)
+    want = 1 / (1 + np.exp(-(0.5 * np.log(raw.score / (1 - raw.score)) - 1.0)))
+    t = float(np.median(want))  # a threshold, in calibrated units, that splits this model's detections
+    _set_meta(path, score_slope="0.5", score_offset="-1.0")
+    cal = Detector(path, threshold=t, refine_steps=0)
+    got = cal.detect(img)
+    # Calibrated scores are the map of the raw ones, and the reported threshold picks out raw ones above its inverse.
+    assert len(raw) > len(got) > 0
+    assert got.score.min() >= t - 1e-6
+    assert cal.raw_threshold(0.2) == pytest.approx(1 / (1 + np.exp(-((np.log(0.25) + 1.0) / 0.5))))
+    assert set(np.round(got.score, 5)) <= set(np.round(want, 5))
+    off = Detector(path, threshold=0.0, refine_steps=0, score_calibration=False)
+    np.testing.assert_allclose(np.sort(off.detect(img).score), np.sort(raw.score))
+
+
+def test_detector_reads_a_score_table_and_keeps_the_ranking(tmp_path: Path) -> None:
+    path = tmp_path / "m.onnx"
+    export_onnx(_net(1), path, parts=True, history=[], args={}, name="m")
+    _set_meta(path, score_table=json.dumps([[-2.0, 0.01], [0.0, 0.1], [3.0, 0.6], [6.0, 0.9]]))
+    det = Detector(path, threshold=0.0)
+    raw = np.array([0.01, 0.3, 0.5, 0.9, 0.99, 0.99999], np.float32)
+    p = det.calibrated(raw)
+    assert np.all(np.diff(p) > 0)
+    assert p[2] == pytest.approx(0.1, abs=1e-5)  # logit(0.5) = 0 sits on a table point
+    for t in (0.05, 0.3, 0.8):
+        assert det.calibrated(np.array([det.raw_threshold(t)]))[0] == pytest.approx(t, abs=1e-4)
+
+
+@pytest.mark.parametrize(
+    "table",
+    ["[[0, 0.1]]", "[[0, 0.2], [1, 0.1]]", "[[1, 0.1], [0, 0.2]]", "[[0, 0.1], [1, 1.0]]", "not json", "[[0, 'a'], [1]]"],
+)
+def test_a_bad_score_table_is_refused_naming_the_key(tmp_path: Path, table: str) -> None:
+    path = tmp_path / "m.onnx"
+    export_onnx(_net(2), path, parts=True, history=[], args={}, name="m")
+    _set_meta(path, score_table=table)
+    with pytest.raises(ModelError, match=r"pedlog\.score_table"):
+        Detector(path)
+
+
+def test_write_calibration_records_the_map_and_threshold(tmp_path: Path) -> None:
+    path = tmp_path / "m.onnx"
+    export_onnx(_net(3), path, parts=True, history=[], args={}, name="m", operating=0.99)
+    fit = cs.Calibration("isotonic", 1.0, 0.0, ((-1.0, 0.05), (2.0, 0.5), (5.0, 0.95)), 0.42)
+    cs.write_calibration(path, fit)
+    det = Detector(path)
+    assert det.threshold == pytest.approx(0.42)
+    assert det.contract.score_table == ((-1.0, 0.05), (2.0, 0.5), (5.0, 0.95))
+    cs.write_calibration(path, cs.Calibration("platt", 0.7, -0.3, (), 0.3))  # replaces, never piles up
+    det = Detector(path)
+    assert det.contract.score_table is None and det.contract.score_slope == pytest.approx(0.7)
+    assert det.threshold == pytest.approx(0.3)
+
+
+# -- fine-tuning from an export -----------------------------------------------------------------------------------
+
+
+def test_from_onnx_reads_an_export_back_exactly(tmp_path: Path) -> None:
+    net = _net(4)
+    for m in net.modules():  # non-trivial batch norm, so that the fused read-back is tested on more than identity
+        if isinstance(m, torch.nn.BatchNorm2d):
+            m.running_mean.uniform_(-0.2, 0.2)
+            m.running_var.uniform_(0.5, 2.0)
+    path = tmp_path / "m.onnx"
+    export_onnx(net, path, parts=True, history=[], args={}, temperature=1.3, name="m")
+    back, t = PedNet.from_onnx(path)
+    assert t == pytest.approx(1.3) and back.fused
+    x = torch.rand(2, 3, WIN_H + 16, WIN_W + 24) * 255
+    with torch.no_grad():
+        a, b = ExportNet(net, 1.3).eval()(x)
+        c, d = ExportNet(back.eval(), t)(x)
+    torch.testing.assert_close(a, c, atol=1e-5, rtol=1e-4)
+    torch.testing.assert_close(b, d, atol=1e-5, rtol=1e-4)
+    again = tmp_path / "again.onnx"
+    export_onnx(back, again, parts=True, history=[], args={}, temperature=t, name="again")  # export of a fused net
+    back2, _ = PedNet.from_onnx(again)
+    with torch.no_grad():
+        torch.testing.assert_close(ExportNet(back2.eval(), t)(x)[0], a, atol=1e-5, rtol=1e-4)
+
+
+# -- driving-scene windows ---------------------------------------------------------------------------------------
+
+
+def _camvid(tmp_path: Path, seqs: tuple[str, ...] = ("0016E5", "0006R0")) -> Path:
+    """Write a tiny CamVid folder: one person 80 px tall on a pavement, a pole, a group, a cyclist."""
+    root = tmp_path / "camvid"
+    for sub in ("images", "labels"):
+        (root / sub).mkdir(parents=True)
+    label = np.full((360, 480), driving.ROAD, np.uint8)
+    label[:150] = 1  # building
+    label[100:180, 50:80] = driving.PEDESTRIAN  # one person: feet wider than the head
+    label[100:110, 60:70] = driving.PEDESTRIAN
+    label[100:110, 50:60] = 1
+    label[100:110, 70:80] = 1
+    label[60:200, 420:426] = driving.POLE
+    label[100:180, 200:290] = driving.PEDESTRIAN  # a group
+    label[200:300, 350:385] = driving.CYCLIST
+    img = np.full((360, 480, 3), 100, np.uint8)
+    img[label == driving.PEDESTRIAN] = (20, 200, 20)
+    for seq in seqs:
+        cv2.imwrite(str(root / "labels" / f"{seq}_000001.png"), label)
+        cv2.imwrite(str(root / "images" / f"{seq}_000001.jpg"), img)
+    return root
+
+
+def test_person_boxes_separate_single_people_from_groups_and_cyclists(tmp_path: Path) -> None:
+    label = cv2.imread(str(_camvid(tmp_path) / "labels" / "0016E5_000001.png"), cv2.IMREAD_GRAYSCALE)
+    people, other = driving.person_boxes(label)
+    np.testing.assert_array_equal(people, [[50, 100, 80, 180]])
+    assert len(other) == 2  # the group and the cyclist
+    assert [200, 100, 290, 180] in other.tolist() and [350, 200, 385, 300] in other.tolist()
+
+
+def test_person_windows_put_the_mask_s_head_and_feet_where_the_targets_are(tmp_path: Path) -> None:
+    frames = driving.load_frames(tmp_path, ("0016E5",))
+    _camvid(tmp_path, ("0016E5",))
+    frames = driving.load_frames(tmp_path, ("0016E5",))
+    people = driving.load_people(frames)
+    assert len(frames) == 1 and len(people) == 1
+    head, left, right = people[0].parts
+    assert head[1] == pytest.approx(100 + 80 * 3 / 52) and left[1] == pytest.approx(180 - 80 * 3 / 52)
+    assert left[0] < head[0] < right[0]
+    x, p = driving.person_windows(frames, people, 40, np.random.default_rng(0), Jitter(0.0, 0.0, 0.0))
+    # With no jitter the person fills the canonical extent: green pixels from row 10 to 62, centred on column 20.
+    green = (x[..., 1] > 150) & (x[..., 0] < 80)
+    rows = np.flatnonzero(green[0].any(axis=1))
+    assert rows[0] == pytest.approx(10, abs=1) and rows[-1] == pytest.approx(61, abs=1)
+    heads = p.reshape(-1, 3, 2)[:, 0]
+    np.testing.assert_allclose(heads[:, 1], 13.0, atol=0.2)
+    np.testing.assert_allclose(heads[:, 0], 19.5, atol=1.0)
+    feet = p.reshape(-1, 3, 2)[:, 1:]
+    assert np.all(feet[:, 0, 0] <= feet[:, 1, 0])  # mirrored windows keep the image-order feet
+
+
+def test_object_and_pasted_windows_stay_off_people(tmp_path: Path) -> None:
+    _camvid(tmp_path, ("0016E5",))
+    frames = driving.load_frames(tmp_path, ("0016E5",))
+    rng = np.random.default_rng(1)
+    obj = driving.object_windows(frames, 30, rng)
+    assert len(obj) == 30
+    assert not ((obj[..., 1] > 150) & (obj[..., 0] < 80)).any()  # no green person pixel in any pole window
+    from pedlog.datasets.loaders import PartCrop
+
+    crop = PartCrop(np.full((128, 64, 3), 250, np.uint8), np.array([32.0, 20.0]), np.array([28.0, 110.0]),
+                    np.array([36.0, 110.0]))
+    x, p = driving.pasted_windows(frames, [crop], 20, rng, Jitter(), (0.546, 138.0))
+    assert len(x) == 20 and np.all(np.isfinite(p))
+    assert not ((x[..., 1] > 150) & (x[..., 0] < 80)).any()
+
+
+# -- the CamVid validation frames and the bootstrap --------------------------------------------------------------
+
+
+def test_load_camvid_counts_single_people_at_scale_and_ignores_the_rest(tmp_path: Path) -> None:
+    root = _camvid(tmp_path)
+    frames = load_camvid(root, ("0006R0",), scale=2.0, min_height=50)
+    assert len(frames) == 1 and frames[0].meta["scale"] == 2.0
+    np.testing.assert_array_equal(frames[0].boxes, [[100, 200, 160, 360]])
+    assert len(frames[0].ignore) == 2
+    small = load_camvid(root, ("0006R0",), scale=0.5, min_height=50)  # the person is 40 px there: ignored
+    assert len(small[0].boxes) == 0 and len(small[0].ignore) == 3
+    with pytest.raises(Exception, match="no CamVid frames of the sequences Seq05VD"):
+        load_camvid(root, ("Seq05VD",))
+
+
+def test_bootstrap_interval_contains_the_estimate_and_narrows_with_more_images() -> None:
+    rng = np.random.default_rng(5)
+
+    def frames(n: int) -> list[FrameMatch]:
+        out = []
+        for _ in range(n):
+            hit = rng.random() < 0.6
+            out.append(FrameMatch(np.array([rng.random(), rng.random() * 0.5]), np.array([int(hit), 0], np.int8), 1))
+        return out
+
+    few, many = frames(20), frames(400)
+    lo, hi = bootstrap_lamr(few, 300)
+    est = curve(few).log_average_miss_rate()
+    assert lo <= est <= hi
+    lo2, hi2 = bootstrap_lamr(many, 300)
+    assert hi2 - lo2 < (hi - lo) / 2
