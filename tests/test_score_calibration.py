@@ -54,7 +54,7 @@ def test_isotonic_map_is_strictly_increasing_and_calibrates_an_overconfident_sco
     label = (rng.random(len(raw)) < (raw - 0.9) * 6).astype(np.int64)  # but true only 0-60% of the time
     table = cs.fit_isotonic(raw, label)
     zs, ps = np.array(table).T
-    assert np.all(np.diff(zs) > 0) and np.all(np.diff(ps) > 0) and 0 < ps[0] and ps[-1] < 1
+    assert np.all(np.diff(zs) > 0) and np.all(np.diff(ps) > 0) and ps[0] > 0 and ps[-1] < 1
     _, ece_raw = cs.reliability(raw, label)
     _, ece = cs.reliability(cs.apply_table(raw, table), label)
     assert ece_raw > 0.3 and ece < 0.03
