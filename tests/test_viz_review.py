@@ -6,6 +6,7 @@ import colorsys
 import dataclasses
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 
@@ -55,14 +56,16 @@ def test_range_plot_has_no_legend_and_ttc_is_held_to_the_horizon(tmp_path: Path)
     assert [c["visible"] for c in log] == [False, False, True]  # entity path and level hidden, the text shown
 
 
-def test_cameras_are_tabs_named_after_their_topics_and_a_wide_image_spans_the_width(tmp_path: Path) -> None:
+@pytest.mark.parametrize("sink", [RerunSink, RerunProcess])
+def test_cameras_are_tabs_named_after_their_topics_and_a_wide_image_spans_the_width(tmp_path: Path, sink: type) -> None:
     rrd = tmp_path / "two.rrd"
     wide = np.full((30, 100, 3), 90, np.uint8)
-    with RerunSink(save=rrd) as sink:
+    jpeg = cv2.imencode(".jpg", wide)[1].tobytes()  # in the child, an encoded frame brings its size, not its pixels
+    with sink(save=rrd) as s:
         for fr, d in frames(2, jpeg=False):
-            sink.log_frame(fr, d, fr.log_time)
-            side = Frame("/cam/wide/image", wide, fr.log_time, fr.publish_time, None, "wide", "rgb8", None, fr.index)
-            sink.log_frame(side, d, fr.log_time)
+            s.log_frame(fr, d, fr.log_time)
+            side = Frame("/cam/wide/image", wide, fr.log_time, fr.publish_time, None, "wide", "jpeg", jpeg, fr.index)
+            s.log_frame(side, d, fr.log_time)
     tree = layout(rrd)
     assert tree["kind"] == "tabs" and tree["name"] == "cameras"
     assert [t["name"] for t in tree["contents"]] == [TOPIC, "/cam/wide/image"]

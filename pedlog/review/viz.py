@@ -176,9 +176,10 @@ class RerunSink(KeptOnCleanExit):
     thins the boxes and keypoints instead. Time to
     collision is plotted only below `ttc_horizon_s`. Events passed to log_frame go to an event log per camera
     ('events/CAMERA', a row in the time panel to jump from) and as markers on its range or TTC plot.
-    Timelines: 'log_time' (the image message's MCAP log time), 'frame' (its index in the channel) and 'time' (the time
-    pedlog's output messages carry, `time_ns`). The .rrd appears under its name only at close(); abort() (or leaving
-    a `with` block by an exception) discards it. pedlog.review.viz_process runs this sink in a child process.
+    Timelines: 'log_time' (the image message's MCAP log time), 'frame' (its index in the channel) and 'time'
+    (`time_ns`: the run's clock, which --time-source chooses and the tracker runs on). The .rrd appears under its
+    name only at close(); abort() (or leaving a `with` block by an exception) discards it. pedlog.review.viz_process
+    runs this sink in a child process.
     """
 
     def __init__(
