@@ -220,3 +220,16 @@ def test_every_and_max_frames_choose_pictures_while_every_packet_is_decoded(
     video = [m for m in _messages(src) if m[0] == VIDEO_TOPIC]
     assert [m[2] for m in _messages(out) if m[0] == PEDESTRIANS] == [video[k][2] for k in kept]
     assert json.loads((tmp_path / "s.json").read_text())["skipped"] == {}  # the others were not chosen: no skips
+
+
+@pytest.mark.parametrize("fmt", ["h265", "vp9"])
+def test_h265_and_vp9_channels_run_like_h264(tmp_path: Path, fmt: str, capsys: pytest.CaptureFixture) -> None:
+    src = _write("protobuf", tmp_path / f"{fmt}.mcap", fmt=fmt)
+    out = tmp_path / "out.mcap"
+    assert _run(src, out, "--summary-json", str(tmp_path / "s.json")) == 0, capsys.readouterr().err
+    video = [m[2] for m in _messages(src) if m[0] == VIDEO_TOPIC]
+    assert [m[2] for m in _messages(out) if m[0] == PEDESTRIANS] == video and len(video) == N
+    assert json.loads((tmp_path / "s.json").read_text())["skipped"] == {}
+    assert main(["info", str(src), "--json"]) == 0
+    (cam,) = json.loads(capsys.readouterr().out)["cameras"]
+    assert (cam["encoding"], cam["width"], cam["height"]) == (fmt, W, H)
