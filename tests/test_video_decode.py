@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 from conftest import pattern
 
+from pedlog.io import video
 from pedlog.io.video import MAX_PENDING, VideoDecoder, VideoPacket, VideoSkip, describe, is_keyframe
 from pedlog.testing.videologs import Packet, encode_video
 from pedlog.types import Frame
@@ -165,3 +166,13 @@ def test_describe_gives_the_codec_and_the_first_keyframes_size() -> None:
     assert describe(iter(pkts[2:])) == ("h264", (80, 64), None)
     assert describe(iter(pkts[1:5])) == ("h264", None, "no h264 keyframe in its first 4 packets")
     assert describe(iter([])) == (None, None, "no messages")
+
+
+def test_a_codec_without_a_decoder_says_so_on_every_packet(monkeypatch: pytest.MonkeyPatch) -> None:
+    # A PyAV build without the decoder (FFmpeg built without it): the decoder's names are what is looked up.
+    monkeypatch.setitem(video.DECODERS, "vp9", ("no-such-decoder",))
+    pkts = _packets(list(encode_video(_frames(3), "vp9")), "vp9")
+    dec = VideoDecoder("/cam/video")
+    frames, skips = _run(dec, pkts)
+    assert frames == [] and not dec.decodable
+    assert skips == ["/cam/video: cannot decode vp9 video: this build of PyAV (FFmpeg) has no vp9 decoder"] * 3

@@ -190,6 +190,11 @@ class VideoDecoder:
         self._pending: OrderedDict[int, VideoPacket] = OrderedDict()
         self._next_pts = 0
 
+    @property
+    def decodable(self) -> bool:
+        """Say whether this build of FFmpeg has a decoder for the channel's format (its skips say so otherwise)."""
+        return self._broken is None
+
     def push(self, pkt: VideoPacket) -> list[Frame | VideoSkip]:
         """Decode one packet; return the pictures that came out (of this or earlier packets) and the skips."""
         self.packets += 1

@@ -233,7 +233,7 @@ def _flush_videos(cameras: dict[int, _Camera], time_source: str, selection: Sele
         if dec is None:
             continue
         out += _video_items(cam, cid, dec.flush(), time_source, selection)
-        if not dec.keyframe_seen and dec.fmt is not None:
+        if not dec.keyframe_seen and dec.fmt is not None and dec.decodable:
             out.append(Notice(cid, f"pedlog: warning: {dec.topic}: no {dec.fmt} keyframe in its {dec.packets} packets; "
                                    "no frames from it (decoding starts at a keyframe)"))
     return out
