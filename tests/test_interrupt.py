@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -77,7 +78,7 @@ class Run:
         with self.proc.stderr:
             for line in self.proc.stderr:
                 self._lines.append(line)
-                if line.rstrip().endswith(" frames"):  # progress: "<topic>: 50 frames"
+                if re.match(r"\d+/\d+ frames \(", line):  # progress: "150/3000 frames (5%), 20.1 frames/s, ..."
                     self._progress.set()
         self._progress.set()  # the end of its stderr: the run is over, without a progress line perhaps
 

@@ -16,6 +16,7 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -167,11 +168,12 @@ def test_sigterm_after_frames_were_written_removes_the_temporary_output(long_log
     out = tmp_path / "out.mcap"
     p = pedlog("run", long_log, "-o", out)
     assert p.stderr is not None
-    first = p.stderr.readline()  # "<topic>: 50 frames", written after the 50th frame (or "" if pedlog ended)
-    assert first.rstrip().endswith(" 50 frames"), first + p.communicate()[1]
+    first = p.stderr.readline()  # "50/300 frames (17%), ...", written after the 50th frame (or "" if pedlog ended)
+    assert first.startswith(f"50/{N} frames (17%), "), first + p.communicate()[1]
     assert temp_path_for(out).exists()
     code, rest = stop(p, signal.SIGTERM)
-    lines = [line for line in rest.splitlines() if not line.endswith(" frames")]  # later progress lines may come first
+    later = re.compile(rf"\d+/{N} frames \(")  # later progress lines may come first
+    lines = [line for line in rest.splitlines() if not later.match(line)]
     assert_stopped(code, "\n".join(lines), signal.SIGTERM, tmp_path)
 
 

@@ -11,11 +11,22 @@ from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, Thr
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import replace
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 from pedlog import signals
 from pedlog.batch.discover import output_resumable
-from pedlog.batch.results import LogResult, Status, crashed, display_names, one_line, progress_line
+from pedlog.batch.results import (
+    LogEnded,
+    LogEvent,
+    LogFrames,
+    LogResult,
+    LogStarted,
+    Status,
+    crashed,
+    display_names,
+    one_line,
+    progress_line,
+)
 from pedlog.batch.worker import init_local_worker, run_one
 from pedlog.errors import UsageError
 
@@ -56,8 +67,13 @@ def run_batch(
     threads: int | None = None,
     ray_address: str | None = None,
     progress: Callable[[str], None] | None = None,
+    events: Callable[[LogEvent], None] | None = None,
 ) -> list[LogResult]:
-    """Run every config (skipping finished outputs unless its force is set) and return the results in input order."""
+    """Run every config (skipping finished outputs unless its force is set) and return the results in input order.
+
+    `progress` gets a line as each log ends; `events` gets each log's start, its frame counts while it runs (local
+    engine: the workers send them) and its end (LogStarted, LogFrames, LogEnded).
+    """
     if engine not in ENGINES:
         msg = f"--engine must be one of {', '.join(ENGINES)}, not {engine!r}"
         raise UsageError(msg)
@@ -68,6 +84,7 @@ def run_batch(
         msg = f"--threads must be at least 1, not {threads}"
         raise UsageError(msg)
     say = progress or (lambda _s: None)
+    tell = events or (lambda _e: None)
     total = len(cfgs)
     shown = display_names([Path(c.input) for c in cfgs])
     results: dict[int, LogResult] = {}
@@ -76,7 +93,9 @@ def run_batch(
         if not cfg.force and output_resumable(cfg) and (cfg.rerun_save is None or cfg.rerun_save.exists()):
             reason = f"output exists, made with the same options: {cfg.output}"
             results[i] = LogResult(str(cfg.input), str(cfg.output), Status.SKIPPED, reason=reason)
-            say(progress_line(len(results), total, shown[i], results[i]))
+            line = progress_line(len(results), total, shown[i], results[i])
+            say(line)
+            tell(LogEnded(i, line))
             continue
         if cfg.output.exists() or cfg.output.is_symlink() or (cfg.rerun_save is not None and cfg.rerun_save.exists()):
             # Ours but unfinished (or lacking the recording asked for, or only the recording there): redo it rather
@@ -85,20 +104,60 @@ def run_batch(
         else:
             todo.append((i, cfg))
 
+    counts = _Counts(shown, tell)
+
     def finished(i: int, res: LogResult) -> None:
         results[i] = res
-        say(progress_line(len(results), total, shown[i], res))
+        counts.ended.add(i)
+        line = progress_line(len(results), total, shown[i], res)
+        say(line)
+        tell(LogEnded(i, line))
 
     if todo:
         if engine == Engine.LOCAL:
-            _run_local(todo, jobs, threads, finished)
+            _run_local(todo, jobs, threads, finished, counts)
         else:
-            _run_ray(todo, jobs, threads, ray_address, finished)
+            _run_ray(todo, jobs, threads, ray_address, finished, counts)
     return [results[i] for i in range(total)]
 
 
+# How long the parent waits for a log to finish before it reads the workers' frame counts again.
+POLL_S = 0.2
+
+
+class _Counts:
+    """The workers' frame counts, as events: a log's first count is its start; counts after its end are dropped."""
+
+    def __init__(self, names: list[str], tell: Callable[[LogEvent], None]) -> None:
+        self.names = names
+        self.tell = tell
+        self.started: set[int] = set()
+        self.ended: set[int] = set()
+
+    def start(self, i: int, frames: int | None = None) -> None:
+        """Tell that log i started (once)."""
+        if i not in self.started and i not in self.ended:
+            self.started.add(i)
+            self.tell(LogStarted(i, self.names[i], frames))
+
+    def drain(self, source: Any) -> None:
+        """Tell every count waiting in the workers' queue (a multiprocessing.SimpleQueue), without waiting for more."""
+        while True:
+            try:
+                if source.empty():
+                    return
+                i, done, total = source.get()
+            except (OSError, EOFError, ValueError):  # the queue is closed
+                return
+            if i in self.ended:  # a late count of a log that has ended
+                continue
+            self.start(i, total)
+            self.tell(LogFrames(i, self.names[i], done, total))
+
+
 def _run_local(
-    todo: list[tuple[int, RunConfig]], jobs: int | None, threads: int | None, finished: Callable[[int, LogResult], None]
+    todo: list[tuple[int, RunConfig]], jobs: int | None, threads: int | None, finished: Callable[[int, LogResult], None],
+    counts: _Counts,
 ) -> None:
     """Run the logs in spawned worker processes; logs caught in a crashed pool are rerun one per process."""
     import multiprocessing
@@ -107,19 +166,25 @@ def _run_local(
     threads = threads or max(1, available_cores() // jobs)
     # spawn: a fresh interpreter per worker, never a fork of a parent holding threads or onnxruntime sessions.
     ctx = multiprocessing.get_context("spawn")
+    # The workers' frame counts (pedlog.batch.worker.FrameReporter). A SimpleQueue writes each count to the pipe as it
+    # is put (a Queue hands it to a thread), so a log's last count is there before its result: read in order.
+    frames = ctx.SimpleQueue()
     broken: list[tuple[int, RunConfig]] = []
-    pool = ProcessPoolExecutor(max_workers=jobs, mp_context=ctx, initializer=init_local_worker, initargs=(threads,))
+    pool = ProcessPoolExecutor(
+        max_workers=jobs, mp_context=ctx, initializer=init_local_worker, initargs=(threads, frames)
+    )
     try:
         # submit() starts the workers. They start with the stop signals blocked, so that one sent to the whole group
         # (Ctrl-C, `timeout`) before their handlers are installed waits instead of printing a traceback; a signal to
         # this process meanwhile is held until every worker is in the pool's books, then raised.
         with signals.held(), signals.blocked():
             futures: dict[Future[LogResult], tuple[int, RunConfig]] = {
-                pool.submit(run_one, cfg, threads): (i, cfg) for i, cfg in todo
+                pool.submit(run_one, cfg, threads, i): (i, cfg) for i, cfg in todo
             }
         pending = set(futures)
         while pending:
-            done, pending = wait(pending, return_when=FIRST_COMPLETED)
+            done, pending = wait(pending, timeout=POLL_S, return_when=FIRST_COMPLETED)
+            counts.drain(frames)  # before the ends: a log's start line comes before its end line
             for fut in done:
                 i, cfg = futures[fut]
                 try:
@@ -138,23 +203,25 @@ def _run_local(
         raise
     pool.shutdown(wait=True)
     if broken:
-        _run_isolated(sorted(broken, key=lambda t: t[0]), jobs, threads, ctx, finished)
+        _run_isolated(sorted(broken, key=lambda t: t[0]), jobs, threads, ctx, finished, (frames, counts))
 
 
 def _run_isolated(
-    todo: list[tuple[int, RunConfig]], jobs: int, threads: int, ctx: object, finished: Callable[[int, LogResult], None]
+    todo: list[tuple[int, RunConfig]], jobs: int, threads: int, ctx: object, finished: Callable[[int, LogResult], None],
+    frame_counts: tuple[object, _Counts],
 ) -> None:
     """Run each log in a one-process pool of its own, `jobs` at a time, so a crash is pinned on its log."""
+    frames, counts = frame_counts
 
-    def one(cfg: RunConfig) -> LogResult:
+    def one(i: int, cfg: RunConfig) -> LogResult:
         if signals.received() is not None:
             return LogResult(str(cfg.input), str(cfg.output), Status.FAILED, reason="interrupted")
         with ProcessPoolExecutor(
-            max_workers=1, mp_context=ctx, initializer=init_local_worker, initargs=(threads,)
+            max_workers=1, mp_context=ctx, initializer=init_local_worker, initargs=(threads, frames)
         ) as p:  # type: ignore[arg-type]
             try:
                 with signals.blocked():  # as in _run_local: the worker starts with the stop signals pending
-                    fut = p.submit(run_one, cfg, threads)
+                    fut = p.submit(run_one, cfg, threads, i)
                 if signals.received() is not None:  # the batch stopped while this worker started: it may have been
                     _stop_workers()  # missed by the main thread's _stop_workers(), and must not run its log
                 return fut.result()
@@ -162,11 +229,12 @@ def _run_isolated(
                 return crashed(cfg, "its worker process died (crashed, or killed for lack of memory)")
 
     with ThreadPoolExecutor(max_workers=jobs) as tp:
-        futures = {tp.submit(one, cfg): i for i, cfg in todo}
+        futures = {tp.submit(one, i, cfg): i for i, cfg in todo}
         pending = set(futures)
         try:
             while pending:
-                done, pending = wait(pending, return_when=FIRST_COMPLETED)
+                done, pending = wait(pending, timeout=POLL_S, return_when=FIRST_COMPLETED)
+                counts.drain(frames)
                 for fut in done:
                     finished(futures[fut], fut.result())
         except KeyboardInterrupt:
@@ -209,8 +277,12 @@ def _run_ray(
     threads: int | None,
     address: str | None,
     finished: Callable[[int, LogResult], None],
+    counts: _Counts,
 ) -> None:
-    """Run one Ray task per log (joining the cluster at `address`, or a local one); at most `jobs` in flight."""
+    """Run one Ray task per log (joining the cluster at `address`, or a local one); at most `jobs` in flight.
+
+    A task's frame counts stay on its node; the start line is sent when the task is.
+    """
     ray = _import_ray()
     threads = threads or 1
     started = False
@@ -236,6 +308,7 @@ def _run_ray(
             while queue and len(inflight) < limit:
                 i, cfg = queue.pop(0)
                 inflight[task.remote(cfg, threads)] = (i, cfg)
+                counts.start(i)
             done, _ = ray.wait(list(inflight), num_returns=1)
             for ref in done:
                 i, cfg = inflight.pop(ref)
@@ -244,6 +317,9 @@ def _run_ray(
                 except Exception as err:  # the task's worker or node died; the others go on
                     res = crashed(cfg, f"its Ray task failed ({type(err).__name__}: {one_line(str(err))[:200]})")
                 finished(i, res)
+    except KeyboardInterrupt:
+        _stop_ray_tasks(ray, list(inflight))
+        raise
     except BaseException:
         for ref in inflight:
             ray.cancel(ref, force=True)
@@ -251,3 +327,24 @@ def _run_ray(
     finally:
         if started:
             ray.shutdown()
+
+
+# How long an interrupted batch waits for its Ray tasks to remove their temporary outputs before it kills them.
+RAY_STOP_S = 60.0
+
+
+def _stop_ray_tasks(ray: Any, refs: list[Any]) -> None:
+    """Interrupt the running tasks and wait for their clean-up, then kill any still running after RAY_STOP_S.
+
+    A terminal's Ctrl-C does not reach Ray's workers (they are not in the terminal's process group), and a forced
+    cancel kills a worker where it stands, leaving its log's temporary output behind. A plain cancel raises
+    KeyboardInterrupt in the task, as Ctrl-C does in `pedlog run`: the pipeline removes its temporary files.
+    """
+    for ref in refs:
+        with contextlib.suppress(Exception):  # a task that has just finished cannot be cancelled
+            ray.cancel(ref, force=False)
+    # Later stop signals are only noted (pedlog.signals), so this wait is not cut short; it ends at the deadline.
+    _, stuck = ray.wait(refs, num_returns=len(refs), timeout=RAY_STOP_S)
+    for ref in stuck:
+        with contextlib.suppress(Exception):
+            ray.cancel(ref, force=True)

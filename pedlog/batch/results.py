@@ -43,6 +43,41 @@ class LogResult:
         return Path(self.input).name
 
 
+@dataclass(frozen=True)
+class LogStarted:
+    """A log of the batch began processing: its first frame count came (local), or its Ray task was sent (ray)."""
+
+    index: int  # its place in the batch's list of logs
+    name: str  # as the progress lines show it
+    frames: int | None = None  # camera messages it will take, when its worker says (None for a Ray task)
+
+    @property
+    def line(self) -> str:
+        """Return the line that reports the start."""
+        return f"{self.name}: started" + (f", {self.frames} frames to process" if self.frames is not None else "")
+
+
+@dataclass(frozen=True)
+class LogFrames:
+    """A running log's frame count, as its worker reported it (a few times a second)."""
+
+    index: int
+    name: str
+    done: int
+    total: int | None
+
+
+@dataclass(frozen=True)
+class LogEnded:
+    """A log of the batch ended (done, damaged, failed or skipped); `line` is its progress line."""
+
+    index: int
+    line: str
+
+
+LogEvent = LogStarted | LogFrames | LogEnded
+
+
 def one_line(text: str) -> str:
     """Return the text with every run of whitespace (newlines included) made one space."""
     return " ".join(text.split())

@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import contextlib
+import math
 import os
 import time
 import traceback
 from dataclasses import dataclass, replace
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 from pedlog import signals
 from pedlog.batch.discover import output_complete, output_options
@@ -22,6 +24,28 @@ class _WorkerState:
     """What the stop-signal handler of a worker process must know about what the process is doing."""
 
     busy: bool = False  # a log is being processed: a stop signal must then let the pipeline clean up
+    frames: Any = None  # a local worker's queue to the parent for frame counts (multiprocessing.SimpleQueue), or None
+
+
+# How often a worker sends its log's frame count to the parent at most (its first and last count always go).
+REPORT_EVERY_S = 0.25
+
+
+class FrameReporter:
+    """RunConfig.frame_progress in a worker: sends (log's index, done, total) to the parent's queue, a few times a second."""
+
+    def __init__(self, queue: Any, index: int) -> None:
+        self.queue = queue
+        self.index = index
+        self._last = -math.inf
+
+    def __call__(self, done: int, total: int | None) -> None:
+        """Send the count when it is the first, the last, or REPORT_EVERY_S after the one sent before."""
+        now = time.monotonic()
+        if done == 0 or done == total or now - self._last >= REPORT_EVERY_S:
+            self._last = now
+            with contextlib.suppress(Exception):  # progress is not worth failing a log for (a parent gone)
+                self.queue.put((self.index, done, total))
 
 
 # Module-level because a signal handler can reach nothing else; one per worker process (each is spawned afresh).
@@ -42,8 +66,11 @@ def _worker_signal(signum: int, _frame: object) -> None:
         signals.note(signum)
 
 
-def init_local_worker(threads: int) -> None:
-    """Set up a local worker process: quiet stop-signal handling and thread pools sized to share the cores."""
+def init_local_worker(threads: int, frames: Any = None) -> None:
+    """Set up a local worker process: quiet stop-signal handling, thread pools sized to share the cores, and the
+    queue (multiprocessing's) that takes its frame counts to the parent, if any.
+    """
+    _state.frames = frames
     signals.install(_worker_signal)
     # The parent starts its workers with the stop signals blocked (pedlog.batch.engines): one sent before the
     # handler above was in place waits, pending, and arrives now.
@@ -58,10 +85,15 @@ def _init_worker(threads: int) -> None:
         os.environ.setdefault(var, str(threads))
 
 
-def run_one(cfg: RunConfig, threads: int = 1) -> LogResult:
-    """Process one log and return its result; never raises for a failing log (only for an interrupt)."""
+def run_one(cfg: RunConfig, threads: int = 1, index: int | None = None) -> LogResult:
+    """Process one log and return its result; never raises for a failing log (only for an interrupt).
+
+    In a local worker with a queue to the parent, the log's frame counts go there, tagged with `index`.
+    """
     from pedlog.pipeline import run
 
+    if index is not None and _state.frames is not None:
+        cfg = replace(cfg, frame_progress=FrameReporter(_state.frames, index))
     _init_worker(threads)
     t0 = time.perf_counter()
     res = LogResult(input=str(cfg.input), output=str(cfg.output), status=Status.FAILED)

@@ -1,6 +1,8 @@
 """`pedlog batch`: run the pipeline over many logs, in parallel processes (local) or as Ray tasks.
 
-Progress lines go to stderr as logs finish; the table of results goes to stdout at the end.
+Progress goes to stderr: a line as each log starts (with its frame count) and ends, and meanwhile a bar per running log
+on a terminal or its plain progress lines otherwise (local engine; a Ray task reports its start and end only); the
+table of results goes to stdout at the end.
 
 Exit status: 0 every log done or skipped; 1 some log failed; 3 some input log was damaged (its readable part was
 processed) and none failed; 2 usage error; 130 interrupted.
@@ -84,6 +86,8 @@ def run_config_from_args(args: argparse.Namespace, command_line: str) -> RunConf
 def handle(args: argparse.Namespace) -> int:
     """Run `pedlog batch` from parsed arguments; print progress and the results table; return the exit status."""
     from pedlog.batch import discover_logs, exit_status, format_table, plan, run_batch
+    from pedlog.batch.results import LogEvent, LogFrames, LogStarted
+    from pedlog.cli.progress import BatchProgress
 
     # One viewer or one .rrd cannot take many logs at once; --rerun-connect can (each log is its own recording).
     for flag, value in (
@@ -115,9 +119,18 @@ def handle(args: argparse.Namespace) -> int:
     cfgs = plan(logs, outdir, base, args.rerun_save_dir)
     cfgs = apply_sidecars(cfgs, args)  # LOG.pedlog.json beside a log sets its own options; checked before any log runs
 
-    def progress(line: str) -> None:
-        if not args.quiet:
-            print(printable(line), file=sys.stderr, flush=True)  # lines name logs and quote their errors: escaped
+    shown = None if args.quiet else BatchProgress(sys.stderr)  # bars on a terminal, plain lines otherwise
+
+    def event(ev: LogEvent) -> None:
+        # Lines name logs and quote their errors: escaped.
+        if shown is None:
+            return
+        if isinstance(ev, LogStarted):
+            shown.started(ev.index, printable(ev.name), printable(ev.line))
+        elif isinstance(ev, LogFrames):
+            shown.frames(ev.index, ev.done, ev.total)
+        else:
+            shown.ended(ev.index, printable(ev.line))
 
     try:
         results = run_batch(
@@ -126,15 +139,19 @@ def handle(args: argparse.Namespace) -> int:
             jobs=args.jobs,
             threads=args.threads,
             ray_address=args.ray_address,
-            progress=progress,
+            events=event,
         )
     except KeyboardInterrupt:
+        if shown is not None:
+            shown.close()
         msg = (
             "pedlog: interrupted; the logs reported done above have complete outputs, the others none: "
             "run the same command again to do the rest"
         )
         print(msg, file=sys.stderr)
         return EXIT_INTERRUPTED
+    if shown is not None:
+        shown.close()
     # Each row escaped on its own: a log's name or error with a newline in it cannot forge a row.
     print("\n".join(printable(row) for row in format_table(results).splitlines()), flush=True)
     if args.summary_json:

@@ -50,11 +50,14 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
 
 def handle(args: argparse.Namespace) -> int:
     """Run the pipeline over one log; print the summary and warnings; return the exit status."""
+    from pedlog.cli.progress import FrameProgress
     from pedlog.pipeline import RunConfig, run
 
+    shown = None if args.quiet else FrameProgress(sys.stderr)  # a bar on a terminal, plain lines otherwise
+
     def progress(line: str) -> None:
-        if not args.quiet:
-            print(printable(line), file=sys.stderr, flush=True)  # lines name the log's topics: escaped
+        if shown is not None:
+            shown.write(printable(line))  # lines name the log's topics: escaped
 
     cfg = RunConfig(
         input=args.log,
@@ -67,6 +70,7 @@ def handle(args: argparse.Namespace) -> int:
         threads=args.threads,
         command_line=shlex.join(["pedlog", *sys.argv[1:]]),
         progress=progress,
+        frame_progress=shown,
     )
     # Every file this run writes, checked together before any work (the pipeline checks its own two again).
     from pedlog.io.rosbag2 import resolve_log
@@ -76,7 +80,11 @@ def handle(args: argparse.Namespace) -> int:
         {"output log": args.output, "rerun recording": args.rerun_save, "summary JSON": args.summary_json},
         [resolve_log(args.log)], force=args.force,  # a rosbag2 folder: its .mcap is what must not be overwritten
     )
-    summary = run(cfg)
+    try:
+        summary = run(cfg)
+    finally:
+        if shown is not None:
+            shown.close()  # before the summary or the error line, which go below the bar
     # The outputs are complete and in place: a stop signal now would only cut their report short (and could not
     # honestly say "no output written"), so it is noted and the report finished.
     with signals.held(release=False):

@@ -62,6 +62,9 @@ class RunConfig:
     prefetch: int = 4  # frames read and decoded ahead on a worker thread while the network runs (0: inline)
     command_line: str = ""
     progress: Callable[[str], None] | None = None
+    # Called with (camera messages taken so far, how many the run expects or None) once before the first frame and
+    # after each frame processed or skipped: `pedlog run`'s bar or periodic lines (pedlog.cli.progress).
+    frame_progress: Callable[[int, int | None], None] | None = None
     clock: Clock | None = None  # times the stages for `pedlog bench` (pedlog.pipeline.clock); None: nothing is timed
 
     def check(self) -> None:

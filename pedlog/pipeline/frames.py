@@ -15,8 +15,6 @@ from pedlog.pipeline.stream import CameraFrame
 from pedlog.review import annotate
 from pedlog.types import Detections, Frame
 
-PROGRESS_EVERY = 50  # frames of one camera between progress lines
-
 
 @dataclass
 class FrameStages:
@@ -50,8 +48,6 @@ class FrameStages:
         if self.viz is not None:
             with clock("rerun"):
                 self.viz.log_frame(frame, dets, t, events)
-        if cr.frames % PROGRESS_EVERY == 0:
-            self.say(f"{cr.channel.topic}: {cr.frames} frames")
 
     def _perceive(self, frame: Frame, cr: CameraRun, t: int) -> Detections:
         """Run detection, range, tracking and smoothing on one frame."""

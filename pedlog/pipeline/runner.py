@@ -52,11 +52,13 @@ def run(cfg: RunConfig) -> RunSummary:
                     out.declare_input(*src.declared_records())
                 stages = FrameStages(detector, out, outputs.add_channels(out, runs), viz, clock, say)
                 kinds = {cid: cr.channel.kind for cid, cr in runs.items()}
-                items = stream(src, kinds, chunks=verbatim, selection=_selection(cfg, src, say),
+                selection = _selection(cfg, src, say)
+                items = stream(src, kinds, chunks=verbatim, selection=selection,
                                time_source=cfg.time_source, prefetch=cfg.prefetch, clock=clock)
+                tick = _ticker(cfg.frame_progress, expected_frames(src, runs, selection))
                 # closing(): an error in the loop stops the read-ahead thread at once, not when garbage is collected.
                 with contextlib.closing(items), clock.loop():
-                    copied = _dispatch(items, runs, stages, out, clock, say)
+                    copied = _dispatch(items, runs, stages, out, clock, say, tick)
                     if viz is not None and not cfg.rerun_web:
                         # Before the output log is renamed into place: a recording that fails fails the run.
                         with clock("rerun_close"):  # waiting for the rerun process to finish the recording
@@ -96,7 +98,7 @@ def _selection(cfg: RunConfig, src: LogSource, say: Callable[[str], None]) -> Se
 
 def _dispatch(
     items: Iterable[StreamItem], runs: dict[int, CameraRun], stages: FrameStages, out: OutputLog, clock: Clock,
-    say: Callable[[str], None],
+    say: Callable[[str], None], tick: Callable[[], None],
 ) -> int:
     """Send each item where it goes; return the number of input messages copied."""
     copied = 0
@@ -104,6 +106,7 @@ def _dispatch(
         match item:
             case CameraFrame():
                 stages(runs[item.channel_id], item)
+                tick()
             case CopyMessage():
                 with clock("write"):
                     out.copy_message(item.channel, item.message, item.schema)
@@ -114,9 +117,50 @@ def _dispatch(
                 copied += item.chunk.message_count
             case SkippedFrame():
                 runs[item.channel_id].skipped[item.reason] += 1
+                tick()
             case Notice():
                 say(item.line)
     return copied
+
+
+def expected_frames(src: LogSource, runs: dict[int, CameraRun], sel: Selection) -> int | None:
+    """Return how many camera messages the run will take, from the index's counts; None where it has none.
+
+    Exact for the whole log, --every and --max-frames; with --start / --end the messages in the range are estimated
+    from each camera's count and span (an even rate), as the index gives no count per time range.
+    """
+    channels = {c.channel_id: c for c in src.channels()}
+    if any(cid not in channels for cid in runs):
+        return None
+    total = 0
+    for cid in runs:
+        ch = channels[cid]
+        n = ch.message_count
+        if n and (sel.start_ns is not None or sel.end_ns is not None):
+            lo = max(ch.first_log_time, sel.start_ns if sel.start_ns is not None else ch.first_log_time)
+            hi = min(ch.last_log_time + 1, sel.end_ns if sel.end_ns is not None else ch.last_log_time + 1)
+            n = round(n * max(0, hi - lo) / (ch.last_log_time + 1 - ch.first_log_time))
+        n = -(-n // sel.every)  # the first of every `every` in the range
+        total += n if sel.max_frames is None else min(n, sel.max_frames)
+    return total
+
+
+def _ticker(report: Callable[[int, int | None], None] | None, total: int | None) -> Callable[[], None]:
+    """Return what the loop calls after each camera message it takes: counts them and tells `report` (from the start)."""
+    if report is None:
+        return lambda: None
+    done = 0
+
+    def tick() -> None:
+        nonlocal done
+        done += 1
+        with STDERR_LOCK:  # a bar on stderr: not while the decoding thread has pointed fd 2 at /dev/null
+            # An estimated total (--start / --end) may be passed: the count is then the total, not over 100%.
+            report(done, None if total is None else max(total, done))
+
+    with STDERR_LOCK:
+        report(0, total)
+    return tick
 
 
 def _progress(user_say: Callable[[str], None] | None) -> Callable[[str], None]:
