@@ -107,11 +107,23 @@ def test_batch_progress_lines_and_bars_go_with_their_logs() -> None:
 
 def test_the_run_reports_every_camera_message_against_the_indexs_total(log120: Path, tmp_path: Path) -> None:
     calls: list[tuple[int, int | None]] = []
-    run(RunConfig(input=log120, output=tmp_path / "o.mcap", max_frames=30, frame_progress=lambda d, t: calls.append((d, t))))
+
+    def report(done: int, total: int | None) -> None:
+        calls.append((done, total))
+
+    run(RunConfig(input=log120, output=tmp_path / "o.mcap", max_frames=30, frame_progress=report))
     assert calls == [(k, 30) for k in range(31)]  # 0 before the first frame, then one per frame; --max-frames caps it
     calls.clear()
-    run(RunConfig(input=log120, output=tmp_path / "o.mcap", force=True, frame_progress=lambda d, t: calls.append((d, t))))
+    run(RunConfig(input=log120, output=tmp_path / "o.mcap", force=True, frame_progress=report))
     assert calls[0] == (0, 120) and calls[-1] == (120, 120) and len(calls) == 121
+    calls.clear()
+    run(RunConfig(input=log120, output=tmp_path / "o.mcap", force=True, every=4, frame_progress=report))
+    assert calls == [(k, 30) for k in range(31)]  # every 4th of 120, the first included
+    calls.clear()
+    # --start / --end: the index has no count per time range, so the total is estimated from the camera's rate.
+    run(RunConfig(input=log120, output=tmp_path / "o.mcap", force=True, start_s=2.0, end_s=8.0, frame_progress=report))
+    done, total = calls[-1]
+    assert done == 60 and abs(calls[0][1] - 60) <= 1 and total in (60, 61)
 
 
 # -- pedlog run on a pipe and on a terminal ---------------------------------------------------------------------------
