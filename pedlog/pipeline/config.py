@@ -115,7 +115,7 @@ class RunConfig:
 
 # RunConfig fields that do not change what the output log holds.
 _NOT_OPTIONS = frozenset(
-    {"input", "output", "force", "sidecar", "threads", "prefetch", "command_line", "progress", "clock"}
+    {"input", "output", "force", "sidecar", "threads", "prefetch", "command_line", "progress", "frame_progress", "clock"}
 )
 
 
