@@ -1,11 +1,23 @@
-"""Rules for the files pedlog reads and writes: which paths are refused, and the locked temporary file beside each output.
+"""Rules for the files pedlog reads and writes: which paths are refused, the lock on each output's name, and the
+temporary file each output is written to.
 
 One rule for every file pedlog writes (the output log, the .rrd, the summary JSON, exports), in check_outputs(): never
 an input or another output of the same run (by inode, through symlinks and hard links), never anything but a regular
-file, an existing file only with force, never into a missing folder, never a name another pedlog run is writing. Each
-output is written under `.NAME.pedlog-tmp` beside it (TempFile), which is created and locked (flock) by the one run
-that writes it and held until it is renamed onto the name or removed: a second run on the same name refuses in one
-line instead of taking that file over, and a temporary file whose lock is free was left by a run that was killed.
+file, an existing file only with force, never into a missing folder.
+
+Two runs on one output: the run that writes an output holds an advisory lock (flock) on `.NAME.pedlog-lock` beside it
+for its whole life (hold_outputs(), taken before any work, and again by each writer: the locks are reentrant within a
+process). A second run on the same name finds it locked and refuses in one line before it does anything. A lock file,
+not the output itself: the output may not exist yet and is replaced by a rename (a new inode, a lock that would not
+carry over), and a lock on the folder would serialise every output in it. The lock file is removed when the lock is
+released; whoever takes a lock checks, once it holds it, that the name still names the file it locked, and tries again
+if a releasing run removed it meanwhile (the usual lock-file race).
+
+Each writer writes to a name of its own, `.NAME.<pid>-<random>.pedlog-tmp` (TempFile), which it also locks, and renames
+it onto NAME when complete: nothing but a complete, fsynced file is ever under NAME. A temporary file of NAME is stale
+when its writer is gone: the name's lock was free when this run took it, and the file's own lock is free (a rerun child
+that outlived a killed parent still holds its own). Only those are removed (and reported), by the run that took the
+name's lock.
 
 Shared by the output log (pedlog.io.sink), the rerun recording (pedlog.review.viz), the exports and the CLI; stdlib only,
 so that the rerun process (pedlog.review.viz_process) can check and name its file without importing the MCAP machinery.
@@ -16,7 +28,9 @@ from __future__ import annotations
 import contextlib
 import errno
 import os
+import re
 import stat
+import threading
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from types import TracebackType
@@ -30,15 +44,45 @@ except ImportError:  # not POSIX: nothing to lock with; the rest of the rules st
     fcntl = None
 
 TEMP_SUFFIX = ".pedlog-tmp"
-_TAKE_TRIES = 8  # a temporary file that is renamed away under us again and again: give up rather than spin
+LOCK_SUFFIX = ".pedlog-lock"
+_TAKE_TRIES = 8  # a name that is replaced under us again and again: give up rather than spin
+_TEMP_TAG = r"\.\d+-[0-9a-f]+"  # what makes a temporary name unique: .<pid>-<random hex>; never a dot inside
 
 PathLike = str | os.PathLike[str]
 
 
-def temp_path_for(path: PathLike) -> Path:
-    """Return the temporary file an output is written to before it is renamed: `.NAME.pedlog-tmp` beside it."""
+def lock_path_for(path: PathLike) -> Path:
+    """Return the lock file that a run writing this output holds: `.NAME.pedlog-lock` beside it."""
     p = Path(path)
-    return p.with_name(f".{p.name}{TEMP_SUFFIX}")
+    return p.with_name(f".{p.name}{LOCK_SUFFIX}")
+
+
+def new_temp_path(path: PathLike) -> Path:
+    """Return a fresh temporary name for this output: `.NAME.<pid>-<random>.pedlog-tmp` beside it."""
+    p = Path(path)
+    return p.with_name(f".{p.name}.{os.getpid()}-{os.urandom(4).hex()}{TEMP_SUFFIX}")
+
+
+def is_temp_of(candidate: PathLike, path: PathLike) -> bool:
+    """Say whether a file name is one of this output's temporary names (any run's), by name alone."""
+    c, p = Path(candidate), Path(path)
+    return re.fullmatch(rf"\.{re.escape(p.name)}{_TEMP_TAG}{re.escape(TEMP_SUFFIX)}", c.name) is not None
+
+
+def temp_paths_for(path: PathLike) -> list[Path]:
+    """Return the temporary files of this output that exist now (any run's, live or stale), sorted by name."""
+    p = Path(path)
+    try:
+        names = os.listdir(p.parent)
+    except OSError:
+        return []
+    return sorted(p.with_name(n) for n in names if is_temp_of(n, p))
+
+
+def aux_paths_for(path: PathLike) -> list[Path]:
+    """Return this output's temporary files and its lock file, those that exist now: what a run leaves while it runs."""
+    lock = lock_path_for(path)
+    return temp_paths_for(path) + ([lock] if lock.exists() or lock.is_symlink() else [])
 
 
 def file_kind(mode: int) -> str | None:
@@ -69,7 +113,8 @@ def check_outputs(outputs: Mapping[str, PathLike | None], inputs: Sequence[PathL
     """Raise OutputError unless every output of a run may be written; call it once, with all of them, before any work.
 
     `outputs` maps what each one is ("output log", "rerun recording", "summary JSON", "export") to its path (None:
-    not written this run), in the order they are reported; `inputs` are the files the run reads.
+    not written this run), in the order they are reported; `inputs` are the files the run reads. Whether another run
+    is writing one of them is hold_outputs()'s to say (a look here could not be kept: the answer may change at once).
     """
     ins = [Path(i) for i in inputs]
     seen: list[tuple[str, Path]] = []
@@ -79,8 +124,8 @@ def check_outputs(outputs: Mapping[str, PathLike | None], inputs: Sequence[PathL
         p = Path(path)
         _check_one(p, what, ins, force=force)
         for other_what, other in seen:
-            # Either way round: one's final name is the other's, or the other's temporary file.
-            if _same(p, other) or _same(p, temp_path_for(other)) or _same(temp_path_for(p), other):
+            # Either way round: one's final name is the other's, or one of the other's temporary or lock names.
+            if _same(p, other) or _is_aux_of(p, other) or _is_aux_of(other, p):
                 msg = f"{p}: is also the {other_what}; give the {what} a path of its own"
                 raise OutputError(msg)
         seen.append((what, p))
@@ -91,19 +136,29 @@ def check_output_path(path: PathLike, *, force: bool, input_path: PathLike | Non
     check_outputs({what: path}, [] if input_path is None else [input_path], force=force)
 
 
+def _is_aux_of(candidate: Path, path: Path) -> bool:
+    """Say whether `candidate` is, by name in the same folder, a temporary file or the lock file of output `path`."""
+    try:
+        if candidate.parent.resolve() != path.parent.resolve():
+            return False
+    except OSError:
+        return False
+    return candidate.name == lock_path_for(path).name or is_temp_of(candidate, path)
+
+
 def _check_one(p: Path, what: str, inputs: list[Path], *, force: bool) -> None:
     """Apply the rules to one output, in the order its messages should win."""
     if p.is_dir():
         msg = f"{p}: is a directory; give a file name for the {what}"
         raise OutputError(msg)
-    tmp = temp_path_for(p)
     for inp in inputs:
         if _same(p, inp):
             msg = f"{p}: is the input log itself; give a different path for the {what} (pedlog never modifies its input)"
             raise OutputError(msg)
-        # The temporary file is truncated when writing starts: an input under (or hard-linked to) that name would go.
-        if _same_entry(tmp, inp) or (not tmp.is_symlink() and _same(tmp, inp)):
-            msg = f"{inp}: is the temporary file name of the {what} {p.name}; give another output path"
+        # A stale temporary file of the output is removed, and the lock file is removed after the run: an input under
+        # one of those names would go.
+        if _is_aux_of(inp, p):
+            msg = f"{inp}: is a temporary or lock file name of the {what} {p.name}; give another output path"
             raise OutputError(msg)
     try:
         mode = os.stat(p).st_mode  # through a symlink: its target is what the user means
@@ -121,8 +176,6 @@ def _check_one(p: Path, what: str, inputs: list[Path], *, force: bool) -> None:
     if (p.exists() or p.is_symlink()) and not force:
         msg = f"{p}: {what} exists; pass --force to overwrite it"
         raise OutputError(msg)
-    if _locked_by_another(tmp):
-        raise OutputError(_busy(p, what))
 
 
 def same_file(a: PathLike, b: PathLike) -> bool:
@@ -139,145 +192,273 @@ def _same(a: Path, b: Path) -> bool:
     return a.resolve() == b.resolve()
 
 
-def _same_entry(a: Path, b: Path) -> bool:
-    """Say whether two paths are the same name in the same folder (the link itself, not what it points to)."""
-    try:
-        return a.parent.resolve() / a.name == b.parent.resolve() / b.name
-    except OSError:
-        return False
-
-
 def _busy(p: Path, what: str) -> str:
     return f"another pedlog run is writing {p}; wait for it to finish or choose another path for the {what}"
 
 
-def _locked_by_another(tmp: Path) -> bool:
-    """Say whether a live run holds the lock on this temporary file (a look only: the lock is not kept)."""
+def _same_inode(path: Path, fd: int) -> bool:
+    """Say whether `path` (not followed) still names the file open as `fd`."""
+    try:
+        now = os.lstat(path)
+    except OSError:
+        return False
+    mine = os.fstat(fd)
+    return (now.st_dev, now.st_ino) == (mine.st_dev, mine.st_ino)
+
+
+def _unlink_if_unlocked(path: Path) -> bool:
+    """Remove a lock or temporary file whose lock is free (its holder is gone); True if it was removed.
+
+    Locked first, then checked to be still the file under the name, then unlinked while locked: a run that takes the
+    same file meanwhile is refused by the lock, and one that opened it just before finds the name gone and retries.
+    Never a symlink or anything but a regular file: those pedlog never made.
+    """
     if fcntl is None:
         return False
     try:
-        if not stat.S_ISREG(os.lstat(tmp).st_mode):
-            return False  # TempFile says what is in the way, with its own message
-        fd = os.open(tmp, os.O_RDONLY | os.O_NOFOLLOW | os.O_NONBLOCK | os.O_CLOEXEC)
+        fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW | os.O_NONBLOCK | os.O_CLOEXEC)
     except OSError:
         return False
     try:
-        fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
-    except BlockingIOError:
+        if not stat.S_ISREG(os.fstat(fd).st_mode):
+            return False
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)  # BlockingIOError: its writer is alive; it stays
+        if not _same_inode(path, fd):
+            return False
+        path.unlink()
         return True
     except OSError:
-        return False  # no locks on this filesystem: TempFile.take() says so
+        return False
     finally:
-        os.close(fd)  # releases the shared lock, if taken
-    return False
+        os.close(fd)  # releases the lock, if taken
+
+
+class NameLock:
+    """The lock one process holds on one output name; `removed`: the stale temporary files its taking removed.
+
+    A plain class: dataclasses imports inspect, which the CLI's start-up (before the signal handlers) does without.
+    """
+
+    def __init__(self, path: Path, lock: Path, fd: int) -> None:
+        self.path = path  # the output
+        self.lock = lock  # its lock file
+        self.fd = fd
+        self.count = 1  # holders in this process (the CLI, the pipeline, each writer): released when the last lets go
+        self.removed: list[Path] = []
+
+
+_held: dict[Path, NameLock] = {}
+_held_mutex = threading.Lock()
+
+
+def _after_fork() -> None:
+    """Forget the parent's locks in a forked child: the child did not take them and must not remove their files."""
+    global _held_mutex  # noqa: PLW0603 - a mutex another thread held at the fork would stay locked forever
+    _held.clear()
+    _held_mutex = threading.Lock()
+
+
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=_after_fork)
+
+
+def _key(path: Path) -> Path:
+    return Path(os.path.realpath(path.parent)) / path.name
+
+
+def hold(path: PathLike, what: str) -> NameLock:
+    """Take (or, in this process, take once more) the lock on an output's name; OutputError if another run holds it.
+
+    The first taking removes the name's stale temporary files (listed in `removed`). Give each back with release().
+    OSError for the system's refusals (a read-only folder).
+    """
+    p = Path(path)
+    key = _key(p)
+    with _held_mutex:
+        entry = _held.get(key)
+        if entry is not None:
+            entry.count += 1
+            return entry
+        entry = NameLock(p, lock_path_for(p), _take_lock(p, what))
+        _held[key] = entry
+    try:
+        entry.removed = [t for t in temp_paths_for(p) if _unlink_if_unlocked(t)]
+    except BaseException:
+        release(entry)
+        raise
+    return entry
+
+
+def release(entry: NameLock) -> None:
+    """Give back one holding of a name's lock; the last one removes the lock file and unlocks it. Never raises."""
+    with _held_mutex:
+        entry.count -= 1
+        if entry.count > 0:
+            return
+        _held.pop(_key(entry.path), None)
+    with contextlib.suppress(OSError):
+        if _same_inode(entry.lock, entry.fd):  # still ours under the name: removed while locked, then unlocked
+            entry.lock.unlink()
+    with contextlib.suppress(OSError):
+        os.close(entry.fd)
+
+
+def _take_lock(p: Path, what: str) -> int:
+    """Open (creating it) and lock the name's lock file; return the descriptor that holds the lock."""
+    lock = lock_path_for(p)
+    if fcntl is None:
+        return -1
+    for _ in range(_TAKE_TRIES):
+        fd = None
+        try:
+            fd = os.open(lock, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW | os.O_NONBLOCK | os.O_CLOEXEC, 0o666)
+            mode = os.fstat(fd).st_mode
+            if not stat.S_ISREG(mode):
+                msg = f"{lock}: is {file_kind(mode)}, in the way of the {what}'s lock file; remove it or choose another path"
+                raise OutputError(msg)
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                raise OutputError(_busy(p, what)) from None
+            except OSError as err:
+                msg = (f"{lock}: cannot lock the {what}'s lock file ({err.strerror or err}); "
+                       f"write to a filesystem that supports file locks")
+                raise OutputError(msg) from err
+            if _same_inode(lock, fd):
+                return fd
+            os.close(fd)  # a run that released it removed the file meanwhile: take the name's new one
+            fd = None
+        except OSError as err:
+            if fd is not None:
+                os.close(fd)
+            if err.errno == errno.ELOOP:
+                msg = f"{lock}: is a symbolic link, in the way of the {what}'s lock file; remove it or choose another path"
+                raise OutputError(msg) from err
+            raise  # the system's refusal (a read-only folder, a full disk): the writer names its file
+        except BaseException:
+            # A stop signal, or one of the refusals above: nothing of ours may stay. A lock file whose lock is free
+            # belongs to nobody, whoever made it.
+            if fd is not None:
+                os.close(fd)
+            _unlink_if_unlocked(lock)
+            raise
+    msg = f"{lock}: kept being replaced while pedlog tried to lock it; is another program writing there?"
+    raise OutputError(msg)
+
+
+class OutputLocks:
+    """The locks on every output name of a run, held from entry until exit (hold_outputs())."""
+
+    def __init__(self, outputs: Mapping[str, PathLike | None]) -> None:
+        self._outputs = [(what, Path(p)) for what, p in outputs.items() if p is not None]
+        self._entries: list[NameLock] = []
+
+    @property
+    def removed(self) -> list[Path]:
+        """Return the stale temporary files (of killed runs) that taking these locks removed."""
+        return [t for e in self._entries for t in e.removed]
+
+    def __enter__(self) -> Self:
+        try:
+            for what, p in self._outputs:
+                try:
+                    self._entries.append(hold(p, what))
+                except OSError as err:
+                    msg = f"{p}: cannot write the {what} ({err.strerror or err}); check the folder or choose another path"
+                    raise OutputError(msg) from err
+        except BaseException:
+            self.release()
+            raise
+        return self
+
+    def release(self) -> None:
+        """Give back every lock taken (the lock files go)."""
+        while self._entries:
+            release(self._entries.pop())
+
+    def __exit__(self, *exc: object) -> None:
+        self.release()
+
+
+def hold_outputs(outputs: Mapping[str, PathLike | None]) -> OutputLocks:
+    """Return a context that holds the lock on each output's name (None: not written) for its whole block.
+
+    Use it right after check_outputs(), before any work: a second run on one of these names refuses in one line
+    ("another pedlog run is writing X") and changes nothing.
+    """
+    return OutputLocks(outputs)
 
 
 class TempFile:
-    """The temporary file one output is written to, locked by this run from take() until commit() or discard().
+    """The temporary file one output is written to: a name of this run's own, locked, until commit() or discard().
 
-    take() creates `.NAME.pedlog-tmp` (or takes over, emptied, one whose lock is free: a killed run's, named in
-    `stale`) and locks it; another run's take() on the same name then raises "another pedlog run is writing". The
-    rename in commit() and the removal in discard() happen while the lock is held, so whoever takes the lock next
-    finds the name free or truly stale. Writers use `fd` (or reopen `temp` by name, as rerun's file sink does).
+    take() takes the output name's lock (hold(); not with lock_name=False, for a child process whose parent holds it
+    for it), then creates `.NAME.<pid>-<random>.pedlog-tmp` and locks it too, so that no other run takes it for stale.
+    `stale` names a killed run's temporary file that taking the name's lock removed. commit() renames the file onto
+    the name; discard() removes it; both give the name's lock back. Writers use `fd` (or reopen `temp` by name, as
+    rerun's file sink does).
     """
 
-    def __init__(self, path: PathLike, what: str) -> None:
+    def __init__(self, path: PathLike, what: str, *, lock_name: bool = True) -> None:
         self.path = Path(path)
-        self.temp = temp_path_for(self.path)
+        self.temp = new_temp_path(self.path)
         self.what = what
         self.fd: int | None = None
-        self.stale: Path | None = None  # a killed run's temporary file that take() emptied and took over
+        self.stale: Path | None = None
+        self._lock_name = lock_name
+        self._name: NameLock | None = None
 
     def take(self) -> int:
-        """Create and lock the temporary file; return its descriptor. OSError for the system's refusals."""
+        """Lock the output's name, create and lock the temporary file; return its descriptor (OSError: the system refused)."""
+        if self.fd is not None:
+            return self.fd
         try:
+            if self._lock_name and self._name is None:
+                self._name = hold(self.path, self.what)
+                self.stale = self._name.removed[0] if self._name.removed else None
             for _ in range(_TAKE_TRIES):
-                if self._try_take():
+                if self._try_create():
                     assert self.fd is not None
                     return self.fd
+                self.temp = new_temp_path(self.path)
         except BaseException:
             if self.fd is None:
-                self._sweep()
+                # A stop signal may raise just after the file was created and before its descriptor was kept: the
+                # file is then unlocked (a lost descriptor holds no lock of its own) and is removed here.
+                _unlink_if_unlocked(self.temp)
+                self._give_back_name()
             raise
-        msg = f"{self.temp}: kept being replaced while pedlog tried to take it; is another program writing there?"
+        self._give_back_name()
+        msg = f"{self.temp}: kept being replaced while pedlog tried to create it; is another program writing there?"
         raise OutputError(msg)
 
-    def _sweep(self) -> None:
-        """Remove the file an interrupted take() may have created before it held it, unless a live run holds it.
-
-        A stop signal raises between any two steps, also just after the file was created and before its descriptor
-        was kept; the file is then unlocked (its descriptor, if lost, holds no lock), and is removed here.
-        """
-        if fcntl is None:
-            return
-        with contextlib.suppress(OSError):
-            fd = os.open(self.temp, os.O_RDONLY | os.O_NOFOLLOW | os.O_NONBLOCK | os.O_CLOEXEC)
-            try:
-                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)  # BlockingIOError: a live run's; it stays
-                now, mine = os.lstat(self.temp), os.fstat(fd)
-                if (now.st_dev, now.st_ino) == (mine.st_dev, mine.st_ino):
-                    self.temp.unlink()  # while locked: no other run can be taking this very file meanwhile
-            finally:
-                os.close(fd)
-
-    def _try_take(self) -> bool:
-        """One attempt: True once self.fd is the locked file, False when the name changed under us (try again)."""
+    def _try_create(self) -> bool:
+        """One attempt: True once self.fd is the new, locked file; False when the name was taken (try another)."""
+        flags = os.O_RDWR | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW | os.O_NONBLOCK | os.O_CLOEXEC
         try:
-            before = os.lstat(self.temp)
-        except FileNotFoundError:
-            before = None
-        if before is not None and stat.S_ISLNK(before.st_mode):
-            # Only the link goes (never what it points to); the old code removed it as stale too.
-            with contextlib.suppress(FileNotFoundError):
-                self.temp.unlink()
-            self.stale = self.temp
-            return False
-        if before is not None and not stat.S_ISREG(before.st_mode):
-            msg = (f"{self.temp}: is {file_kind(before.st_mode)}, in the way of the {self.what}'s temporary file; "
-                   f"remove it or choose another path")
-            raise OutputError(msg)
-        flags = os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW | os.O_NONBLOCK | os.O_CLOEXEC
-        try:
-            fd = os.open(self.temp, flags | (os.O_EXCL if before is None else 0), 0o666)
+            fd = os.open(self.temp, flags, 0o666)
         except FileExistsError:
-            return False  # created since we looked
-        except OSError as err:
-            if err.errno == errno.ELOOP:
-                return False  # a symlink appeared under the name since we looked; the next look removes it
-            raise
+            return False
         try:
-            self._lock(fd)
-            now = os.lstat(self.temp)
-            mine = os.fstat(fd)
-            if (now.st_dev, now.st_ino) != (mine.st_dev, mine.st_ino) or not stat.S_ISREG(mine.st_mode):
-                # The name is another file now (a newer run's), or something else appeared under it between the
-                # look and the open (the next look says what): look again.
-                os.close(fd)
-                return False
-            if before is not None:
-                # Its lock was free: the run that wrote it is gone. Emptied, not unlinked, so that the name stays ours.
-                os.ftruncate(fd, 0)
-                self.stale = self.temp
+            if fcntl is not None:
+                try:
+                    fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                except BlockingIOError:
+                    return False  # another process locked it at once (a sweep): it removes it
+                except OSError as err:
+                    msg = (f"{self.temp}: cannot lock the {self.what}'s temporary file ({err.strerror or err}); "
+                           f"write to a filesystem that supports file locks")
+                    raise OutputError(msg) from err
+            if not _same_inode(self.temp, fd):
+                return False  # replaced between the open and the lock: not ours any more
             self.fd = fd  # kept before returning: from here on discard() removes the file, whatever interrupts
             return True
-        except FileNotFoundError:
-            os.close(fd)
-            return False  # renamed onto its output or removed by the run that held it: the name is free now
-        except BaseException:
-            os.close(fd)
-            raise
-
-    def _lock(self, fd: int) -> None:
-        if fcntl is None:
-            return
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            raise OutputError(_busy(self.path, self.what)) from None
-        except OSError as err:
-            msg = (f"{self.temp}: cannot lock the {self.what}'s temporary file ({err.strerror or err}); "
-                   f"write to a filesystem that supports file locks")
-            raise OutputError(msg) from err
+        finally:
+            if self.fd != fd:  # not kept (a refusal, a stop signal): nothing of this attempt stays
+                with contextlib.suppress(OSError):
+                    if _same_inode(self.temp, fd):
+                        self.temp.unlink()
+                os.close(fd)
 
     def commit(self) -> None:
         """Fsync the temporary file and rename it onto the output name, then release it; on failure discard it and raise."""
@@ -303,9 +484,11 @@ class TempFile:
     def discard(self) -> None:
         """Remove the temporary file (if this run holds it) and release it; never raises for the file system."""
         if self.fd is None:
+            self._give_back_name()
             return
-        with contextlib.suppress(OSError):  # best effort: the next run finds it unlocked and takes it over
-            self.temp.unlink()
+        with contextlib.suppress(OSError):  # best effort: the next run finds it unlocked and removes it
+            if _same_inode(self.temp, self.fd):
+                self.temp.unlink()
         self._release()
 
     def _release(self) -> None:
@@ -313,6 +496,12 @@ class TempFile:
         if fd is not None:
             with contextlib.suppress(OSError):
                 os.close(fd)  # closing the last descriptor releases the lock
+        self._give_back_name()
+
+    def _give_back_name(self) -> None:
+        name, self._name = self._name, None
+        if name is not None:
+            release(name)
 
 
 def write_atomic(path: PathLike, data: bytes | str, *, what: str) -> None:
@@ -377,6 +566,8 @@ class KeptOnCleanExit:
 
 
 __all__ = [
-    "TEMP_SUFFIX", "KeptOnCleanExit", "TempFile", "check_input_path", "check_output_path", "check_outputs",
-    "file_kind", "fsync_dir", "same_file", "temp_path_for", "write_atomic",
+    "LOCK_SUFFIX", "TEMP_SUFFIX", "KeptOnCleanExit", "NameLock", "OutputLocks", "TempFile", "aux_paths_for",
+    "check_input_path",
+    "check_output_path", "check_outputs", "file_kind", "fsync_dir", "hold", "hold_outputs", "is_temp_of",
+    "lock_path_for", "new_temp_path", "release", "same_file", "temp_paths_for", "write_atomic",
 ]

@@ -10,7 +10,7 @@ import pytest
 from mcap.reader import make_reader
 
 from pedlog import cli
-from pedlog.paths import temp_path_for
+from pedlog.paths import aux_paths_for
 from pedlog.testing.logwriters import write_ros2
 from pedlog.types import CameraModel
 
@@ -65,7 +65,7 @@ def test_a_calibration_of_another_aspect_ratio_is_refused(tmp_path: Path, capsys
         f"pedlog: error: {TOPIC}: calibration /camera/camera_info is for 1920x1080 images but they are 64x48, another "
         "aspect ratio; give this camera's intrinsics with --camera-file or --fx --fy --cx --cy"
     )
-    assert not out.exists() and not temp_path_for(out).exists()
+    assert not out.exists() and not aux_paths_for(out)
 
 
 def test_a_calibration_without_a_size_takes_the_images_with_a_warning(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

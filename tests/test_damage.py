@@ -22,7 +22,7 @@ from mcap_ros2.writer import Writer as Ros2Writer
 
 from logmakers import rewrite_mcap
 from pedlog import cli
-from pedlog.io.sink import temp_path_for
+from pedlog.paths import aux_paths_for
 from pedlog.perception.detector import default_model_path
 from pedlog.testing import fuzz
 from pedlog.testing.logwriters import ROS2_CAMERA_INFO, ROS2_COMPRESSED_IMAGE, ROS2_IMAGE, ROS2_TF_MESSAGE, encode_compressed
@@ -141,7 +141,7 @@ def assert_clean_error(rc: int, err: str, out: Path, log: Path, digest: str, mat
     assert len(lines) == 1 and lines[0].startswith("pedlog: error:"), err
     assert "Traceback" not in err
     assert re.search(match, lines[0]), lines[0]
-    assert not out.exists() and not temp_path_for(out).exists()
+    assert not out.exists() and not aux_paths_for(out)
     assert sha(log) == digest
 
 
@@ -203,7 +203,7 @@ def test_truncated_log_recovers_every_complete_message(tmp_path: Path, capsys: p
     assert len(warning) == 1 and re.search(r"byte \d+", warning[0]) and f"{len(expected)} complete messages" in warning[0]
     assert summary is not None and summary["damage"]
     assert input_messages(out) == sorted(expected, key=lambda m: m[2])  # every complete message, bytes and times
-    assert not temp_path_for(out).exists()
+    assert not aux_paths_for(out)
     assert sha(log) == digest
 
 
@@ -359,7 +359,7 @@ def test_chunk_claiming_huge_size_is_refused_before_allocating(tmp_path: Path, b
     assert rc == 3, err
     assert "Traceback" not in err and "uncompressed bytes" in err
     assert rss < baseline_rss + 64, (rss, baseline_rss)
-    assert sha(log) == digest and not temp_path_for(out).exists()
+    assert sha(log) == digest and not aux_paths_for(out)
 
 
 def test_zstd_bomb_under_a_small_claim_is_refused_before_allocating(tmp_path: Path, baseline_rss: float) -> None:
@@ -430,7 +430,7 @@ def test_unreadable_inputs_give_one_line(tmp_path: Path, capsys: pytest.CaptureF
     assert rc == 1
     lines = [ln for ln in err.splitlines() if ln.strip()]
     assert len(lines) == 1 and lines[0].startswith("pedlog: error:") and str(log) in lines[0], err
-    assert "Traceback" not in err and not out.exists() and not temp_path_for(out).exists()
+    assert "Traceback" not in err and not out.exists() and not aux_paths_for(out)
     if digest is not None:
         assert_clean_error(rc, err, out, log, digest, re.escape(str(log)))
     elif kind == "directory":

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pedlog.io.sink import temp_path_for
+from pedlog.paths import aux_paths_for, lock_path_for, temp_paths_for
 from pedlog.testing.logwriters import write_ros2
 from pedlog.types import CameraModel, Transform
 
@@ -104,7 +104,7 @@ def start(log: Path, out: Path, *extra: str) -> Run:
     """Start `pedlog run` and wait until it is writing frames to the output's temporary file."""
     run = Run(log, out, *extra)
     run.wait_for_progress()
-    assert temp_path_for(out).exists()  # mid-run: the output is being written to its temporary file
+    assert len(temp_paths_for(out)) == 1  # mid-run: the output is being written to its temporary file
     return run
 
 
@@ -117,7 +117,7 @@ def test_sigint_mid_run_leaves_nothing(long_log: Path, tmp_path: Path) -> None:
     code, err = run.finish()
     assert code == 130, err
     assert "Traceback" not in err and "interrupted" in err
-    assert not out.exists() and not temp_path_for(out).exists()
+    assert not out.exists() and not aux_paths_for(out)
     assert sorted(x.name for x in tmp_path.iterdir()) == []
     assert sha(long_log) == digest
 
@@ -131,17 +131,20 @@ def test_sigkill_leaves_only_the_temp_file_and_the_next_run_cleans_it(long_log: 
     code, _ = run.finish()
     assert code == -signal.SIGKILL
     assert not out.exists()
-    # It was there before the kill (start() saw it), and a killed process removes nothing.
-    assert {x.name for x in tmp_path.iterdir()} == {temp_path_for(out).name}
+    # It was there before the kill (start() saw it), and a killed process removes nothing: its temporary file and
+    # its lock file (unlocked now: the lock died with the process) stay.
+    (stale,) = temp_paths_for(out)
+    assert {x.name for x in tmp_path.iterdir()} == {stale.name, lock_path_for(out).name}
     assert sha(long_log) == digest
     r = subprocess.run(
         [sys.executable, "-m", "pedlog", "run", str(long_log), "-o", str(out), "--max-frames", "5"],
         capture_output=True, text=True, timeout=300, check=False,
     )
     assert r.returncode == 0, r.stderr
-    assert out.exists() and not temp_path_for(out).exists()
+    assert out.exists() and not aux_paths_for(out)
     assert sha(long_log) == digest
-    assert f"removed {temp_path_for(out)}" in r.stderr  # the next run names what it removed
+    assert f"removed {stale}" in r.stderr  # the next run names what it removed
+    assert sorted(x.name for x in tmp_path.iterdir()) == ["out.mcap"]
 
 
 def test_sigint_with_a_recording_leaves_neither_log_nor_rrd(long_log: Path, tmp_path: Path) -> None:
@@ -149,7 +152,7 @@ def test_sigint_with_a_recording_leaves_neither_log_nor_rrd(long_log: Path, tmp_
     out, rrd = tmp_path / "out.mcap", tmp_path / "out.rrd"
     run = start(long_log, out, "--rerun-save", str(rrd))
     # The rerun process starts beside the pipeline, and may trail it; the recording, too, has a temporary name.
-    wait_until(temp_path_for(rrd).exists, "the rerun child's temporary .rrd to appear", CLEANUP_S, run)
+    wait_until(lambda: bool(temp_paths_for(rrd)), "the rerun child's temporary .rrd to appear", CLEANUP_S, run)
     run.proc.send_signal(signal.SIGINT)
     code, err = run.finish()
     assert code == 130, err
@@ -161,12 +164,14 @@ def test_sigkill_leaves_no_partial_rrd(long_log: Path, tmp_path: Path) -> None:
     """SIGKILL of pedlog mid-run: its rerun child sees the pipe close and removes the partial recording itself."""
     out, rrd = tmp_path / "out.mcap", tmp_path / "out.rrd"
     run = start(long_log, out, "--rerun-save", str(rrd))
-    partial = temp_path_for(rrd)
     # Only a recording that was being written can show that the child removes it.
-    wait_until(partial.exists, "the rerun child's temporary .rrd to appear", CLEANUP_S, run)
+    wait_until(lambda: bool(temp_paths_for(rrd)), "the rerun child's temporary .rrd to appear", CLEANUP_S, run)
+    (partial,) = temp_paths_for(rrd)
     run.proc.kill()
     code, _ = run.finish()
     assert code == -signal.SIGKILL
     wait_until(lambda: not partial.exists(), "the rerun child to remove its temporary .rrd", CLEANUP_S)
-    # What is left is the killed pipeline's own temporary log (the next run removes it): no recording, whole or part.
-    assert {x.name for x in tmp_path.iterdir()} == {temp_path_for(out).name}
+    # What is left is the killed pipeline's own temporary log and the two lock files it held (unlocked now; the next
+    # run removes them): no recording, whole or part.
+    (log_temp,) = temp_paths_for(out)
+    assert {x.name for x in tmp_path.iterdir()} == {log_temp.name, lock_path_for(out).name, lock_path_for(rrd).name}

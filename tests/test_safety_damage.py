@@ -32,8 +32,8 @@ from logmakers import rewrite_mcap
 from pedlog import cli
 from pedlog.errors import DecodeError
 from pedlog.io import mcap_records, pixels
-from pedlog.io.sink import temp_path_for
 from pedlog.io.source import LogSource
+from pedlog.paths import aux_paths_for
 from pedlog.testing.logwriters import ROS2_CAMERA_INFO, ROS2_COMPRESSED_IMAGE, ROS2_TF_MESSAGE, encode_compressed
 
 W, H = 64, 48
@@ -242,7 +242,7 @@ def test_a_chunk_failing_its_crc_loses_only_itself(
     assert messages(out) == kept  # bytes and times of every message of every other chunk
     assert summary is not None and summary["frames"] == {IMAGE: frame_count(kept)}
     assert summary["damage"] and f"byte {at}" in summary["damage"]
-    assert sha(log) == digest and not temp_path_for(out).exists()
+    assert sha(log) == digest and not aux_paths_for(out)
 
 
 def test_every_damaged_chunk_is_skipped_and_the_line_stays_one_line(
@@ -656,4 +656,4 @@ def test_what_damage_took_is_reported_as_damage(tmp_path: Path, capsys: pytest.C
     lines = [ln for ln in err.splitlines() if ln.strip()]
     assert rc == 1 and len(lines) == 1 and lines[0].startswith("pedlog: error:"), err
     assert "damaged" in lines[0] and f"byte {at}" in lines[0], lines[0]
-    assert not out.exists() and not temp_path_for(out).exists()
+    assert not out.exists() and not aux_paths_for(out)

@@ -2,9 +2,11 @@
 
 Every file pedlog writes (the output log, the .rrd, the summary JSON, exports) follows one rule (pedlog.paths):
 never an input or another output of the same run, through hard links and symlinks; never a FIFO, socket or device;
-an existing file only with --force; never into a missing folder; all refused before any work. Each output is written
-under a locked temporary file, so a second run on the same name refuses in one line instead of taking it over. An
-input that is a FIFO or device is refused before it is opened (opening a FIFO would block).
+an existing file only with --force; never into a missing folder; all refused before any work. A run holds a lock on
+each output's name (`.NAME.pedlog-lock`) from before any work to its end, and writes under a temporary name of its own
+(`.NAME.<pid>-<random>.pedlog-tmp`), so a second run on the same name refuses in one line and changes nothing; a
+temporary file is removed as stale only when its run's locks are free. An input that is a FIFO or device is refused
+before it is opened (opening a FIFO would block).
 """
 
 from __future__ import annotations
@@ -27,7 +29,18 @@ from mcap.reader import make_reader
 from pedlog.cli import main
 from pedlog.errors import InputError, OutputError
 from pedlog.io.sink import OutputLog
-from pedlog.paths import TEMP_SUFFIX, TempFile, check_input_path, check_outputs, temp_path_for, write_atomic
+from pedlog.paths import (
+    LOCK_SUFFIX,
+    TEMP_SUFFIX,
+    TempFile,
+    check_input_path,
+    check_outputs,
+    hold_outputs,
+    lock_path_for,
+    new_temp_path,
+    temp_paths_for,
+    write_atomic,
+)
 from pedlog.review.exports import export_log
 from pedlog.testing.logwriters import write_ros2
 from pedlog.types import CameraModel, Transform
@@ -77,8 +90,8 @@ def pedlog(args: list[str], capsys: pytest.CaptureFixture[str]) -> tuple[int, st
 
 
 def temps(folder: Path) -> list[str]:
-    """Return the names of pedlog's temporary files in a folder."""
-    return sorted(p.name for p in folder.iterdir() if p.name.endswith(TEMP_SUFFIX))
+    """Return the names of pedlog's temporary and lock files in a folder."""
+    return sorted(p.name for p in folder.iterdir() if p.name.endswith((TEMP_SUFFIX, LOCK_SUFFIX)))
 
 
 def is_fifo(path: Path) -> bool:
@@ -133,21 +146,23 @@ def test_two_outputs_of_one_run_never_share_a_file(tmp_path: Path, log: Path) ->
     (tmp_path / "alias.json").hardlink_to(out)
     with pytest.raises(OutputError, match=r"alias\.json: is also the output log"):
         check_outputs({"output log": out, "summary JSON": tmp_path / "alias.json"}, [log], force=True)
-    # One output under the other's temporary name: one run's rename would move the other's unfinished file.
-    with pytest.raises(OutputError, match="is also the output log"):
-        check_outputs({"output log": out, "rerun recording": temp_path_for(out)}, [log], force=True)
+    # One output under one of the other's temporary names or its lock file: removed as stale, or after the run.
+    for aux in (new_temp_path(out), lock_path_for(out)):
+        with pytest.raises(OutputError, match="is also the output log"):
+            check_outputs({"output log": out, "rerun recording": aux}, [log], force=True)
+        with pytest.raises(OutputError, match="is also the rerun recording"):
+            check_outputs({"rerun recording": aux, "output log": out}, [log], force=True)
     check_outputs({"output log": out, "rerun recording": rrd, "summary JSON": None}, [log], force=True)
 
 
-def test_an_input_under_an_outputs_temporary_name_is_refused(tmp_path: Path, log: Path) -> None:
-    # The temporary file is emptied when writing starts: an input there would be destroyed.
+def test_an_input_under_an_outputs_temporary_or_lock_name_is_refused(tmp_path: Path, log: Path) -> None:
+    # A stale temporary file is removed when the name is locked, and the lock file after the run: an input there would go.
     out = tmp_path / "in.json"
-    renamed = temp_path_for(out)
-    renamed.hardlink_to(log)
-    with pytest.raises(OutputError, match=r"is the temporary file name of the summary JSON in\.json"):
-        check_outputs({"summary JSON": out}, [log], force=True)
-    with pytest.raises(OutputError, match="is the temporary file name"):
-        check_outputs({"summary JSON": out}, [renamed], force=True)
+    for aux in (new_temp_path(out), lock_path_for(out)):
+        aux.hardlink_to(log)
+        with pytest.raises(OutputError, match=rf"{aux.name}: is a temporary or lock file name of the summary JSON in\.json"):
+            check_outputs({"summary JSON": out}, [aux], force=True)
+        check_outputs({"summary JSON": out}, [log], force=True)  # the same file under its own name is not in the way
 
 
 @pytest.mark.parametrize("what", ["output log", "rerun recording", "summary JSON", "export"])
@@ -188,37 +203,138 @@ def test_a_fifo_or_device_input_is_refused_before_it_is_opened(tmp_path: Path, l
     check_input_path(tmp_path / "missing.mcap")
 
 
-# -- one temporary file per output, locked by the run that writes it ---------------------------------------------
+# -- a lock on each output name, a temporary name per run (case 2) ------------------------------------------------
 
 
-def test_a_locked_temporary_file_is_refused_and_left_alone(tmp_path: Path) -> None:
+def _hold_in_child(out: Path) -> subprocess.Popen[str]:
+    """Start a process that holds the lock on `out`'s name (as a run does) until its stdin closes; wait until it does."""
+    code = ("import sys\nfrom pedlog.paths import hold_outputs\n"
+            "with hold_outputs({'output log': sys.argv[1]}):\n    print('held', flush=True)\n    sys.stdin.read()\n")
+    child = subprocess.Popen([sys.executable, "-c", code, str(out)], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    assert child.stdout is not None and child.stdout.readline() == "held\n"  # a condition: it holds the lock now
+    return child
+
+
+def test_a_held_name_refuses_every_writer_and_changes_nothing(tmp_path: Path) -> None:
     out = tmp_path / "s.json"
-    first = TempFile(out, "summary JSON")
-    fd = first.take()
-    os.write(fd, b'{"half": ')
-    second = TempFile(out, "summary JSON")
-    with pytest.raises(OutputError, match=rf"another pedlog run is writing {out}; wait for it to finish"):
-        second.take()
-    with pytest.raises(OutputError, match="another pedlog run is writing"):
-        check_outputs({"summary JSON": out}, [], force=True)
-    with pytest.raises(OutputError, match="another pedlog run is writing"):
-        write_atomic(out, "{}", what="summary JSON")
-    assert first.temp.read_bytes() == b'{"half": ' and not out.exists() and second.stale is None
-    os.write(fd, b"1}")
-    first.commit()
-    assert json.loads(out.read_text()) == {"half": 1} and temps(tmp_path) == []
-    write_atomic(out, '{"again": 2}', what="summary JSON")  # the lock went with the rename
+    holder = _hold_in_child(out)  # another process: within one, the locks are reentrant
+    try:
+        before = sorted(os.listdir(tmp_path))
+        assert before == [lock_path_for(out).name]
+        busy = rf"^another pedlog run is writing {out}; wait for it to finish or choose another path for the summary JSON$"
+        with pytest.raises(OutputError, match=busy):
+            TempFile(out, "summary JSON").take()
+        with pytest.raises(OutputError, match=busy), hold_outputs({"summary JSON": out}):
+            pass
+        with pytest.raises(OutputError, match=busy):
+            write_atomic(out, "{}", what="summary JSON")
+        assert sorted(os.listdir(tmp_path)) == before  # no temporary file, no second lock file, no output
+    finally:
+        holder.communicate("")
+    assert holder.returncode == 0 and os.listdir(tmp_path) == []  # the lock file went with the lock
+    write_atomic(out, '{"again": 2}', what="summary JSON")
     assert json.loads(out.read_text()) == {"again": 2} and temps(tmp_path) == []
 
 
-def test_a_temporary_file_whose_lock_is_free_is_taken_over(tmp_path: Path) -> None:
+def test_each_writer_has_a_temporary_name_of_its_own_and_the_lock_is_reentrant(tmp_path: Path) -> None:
     out = tmp_path / "s.json"
-    temp_path_for(out).write_bytes(b"left by a run that was killed")
+    with hold_outputs({"summary JSON": out}) as locks:
+        first, second = TempFile(out, "summary JSON"), TempFile(out, "summary JSON")
+        os.write(first.take(), b'{"first": 1}')
+        os.write(second.take(), b'{"second": 2}')
+        assert first.temp != second.temp and temp_paths_for(out) == sorted([first.temp, second.temp])
+        second.discard()
+        first.commit()
+        assert json.loads(out.read_text()) == {"first": 1} and locks.removed == []
+        assert lock_path_for(out).exists()  # still held by the run, until its end
+    assert sorted(os.listdir(tmp_path)) == ["s.json"]
+
+
+def test_only_temporary_files_whose_locks_are_free_are_removed(tmp_path: Path) -> None:
+    out = tmp_path / "s.json"
+    killed = [new_temp_path(out), tmp_path / ".s.json.1-0badcafe.pedlog-tmp"]
+    for k in killed:
+        k.write_bytes(b"left by a run that was killed")
+    # A writer that is alive without the name's lock (a rerun child whose parent was killed) holds its own file's lock.
+    alive = TempFile(out, "summary JSON", lock_name=False)
+    os.write(alive.take(), b"still being written")
+    others = [tmp_path / ".s.json.other.pedlog-tmp", tmp_path / ".t.json.1-0badcafe.pedlog-tmp"]  # not s.json's
+    for o in others:
+        o.write_bytes(b"not a temporary file of s.json")
+    (tmp_path / ".s.json.2-0badcafe.pedlog-tmp").symlink_to(others[0])  # a link pedlog never made: left alone
     tf = TempFile(out, "summary JSON")
     fd = tf.take()
-    assert tf.stale == temp_path_for(out) and os.fstat(fd).st_size == 0  # emptied, not appended to
+    assert tf.stale in killed and os.fstat(fd).st_size == 0
+    with hold_outputs({"summary JSON": out}) as locks:  # the same process: the same lock, the same removals
+        assert sorted(locks.removed) == sorted(killed)
+    assert not any(k.exists() for k in killed) and alive.temp.read_bytes() == b"still being written"
+    assert all(o.read_bytes() == b"not a temporary file of s.json" for o in others)
+    assert (tmp_path / ".s.json.2-0badcafe.pedlog-tmp").is_symlink()
     tf.discard()
-    assert temps(tmp_path) == [] and not out.exists()
+    alive.discard()
+    assert temps(tmp_path) == sorted([*(o.name for o in others), ".s.json.2-0badcafe.pedlog-tmp"])
+
+
+def test_a_lock_file_left_by_a_killed_run_is_taken_and_removed(tmp_path: Path) -> None:
+    out = tmp_path / "out.mcap"
+    lock_path_for(out).write_bytes(b"")  # its lock died with its process
+    with hold_outputs({"output log": out}):
+        pass
+    assert os.listdir(tmp_path) == []
+
+
+_HAMMER = """
+import os, sys
+from pedlog.errors import OutputError
+from pedlog.paths import hold_outputs
+out, marker, rounds = sys.argv[1], sys.argv[2], int(sys.argv[3])
+done = 0
+while done < rounds:
+    try:
+        with hold_outputs({"output log": out}):
+            fd = os.open(marker, os.O_CREAT | os.O_EXCL | os.O_WRONLY)  # FileExistsError: two holders at once
+            os.close(fd)
+            os.unlink(marker)
+    except OutputError as err:
+        assert "another pedlog run is writing" in str(err), err
+        continue
+    done += 1
+print("ok")
+"""
+
+
+def test_the_lock_excludes_across_processes_while_lock_files_come_and_go(tmp_path: Path) -> None:
+    # Each holding creates the lock file and removes it on release: a process that opened the old file just before
+    # must find it gone and retry, never hold a lock on a removed file beside one on the new file.
+    out, marker = tmp_path / "out.mcap", tmp_path / "marker"
+    procs = [subprocess.Popen([sys.executable, "-c", _HAMMER, str(out), str(marker), "300"], stdout=subprocess.PIPE,
+                              stderr=subprocess.PIPE, text=True) for _ in range(3)]
+    results = [p.communicate(timeout=RUN_S) for p in procs]
+    assert [p.returncode for p in procs] == [0, 0, 0], [err for _, err in results]
+    assert os.listdir(tmp_path) == []
+
+
+def _writers_elsewhere(kind: str, *paths: Path) -> list[str]:
+    """Open a writer of `kind` on each path in another process (within one, the name locks are reentrant); return
+    what each said: its OutputError, or "opened"."""
+    code = (
+        "import sys\nfrom pedlog.errors import OutputError\n"
+        "from pedlog.io.sink import OutputLog\n"
+        "for p in sys.argv[2:]:\n"
+        "    try:\n"
+        "        if sys.argv[1] == 'log':\n"
+        "            OutputLog(p, force=True).open().abort()\n"
+        "        else:\n"
+        "            from pedlog.review.viz import RerunSink\n"
+        "            RerunSink(save=p).abort()\n"
+        "        print('opened')\n"
+        "    except OutputError as err:\n"
+        "        print(err)\n"
+    )
+    r = subprocess.run([sys.executable, "-c", code, kind, *map(str, paths)], capture_output=True, text=True,
+                       timeout=REFUSE_S, check=False)
+    assert r.returncode == 0, r.stderr
+    return r.stdout.splitlines()
 
 
 def test_a_second_output_log_on_one_name_refuses_and_the_first_stays_valid(tmp_path: Path, log: Path) -> None:
@@ -227,14 +343,12 @@ def test_a_second_output_log_on_one_name_refuses_and_the_first_stays_valid(tmp_p
         cid = first.add_channel("/x", "json", "x", "jsonschema", b"{}")
         first.write(cid, 1, 1, b'{"n": 1}')
         held = os.stat(first.temp_path)
-        second: OutputLog | None = None
-        with pytest.raises(OutputError, match=rf"another pedlog run is writing {out}"):
-            second = OutputLog(out, force=True)
-        with pytest.raises(OutputError, match=rf"another pedlog run is writing {out}"):
-            OutputLog(tmp_path / "." / "out.mcap", force=True)  # the same name spelled otherwise
-        assert second is None
+        busy = "another pedlog run is writing {}; wait for it to finish or choose another path for the output log"
+        spelled = tmp_path / "." / "out.mcap"  # the same name spelled otherwise
+        assert _writers_elsewhere("log", out, spelled) == [busy.format(out), busy.format(spelled)]
         again = os.stat(first.temp_path)
         assert (again.st_ino, again.st_size) == (held.st_ino, held.st_size)  # nobody removed or emptied it
+        assert temp_paths_for(out) == [first.temp_path]
         first.write(cid, 2, 2, b'{"n": 2}')
     assert mcap_messages(out) == [("/x", 1, b'{"n": 1}'), ("/x", 2, b'{"n": 2}')] and temps(tmp_path) == []
 
@@ -244,21 +358,23 @@ def test_a_second_rerun_recording_on_one_name_refuses(tmp_path: Path) -> None:
 
     rrd = tmp_path / "out.rrd"
     first = RerunSink(save=rrd)
-    with pytest.raises(OutputError, match=rf"another pedlog run is writing {rrd}; wait for it to finish"):
-        RerunSink(save=rrd)
-    assert temp_path_for(rrd).exists() and not rrd.exists()
+    busy = f"another pedlog run is writing {rrd}; wait for it to finish or choose another path for the rerun recording"
+    assert _writers_elsewhere("rrd", rrd) == [busy]
+    assert len(temp_paths_for(rrd)) == 1 and not rrd.exists()
     first.close()
     assert rrd.read_bytes()[:4] == b"RRF2" and temps(tmp_path) == []
 
 
 def test_an_export_onto_a_name_being_written_refuses(tmp_path: Path, log: Path) -> None:
     out = tmp_path / "t.csv"
-    busy = TempFile(out, "export")
-    busy.take()
-    with pytest.raises(OutputError, match=rf"another pedlog run is writing {out}"):
-        export_log(log, "csv", out, force=True)
-    assert temp_path_for(out).exists() and not out.exists()
-    busy.discard()
+    holder = _hold_in_child(out)
+    try:
+        with pytest.raises(OutputError, match=rf"^another pedlog run is writing {out}; .* for the export$"):
+            export_log(log, "csv", out, force=True)
+        assert temps(tmp_path) == [lock_path_for(out).name] and not out.exists()
+    finally:
+        holder.communicate("")
+    assert temps(tmp_path) == []
 
 
 # -- pedlog run: --summary-json, FIFOs, devices, links (case 1 and 10) ------------------------------------------------
@@ -387,24 +503,38 @@ def test_a_fifo_as_input_is_refused_without_blocking(tmp_path: Path) -> None:
 # -- two runs on one output at once (case 2) ----------------------------------------------------------------------
 
 
+def _first_run_stopped_mid_way(cmd: list[str], out: Path) -> tuple[subprocess.Popen[str], Path]:
+    """Start a run, wait until it writes its temporary file, and stop it (SIGSTOP) there; return it and that file."""
+    first = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    wait_until(lambda: bool(temp_paths_for(out)), "the first run's temporary file", first)
+    # Stopped, the first run holds its locks for as long as the second one takes: no race on timing.
+    first.send_signal(signal.SIGSTOP)
+    (tmp,) = temp_paths_for(out)
+    assert first.poll() is None and tmp.exists(), "the first run ended before it could be stopped mid-way"
+    return first, tmp
+
+
+def _second_run_refuses(cmd: list[str], out: Path, tmp: Path) -> None:
+    """Run the same command twice more (also with --force): each refuses in one line and changes nothing."""
+    folder = out.parent
+    held = os.stat(tmp)
+    before = sorted(os.listdir(folder))
+    assert before == sorted([tmp.name, lock_path_for(out).name])
+    for force in ([], ["--force"]):
+        second = subprocess.run([*cmd, *force], capture_output=True, text=True, timeout=REFUSE_S, check=False)
+        assert second.returncode == 1
+        assert second.stderr == (f"pedlog: error: another pedlog run is writing {out}; wait for it to finish or "
+                                 "choose another path for the output log\n")
+        now = os.stat(tmp)
+        assert (now.st_ino, now.st_size) == (held.st_ino, held.st_size) and sorted(os.listdir(folder)) == before
+
+
 def test_a_second_run_on_the_same_output_refuses_and_the_first_finishes_valid(tmp_path: Path, long_log: Path) -> None:
     out = tmp_path / "out.mcap"
-    tmp = temp_path_for(out)
     cmd = [sys.executable, "-m", "pedlog", "run", str(long_log), "-o", str(out), "--quiet"]
-    first = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    first, tmp = _first_run_stopped_mid_way(cmd, out)
     try:
-        wait_until(tmp.exists, "the first run's temporary file", first)
-        # Stopped, the first run holds its temporary file for as long as the second one takes: no race on timing.
-        first.send_signal(signal.SIGSTOP)
-        assert first.poll() is None and tmp.exists(), "the first run ended before it could be stopped mid-way"
-        held = os.stat(tmp)
-        for force in ([], ["--force"]):
-            second = subprocess.run([*cmd, *force], capture_output=True, text=True, timeout=REFUSE_S, check=False)
-            assert second.returncode == 1
-            assert second.stderr == (f"pedlog: error: another pedlog run is writing {out}; wait for it to finish or "
-                                     "choose another path for the output log\n")
-            now = os.stat(tmp)
-            assert (now.st_ino, now.st_size) == (held.st_ino, held.st_size) and not out.exists()
+        _second_run_refuses(cmd, out, tmp)
         first.send_signal(signal.SIGCONT)
         _, err = first.communicate(timeout=RUN_S)
     finally:
@@ -420,4 +550,21 @@ def test_a_second_run_on_the_same_output_refuses_and_the_first_finishes_valid(tm
         m for m in inputs if m[0] == "/camera/image_raw/compressed"
     ] and len(inputs) > LONG_FRAMES
     assert sum(1 for m in written if m[0].endswith("/pedlog/pedestrians")) == LONG_FRAMES
-    assert temps(tmp_path) == []
+    assert sorted(os.listdir(tmp_path)) == ["out.mcap"]  # no temporary file, no lock file
+
+
+def test_after_the_first_run_is_killed_a_new_run_removes_its_file_and_succeeds(tmp_path: Path, long_log: Path) -> None:
+    out = tmp_path / "out.mcap"
+    cmd = [sys.executable, "-m", "pedlog", "run", str(long_log), "-o", str(out), "--quiet"]
+    first, tmp = _first_run_stopped_mid_way(cmd, out)
+    try:
+        _second_run_refuses(cmd, out, tmp)
+    finally:
+        first.kill()  # SIGKILL: no clean-up at all; its locks die with it, its files stay
+        first.wait()
+    assert sorted(os.listdir(tmp_path)) == sorted([tmp.name, lock_path_for(out).name])
+    third = subprocess.run([*cmd, "--max-frames", "5"], capture_output=True, text=True, timeout=RUN_S, check=False)
+    assert third.returncode == 0, third.stderr
+    assert third.stderr == f"pedlog: warning: removed {tmp}, left by an earlier run that was killed\n"
+    assert sum(1 for m in mcap_messages(out) if m[0].endswith("/pedlog/pedestrians")) == 5
+    assert sorted(os.listdir(tmp_path)) == ["out.mcap"]

@@ -28,7 +28,7 @@ from mcap.writer import CompressionType, Writer
 from pedlog import cli
 from pedlog.cli.export import left_out
 from pedlog.errors import InputError, UsageError
-from pedlog.paths import temp_path_for
+from pedlog.paths import aux_paths_for, lock_path_for, new_temp_path
 from pedlog.review import annotate
 from pedlog.review.exports import FORMATS, export, export_log
 from pedlog.review.reader import TABLE_COLUMNS, tracks_table
@@ -72,7 +72,7 @@ def pedlog(argv: list[str], capsys: pytest.CaptureFixture[str]) -> tuple[int, st
 
 def no_temp_left(out: Path) -> bool:
     """Say whether no temporary file of `out` is left beside it."""
-    return not temp_path_for(out).exists() and not any(p.name.endswith(".pedlog-tmp") for p in out.parent.iterdir())
+    return not aux_paths_for(out) and not any(p.name.endswith((".pedlog-tmp", ".pedlog-lock")) for p in out.parent.iterdir())
 
 
 def raw_log(path: Path, n: int = 3, **kw: object) -> Path:
@@ -340,12 +340,14 @@ def test_export_never_removes_an_input_named_like_its_temporary_file(
     pedlog_output: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     out = tmp_path / "t.csv"
-    log = temp_path_for(out)
-    log.write_bytes(pedlog_output.read_bytes())
-    digest = sha(log)
-    rc, _, err = pedlog(["export", str(log), "--format", "csv", "-o", str(out)], capsys)
-    assert rc == 1 and err == f"pedlog: error: {log}: is the temporary file name of the export t.csv; give another output path\n"
-    assert sha(log) == digest and not out.exists()
+    # A name like one of its temporary files (a stale one is removed) or its lock file (removed after the run).
+    for log in (new_temp_path(out), lock_path_for(out)):
+        log.write_bytes(pedlog_output.read_bytes())
+        digest = sha(log)
+        rc, _, err = pedlog(["export", str(log), "--format", "csv", "-o", str(out)], capsys)
+        assert rc == 1
+        assert err == f"pedlog: error: {log}: is a temporary or lock file name of the export t.csv; give another output path\n"
+        assert sha(log) == digest and not out.exists()
 
 
 def test_an_existing_export_needs_force(pedlog_output: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
@@ -354,7 +356,7 @@ def test_an_existing_export_needs_force(pedlog_output: Path, tmp_path: Path, cap
     rc, _, err = pedlog(["export", str(pedlog_output), "--format", "csv", "-o", str(out)], capsys)
     assert rc == 1 and err == f"pedlog: error: {out} exists; remove it or pass force (--force) to overwrite\n"
     assert out.read_text() == "keep me\n"
-    temp_path_for(out).write_text("left by a killed export")
+    new_temp_path(out).write_text("left by a killed export")
     rc, _, err = pedlog(["export", str(pedlog_output), "--format", "csv", "-o", str(out), "--force"], capsys)
     assert rc == 0 and err.startswith("wrote ") and len(csv_rows(out)) == len(tracks_table(pedlog_output))
     assert no_temp_left(out)

@@ -28,7 +28,7 @@ import numpy as np
 import pytest
 
 from pedlog import signals
-from pedlog.paths import temp_path_for
+from pedlog.paths import lock_path_for, temp_paths_for
 from pedlog.testing.logwriters import write_ros2
 from pedlog.types import CameraModel, Transform
 
@@ -158,9 +158,18 @@ def test_a_stop_signal_as_the_output_opens_removes_it(long_log: Path, tmp_path: 
     digest = sha(long_log)
     out = tmp_path / "out.mcap"
     p = pedlog("run", long_log, "-o", out, "--quiet")
-    wait_for(p, temp_path_for(out).exists, "the temporary output")
+    wait_for(p, lambda: bool(temp_paths_for(out)), "the temporary output")
     assert_stopped(*stop(p, sig), sig, tmp_path)
     assert sha(long_log) == digest
+
+
+@pytest.mark.parametrize("sig", RUN_SIGNALS, ids=lambda s: s.name)
+def test_a_stop_signal_as_the_lock_is_taken_removes_the_lock_file(long_log: Path, tmp_path: Path, sig: signal.Signals) -> None:
+    """The signal comes as the output's lock file appears (before any work): the lock file goes too, nothing is left."""
+    out = tmp_path / "out.mcap"
+    p = pedlog("run", long_log, "-o", out, "--quiet")
+    wait_for(p, lock_path_for(out).exists, "the output's lock file")
+    assert_stopped(*stop(p, sig), sig, tmp_path)
 
 
 def test_sigterm_after_frames_were_written_removes_the_temporary_output(long_log: Path, tmp_path: Path) -> None:
@@ -170,7 +179,7 @@ def test_sigterm_after_frames_were_written_removes_the_temporary_output(long_log
     assert p.stderr is not None
     first = p.stderr.readline()  # "50/300 frames (17%), ...", written after the 50th frame (or "" if pedlog ended)
     assert first.startswith(f"50/{N} frames (17%), "), first + p.communicate()[1]
-    assert temp_path_for(out).exists()
+    assert temp_paths_for(out) and lock_path_for(out).exists()
     code, rest = stop(p, signal.SIGTERM)
     later = re.compile(rf"\d+/{N} frames \(")  # later progress lines may come first
     lines = [line for line in rest.splitlines() if not later.match(line)]
@@ -181,7 +190,7 @@ def test_sigterm_with_a_recording_removes_both_temporary_files(long_log: Path, t
     """SIGTERM while the rerun child process writes its .rrd: the log's and the recording's temporary files go."""
     out, rrd = tmp_path / "out.mcap", tmp_path / "out.rrd"
     p = pedlog("run", long_log, "-o", out, "--rerun-save", rrd, "--quiet")
-    wait_for(p, lambda: temp_path_for(out).exists() and temp_path_for(rrd).exists(), "both temporary files")
+    wait_for(p, lambda: bool(temp_paths_for(out) and temp_paths_for(rrd)), "both temporary files")
     assert_stopped(*stop(p, signal.SIGTERM), signal.SIGTERM, tmp_path)
 
 

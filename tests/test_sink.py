@@ -19,8 +19,9 @@ from test_source import T0, UNINDEXED, make_log
 
 import privileges
 from pedlog.errors import OutputError
-from pedlog.io.sink import OutputLog, chunk_copy_supported, temp_path_for
+from pedlog.io.sink import OutputLog, chunk_copy_supported
 from pedlog.io.source import LogSource, RawChunk
+from pedlog.paths import lock_path_for, temp_paths_for
 
 
 def _sha(p: Path) -> str:
@@ -171,7 +172,7 @@ def test_exception_removes_the_temporary_file(tmp_path: Path, exc: type[BaseExce
         with OutputLog(out_path) as out:
             cid = out.add_channel("/x", "json", "x", "jsonschema", b"{}")
             out.write(cid, T0, T0, b"{}")
-            assert temp_path_for(out_path).exists()
+            assert temp_paths_for(out_path) == [out.temp_path] and lock_path_for(out_path).exists()
             raise exc
 
     with pytest.raises(exc):
@@ -183,20 +184,22 @@ def test_exception_removes_the_temporary_file(tmp_path: Path, exc: type[BaseExce
 def test_temporary_file_name_and_rename(tmp_path: Path) -> None:
     out_path = tmp_path / "out.mcap"
     with OutputLog(out_path) as out:
-        assert out.temp_path == tmp_path / ".out.mcap.pedlog-tmp" and out.temp_path.exists()
+        # A name of this run's own: .NAME.<pid>-<random>.pedlog-tmp
+        assert re.fullmatch(rf"\.out\.mcap\.{os.getpid()}-[0-9a-f]{{8}}\.pedlog-tmp", out.temp_path.name)
+        assert out.temp_path.parent == tmp_path and temp_paths_for(out_path) == [out.temp_path]
         assert not out_path.exists()  # nothing under the real name until the log is complete
     assert out_path.exists() and not out.temp_path.exists()
+    assert sorted(os.listdir(tmp_path)) == ["out.mcap"]  # the lock file went with the lock
 
 
 def test_stale_temporary_file_is_named_and_removed(tmp_path: Path) -> None:
     out_path = tmp_path / "out.mcap"
-    stale = temp_path_for(out_path)
+    stale = tmp_path / ".out.mcap.4242-0badcafe.pedlog-tmp"  # a killed run's: nobody holds its lock
     stale.write_bytes(b"\x89MCAP0\r\nhalf a log from a run that was killed")
     log = OutputLog(out_path)
-    assert log.stale_temp == stale
     with log:
-        pass
-    assert out_path.read_bytes().startswith(b"\x89MCAP0\r\n") and not stale.exists()
+        assert log.stale_temp == stale and not stale.exists()
+    assert out_path.read_bytes().startswith(b"\x89MCAP0\r\n") and sorted(os.listdir(tmp_path)) == ["out.mcap"]
     assert OutputLog(tmp_path / "other.mcap").stale_temp is None
 
 
@@ -240,7 +243,7 @@ def test_read_only_folder(monkeypatch: pytest.MonkeyPatch) -> None:
         out.unlink()
         folder.chmod(0o555)
         if privileges.how() == "fake":
-            privileges.refuse(monkeypatch, lambda q: q in (folder, out, temp_path_for(out)))
+            privileges.refuse(monkeypatch, lambda q: q == folder or q.parent == folder)
         # Refused up front, before anything is created, by the checks every output path goes through.
         with pytest.raises(OutputError, match=rf"^{re.escape(str(out))}: folder {re.escape(str(folder))} is not writable; "):
             privileges.unprivileged(lambda: OutputLog(out))

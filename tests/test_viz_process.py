@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from pedlog.errors import OutputError, UsageError
-from pedlog.io.sink import temp_path_for
+from pedlog.paths import aux_paths_for
 from pedlog.review.viz import RerunSink
 from pedlog.review.viz_process import RerunProcess, decode, encode
 from rrd_helpers import chunks, frames, run_cli
@@ -35,7 +35,7 @@ def test_child_writes_the_recording_the_sink_writes_in_process(tmp_path: Path) -
         return out
 
     assert rows(there) == rows(here) and len(rows(here)) > 10
-    assert not temp_path_for(there).exists()
+    assert not aux_paths_for(there)
 
 
 def test_raw_images_cross_the_pipe(tmp_path: Path) -> None:
@@ -99,7 +99,7 @@ def test_child_discards_the_recording_when_its_parent_disappears(tmp_path: Path)
         assert decode(child.stdout)[0] == "ready"
         child.stdin.close()  # what a parent killed mid-run leaves: the pipe closed, no "close"
         assert child.wait(timeout=60) == 0
-    assert not rrd.exists() and not temp_path_for(rrd).exists()
+    assert not rrd.exists() and not aux_paths_for(rrd)
 
 
 def test_the_wire_format_carries_frames_and_detections_exactly() -> None:

@@ -22,7 +22,7 @@ from pedlog.cli.options import add_run_options, examples, per_log_config, run_op
 from pedlog.cli.sidecar import add_override_mounting, apply_sidecars
 from pedlog.cmdline import positive_int
 from pedlog.errors import EXIT_INTERRUPTED, OutputError, UsageError
-from pedlog.paths import check_outputs, write_atomic
+from pedlog.paths import check_outputs, hold_outputs, write_atomic
 from pedlog.review.terminal import printable
 
 if TYPE_CHECKING:
@@ -85,9 +85,7 @@ def run_config_from_args(args: argparse.Namespace, command_line: str) -> RunConf
 
 def handle(args: argparse.Namespace) -> int:
     """Run `pedlog batch` from parsed arguments; print progress and the results table; return the exit status."""
-    from pedlog.batch import discover_logs, exit_status, format_table, plan, run_batch
-    from pedlog.batch.results import LogEvent, LogFrames, LogStarted
-    from pedlog.cli.progress import BatchProgress
+    from pedlog.batch import discover_logs
 
     # One viewer or one .rrd cannot take many logs at once; --rerun-connect can (each log is its own recording).
     for flag, value in (
@@ -115,6 +113,16 @@ def handle(args: argparse.Namespace) -> int:
     # The report is rewritten by every run of the batch (a resumed batch is the same command again), so an existing one
     # needs no --force; every other rule holds (never an input, never a FIFO or device, the folder must exist).
     check_outputs({"summary JSON": args.summary_json}, list(logs), force=True)
+    with hold_outputs({"summary JSON": args.summary_json}):  # to the end: another batch writing it refuses now
+        return _run(args, logs, outdir)
+
+
+def _run(args: argparse.Namespace, logs: list[Path], outdir: Path) -> int:
+    """Plan and run the batch, print the table, write the summary JSON; return the exit status."""
+    from pedlog.batch import exit_status, format_table, plan, run_batch
+    from pedlog.batch.results import LogEvent, LogFrames, LogStarted
+    from pedlog.cli.progress import BatchProgress
+
     base = run_config_from_args(args, shlex.join(["pedlog", *sys.argv[1:]]))
     cfgs = plan(logs, outdir, base, args.rerun_save_dir)
     cfgs = apply_sidecars(cfgs, args)  # LOG.pedlog.json beside a log sets its own options; checked before any log runs

@@ -12,7 +12,7 @@ from pedlog import signals
 from pedlog.cli.options import add_run_options, examples, per_log_config, run_option_groups
 from pedlog.cmdline import positive_int
 from pedlog.errors import EXIT_DAMAGED, EXIT_OK
-from pedlog.paths import check_input_path, check_outputs, write_atomic
+from pedlog.paths import check_input_path, check_outputs, hold_outputs, write_atomic
 from pedlog.review.terminal import printable
 
 if TYPE_CHECKING:
@@ -76,26 +76,25 @@ def handle(args: argparse.Namespace) -> int:
     from pedlog.io.rosbag2 import resolve_log
 
     check_input_path(args.log)
-    check_outputs(
-        {"output log": args.output, "rerun recording": args.rerun_save, "summary JSON": args.summary_json},
-        [resolve_log(args.log)], force=args.force,  # a rosbag2 folder: its .mcap is what must not be overwritten
-    )
-    try:
-        summary = run(cfg)
-    finally:
-        if shown is not None:
-            shown.close()  # before the summary or the error line, which go below the bar
-    # The outputs are complete and in place: a stop signal now would only cut their report short (and could not
-    # honestly say "no output written"), so it is noted and the report finished.
-    with signals.held(release=False):
-        return _report(args, summary)
+    outs = {"output log": args.output, "rerun recording": args.rerun_save, "summary JSON": args.summary_json}
+    check_outputs(outs, [resolve_log(args.log)], force=args.force)  # a rosbag2 folder: its .mcap must not be overwritten
+    # Every name locked before any work, to the end of the report (pedlog.paths): a second run refuses now.
+    with hold_outputs(outs) as locks:
+        try:
+            summary = run(cfg)
+        finally:
+            if shown is not None:
+                shown.close()  # before the summary or the error line, which go below the bar
+        # The outputs are complete and in place: a stop signal now would only cut their report short (and could not
+        # honestly say "no output written"), so it is noted and the report finished.
+        with signals.held(release=False):
+            return _report(args, summary, locks.removed)
 
 
-def _report(args: argparse.Namespace, summary: RunSummary) -> int:
+def _report(args: argparse.Namespace, summary: RunSummary, removed: list[Path]) -> int:
     """Print a finished run's summary, events, skipped frames and damage; write --summary-json; return the status."""
-    if summary.removed_stale_temp:
-        stale = printable(summary.removed_stale_temp)
-        print(f"pedlog: warning: removed {stale}, left by an earlier run that was killed", file=sys.stderr)
+    for stale in removed:  # killed runs' temporary files of these outputs, removed when their names were locked
+        print(f"pedlog: warning: removed {printable(str(stale))}, left by an earlier run that was killed", file=sys.stderr)
     if args.summary_json:
         write_atomic(args.summary_json, summary.to_json(), what="summary JSON")
     if not args.quiet:

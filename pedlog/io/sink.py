@@ -21,7 +21,7 @@ from mcap.writer import CompressionType, IndexType, Writer
 
 from pedlog.errors import OutputError
 from pedlog.io.source import RawChunk
-from pedlog.paths import TEMP_SUFFIX, KeptOnCleanExit, TempFile, check_output_path, temp_path_for
+from pedlog.paths import TEMP_SUFFIX, KeptOnCleanExit, TempFile, check_output_path, temp_paths_for
 
 try:  # the compressors mcap's writer uses; it imports them the same way
     import lz4.frame
@@ -297,14 +297,14 @@ class OutputLog(KeptOnCleanExit):
     ) -> None:
         self.path = Path(path)
         self._temp = TempFile(self.path, "output log")  # created and locked by open(), for this run alone
-        self.temp_path = self._temp.temp
+        self.temp_path = self._temp.temp  # a name of this run's own (open() picks another if it is taken)
         self.compression = resolve_compression(compression, image_payload)
         self.chunk_size = int(chunk_size)
         self.profile = profile
         self.messages_written = 0
-        # A temp file that a killed earlier run (SIGKILL, power loss) left behind; open() takes it over (emptied) if
-        # its lock is free, and refuses if another run still holds it.
-        self.stale_temp: Path | None = self.temp_path if (self.temp_path.exists() or self.temp_path.is_symlink()) else None
+        # A temp file that a killed earlier run (SIGKILL, power loss) left behind, which taking the output name's lock
+        # removed (open(), or the run's pedlog.paths.hold_outputs before it); open() refuses if another run holds it.
+        self.stale_temp: Path | None = None
         self._file: IO[bytes] | None = None
         self._writer: Writer | None = None
         self._schema_ids: dict[int, int] = {}  # input schema id -> output schema id
@@ -322,10 +322,11 @@ class OutputLog(KeptOnCleanExit):
     # -- lifecycle --------------------------------------------------------------------------------------------------
 
     def open(self) -> OutputLog:
-        """Start writing to the locked temporary file (taking over one a killed run left behind)."""
+        """Lock the output's name and start writing to a temporary file of this run's own (removing killed runs')."""
         try:
             fd = self._temp.take()  # OutputError when another run is writing this output
             self.stale_temp = self._temp.stale
+            self.temp_path = self._temp.temp
             # closefd=False: the descriptor, and with it the lock, stays open until the rename in close()
             self._file = os.fdopen(fd, "wb", closefd=False)
             self._writer = _FastWriter(
@@ -510,4 +511,4 @@ class OutputLog(KeptOnCleanExit):
         return sid
 
 
-__all__ = ["COMPRESSIONS", "TEMP_SUFFIX", "OutputLog", "chunk_copy_supported", "resolve_compression", "temp_path_for"]
+__all__ = ["COMPRESSIONS", "TEMP_SUFFIX", "OutputLog", "chunk_copy_supported", "resolve_compression", "temp_paths_for"]

@@ -10,13 +10,14 @@ from __future__ import annotations
 import contextlib
 import time
 from collections.abc import Callable, Iterable
+from pathlib import Path
 
 from pedlog.errors import InputError
 from pedlog.io.pixels import STDERR_LOCK
 from pedlog.io.rosbag2 import resolve_log
 from pedlog.io.sink import OutputLog, chunk_copy_supported
 from pedlog.io.source import LogSource
-from pedlog.paths import check_input_path, check_outputs
+from pedlog.paths import check_input_path, check_outputs, hold_outputs
 from pedlog.perception.detector import Detector
 from pedlog.pipeline import outputs
 from pedlog.pipeline.cameras import CameraRun, open_cameras
@@ -31,7 +32,15 @@ def run(cfg: RunConfig) -> RunSummary:
     cfg.check()
     check_input_path(cfg.input)
     log = resolve_log(cfg.input)  # a rosbag2 folder's one .mcap: the file that no output may be
-    check_outputs({"output log": cfg.output, "rerun recording": cfg.rerun_save}, [log], force=cfg.force)
+    outs = {"output log": cfg.output, "rerun recording": cfg.rerun_save}
+    check_outputs(outs, [log], force=cfg.force)
+    # Held from here to the end: a second run on one of these names refuses before any work (pedlog.paths).
+    with hold_outputs(outs):
+        return _run(cfg, log)
+
+
+def _run(cfg: RunConfig, log: Path) -> RunSummary:
+    """Run the checked and locked job on `log` (the input's .mcap)."""
     t_start = time.perf_counter()
     clock = cfg.clock if cfg.clock is not None else NoClock()
     say = _progress(cfg.progress)

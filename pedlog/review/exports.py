@@ -16,7 +16,7 @@ from typing import IO, Any
 
 from pedlog.errors import InputError, OutputError, UsageError
 from pedlog.io.source import LogSource
-from pedlog.paths import TempFile, check_outputs
+from pedlog.paths import TempFile, check_outputs, hold_outputs
 from pedlog.review.annotate import PEDESTRIAN_ARRAY
 from pedlog.review.reader import TABLE_COLUMNS, decode_message, frame_rows, json_topics, open_output
 from pedlog.review.terminal import printable
@@ -244,25 +244,27 @@ def export_log(
     if fmt == "parquet":
         _pyarrow()  # before reading the log, not after
     _check_output(out_path, path, force=force)
-    table = _read_table(path)
-    if table.damage and not allow_damaged:
-        msg = f"{table.damage}; the annotated MCAP is damaged: run pedlog again to rewrite it"
-        raise InputError(msg)
-    rows = table.rows
-    if fmt in ("mot", "kitti") or topic is not None:
-        rows = _select_topic(table, topic, path)
-    frames = sum(n for t, n in table.frames.items() if topic is None or t == topic)
-    try:
-        written = writers[fmt](rows, out_path)
-    except OSError as err:
-        msg = f"{out_path}: cannot write ({err.strerror or err})"
-        raise OutputError(msg) from err
-    note = None if written else _empty_note(fmt, frames, len(rows), confirmed_only)
-    tentative = untracked = 0
-    if fmt in ("mot", "kitti"):
-        untracked = sum(r["track_id"] is None for r in rows)
-        tentative = sum(r["track_id"] is not None and not r["confirmed"] for r in rows) if confirmed_only else 0
-    return ExportResult(out_path, written, frames, len(rows), table.damage, note, tentative, untracked)
+    # Held to the end: another export or run writing this name refuses before the log is read.
+    with hold_outputs({"export": out_path}):
+        table = _read_table(path)
+        if table.damage and not allow_damaged:
+            msg = f"{table.damage}; the annotated MCAP is damaged: run pedlog again to rewrite it"
+            raise InputError(msg)
+        rows = table.rows
+        if fmt in ("mot", "kitti") or topic is not None:
+            rows = _select_topic(table, topic, path)
+        frames = sum(n for t, n in table.frames.items() if topic is None or t == topic)
+        try:
+            written = writers[fmt](rows, out_path)
+        except OSError as err:
+            msg = f"{out_path}: cannot write ({err.strerror or err})"
+            raise OutputError(msg) from err
+        note = None if written else _empty_note(fmt, frames, len(rows), confirmed_only)
+        tentative = untracked = 0
+        if fmt in ("mot", "kitti"):
+            untracked = sum(r["track_id"] is None for r in rows)
+            tentative = sum(r["track_id"] is not None and not r["confirmed"] for r in rows) if confirmed_only else 0
+        return ExportResult(out_path, written, frames, len(rows), table.damage, note, tentative, untracked)
 
 
 def export(

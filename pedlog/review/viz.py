@@ -196,6 +196,7 @@ class RerunSink(KeptOnCleanExit):
         web_port: int = 9090,
         flush_every: int = 30,
         ttc_horizon_s: float = TTC_HORIZON_S,
+        lock_name: bool = True,
     ) -> None:
         if rr is None:
             msg = "the rerun viewer output needs rerun-sdk: pip install 'pedlog[rerun]'"
@@ -218,6 +219,7 @@ class RerunSink(KeptOnCleanExit):
         # The .rrd is written under a temporary name beside it and renamed at close(): a failed run leaves no
         # half-written recording under the name the user gave (abort() removes it).
         self._save: Path | None = Path(save) if save is not None else None
+        self._lock_name = lock_name  # False in the rerun child: its parent holds the .rrd's name lock for it
         self._partial: TempFile | None = None  # the locked .rrd being written, until close() renames it
         self._rec = rr.RecordingStream(application_id, recording_id=uuid.uuid4())
         # rerun would add its own wall-clock 'log_time' timeline; ours is the recording's log time.
@@ -255,8 +257,8 @@ class RerunSink(KeptOnCleanExit):
             save = Path(save)
             check_output_path(save, force=True, what="rerun recording")  # a library caller may overwrite
             # Created and locked here, in the process that writes and renames it (the rerun child, by default): a
-            # second run saving to the same .rrd refuses; one a killed run left behind is taken over.
-            self._partial = TempFile(save, "rerun recording")
+            # second run saving to the same .rrd refuses (the name's lock); killed runs' files are removed.
+            self._partial = TempFile(save, "rerun recording", lock_name=self._lock_name)
             try:
                 self._partial.take()
             except OSError as err:

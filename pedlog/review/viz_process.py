@@ -37,7 +37,7 @@ import numpy as np
 
 from pedlog import errors
 from pedlog.errors import OutputError, PedlogError, UsageError
-from pedlog.paths import KeptOnCleanExit, check_output_path
+from pedlog.paths import KeptOnCleanExit, NameLock, check_output_path, hold, release
 from pedlog.types import Detections, Frame
 
 PIPE_BYTES = 1 << 20
@@ -149,6 +149,28 @@ class RerunProcess(KeptOnCleanExit):
 
     def __init__(self, **options: object) -> None:
         check_options(options)
+        # The .rrd's name is locked here, in the parent, for as long as the child may write (a lock the child took
+        # itself would outlive a killed parent); the child's own temporary file is locked by the child.
+        save = options.get("save")
+        self._name: NameLock | None = None
+        if save is not None:
+            try:
+                self._name = hold(Path(str(save)), "rerun recording")
+            except OSError as err:
+                msg = f"{save}: cannot write the rerun recording ({err.strerror or err}); check the folder"
+                raise OutputError(msg) from err
+        try:
+            self._start(options)
+        except BaseException:
+            self._release_name()
+            raise
+
+    def _release_name(self) -> None:
+        name, self._name = self._name, None
+        if name is not None:
+            release(name)
+
+    def _start(self, options: dict[str, object]) -> None:
         try:
             self._proc = subprocess.Popen(
                 [sys.executable, "-m", "pedlog.review.viz_process"],
@@ -253,6 +275,7 @@ class RerunProcess(KeptOnCleanExit):
         self._writer.join()
         code = self._proc.wait()
         self._reader.join()
+        self._release_name()  # the child is gone: its .rrd is renamed into place, or removed
         if self._error is not None:
             raise self._error
         if code != 0 or not self._child_closed:
@@ -262,6 +285,8 @@ class RerunProcess(KeptOnCleanExit):
     def abort(self) -> None:
         """Stop the child without keeping the recording (its partial .rrd is removed)."""
         if self._finished:
+            if self._proc.poll() is not None:  # a close() that was cut short: the child is gone all the same
+                self._release_name()
             return
         self._finished = True
         self._queue.put(("abort", None))
@@ -273,6 +298,7 @@ class RerunProcess(KeptOnCleanExit):
             self._proc.kill()
             self._proc.wait()
         self._reader.join(timeout=5.0)
+        self._release_name()
 
 
 # -- the child ------------------------------------------------------------------------------------------------------
@@ -309,7 +335,8 @@ def _serve(inp: IO[bytes], replies: IO[bytes]) -> int:
         options = dict(body)
         if options.get("save") is not None:
             options["save"] = Path(str(options["save"]))
-        sink = RerunSink(**options)  # type: ignore[arg-type]
+        # The parent (RerunProcess) holds the .rrd's name lock for as long as this process lives.
+        sink = RerunSink(**options, lock_name=False)  # type: ignore[arg-type]
     except Exception as err:  # everything: reported to the parent, which raises it
         return failed(err)
     try:
