@@ -9,6 +9,7 @@ from typing import Any
 
 from pedlog.cmdline import add_verifier_options, number_type, positive_int, probability, verifier_choice
 from pedlog.errors import UsageError
+from pedlog.io.limits import MAX_OUTPUT_CHUNK_BYTES
 
 # The numeric options' types: argparse names the option in its one-line error ("argument --max-frames: expected a
 # whole number of at least 1, got -5"), exit 2. Each refuses what no run can use, nan and inf included (float()
@@ -23,9 +24,9 @@ mounting_angle = number_type(float, lambda v: -90 < v < 90, "an angle in degrees
 # few pixels would ask for frames of hundreds of megapixels. 16 px (3.25x) is the smallest pedlog will try.
 MIN_HEIGHT_PX = 16
 min_height = number_type(float, lambda v: MIN_HEIGHT_PX <= v < math.inf, f"a height of at least {MIN_HEIGHT_PX} px")
-# A chunk is held in memory until it is written; pedlog's reader refuses chunks over 1 GiB as corrupt
-# (pedlog.io.mcap_records.MAX_RECORD_BYTES), so its own outputs stay well below that.
-CHUNK_BYTES = (1024, 256 * 1024 * 1024)
+# A chunk is held in memory (with its compressed copy) until it is written: at most 32 MiB
+# (pedlog.io.limits.MAX_OUTPUT_CHUNK_BYTES, within what pedlog's reader accepts).
+CHUNK_BYTES = (1024, MAX_OUTPUT_CHUNK_BYTES)
 chunk_bytes = number_type(
     int, lambda v: CHUNK_BYTES[0] <= v <= CHUNK_BYTES[1], f"a size in bytes from {CHUNK_BYTES[0]} to {CHUNK_BYTES[1]}"
 )

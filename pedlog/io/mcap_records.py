@@ -30,9 +30,18 @@ from mcap.exceptions import McapError
 from mcap.opcode import Opcode
 from mcap.records import Attachment, Channel, Chunk, Footer, Message, MessageIndex, Metadata, Schema
 
+from pedlog.io.limits import MAX_CHUNK_BYTES, MAX_RECORD_BYTES  # a record / a chunk's data over these is refused
+
 MAGIC = b"\x89MCAP0\r\n"
-MAX_RECORD_BYTES = 1 << 30  # a single record or a chunk's uncompressed data larger than 1 GiB is taken as corruption
 CHUNK_SLACK = 1024  # a chunk record may exceed its uncompressed-size limit by its header fields (and a little)
+CHUNK_EXTRA = MAX_CHUNK_BYTES - MAX_RECORD_BYTES  # what a chunk's data may hold beyond one largest record
+
+
+def chunk_limit(record_limit: int) -> int:
+    """Return the most uncompressed bytes a chunk may claim, for a reader that takes records of up to record_limit."""
+    return record_limit + CHUNK_EXTRA
+
+
 FOOTER_LEN = 9 + 20  # opcode + length + summary_start, summary_offset_start, summary_crc
 COMPRESSIONS = ("", "lz4", "zstd")
 # Records of other kinds than schema, channel and message that one chunk may hold (the spec allows only those three;
@@ -285,6 +294,7 @@ def read_chunk(f: IO[bytes], pos: int, length: int, left: int, limit: int) -> Ch
     `left` is what the file holds after the record's length field. A chunk cut off by the file's end is read as far
     as it goes; `chunk_records` then yields its complete records.
     """
+    limit = chunk_limit(limit)  # `limit` is the reader's record limit
     if length > limit + CHUNK_SLACK:
         raise Damage(pos, f"a chunk claims {length} bytes, more than pedlog accepts")
     cut = length > left

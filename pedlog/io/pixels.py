@@ -16,7 +16,8 @@ the formats themselves, so that no real image is ever refused:
   16000x6000 JPEGs come to 64-85 pixels per byte baseline, 170 progressive.
 - Arithmetic-coded JPEG has no such floor (an adaptive coder spends a small fraction of a bit on a flat block); it is
   held to 4096 pixels per byte, eight times the Huffman floor. Such files are rare; no camera driver writes them.
-The memory a decode takes (its output, and a progressive JPEG's coefficients) is bounded too (MAX_DECODE_BYTES).
+The memory a decode takes (its output, and a progressive JPEG's coefficients) is bounded too (MAX_DECODE_BYTES), and
+so are a frame's pixels (MAX_PIXELS: the detector's memory grows with them); both in pedlog.io.limits.
 """
 
 from __future__ import annotations
@@ -33,14 +34,9 @@ import cv2
 import numpy as np
 
 from pedlog.errors import DecodeError
+from pedlog.io.limits import MAX_DECODE_BYTES, MAX_PIXELS, MAX_SIDE
 
-# Resource limits, checked before any pixel buffer is allocated: a 16k x 6k frame is the largest real camera we expect.
-MAX_SIDE = 16384
-MAX_PIXELS = 100_000_000
-# What decoding one JPEG / PNG may allocate (its output and, for a progressive JPEG, the coefficients libjpeg holds):
-# a 16000x6000 8-bit colour frame, decoded and converted to RGB, takes 576 MB; a 16-bit RGBA PNG of that size would
-# take 1.06 GB, and is refused. With pedlog's own few hundred MB, a run stays under 1 GiB for any image.
-MAX_DECODE_BYTES = 640_000_000
+# Resource limits (pedlog.io.limits, where the reasons are), checked before any pixel buffer is allocated.
 # The most pixels per compressed byte that each format can code (see the module docstring for where they come from).
 DEFLATE_MAX_RATIO = 1032
 JPEG_HUFFMAN_PIXELS_PER_BYTE = 512
@@ -54,8 +50,8 @@ def check_size(topic: str, width: int, height: int, what: str) -> None:
         raise DecodeError(msg)
     if width > MAX_SIDE or height > MAX_SIDE or width * height > MAX_PIXELS:
         msg = (
-            f"{topic}: {what} claims {width}x{height} pixels, over pedlog's limit "
-            f"({MAX_SIDE} per side, {MAX_PIXELS // 1_000_000} million in all); refusing to allocate it"
+            f"{topic}: {what} claims {width}x{height} pixels, over pedlog's limit for a camera frame "
+            f"({MAX_SIDE} per side, {MAX_PIXELS / 1e6:.1f} megapixels in all); refusing to allocate it"
         )
         raise DecodeError(msg)
 

@@ -20,6 +20,7 @@ from mcap.records import Attachment, Channel, ChunkIndex, Message, MessageIndex,
 from mcap.writer import CompressionType, IndexType, Writer
 
 from pedlog.errors import OutputError
+from pedlog.io.limits import MAX_CHUNK_BYTES
 from pedlog.io.source import RawChunk
 from pedlog.paths import TEMP_SUFFIX, KeptOnCleanExit, TempFile, check_output_path, temp_paths_for
 
@@ -50,6 +51,7 @@ _MESSAGE_HEAD = struct.Struct("<BQHIQQ")  # opcode, record length, channel id, s
 _CHUNK_HEAD = struct.Struct("<BQQQQI")  # opcode, record length, start time, end time, uncompressed size, its CRC
 _RECORD_HEAD = struct.Struct("<BQ")  # opcode, record length
 _MAX_ID = 0xFFFF  # schema and channel ids are uint16
+_MAX_CHUNK_DATA = MAX_CHUNK_BYTES - (1 << 20)  # room for the schema and channel records a chunk repeats
 
 # The private state of mcap's Writer that _FastWriter uses (name-mangled; mcap is pinned below 1.7 for it). Where it
 # is missing, _FastWriter falls back to mcap's own code, slower and without verbatim chunks, so that nothing fails:
@@ -253,6 +255,15 @@ class _FastWriter(Writer):
         if buf is None:
             super().add_message(channel_id, log_time, data, publish_time, sequence)
             return
+        if chunk.num_messages and buf.tell() + 31 + len(data) > _MAX_CHUNK_DATA:
+            # mcap closes a chunk once it has passed the chunk size; one large message after a full chunk would make
+            # a chunk that pedlog's own reader refuses (pedlog.io.limits.MAX_CHUNK_BYTES): close this one first.
+            self._Writer__finalize_chunk()
+            chunk = self._Writer__chunk_builder
+            buf = getattr(getattr(chunk, "record_writer", None), "_buffer", None)
+            if buf is None:
+                super().add_message(channel_id, log_time, data, publish_time, sequence)
+                return
         stats = self._Writer__statistics
         if stats.message_count == 0 or log_time < stats.message_start_time:
             stats.message_start_time = log_time

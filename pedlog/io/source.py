@@ -30,6 +30,7 @@ from mcap.summary import Summary
 
 from pedlog.errors import InputError
 from pedlog.io.decode import CAMERA_KINDS, ChannelKind, MessageDecoder, classify
+from pedlog.io.limits import MAX_HELD_MESSAGE_BYTES
 from pedlog.io.mcap_records import (
     CHUNK_SLACK,
     COMPRESSIONS,
@@ -43,6 +44,7 @@ from pedlog.io.mcap_records import (
     RecordScan,
     SummaryRecords,
     chunk_head_at,
+    chunk_limit,
     chunk_records,
     message_index_at,
     read_chunk,
@@ -327,7 +329,7 @@ class LogSource:
             end = ci.chunk_start_offset + ci.chunk_length
             if ci.chunk_start_offset < len(MAGIC) or end > self._size:
                 return f"a chunk index points outside the file (bytes {ci.chunk_start_offset}..{end})"
-            if ci.uncompressed_size > self._limit or ci.chunk_length > self._limit + CHUNK_SLACK:
+            if ci.uncompressed_size > chunk_limit(self._limit) or ci.chunk_length > chunk_limit(self._limit) + CHUNK_SLACK:
                 return f"the chunk at byte {ci.chunk_start_offset} claims {ci.uncompressed_size} uncompressed bytes"
             if ci.compression not in COMPRESSIONS:
                 msg = (
@@ -578,13 +580,29 @@ class LogSource:
         seq = len(heap)  # a unique tie-breaker: duplicated chunk indexes must not compare the records themselves
         # The records in use: the summary's, replaced by those the chunks hold where they differ (the data section wins).
         schemas, channels = dict(summary.schemas), dict(summary.channels)
+        # Chunks that overlap in time keep their messages waiting here; past MAX_HELD_MESSAGE_BYTES of them, the
+        # next chunks wait unopened (`deferred`) until enough were handed out (pedlog.io.limits says why).
+        held = 0
+        deferred: list[tuple[int, int, int, int, Any]] = []
         with f:
             size = os.fstat(f.fileno()).st_size
             try:
-                while heap:
-                    _t, off, index, _seq, item = heapq.heappop(heap)
+                while heap or deferred:
+                    if not heap:  # nothing held any more: the deferred chunks come back in their order
+                        heap, deferred = deferred, []
+                        heapq.heapify(heap)
+                    entry = heapq.heappop(heap)
+                    _t, off, index, _seq, item = entry
                     if index >= 0:
+                        held -= len(item[2].data)
                         yield item
+                        if deferred and held <= MAX_HELD_MESSAGE_BYTES:
+                            for d in deferred:
+                                heapq.heappush(heap, d)
+                            deferred.clear()
+                        continue
+                    if held > MAX_HELD_MESSAGE_BYTES:
+                        deferred.append(entry)
                         continue
                     got = self._indexed_chunk(f, item, size, schemas, channels, raw=raw_chunks)
                     if got is None:
@@ -600,6 +618,7 @@ class LogSource:
                             continue
                         schema = schemas.get(ch.schema_id) if ch.schema_id else None
                         heapq.heappush(heap, (rec.log_time, off, i, seq, (schema, ch, rec)))
+                        held += len(rec.data)
                         seq += 1
             except OSError as err:
                 msg = f"{self.path}: read error: {err.strerror or err}"

@@ -2,7 +2,8 @@
 
 The network (onnxruntime) and the JPEG decoder (OpenCV) both release the GIL, so a frame can be decoded while the
 previous one is detected: the speed issue's "decoding the next frame while the network runs". Items keep their order;
-at most `depth` of them wait in the queue, so memory stays bounded whatever the length of the log. An exception on the
+at most `depth` of them wait in the queue, and (with `max_bytes`) at most that many bytes of them by `weigh`'s count
+besides one, so memory stays bounded whatever the length of the log or the size of its frames. An exception on the
 worker (a damaged file, say) is raised again on the consumer's thread, at the position in the stream where it happened.
 """
 
@@ -32,12 +33,19 @@ class Prefetcher(Generic[T, R]):
     `read_seconds` and `work_seconds` add up the worker's time producing items and working on them.
     """
 
-    def __init__(self, items: Iterable[T], work: Callable[[T], R], depth: int = 4) -> None:
+    def __init__(
+        self, items: Iterable[T], work: Callable[[T], R], depth: int = 4, *, max_bytes: int | None = None,
+        weigh: Callable[[T, R], int] | None = None,
+    ) -> None:
         if depth < 1:
             msg = f"depth must be >= 1 (got {depth})"
             raise ValueError(msg)
         self._items = items
         self._work = work
+        self._max_bytes = max_bytes
+        self._weigh = weigh
+        self._held = 0  # bytes queued by weigh's count
+        self._room = threading.Condition()
         self._queue: queue.Queue[object] = queue.Queue(maxsize=depth)
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="pedlog-prefetch", daemon=True)
@@ -71,6 +79,19 @@ class Prefetcher(Generic[T, R]):
                 continue
         return False
 
+    def _wait_for_room(self, item: T, result: R) -> int | None:
+        """Wait until the queue's bytes leave room for this item (or the queue is empty); return its weight, None if stopped."""
+        if self._max_bytes is None or self._weigh is None:
+            return 0
+        w = int(self._weigh(item, result))
+        with self._room:
+            while self._held and self._held + w > self._max_bytes:
+                if self._stop.is_set():
+                    return None
+                self._room.wait(timeout=0.1)
+            self._held += w
+        return w
+
     def _run(self) -> None:
         try:
             it = iter(self._items)
@@ -85,7 +106,8 @@ class Prefetcher(Generic[T, R]):
                 t1 = time.perf_counter()
                 result = self._work(item)
                 self.work_seconds += time.perf_counter() - t1
-                if not self._put((item, result)):
+                w = self._wait_for_room(item, result)
+                if w is None or not self._put((item, result, w)):
                     return
         except BaseException as err:  # handed to the consumer, which raises it where it happened
             self._put(_Failure(err))
@@ -102,4 +124,9 @@ class Prefetcher(Generic[T, R]):
                 return
             if isinstance(obj, _Failure):
                 raise obj.err
-            yield obj  # type: ignore[misc]
+            item, result, w = obj  # type: ignore[misc]
+            if w:
+                with self._room:
+                    self._held -= w
+                    self._room.notify()
+            yield item, result

@@ -17,6 +17,7 @@ from typing import TYPE_CHECKING
 
 from pedlog.errors import DecodeError
 from pedlog.io import decode
+from pedlog.io.limits import READ_AHEAD_BYTES
 from pedlog.io.source import LogSource, RawChunk
 from pedlog.io.video import VideoDecoder, VideoSkip
 from pedlog.pipeline.clock import Clock
@@ -164,13 +165,21 @@ def stream(
     if prefetch <= 0 or not kinds or selection.max_frames == 0:
         yield from _items(_inline(records, take, clock), chunks)
         return
-    with Prefetcher(records, take, depth=prefetch) as pre:
+    with Prefetcher(records, take, depth=prefetch, max_bytes=READ_AHEAD_BYTES, weigh=_weight) as pre:
         try:
             yield from _items(pre, chunks)
         finally:
             # Worker time, overlapping the network's: charged to read and decode as the inline path charges it.
             clock.add("read", pre.read_seconds)
             clock.add("decode", pre.work_seconds)
+
+
+def _weight(record: Record, got: CameraFrame | SkippedFrame | None) -> int:
+    """Return about the bytes a read-ahead item holds: its record's, and its decoded frame's."""
+    n = len(record.body) if isinstance(record, RawChunk) else len(record[2].data)
+    if isinstance(got, CameraFrame):
+        n += got.frame.image.nbytes + len(got.frame.compressed or b"")
+    return n
 
 
 def _frame(

@@ -22,6 +22,7 @@ from typing import IO
 import numpy as np
 
 from pedlog.errors import OutputError, UsageError
+from pedlog.io.limits import RERUN_BUFFER_BYTES
 from pedlog.paths import KeptOnCleanExit, TempFile, check_output_path
 from pedlog.review.annotate import GREY, track_color
 from pedlog.types import Detections, Frame
@@ -240,6 +241,7 @@ class RerunSink(KeptOnCleanExit):
         self._video_codecs: set[str] = set()  # video entities whose codec was logged
         self._video_first: dict[str, tuple[int, int]] = {}  # per camera: the size of its first picture
         self._frames_since_flush = 0
+        self._blob_bytes = 0  # JPEG / PNG bytes buffered in _rows since the last flush
         self._closed = False
 
     def _make_sinks(
@@ -440,6 +442,7 @@ class RerunSink(KeptOnCleanExit):
             if frame.compressed is not None:
                 # Passed through undecoded: the viewer decodes JPEG / PNG itself, and the .rrd stays small.
                 rows.blobs.append(frame.compressed)
+                self._blob_bytes += len(frame.compressed)
                 rows.media.append("image/png" if frame.compressed[:4] == b"\x89PNG" else "image/jpeg")
                 rows.image_times.add_time(frame, time_ns)
             else:
@@ -452,7 +455,8 @@ class RerunSink(KeptOnCleanExit):
         if events:
             self._log_events(cam, frame, time_ns, events)
         self._frames_since_flush += 1
-        if self._frames_since_flush >= self.flush_every:
+        # Also by bytes: 30 large JPEGs would be held whole until the flush (pedlog.io.limits).
+        if self._frames_since_flush >= self.flush_every or self._blob_bytes >= RERUN_BUFFER_BYTES:
             self.flush()
 
     def _log_events(self, cam: str, frame: Frame, time_ns: int, events: Sequence[dict]) -> None:
@@ -644,6 +648,7 @@ class RerunSink(KeptOnCleanExit):
             )
             self._series[path] = _Series()
         self._frames_since_flush = 0
+        self._blob_bytes = 0
 
     def close(self) -> None:
         """Send what is buffered and close every sink (the .rrd file is complete; the web server, if any, stops)."""

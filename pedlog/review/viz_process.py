@@ -37,6 +37,7 @@ import numpy as np
 
 from pedlog import errors
 from pedlog.errors import OutputError, PedlogError, UsageError
+from pedlog.io.limits import RERUN_QUEUE_BYTES
 from pedlog.paths import KeptOnCleanExit, NameLock, check_output_path, hold, release
 from pedlog.types import Detections, Frame
 
@@ -183,6 +184,9 @@ class RerunProcess(KeptOnCleanExit):
             raise OutputError(msg) from err
         _widen_pipe(self._proc.stdin)
         self._queue: queue.Queue[object] = queue.Queue(maxsize=QUEUE_FRAMES)
+        # And at most RERUN_QUEUE_BYTES of their pixels (besides one frame): 32 raw 4K frames would be 800 MB.
+        self._queued_bytes = 0
+        self._room = threading.Condition()
         self._error: PedlogError | None = None
         self._ready = threading.Event()
         self._web_url: str | None = None
@@ -192,7 +196,7 @@ class RerunProcess(KeptOnCleanExit):
         self._reader = threading.Thread(target=self._read, name="pedlog-rerun-reader", daemon=True)
         self._writer.start()
         self._reader.start()
-        self._queue.put(("open", {k: str(v) if isinstance(v, Path) else v for k, v in options.items()}))
+        self._queue.put(("open", {k: str(v) if isinstance(v, Path) else v for k, v in options.items()}, 0))
 
     # -- the two threads: pickling and writing frames, reading the child's replies --------------------------------
 
@@ -204,15 +208,24 @@ class RerunProcess(KeptOnCleanExit):
             msg = self._queue.get()
             if msg is _STOP:
                 break
-            if broken:
-                continue  # keep draining, so that a log_frame waiting on a full queue is released
             try:
-                pipe.write(encode(*msg))  # type: ignore[misc]
-                pipe.flush()
-            except (BrokenPipeError, OSError):
-                broken = True  # the child is gone; its reply or its exit code says why
+                if broken:
+                    continue  # keep draining, so that a log_frame waiting on a full queue is released
+                try:
+                    pipe.write(encode(*msg[:-1]))  # type: ignore[index]
+                    pipe.flush()
+                except (BrokenPipeError, OSError):
+                    broken = True  # the child is gone; its reply or its exit code says why
+            finally:
+                self._release_bytes(msg[-1])  # type: ignore[index]
         with contextlib.suppress(OSError):  # a broken pipe cannot be flushed on close; the child is gone anyway
             pipe.close()
+
+    def _release_bytes(self, n: int) -> None:
+        if n:
+            with self._room:
+                self._queued_bytes -= n
+                self._room.notify_all()
 
     def _read(self) -> None:
         out = self._proc.stdout
@@ -263,14 +276,20 @@ class RerunProcess(KeptOnCleanExit):
             msg = "the rerun output is closed"
             raise OutputError(msg)
         self._check()
-        self._queue.put(("frame", {"time_ns": int(time_ns), "events": list(events)}, frame, dets))
+        n = frame.image.nbytes if frame.compressed is None else len(frame.compressed)  # what encode() sends of it
+        with self._room:
+            while self._queued_bytes and self._queued_bytes + n > RERUN_QUEUE_BYTES:
+                self._room.wait(timeout=1.0)
+                self._check()  # a child that died: the writer drains the queue, and this says why
+            self._queued_bytes += n
+        self._queue.put(("frame", {"time_ns": int(time_ns), "events": list(events)}, frame, dets, n))
 
     def close(self) -> None:
         """Send what is queued, wait until the child has written the recording, and raise what went wrong in it."""
         if self._finished:
             return
         self._finished = True
-        self._queue.put(("close", None))
+        self._queue.put(("close", None, 0))
         self._queue.put(_STOP)
         self._writer.join()
         code = self._proc.wait()
@@ -289,7 +308,7 @@ class RerunProcess(KeptOnCleanExit):
                 self._release_name()
             return
         self._finished = True
-        self._queue.put(("abort", None))
+        self._queue.put(("abort", None, 0))
         self._queue.put(_STOP)
         self._writer.join(timeout=10.0)
         try:
