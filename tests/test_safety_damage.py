@@ -528,10 +528,11 @@ def forged_jpeg(width: int = 16000, height: int = 6000) -> bytes:
 def test_a_jpeg_with_a_forged_sof_is_skipped_as_suspicious(
     tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    """16000x6000 claimed over 64x48 of data: the frame is skipped with the reason, never decoded; the run goes on."""
-    forged = forged_jpeg()
+    """16000x6000 claimed over 64x48 of data: over the frame bound; 3840x2160 (within it): suspicious. Each frame is
+    skipped with its reason, never decoded; the run goes on."""
+    huge, forged = forged_jpeg(), forged_jpeg(3840, 2160)
     assert len(forged) < 5 << 10
-    log = write_log(tmp_path / "in.mcap", n=6, images={2: forged})
+    log = write_log(tmp_path / "in.mcap", n=7, images={2: forged, 4: huge})
     decoded: list[bytes] = []
     real = pixels._imdecode_quietly
     monkeypatch.setattr(pixels, "_imdecode_quietly", lambda data: decoded.append(bytes(data)) or real(data))
@@ -539,11 +540,13 @@ def test_a_jpeg_with_a_forged_sof_is_skipped_as_suspicious(
     rc, err, summary = run(log, out, capsys)
     assert rc == 0, err
     assert summary is not None and summary["frames"] == {IMAGE: 5}
-    (reason, n), = summary["skipped"][IMAGE].items()
-    assert n == 1 and reason.startswith(f"{IMAGE}: field 'data' is a suspicious JPEG: its header claims 16000x6000")
+    (big, n_big), (reason, n) = sorted(summary["skipped"][IMAGE].items())
+    assert n == 1 and reason.startswith(f"{IMAGE}: field 'data' is a suspicious JPEG: its header claims 3840x2160")
     assert f"more than its {len(forged)} bytes can code (at most 512 pixels per byte" in reason
+    assert n_big == 1 and big == (f"{IMAGE}: JPEG header claims 16000x6000 pixels, over pedlog's limit for a camera "
+                                  "frame (16384 per side, 8.3 megapixels in all); refusing to allocate it")
     assert "skipped 1 frame(s)" in err and "suspicious JPEG" in err
-    assert forged not in decoded and len(decoded) >= 5  # the forged frame never reached the decoder
+    assert forged not in decoded and huge not in decoded and len(decoded) >= 5  # neither reached the decoder
     assert messages(out) == messages(log)  # the frame itself is still copied
 
 
@@ -579,9 +582,11 @@ def test_no_real_image_is_taken_for_suspicious(name: str) -> None:
 @pytest.mark.parametrize(
     ("kind", "claim", "match"),
     [
-        ("jpeg", (16000, 6000), r"suspicious JPEG: its header claims 16000x6000 pixels, more than its \d+ bytes"),
-        ("jpeg", (4000, 3000), r"suspicious JPEG: its header claims 4000x3000"),
-        ("png", (16000, 6000), r"suspicious PNG: its header claims 16000x6000 pixels"),
+        ("jpeg", (3840, 2160), r"suspicious JPEG: its header claims 3840x2160 pixels, more than its \d+ bytes"),
+        ("jpeg", (3000, 2000), r"suspicious JPEG: its header claims 3000x2000"),
+        ("png", (3840, 2160), r"suspicious PNG: its header claims 3840x2160 pixels"),
+        ("jpeg", (16000, 6000), r"JPEG header claims 16000x6000 pixels, over pedlog's limit for a camera frame"),
+        ("png", (16000, 6000), r"PNG header claims 16000x6000 pixels, over pedlog's limit for a camera frame"),
     ],
 )
 def test_a_claim_beyond_what_the_bytes_can_code_is_refused_before_decoding(
