@@ -224,3 +224,20 @@ def test_the_largest_chunk_allowed_of_zeros_and_a_bomb_past_it(tmp_path: Path) -
         assert rc == 3, err
         assert "Traceback" not in err
         assert_under_1_gib(peak, f"zstd chunk ({name})")
+
+
+def test_a_smaller_min_height_holds_the_detector_to_the_same_bound() -> None:
+    """--min-height h enlarges the detector's first level by (50 / h)^2 in area: a frame is skipped when that level
+    would pass the frame bound, so a small --min-height cannot take a run past 1 GiB either."""
+    from pedlog.pipeline.frames import _too_big_to_search
+    from pedlog.types import Frame
+
+    def frame(w: int, h: int) -> Frame:
+        return Frame(IMAGE, np.zeros((h, w, 3), np.uint8), T0, T0, T0, "cam_optical")
+
+    assert _too_big_to_search(frame(3840, 2160), 50.0) is None  # the default: the frame bound alone
+    assert _too_big_to_search(frame(3840, 2160), 90.0) is None
+    assert _too_big_to_search(frame(1280, 720), 25.0) is None  # 3.7 megapixels to the detector
+    reason = _too_big_to_search(frame(1920, 1080), 16.0)
+    assert reason == (f"{IMAGE}: a 1920x1080 frame searched from --min-height 16 px up is 20.2 megapixels to the "
+                      "detector, over pedlog's limit of 8.3; raise --min-height")

@@ -5,6 +5,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass
 
+from pedlog.io.limits import MAX_PIXELS
 from pedlog.io.sink import OutputLog
 from pedlog.perception import geometry
 from pedlog.perception.detector import Detector
@@ -14,6 +15,23 @@ from pedlog.pipeline.outputs import Viz
 from pedlog.pipeline.stream import CameraFrame
 from pedlog.review import annotate
 from pedlog.types import Detections, Frame
+
+DEFAULT_MIN_HEIGHT_PX = 50.0  # RunConfig's: the frame bound (pedlog.io.limits.MAX_PIXELS) is set for it
+
+
+def _too_big_to_search(frame: Frame, min_height_px: float) -> str | None:
+    """Say why a frame is skipped when searching it from min_height_px up would take the detector past its bound.
+
+    The detector's first pyramid level is the frame scaled by about (50 / min_height_px)^2 in area, and its memory
+    grows with that level's pixels: a smaller --min-height is held to the same bound as the default's frame bound.
+    """
+    h, w = frame.image.shape[:2]
+    scale = max(1.0, DEFAULT_MIN_HEIGHT_PX / min_height_px) ** 2
+    if w * h * scale <= MAX_PIXELS:
+        return None
+    return (f"{frame.topic}: a {w}x{h} frame searched from --min-height {min_height_px:g} px up is "
+            f"{w * h * scale / 1e6:.1f} megapixels to the detector, over pedlog's limit of {MAX_PIXELS / 1e6:.1f}; "
+            f"raise --min-height")
 
 
 @dataclass
@@ -30,6 +48,10 @@ class FrameStages:
     def __call__(self, cr: CameraRun, item: CameraFrame) -> None:
         """Process one frame of camera `cr` and write what came of it."""
         frame, t = item.frame, item.time_ns
+        too_big = _too_big_to_search(frame, self.detector.min_height_px)
+        if too_big is not None:
+            cr.skipped[too_big] += 1
+            return
         cr.fit_camera(frame.image.shape[1], frame.image.shape[0], self.say)
         dets = self._perceive(frame, cr, t)
         cr.frames += 1
