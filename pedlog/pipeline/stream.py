@@ -174,11 +174,17 @@ def stream(
             clock.add("decode", pre.work_seconds)
 
 
-def _weight(record: Record, got: CameraFrame | SkippedFrame | None) -> int:
-    """Return about the bytes a read-ahead item holds: its record's, and its decoded frame's."""
-    n = len(record.body) if isinstance(record, RawChunk) else len(record[2].data)
-    if isinstance(got, CameraFrame):
-        n += got.frame.image.nbytes + len(got.frame.compressed or b"")
+def _weight(record: Record, taken: Taken) -> int:
+    """Return about the bytes a read-ahead item holds: its record's, and its decoded frames'."""
+    if isinstance(record, RawChunk):
+        n = len(record.body)
+    elif isinstance(record, tuple):
+        n = len(record[2].data)
+    else:
+        n = 0
+    for got in taken:
+        if isinstance(got, CameraFrame):
+            n += got.frame.image.nbytes + len(got.frame.compressed or b"")
     return n
 
 
