@@ -122,8 +122,10 @@ def add_run_options(groups: dict[str, argparse._ArgumentGroup], *, single_log: b
                    help="process every Nth frame of each camera (the others are copied, not annotated)")
     d = groups["detection"]
     d.add_argument("--detector-threshold", type=probability, default=None, metavar="P",
-                   help="final pedestrian score a detection needs (default: the model's validated operating point, "
-                        "recorded in its metadata; see pedlog/models/MODEL_CARD.md)")
+                   help="score a detection needs. Scores are calibrated probabilities: on validation driving frames, "
+                        "detections scored about 0.8 were pedestrians about 80%% of the time. Raise it for fewer false "
+                        "positives, lower it for more found (default: the model's operating point, the F1 optimum on "
+                        "those frames, recorded in its metadata; see pedlog/models/MODEL_CARD.md)")
     d.add_argument("--model", type=Path, metavar="ONNX",
                    help="an ONNX model following pedlog's model contract (default: the shipped one)")
     add_verifier_options(d)
