@@ -14,7 +14,7 @@ They also run the whole detector (pyramid, cascade, refinement, part calibration
 0006R0, as ``pedlog.training.calibrate_parts`` checks its calibration (there on 0006R0 and the test sequence together).
 
 The constants below are those subsamples' figures, computed from the shipped models (pedlog-mtnet-v2-int8, sha256
-155cb035af24...; pedlog-verifier-v8 with session 7's score calibration, 6431f74dfe55...). Each tolerance says why
+155cb035af24...; pedlog-verifier-v8 with session 7's score calibration, d98dc6faf092...). Each tolerance says why
 it is what it is. After a deliberate
 change (a new model, a new window draw), recompute them with
 
@@ -49,8 +49,8 @@ NEEDED = ("market1501/keypoints-train.csv", "market1501/images/train", "inria_po
 
 # The card's figures on the full validation set, which the subsample's below lie near (a fifth as many windows).
 # The default threshold, in calibrated units since session 7: the F1 optimum of the calibrated scores on CamVid
-# 0006R0's full-frame validation detections (python -m pedlog.training.calibrate_scores; the card's "0.298").
-CARD_OPERATING_THRESHOLD = 0.2983
+# 0006R0's full-frame validation detections (python -m pedlog.training.calibrate_scores; the card's "0.295").
+CARD_OPERATING_THRESHOLD = 0.2951
 # The subsample's figures (python tests/test_model_figures.py).
 PROPOSALS = 196  # first-stage windows at >= 0.3 on 17 validation frames at 4 scales (the card's 166 frames: 2,664)
 MISSED_AT_OPERATING = 45  # positives the cascade scores below its operating threshold (5.6%; 105 at session 6's 0.987)
@@ -130,7 +130,7 @@ def figures() -> Figures:
 
 
 def test_the_default_threshold_is_the_validation_operating_point_the_card_records() -> None:
-    # The card rounds to 3 places; the metadata holds 6 (0.298279).
+    # The card rounds to 3 places; the metadata holds 6 (0.295075).
     assert Detector().threshold == pytest.approx(CARD_OPERATING_THRESHOLD, abs=5e-5)
 
 

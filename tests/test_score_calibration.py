@@ -116,11 +116,13 @@ def test_detector_reads_a_score_table_and_keeps_the_ranking(tmp_path: Path) -> N
     export_onnx(_net(1), path, parts=True, history=[], args={}, name="m")
     _set_meta(path, score_table=json.dumps([[-2.0, 0.01], [0.0, 0.1], [3.0, 0.6], [6.0, 0.9]]))
     det = Detector(path, threshold=0.0)
-    raw = np.array([0.01, 0.3, 0.5, 0.9, 0.99, 0.99999], np.float32)
+    raw = np.array([1e-5, 0.01, 0.3, 0.5, 0.9, 0.99, 0.9985, 0.9995, 0.99999], np.float32)
     p = det.calibrated(raw)
-    assert np.all(np.diff(p) > 0)
-    assert p[2] == pytest.approx(0.1, abs=1e-5)  # logit(0.5) = 0 sits on a table point
-    for t in (0.05, 0.3, 0.8):
+    # Strictly increasing in float32 beyond the table's ends too (a clamp there tied every raw score above 6.0).
+    assert np.all(np.diff(p) > 0) and p.dtype == np.float32
+    assert p[3] == pytest.approx(0.1, abs=1e-5)  # logit(0.5) = 0 sits on a table point
+    assert p[-1] < 0.95 and p[0] > 0.005
+    for t in (0.005, 0.05, 0.3, 0.8, 0.91):
         assert det.calibrated(np.array([det.raw_threshold(t)]))[0] == pytest.approx(t, abs=1e-4)
 
 

@@ -88,7 +88,7 @@ class ModelContract:
     score_slope: float = 1.0
     score_offset: float = 0.0
     # Or a monotonic table (pedlog.score_table, JSON [[logit(s), reported], ...], both strictly increasing) from
-    # isotonic regression, interpolated linearly; it takes precedence over slope / offset.
+    # isotonic regression, interpolated in logit (table_score); it takes precedence over slope / offset.
     score_table: tuple[tuple[float, float], ...] | None = None
 
     @property
@@ -127,6 +127,35 @@ def _meta_number(path: Path, meta: dict[str, str], key: str, lo: float, hi: floa
         msg = f"{path}: metadata pedlog.{key}={raw!r} must lie in [{lo:g}, {hi:g}]"
         raise ModelError(msg)
     return value
+
+
+TABLE_END_SLOPE = 0.05  # d logit(reported) / d logit(raw) beyond a score table's ends
+
+
+def table_score(z: np.ndarray, table: tuple[tuple[float, float], ...]) -> np.ndarray:
+    """Map logit(raw score) through a score table: linear in logit(reported) between its points, and beyond its ends
+    with a small slope, so that the map is strictly increasing everywhere and never ties scores float32 can tell apart
+    (interpolating the probabilities themselves and clamping at the ends put every raw score above the last point on
+    one float32 value, which reordered detections). Returns float64 probabilities."""
+    zs = np.array([t[0] for t in table])
+    ls = np.log([t[1] / (1 - t[1]) for t in table])
+    z = np.asarray(z, np.float64)
+    out = np.interp(z, zs, ls)
+    out = np.where(z > zs[-1], ls[-1] + TABLE_END_SLOPE * (z - zs[-1]), out)
+    out = np.where(z < zs[0], ls[0] + TABLE_END_SLOPE * (z - zs[0]), out)
+    return 0.5 * (1.0 + np.tanh(0.5 * out))
+
+
+def table_logit(p: float, table: tuple[tuple[float, float], ...]) -> float:
+    """Invert table_score: return the logit of the raw score that a reported score `p` in (0, 1) corresponds to."""
+    zs = np.array([t[0] for t in table])
+    ls = np.log([t[1] / (1 - t[1]) for t in table])
+    target = float(np.log(p / (1 - p)))
+    if target > ls[-1]:
+        return float(zs[-1] + (target - ls[-1]) / TABLE_END_SLOPE)
+    if target < ls[0]:
+        return float(zs[0] + (target - ls[0]) / TABLE_END_SLOPE)
+    return float(np.interp(target, ls, zs))
 
 
 def _score_table(path: Path, raw: str) -> tuple[tuple[float, float], ...]:

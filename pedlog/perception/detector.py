@@ -47,6 +47,8 @@ from pedlog.perception.contract import (
     ModelContract,
     default_model_path,
     read_contract,
+    table_logit,
+    table_score,
 )
 from pedlog.types import Detections
 
@@ -243,9 +245,7 @@ class Detector:
             return score
         z = _logit(score)
         if c.score_table is not None:
-            zs, ps = (np.array(col) for col in zip(*c.score_table, strict=True))
-            # Beyond the table's ends the scores would tie; a vanishing slope keeps their order.
-            return (np.interp(z, zs, ps) + 1e-6 * np.tanh(z / 50.0)).astype(np.float32)
+            return table_score(z, c.score_table).astype(np.float32)
         return (0.5 * (1.0 + np.tanh(0.5 * (c.score_slope * z + c.score_offset)))).astype(np.float32)
 
     def raw_threshold(self, threshold: float) -> float:
@@ -254,11 +254,8 @@ class Detector:
         if not self.score_calibration or not c.score_calibrated or threshold <= 0.0:
             return float(threshold)
         t = min(max(float(threshold), 1e-7), 1 - 1e-7)
-        if c.score_table is not None:
-            zs, ps = (np.array(col) for col in zip(*c.score_table, strict=True))
-            z = float(np.interp(t, ps, zs))
-        else:
-            z = (np.log(t / (1 - t)) - c.score_offset) / c.score_slope
+        platt = (np.log(t / (1 - t)) - c.score_offset) / c.score_slope
+        z = table_logit(t, c.score_table) if c.score_table is not None else platt
         return float(1.0 / (1.0 + np.exp(-z)))
 
     # -- loading -------------------------------------------------------------------------------------------------

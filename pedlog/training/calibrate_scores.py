@@ -37,6 +37,7 @@ from pedlog.cmdline import add_verifier_options, verifier_choice
 from pedlog.datasets import loaders
 from pedlog.evaluation.common import FrameTruth, load_camvid, match_frame
 from pedlog.evaluation.frames import read_rgb
+from pedlog.perception.contract import table_score
 from pedlog.perception.detector import Detector
 
 MIN_HEIGHT = 50.0  # px at the validation frames' scale, as the frame evaluation counts people
@@ -143,9 +144,7 @@ def apply(raw: np.ndarray, a: float, b: float) -> np.ndarray:
 
 def apply_table(raw: np.ndarray, table: tuple[tuple[float, float], ...]) -> np.ndarray:
     """Return the table-calibrated scores (as pedlog.perception.detector.Detector.calibrated maps them)."""
-    zs, ps = (np.array(col) for col in zip(*table, strict=True))
-    z = logit(raw)
-    return np.interp(z, zs, ps) + 1e-6 * np.tanh(z / 50.0)
+    return table_score(logit(raw), table)
 
 
 def reliability(p: np.ndarray, label: np.ndarray, bins: int = BINS) -> tuple[list[dict[str, float]], float]:
