@@ -182,7 +182,8 @@ def _load_detection_file(path: Path) -> dict[str, Detections]:
 
 
 def run_detector(
-    frames: list[KittiFrame], model: Path | None = None, threshold: float = 0.5, verifier: Path | str | None = "auto"
+    frames: list[KittiFrame], model: Path | None = None, threshold: float | None = None,
+    verifier: Path | str | None = "auto",
 ) -> tuple[dict[str, Detections] | None, str]:
     """Run pedlog's detector on every frame; return (None, why) when it is not available."""
     try:
@@ -254,7 +255,8 @@ def main(argv: list[str] | None = None) -> int:
     src.add_argument("--use-labels", action="store_true", help="score the label boxes only")
     ap.add_argument("--json", action="store_true", help="print JSON instead of tables")
     ap.add_argument("--model", type=Path, help="ONNX model for the detector (default: the shipped one)")
-    ap.add_argument("--threshold", type=float, default=0.5, help="detector score threshold (matched boxes only count)")
+    ap.add_argument("--threshold", type=float, default=None,
+                    help="detector score threshold (default: the model's operating point, as pedlog run uses it)")
     add_verifier_options(ap, evaluation=True)
     args = ap.parse_args(argv)
     try:
