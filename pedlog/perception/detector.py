@@ -192,7 +192,8 @@ class Detector:
         `part_calibration` applies the final stage's ``pedlog.part_gain`` / ``pedlog.part_shift`` to the head and
         feet that detect() reports (off only to fit them). `refine_flip` also scores the mirror image of each
         refinement window (see refine()). `score_calibration` maps the final stage's scores through its
-        ``pedlog.score_slope`` / ``pedlog.score_offset`` (off only to fit them; the threshold is then in raw units).
+        ``pedlog.score_table`` or ``pedlog.score_slope`` / ``score_offset`` (off only to fit them; the threshold is
+        then in raw units).
         """
         if scale_step <= 1.0:
             msg = f"scale_step must be > 1 (got {scale_step:g})"
@@ -256,7 +257,7 @@ class Detector:
         t = min(max(float(threshold), 1e-7), 1 - 1e-7)
         platt = (np.log(t / (1 - t)) - c.score_offset) / c.score_slope
         z = table_logit(t, c.score_table) if c.score_table is not None else platt
-        return float(1.0 / (1.0 + np.exp(-z)))
+        return float(0.5 * (1.0 + np.tanh(0.5 * z)))  # the sigmoid, without overflow far beyond a table's ends
 
     # -- loading -------------------------------------------------------------------------------------------------
 
