@@ -132,6 +132,17 @@ def _meta_number(path: Path, meta: dict[str, str], key: str, lo: float, hi: floa
 TABLE_END_SLOPE = 0.05  # d logit(reported) / d logit(raw) beyond a score table's ends
 
 
+def logit(score: np.ndarray) -> np.ndarray:
+    """Return log(s / (1 - s)) of scores clipped off 0 and 1 (float32 scores saturate there), as float64."""
+    s = np.clip(np.asarray(score, np.float64), 1e-7, 1 - 1e-7)
+    return np.log(s / (1 - s))
+
+
+def sigmoid(z: np.ndarray) -> np.ndarray:
+    """Return 1 / (1 + exp(-z)) as float64, without overflow."""
+    return 0.5 * (1.0 + np.tanh(0.5 * np.asarray(z, np.float64)))
+
+
 def table_score(z: np.ndarray, table: tuple[tuple[float, float], ...]) -> np.ndarray:
     """Map logit(raw score) through a score table: linear in logit(reported) between its points, and beyond its ends
     with a small slope, so that the map is strictly increasing everywhere and never ties scores float32 can tell apart
@@ -143,7 +154,7 @@ def table_score(z: np.ndarray, table: tuple[tuple[float, float], ...]) -> np.nda
     out = np.interp(z, zs, ls)
     out = np.where(z > zs[-1], ls[-1] + TABLE_END_SLOPE * (z - zs[-1]), out)
     out = np.where(z < zs[0], ls[0] + TABLE_END_SLOPE * (z - zs[0]), out)
-    return 0.5 * (1.0 + np.tanh(0.5 * out))
+    return sigmoid(out)
 
 
 def table_logit(p: float, table: tuple[tuple[float, float], ...]) -> float:

@@ -46,7 +46,9 @@ from pedlog.perception.contract import (
     DEFAULT_VERIFIER_NAME,
     ModelContract,
     default_model_path,
+    logit,
     read_contract,
+    sigmoid,
     table_logit,
     table_score,
 )
@@ -123,20 +125,13 @@ def _feet_limits(feet_rows: FeetRows, heights: np.ndarray) -> tuple[np.ndarray, 
     return pairs.min(axis=1), pairs.max(axis=1)
 
 
-def _logit(score: np.ndarray) -> np.ndarray:
-    """Return log(s / (1 - s)) of scores clipped off 0 and 1 (float32 scores saturate there), as float64."""
-    s = np.clip(np.asarray(score, np.float64), 1e-7, 1 - 1e-7)
-    return np.log(s / (1 - s))
-
-
 def _odds_weights(score: np.ndarray) -> np.ndarray:
     """Row-normalised weights in proportion to each score's odds s / (1 - s) (n, k); scores are clipped off 0 and 1.
 
     Computed as exp(logit - max logit), so one window scoring 1 - 1e-7 does not overflow the rest to nothing.
     """
-    s = np.clip(np.asarray(score, np.float64), 1e-7, 1 - 1e-7)
-    logit = np.log(s) - np.log1p(-s)
-    w = np.exp(logit - logit.max(axis=1, keepdims=True))
+    z = logit(score)
+    w = np.exp(z - z.max(axis=1, keepdims=True))
     return w / w.sum(axis=1, keepdims=True)
 
 
@@ -244,10 +239,10 @@ class Detector:
         score = np.asarray(score, np.float32)
         if not self.score_calibration or not c.score_calibrated:
             return score
-        z = _logit(score)
+        z = logit(score)
         if c.score_table is not None:
             return table_score(z, c.score_table).astype(np.float32)
-        return (0.5 * (1.0 + np.tanh(0.5 * (c.score_slope * z + c.score_offset)))).astype(np.float32)
+        return sigmoid(c.score_slope * z + c.score_offset).astype(np.float32)
 
     def raw_threshold(self, threshold: float) -> float:
         """Return the final stage's own score that `threshold` (in reported units) corresponds to."""
@@ -257,7 +252,7 @@ class Detector:
         t = min(max(float(threshold), 1e-7), 1 - 1e-7)
         platt = (np.log(t / (1 - t)) - c.score_offset) / c.score_slope
         z = table_logit(t, c.score_table) if c.score_table is not None else platt
-        return float(0.5 * (1.0 + np.tanh(0.5 * z)))  # the sigmoid, without overflow far beyond a table's ends
+        return float(sigmoid(z))
 
     # -- loading -------------------------------------------------------------------------------------------------
 

@@ -37,7 +37,7 @@ from pedlog.cmdline import add_verifier_options, verifier_choice
 from pedlog.datasets import loaders
 from pedlog.evaluation.common import FrameTruth, load_camvid, match_frame
 from pedlog.evaluation.frames import read_rgb
-from pedlog.perception.contract import table_score
+from pedlog.perception.contract import logit, sigmoid, table_score
 from pedlog.perception.detector import Detector
 
 MIN_HEIGHT = 50.0  # px at the validation frames' scale, as the frame evaluation counts people
@@ -69,17 +69,6 @@ def collect(detector: Detector, frames: list[FrameTruth]) -> Scored:
         idx.append(np.full(int(keep.sum()), i))
         n_truth += m.n_truth
     return Scored(np.concatenate(raw), np.concatenate(lab).astype(np.int64), np.concatenate(idx), n_truth, len(frames))
-
-
-def logit(s: np.ndarray) -> np.ndarray:
-    """Return log(s / (1 - s)) with s clipped off 0 and 1 (float32 scores saturate there)."""
-    s = np.clip(np.asarray(s, np.float64), 1e-7, 1 - 1e-7)
-    return np.log(s / (1 - s))
-
-
-def sigmoid(z: np.ndarray) -> np.ndarray:
-    """Return 1 / (1 + exp(-z)) without overflow."""
-    return 0.5 * (1.0 + np.tanh(0.5 * np.asarray(z, np.float64)))
 
 
 def fit_platt(raw: np.ndarray, label: np.ndarray, ridge: float = 1e-3) -> tuple[float, float]:
