@@ -148,13 +148,12 @@ def person_windows(
     return xs, parts
 
 
-def fit_height_row(frames: list[DrivingFrame], people: list[DrivingPerson]) -> tuple[float, float]:
+def fit_height_row(people: list[DrivingPerson]) -> tuple[float, float]:
     """Fit height = a * (feet row - horizon) on the labelled people: return (a, horizon row) at CamVid's size.
 
     CamVid's camera has no published calibration; on flat ground a standing person's height in pixels grows linearly
     with how far below the horizon the feet are, and the people of the training sequences give that line.
     """
-    del frames
     feet = np.array([p.box[3] for p in people], np.float64)
     h = np.array([p.box[3] - p.box[1] for p in people], np.float64)
     a, c = np.polyfit(feet, h, 1)  # h = a * feet + c  =>  horizon = -c / a

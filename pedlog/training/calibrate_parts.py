@@ -41,6 +41,7 @@ import numpy as np
 
 from pedlog.cmdline import add_verifier_options, verifier_choice
 from pedlog.datasets import loaders
+from pedlog.datasets.driving import PEDESTRIAN, person_boxes
 from pedlog.perception.boxes import PART_INSET, calibrate_parts, iou_matrix
 from pedlog.perception.detector import Detector
 from pedlog.types import Detections
@@ -48,7 +49,7 @@ from pedlog.types import Detections
 PAD = 40  # px of reflected border around each crop, so the person stands away from the image edge as in a scene
 INRIA_TOP, INRIA_HEIGHT, INRIA_CX = 32.0, 96.0, 48.0  # the person in an INRIA 96x160 positive
 MIN_PEOPLE = 20  # fewer detected people than this fit nothing
-CAMVID_PEDESTRIAN = 9  # CamVid's class id of pedestrians
+CAMVID_PEDESTRIAN = PEDESTRIAN  # CamVid's class id of pedestrians (9)
 CAMVID_MIN_HEIGHT = 40  # px at the native 480x360
 CAMVID_SCALES = (1.0, 2.0)  # people 40-170 px at 1x; 2x covers the near ones of a 1242x375 or 720p frame
 # CamVid sequences: people of the sequences whose background trained the negatives (their own pixels, with a margin,
@@ -101,17 +102,12 @@ def _rows_on_people(dets: Detections, truth: np.ndarray) -> list[tuple[int, floa
 
 
 def _camvid_people(label: np.ndarray) -> np.ndarray:
-    """Return boxes (n, 4) of the labelled pedestrians (class 9) that stand alone, whole and at least 40 px tall.
+    """Return boxes (n, 4) of the labelled pedestrians that stand alone, whole and at least 40 px tall.
 
-    A connected blob of pedestrian pixels is kept when it is 1.8-4.5 times as tall as it is wide (one upright person,
-    not a group or a fragment) and touches neither the top nor the bottom edge (head and soles both in view).
+    The rule is the driving windows' (pedlog.datasets.driving.person_boxes): a blob 1.8-4.5 times as tall as wide,
+    touching neither the top nor the bottom edge.
     """
-    k, _, stats, _ = cv2.connectedComponentsWithStats((label == CAMVID_PEDESTRIAN).astype(np.uint8), connectivity=8)
-    boxes = []
-    for x, y, w, h, _area in stats[1:k]:
-        if h >= CAMVID_MIN_HEIGHT and 1.8 <= h / w <= 4.5 and y > 0 and y + h < label.shape[0] - 1:
-            boxes.append([x, y, x + w, y + h])
-    return np.array(boxes, np.float32).reshape(-1, 4)
+    return person_boxes(label, min_px=CAMVID_MIN_HEIGHT)[0]
 
 
 def camvid_part_rows(

@@ -240,7 +240,7 @@ def build_data(args: argparse.Namespace, t0: float) -> TrainingData:
     if args.camvid_pos or args.paste_pos or args.object_neg:
         data.driving = driving.load_frames(args.data, driving.TRAIN_SEQUENCES)
         data.people = driving.load_people(data.driving)
-        data.height_row = driving.fit_height_row(data.driving, data.people)
+        data.height_row = driving.fit_height_row(data.people)
         print(f"CamVid training frames: {len(data.driving)}, {len(data.people)} single pedestrians; height = "
               f"{data.height_row[0]:.3f} x (feet row - {data.height_row[1]:.1f}) ({time.time() - t0:.0f}s)", flush=True)
     return data
