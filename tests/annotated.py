@@ -6,6 +6,7 @@ frames on /pedlog/events, at the frame's log time, as the pipeline writes them.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -36,6 +37,25 @@ def tracked(track_ids: list[int], confirmed: list[bool], ranges: list[float | No
     )
 
 
+def json_channels(writer: Writer) -> Callable[[str, str], int]:
+    """Register pedlog's JSON Schemas with a started writer; return channel(topic, schema name) -> channel id.
+
+    Channels are registered on first use, as pedlog's sink registers them.
+    """
+    ids = {
+        name: writer.register_schema(name=name, encoding="jsonschema", data=annotate.load_schema(name))
+        for name in annotate.SCHEMA_NAMES
+    }
+    channels: dict[str, int] = {}
+
+    def channel(topic: str, schema: str) -> int:
+        if topic not in channels:
+            channels[topic] = writer.register_channel(topic=topic, message_encoding="json", schema_id=ids[schema])
+        return channels[topic]
+
+    return channel
+
+
 def write_output(path: Path, frames: dict[str, list[Detections]], *, range_event_m: float = 10.0,
                  ttc_event_s: float = 2.0) -> list[dict]:
     """Write the annotated MCAP; return the events written (EventDetector's messages, in log-time order)."""
@@ -44,17 +64,7 @@ def write_output(path: Path, frames: dict[str, list[Detections]], *, range_event
     with path.open("wb") as f:
         writer = Writer(f)
         writer.start(profile="", library="pedlog-test")
-        ids = {
-            name: writer.register_schema(name=name, encoding="jsonschema", data=annotate.load_schema(name))
-            for name in annotate.SCHEMA_NAMES
-        }
-        channels: dict[str, int] = {}
-
-        def channel(topic: str, schema: str) -> int:
-            if topic not in channels:
-                channels[topic] = writer.register_channel(topic=topic, message_encoding="json", schema_id=ids[schema])
-            return channels[topic]
-
+        channel = json_channels(writer)
         timeline = [
             (T0 + i * DT + k, topic, i, d) for k, (topic, per_frame) in enumerate(frames.items()) for i, d in enumerate(per_frame)
         ]

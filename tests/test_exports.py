@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from annotated import json_channels
 from mcap.writer import Writer
 
 from pedlog.errors import InputError, OutputError, UsageError
@@ -89,17 +90,7 @@ def write_annotated(path: Path, *, rear: bool = False) -> None:
     with path.open("wb") as f:
         writer = Writer(f)
         writer.start(profile="", library="pedlog-test")
-        ids = {
-            name: writer.register_schema(name=name, encoding="jsonschema", data=annotate.load_schema(name))
-            for name in annotate.SCHEMA_NAMES
-        }
-        channels: dict[str, int] = {}
-
-        def channel(topic: str, schema: str) -> int:
-            if topic not in channels:
-                channels[topic] = writer.register_channel(topic=topic, message_encoding="json", schema_id=ids[schema])
-            return channels[topic]
-
+        channel = json_channels(writer)
         events = EventDetector(range_threshold_m=10.0)
         frames = [(frame(FRONT, i), d) for i, d in enumerate(FRONT_FRAMES)]
         if rear:
