@@ -1,4 +1,4 @@
-"""`pedlog bench` runs end to end on a tiny log and prints every figure it promises."""
+"""`pedlog bench` runs end to end on tiny logs and computes every figure it promises (nothing here is timed)."""
 
 from __future__ import annotations
 
@@ -9,31 +9,65 @@ import pytest
 
 from pedlog.cli import main
 
+pytestmark = pytest.mark.usefixtures("shipped_model")
 
-def test_bench_prints_fps_stages_memory_and_ratios(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+
+def test_quick_bench_reports_ratios_to_the_floor_first_frame_stage_shares_and_rrd_cost(
+    tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
     out = tmp_path / "bench.json"
-    argv = ["bench", "--frames", "6", "--long-factor", "2", "--sizes", "1242x375", "--repeat", "2", "--long-repeat", "2"]
-    argv += ["--json", str(out)]
-    assert main(argv) == 0
+    argv = ["bench", "--quick", "--sizes", "1242x375", "--repeat", "2", "--long-factor", "2", "--diagnostics"]
+    assert main([*argv, "--json", str(out)]) == 0
     text = capsys.readouterr().out
-    assert "1242x375" in text and "copying 100,000 small JSON messages" in text
     figures = json.loads(out.read_text())
-    (r,) = figures["results"]
-    assert r["frames"] == 6 and r["long_frames"] == 12
-    assert r["fps"] > 0 and r["end_to_end_over_decode_floor"] > 1.0
-    assert {"read", "decode", "detect", "geometry", "track", "write"} <= set(r["ms_per_frame"])
-    assert 0 < r["peak_rss_mb"] < 4096 and r["copy_over_read"] > 0 and figures["small_copy_over_read"] > 0
-    assert r["copy_over_read_cpu"] > 0
-    assert len(r["rrd_extra_cost_runs"]) == len(r["fps_runs"]) == 2
-    assert r["rrd_extra_cost"] == pytest.approx(sum(r["rrd_extra_cost_runs"]) / 2)  # the median of two
-    assert len(r["rrd_in_process_extra_cost_runs"]) == 2 and "with rerun in process" in text
-    assert "fps of the plain runs" in text and "small_copy_over_read_per_message" in figures
-    assert len(r["long_rrd_extra_cost_runs"]) == 2 and "s once +" in text
-    assert all(isinstance(r[k], float) for k in ("rrd_fixed_s", "rrd_ms_per_frame", "rrd_per_frame_share"))
-    v = r["video"]  # the same frames as H.264 video, beside the JPEG log
-    assert v["frames"] == 6 and v["fps"] > 0 and v["decode_floor_fps"] > 0 and v["end_to_end_over_decode_floor"] > 1.0
-    assert 0 < v["log_bytes"] < v["jpeg_log_bytes"] and v["ms_per_frame"]["decode"] > 0
-    assert "1242x375 as H.264 video" in text and "x the floor" in text
+    assert figures["frames"] == 6 and figures["repeat"] == 2 and len(figures["load_average"]["start"]) == 3
+    one, rig = figures["results"]
+    assert (one["name"], one["frames"]) == ("1242x375", 6)
+    assert (rig["name"], rig["cameras"], rig["frames_per_camera"], rig["frames"]) == ("6x1280x720", 6, 2, 12)
+    for r in (one, rig):
+        # Each round's ratios come from that round's own figures; the headline is their median.
+        for key in ("decode_floor_runs", "imdecode_floor_runs", "whole_runs", "loop_runs", "first_frame_runs"):
+            assert len(r[key]) == 2 and all(v > 0 for v in r[key]), key
+        for i in range(2):
+            assert r["whole_over_floor_runs"][i] == pytest.approx(r["whole_runs"][i] / r["decode_floor_runs"][i])
+            assert r["loop_over_floor_runs"][i] == pytest.approx(r["loop_runs"][i] / r["decode_floor_runs"][i])
+            assert r["whole_over_imdecode_floor_runs"][i] == pytest.approx(r["whole_runs"][i] / r["imdecode_floor_runs"][i])
+            # The loop and the first frame lie inside the whole process.
+            assert r["loop_runs"][i] < r["whole_runs"][i] and r["first_frame_runs"][i] < r["whole_runs"][i]
+        assert r["whole_over_floor"] == pytest.approx(sum(r["whole_over_floor_runs"]) / 2)  # the median of two
+        assert r["whole_over_floor"] > r["loop_over_floor"] > 1.0
+        assert 0 < r["stage_share_pct"]["detect"] <= 100.0 and {"read", "decode", "write"} <= set(r["stage_share_pct"])
+        assert r["ms_per_frame"]["detect"] > 0 and r["clocked_loop_s"] > 0
+        assert 50 < r["peak_rss_mb"] < 1024
+    assert len(one["rrd_extra_cost_runs"]) == len(one["rrd_extra_cpu_runs"]) == 2 and "rrd_extra_cost" not in rig
+    assert one["rrd_extra_cost"] == pytest.approx(sum(one["rrd_extra_cost_runs"]) / 2)
+    # --long-factor 2: the long log's memory and .rrd cost, and copying against reading.
+    assert one["long_frames"] == 12 and 50 < one["long_peak_rss_mb"] < 1024 and len(one["long_rrd_extra_cost_runs"]) == 1
+    assert all(isinstance(one[k], float) for k in ("rrd_fixed_s", "rrd_ms_per_frame", "rrd_per_frame_share"))
+    assert one["copy_over_read"] > 0 and one["copy_over_read_cpu"] > 0 and figures["small_copy_over_read"] > 0
+    # --diagnostics: the other ways to run the same log, and the same frames as H.264 video.
+    d, v = one["diagnostics"], one["video"]
+    assert min(d["fps_pipeline"], d["fps_decoding_inline"], d["fps_first_stage_only"]) > 0
+    assert v["frames"] == 6 and v["whole_over_floor"] > 1.0 and 0 < v["log_bytes"] < v["jpeg_log_bytes"]
+    assert v["ms_per_frame"]["decode"] > 0
+    for line in ("whole run against the decode floor", "6x1280x720, each round: whole / floor", "saving an .rrd as well",
+                 "stage shares:", "can add up to more than 100%", "1242x375 as H.264 video", "s once +",
+                 "copying 100,000 small JSON messages"):
+        assert line in text, line
+
+
+def test_quick_settings_match_the_tools() -> None:
+    from pedlog.cli import bench as cli_bench
+    from pedlog.tools import bench
+
+    assert cli_bench.QUICK == bench.QUICK
+
+
+def test_stage_shares_are_percent_of_the_loop() -> None:
+    from pedlog.tools.bench import stage_shares
+
+    shares = stage_shares({"loop": 2.0, "stages": {"detect": 1.5, "decode": 0.5, "read": 0.1}})
+    assert shares == pytest.approx({"decode": 25.0, "detect": 75.0, "read": 5.0})
 
 
 def test_rrd_cost_split_recovers_a_fixed_and_a_per_frame_cost() -> None:

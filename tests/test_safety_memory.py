@@ -2,8 +2,8 @@
 
 Each test writes a hostile but well-formed log with the real writer (mcap_ros2), runs `pedlog run` on it in a child
 process and reads the peak resident memory of that process and its own children (the rerun process) from
-getrusage(RUSAGE_CHILDREN) in a wrapper around it: a bound on memory, not a timing. The bounds that hold it are in
-pedlog.io.limits; docs/reliability.md states the figures measured here.
+getrusage(RUSAGE_CHILDREN) in a wrapper around it (pedlog.testing.processes): a bound on memory, not a timing. The
+bounds that hold it are in pedlog.io.limits; docs/reliability.md states the figures measured here.
 """
 
 from __future__ import annotations
@@ -11,7 +11,6 @@ from __future__ import annotations
 import json
 import re
 import struct
-import subprocess
 import sys
 import zlib
 from collections.abc import Iterable
@@ -32,6 +31,7 @@ from pedlog.testing.logwriters import (
     ROS2_TF_MESSAGE,
     encode_compressed,
 )
+from pedlog.testing.processes import run_measured as measure
 
 pytestmark = pytest.mark.usefixtures("shipped_model")
 
@@ -41,21 +41,12 @@ DT = 100_000_000
 IMAGE, INFO = "/cam/image", "/cam/camera_info"
 RUN_S = 400.0  # a deadline for a run on the busy 2-core machine, not a timing
 
-_WRAPPER = (
-    "import resource, subprocess, sys\n"
-    "rc = subprocess.run([sys.executable, '-m', 'pedlog', *sys.argv[1:]]).returncode\n"
-    "print('PEAK_RSS_KB', resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss, flush=True)\n"
-    "sys.exit(rc)\n"
-)
 
 
 def run_measured(*args: object) -> tuple[int, str, int]:
     """Run `pedlog ARGS` in a child; return its exit status, its stderr and the peak RSS (KiB) of it and its children."""
-    p = subprocess.run([sys.executable, "-c", _WRAPPER, *map(str, args)], capture_output=True, text=True,
-                       timeout=RUN_S, check=False)
-    m = re.search(r"PEAK_RSS_KB (\d+)", p.stdout)
-    assert m, p.stdout + p.stderr
-    return p.returncode, p.stderr, int(m.group(1))
+    m = measure([sys.executable, "-m", "pedlog", *map(str, args)], timeout=RUN_S)
+    return m.returncode, m.stderr, m.peak_rss_kb
 
 
 def pattern(w: int, h: int, i: int) -> np.ndarray:

@@ -140,10 +140,11 @@ class RunSummary:
     events: list[dict]
     damage: str | None
     seconds: float
-    # The clock's figures (RunConfig.clock); empty and None when the run was not timed.
+    # The clock's figures (RunConfig.clock); a plain run (NoClock) has only loop_seconds and first_frame_seconds.
     stage_seconds: dict[str, float] = field(default_factory=dict)  # read and decode overlap the rest when read ahead
     loop_seconds: float | None = None  # wall time of the message loop: the run without start-up and finishing
     loop_cpu_seconds: float | None = None  # CPU time of the process (all its threads) during the message loop
+    first_frame_seconds: float | None = None  # from the process's start to the first frame done (start-up included)
     removed_stale_temp: str | None = None  # a temporary file left by a killed run, removed by this one
 
     def to_json(self) -> str:

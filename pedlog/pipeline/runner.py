@@ -115,6 +115,7 @@ def _dispatch(
         match item:
             case CameraFrame():
                 stages(runs[item.channel_id], item)
+                clock.frame_done()
                 tick()
             case CopyMessage():
                 with clock("write"):
@@ -201,5 +202,6 @@ def _summary(
         stage_seconds=dict(clock.totals),
         loop_seconds=clock.loop_seconds,
         loop_cpu_seconds=clock.loop_cpu_seconds,
+        first_frame_seconds=clock.first_frame_seconds,
         removed_stale_temp=stale,
     )

@@ -287,20 +287,8 @@ def write_ros2(
                 }
             w.write_message(topic, image_schema, msg, log_time=fr.log, publish_time=fr.publish, sequence=fr.index)
             if info_schema is not None and camera_info_topic:
-                info = {
-                    "header": header,
-                    "height": camera.height,
-                    "width": camera.width,
-                    "distortion_model": camera.distortion_model,
-                    "d": list(camera.distortion),
-                    "k": camera.K.ravel().tolist(),
-                    "r": _IDENTITY9,
-                    "p": _p_matrix(camera),
-                    "binning_x": 0,
-                    "binning_y": 0,
-                    "roi": {"x_offset": 0, "y_offset": 0, "height": 0, "width": 0, "do_rectify": False},
-                }
-                w.write_message(camera_info_topic, info_schema, info, log_time=fr.log, publish_time=fr.publish)
+                w.write_message(camera_info_topic, info_schema, _ros2_camera_info(header, camera), log_time=fr.log,
+                                publish_time=fr.publish)
             if log_schema is not None:
                 line = {
                     "stamp": {"sec": sec, "nanosec": nsec},
@@ -318,22 +306,97 @@ def write_ros2(
     return n
 
 
-def _ros2_tf(t: Transform, stamp_ns: int) -> dict[str, Any]:
-    sec, nsec = _sec_nsec(t.stamp_ns or stamp_ns)
-    tx, ty, tz = t.translation
-    qx, qy, qz, qw = t.rotation
+def _ros2_camera_info(header: dict[str, Any], camera: CameraModel) -> dict[str, Any]:
+    """Return a sensor_msgs/CameraInfo message of `camera` with `header`."""
     return {
-        "transforms": [
-            {
-                "header": {"stamp": {"sec": sec, "nanosec": nsec}, "frame_id": t.parent},
-                "child_frame_id": t.child,
-                "transform": {
-                    "translation": {"x": tx, "y": ty, "z": tz},
-                    "rotation": {"x": qx, "y": qy, "z": qz, "w": qw},
-                },
-            }
-        ]
+        "header": header,
+        "height": camera.height,
+        "width": camera.width,
+        "distortion_model": camera.distortion_model,
+        "d": list(camera.distortion),
+        "k": camera.K.ravel().tolist(),
+        "r": _IDENTITY9,
+        "p": _p_matrix(camera),
+        "binning_x": 0,
+        "binning_y": 0,
+        "roi": {"x_offset": 0, "y_offset": 0, "height": 0, "width": 0, "do_rectify": False},
     }
+
+
+def _ros2_tf(t: Transform | Sequence[Transform], stamp_ns: int) -> dict[str, Any]:
+    """Return a tf2_msgs/TFMessage holding one transform or several."""
+    out = []
+    for one in [t] if isinstance(t, Transform) else t:
+        sec, nsec = _sec_nsec(one.stamp_ns or stamp_ns)
+        tx, ty, tz = one.translation
+        qx, qy, qz, qw = one.rotation
+        out.append({
+            "header": {"stamp": {"sec": sec, "nanosec": nsec}, "frame_id": one.parent},
+            "child_frame_id": one.child,
+            "transform": {
+                "translation": {"x": tx, "y": ty, "z": tz},
+                "rotation": {"x": qx, "y": qy, "z": qz, "w": qw},
+            },
+        })
+    return {"transforms": out}
+
+
+@dataclass(frozen=True)
+class RigCamera:
+    """One camera of a multi-camera rig: its name (its topics' prefix and its frame id), calibration and mounting."""
+
+    name: str
+    camera: CameraModel
+    mount: Transform  # ground frame -> this camera's optical frame, written on /tf_static with the others
+
+
+def write_ros2_rig(
+    path: str | Path,
+    cameras: Sequence[RigCamera],
+    frames: Iterable[Sequence[np.ndarray]],
+    *,
+    fps: float = 12.0,
+    stagger_ns: int = 8_000_000,
+    jpeg_quality: int = 90,
+    compression: str = "zstd",
+) -> int:
+    """Write a ROS 2 log of a camera rig like nuScenes' six (mcap_ros2's writer); return the number of rig frames.
+
+    Each item of `frames` holds one RGB frame per camera, in the order of `cameras`. Each camera gets
+    /NAME/image_rect_compressed (JPEG CompressedImage) and /NAME/camera_info with every frame; one /tf_static message
+    holds every camera's mounting. Within a rig frame the cameras fire `stagger_ns` apart, as a rotating trigger does.
+    """
+    from mcap_ros2.writer import Writer
+
+    if fps <= 0:
+        msg = f"fps must be positive, got {fps}"
+        raise ValueError(msg)
+    n = 0
+    with open(path, "wb") as f:
+        w = Writer(f, compression=_compression(compression))
+        image_schema = w.register_msgdef("sensor_msgs/msg/CompressedImage", ROS2_COMPRESSED_IMAGE)
+        info_schema = w.register_msgdef("sensor_msgs/msg/CameraInfo", ROS2_CAMERA_INFO)
+        tf_schema = w.register_msgdef("tf2_msgs/msg/TFMessage", ROS2_TF_MESSAGE)
+        w.write_message("/tf_static", tf_schema, _ros2_tf([c.mount for c in cameras], START_NS), log_time=START_NS,
+                        publish_time=START_NS)
+        for i, shot in enumerate(frames):
+            if len(shot) != len(cameras):
+                msg = f"rig frame {i} holds {len(shot)} images for {len(cameras)} cameras"
+                raise ValueError(msg)
+            for k, (cam, rgb) in enumerate(zip(cameras, shot, strict=True)):
+                stamp = START_NS + round(i * 1e9 / fps) + k * stagger_ns
+                sec, nsec = _sec_nsec(stamp)
+                header = {"stamp": {"sec": sec, "nanosec": nsec}, "frame_id": cam.name}
+                data = encode_compressed(rgb, "jpeg", jpeg_quality=jpeg_quality)
+                t = stamp + LOG_DELAY_NS
+                w.write_message(f"/{cam.name}/image_rect_compressed", image_schema,
+                                {"header": header, "format": ros_compressed_format("jpeg"), "data": data},
+                                log_time=t, publish_time=stamp + PUBLISH_DELAY_NS, sequence=i)
+                w.write_message(f"/{cam.name}/camera_info", info_schema, _ros2_camera_info(header, cam.camera),
+                                log_time=t, publish_time=stamp + PUBLISH_DELAY_NS)
+            n += 1
+        w.finish()
+    return n
 
 
 @functools.lru_cache(maxsize=1)
