@@ -49,9 +49,10 @@ def test_quick_bench_reports_ratios_to_the_floor_first_frame_stage_shares_and_rr
     d, v = one["diagnostics"], one["video"]
     assert min(d["fps_pipeline"], d["fps_decoding_inline"], d["fps_first_stage_only"]) > 0
     assert v["frames"] == 6 and v["whole_over_floor"] > 1.0 and 0 < v["log_bytes"] < v["jpeg_log_bytes"]
-    assert v["ms_per_frame"]["decode"] > 0
+    assert v["decode_floor_ms_per_frame"] > 0
     for line in ("whole run against the decode floor", "6x1280x720, each round: whole / floor", "saving an .rrd as well",
-                 "stage shares:", "can add up to more than 100%", "1242x375 as H.264 video", "s once +",
+                 "stage shares:", "can add up to more than 100%", "issue 19's targets: whole_over_floor",
+                 "1242x375 as H.264 video", "s once +",
                  "copying 100,000 small JSON messages"):
         assert line in text, line
 

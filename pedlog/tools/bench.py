@@ -65,6 +65,8 @@ RIG_CAMERAS = (
 )
 RIG_HEIGHT = 1.5
 QUICK = {"frames": 6, "rig_frames": 2, "repeat": 1}  # --quick: checks that every figure is computed; times nothing
+# Issue 19's targets, each against its figure of the same run.
+TARGETS = {"whole_over_floor": 3.0, "first_frame_s": 1.5, "rrd_extra_cost": 0.15, "peak_rss_mb": 1024.0}
 STAGE_NOTE = (
     "stage shares: each stage's wall time (StageClock, one clocked run per log) as % of that run's loop wall time; "
     "read and decode run ahead on their own thread and parallel workers overlap, so the shares can add up to more "
@@ -382,13 +384,12 @@ def bench_video(tmp: Path, size: str, n: int, frames: list[np.ndarray], jpeg_log
     build_video_log(log, size, n, frames)
     floor = video_decode_floor(log)
     run = run_pedlog(log, tmp / f"{size}.video.out.mcap", SIZES[size][1])
-    clocked = _run_child(log, tmp / f"{size}.video.clocked.mcap", height=SIZES[size][1])
     return {
         "frames": run["frames"],
         "fps": run["frames"] / run["wall"],
         "decode_floor_fps": run["frames"] / floor,
+        "decode_floor_ms_per_frame": 1000 * floor / max(run["frames"], 1),
         "whole_over_floor": run["wall"] / floor,
-        "ms_per_frame": {k: 1000 * v / max(clocked["frames"], 1) for k, v in sorted(clocked["stages"].items())},
         "log_bytes": log.stat().st_size,
         "jpeg_log_bytes": jpeg_log.stat().st_size,
         "peak_rss_mb": run["peak_rss_mb"],
@@ -556,6 +557,12 @@ def format_report(results: list[dict], machine: str, load: tuple[list[float], li
             f"{_runs(r['loop_runs'], '{:.1f}')}; first frame s {_runs(r['first_frame_runs'])}; floor s "
             f"{_runs(r['decode_floor_runs'])}; imdecode floor s {_runs(r['imdecode_floor_runs'])}"
         )
+    lines.append("")
+    for r in results:
+        lines.append(f"{r['name']}, issue 19's targets: " + "; ".join(
+            f"{key} {r[key]:.2f} against at most {bound:g}: {'met' if r[key] <= bound else 'not met'}"
+            for key, bound in TARGETS.items() if key in r
+        ))
     with_rrd = [r for r in results if "rrd_extra_cost" in r]
     if with_rrd:
         lines += ["", "saving an .rrd as well (--rerun-save; the extra wall and CPU time of each round's pair)", ""]
@@ -609,8 +616,8 @@ def _format_extras(results: list[dict], small: tuple[float, float] | None) -> li
                 f"{r['name']} as H.264 video ({v['log_bytes'] / 1e6:.1f} MB against {v['jpeg_log_bytes'] / 1e6:.1f} MB "
                 f"of JPEG): {v['fps']:.1f} frames/s whole run (JPEG {r['fps']:.1f}), decode floor "
                 f"{v['decode_floor_fps']:.0f} frames/s (JPEG {r['decode_floor_fps']:.0f}), whole run "
-                f"{v['whole_over_floor']:.2f}x the floor (JPEG {r['whole_over_floor']:.2f}x), decode "
-                f"{v['ms_per_frame'].get('decode', 0.0):.2f} ms a frame"
+                f"{v['whole_over_floor']:.2f}x the floor (JPEG {r['whole_over_floor']:.2f}x), reading and decoding "
+                f"{v['decode_floor_ms_per_frame']:.2f} ms a frame"
             )
     if small is not None:
         lines.append(
