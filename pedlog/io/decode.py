@@ -15,9 +15,6 @@ from collections.abc import Callable
 from typing import Any
 
 from mcap.records import Channel, Schema
-from mcap_protobuf.decoder import DecoderFactory as ProtobufDecoderFactory
-from mcap_ros1.decoder import DecoderFactory as Ros1DecoderFactory
-from mcap_ros2.decoder import DecoderFactory as Ros2DecoderFactory
 
 from pedlog.errors import DecodeError
 from pedlog.io.pixels import check_size, decode_compressed, decode_raw
@@ -116,8 +113,7 @@ class MessageDecoder:
         fn = self._by_schema.get(skey)
         if fn is not None:
             return fn
-        factories = {"cdr": Ros2DecoderFactory, "ros1": Ros1DecoderFactory, "protobuf": ProtobufDecoderFactory}
-        factory_cls = factories.get(enc)
+        factory_cls = _decoder_factory(enc)
         if factory_cls is None:
             msg = f"{channel.topic}: unsupported message encoding {enc!r} (supported: cdr, ros1, protobuf, json)"
             raise DecodeError(msg)
@@ -139,6 +135,27 @@ class MessageDecoder:
             raise DecodeError(msg)
         self._by_schema[skey] = fn
         return fn
+
+
+def _decoder_factory(enc: str) -> type | None:
+    """Return the mcap decoder factory of a message encoding (None: not one pedlog reads).
+
+    Imported for the encodings a log has: mcap_ros1's vendored genpy imports PyYAML, about 40 ms that a ROS 2 or
+    Foxglove log never needs.
+    """
+    if enc == "cdr":
+        from mcap_ros2.decoder import DecoderFactory as Ros2DecoderFactory
+
+        return Ros2DecoderFactory
+    if enc == "ros1":
+        from mcap_ros1.decoder import DecoderFactory as Ros1DecoderFactory
+
+        return Ros1DecoderFactory
+    if enc == "protobuf":
+        from mcap_protobuf.decoder import DecoderFactory as ProtobufDecoderFactory
+
+        return ProtobufDecoderFactory
+    return None
 
 
 def _json_loads(data: bytes) -> Any:

@@ -17,9 +17,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from filterpy.common import Q_discrete_white_noise
-from filterpy.kalman import KalmanFilter
 
+from pedlog.lazyimport import deferred_imports
 from pedlog.perception.geometry import (
     ANKLE_HEIGHT_M,
     HEAD_POINT_BELOW_TOP_M,
@@ -31,6 +30,21 @@ from pedlog.perception.geometry import (
     fuse_estimates,
 )
 from pedlog.types import Detections
+
+# filterpy's package __init__ imports all of filterpy, and with it scipy.linalg, scipy.ndimage and (through
+# filterpy.stats) scipy.stats: ~2 s at start-up, for a KalmanFilter that needs only numpy. Those modules are deferred
+# while filterpy is imported (pedlog.lazyimport), and imported only if a filterpy function that uses them is called
+# (KalmanFilter.log_likelihood, Q_discrete_white_noise(order_by_dim=True), filterpy.stats...; nothing this module
+# calls). That is exact because, read in filterpy 2.0.0's source (tests/test_startup.py reads it again on every run),
+# every name filterpy imports at module level from scipy.linalg (expm, block_diag, inv, cholesky, qr, pinv, the module
+# as `linalg`), scipy.ndimage (convolve, shift) and filterpy.stats (logpdf) is used only inside functions. The one
+# module-level use, filterpy/stats/stats.py's probe `multivariate_normal.logpdf(1, 1, 1, allow_singular=True)` (is
+# scipy older than 0.17?), runs in filterpy.stats, which is why filterpy.stats itself is deferred, and scipy.stats and
+# scipy.sparse with it (only filterpy.stats imports them).
+FILTERPY_DEFERRED = ("scipy", "scipy.linalg", "scipy.ndimage", "filterpy.stats")
+with deferred_imports(FILTERPY_DEFERRED):
+    from filterpy.common import Q_discrete_white_noise
+    from filterpy.kalman import KalmanFilter
 
 # The head-point-to-ankle span of the prior's person, and its relative error: the log units a track learns its
 # person's height in.

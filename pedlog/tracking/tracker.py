@@ -10,12 +10,22 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.optimize import linear_sum_assignment
 
+from pedlog.lazyimport import extension_alone
 from pedlog.perception.boxes import iou_matrix
 from pedlog.types import Detections
 
 _NO_MATCH = 1e6  # cost of a pair that fails the gates; never chosen as a match
+
+# scipy's linear_sum_assignment is a function of its compiled module scipy.optimize._lsap, which needs only numpy;
+# `from scipy.optimize import ...` runs scipy.optimize's __init__ first, which imports all of scipy.optimize (and
+# scipy.linalg, scipy.sparse, ...): about 1 s of start-up. The module is loaded alone, or, where this scipy build
+# has it otherwise, through the public import.
+_lsap = extension_alone("scipy.optimize._lsap")
+if _lsap is not None and callable(getattr(_lsap, "linear_sum_assignment", None)):
+    linear_sum_assignment = _lsap.linear_sum_assignment
+else:  # a scipy whose _lsap is not a compiled module: tests/test_startup.py notices
+    from scipy.optimize import linear_sum_assignment
 
 
 @dataclass
