@@ -36,6 +36,8 @@ class LogResult:
     seconds: float = 0.0
     reason: str = ""
     traceback: str = ""  # only for an unexpected exception (a bug), kept for the summary JSON, never printed
+    worker_pid: int | None = None  # the process that ran it (None: not run, e.g. skipped)
+    models_loaded: int = 0  # detectors that process had loaded by the end of this log (1 when it reused its first)
 
     @property
     def name(self) -> str:

@@ -7,7 +7,7 @@ import math
 import os
 import time
 import traceback
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING, Any
 
 from pedlog import signals
@@ -17,6 +17,7 @@ from pedlog.errors import PedlogError
 
 if TYPE_CHECKING:
     from pedlog.pipeline import RunConfig
+    from pedlog.pipeline.runner import Detector
 
 
 @dataclass
@@ -25,6 +26,10 @@ class _WorkerState:
 
     busy: bool = False  # a log is being processed: a stop signal must then let the pipeline clean up
     frames: Any = None  # a local worker's queue to the parent for frame counts (multiprocessing.SimpleQueue), or None
+    # The detectors this process has loaded, by their options (pedlog.pipeline.runner.detector_options), and how many
+    # it has loaded in all (LogResult.models_loaded).
+    detectors: dict[tuple[object, ...], Detector] = field(default_factory=dict)
+    loads: int = 0
 
 
 # How often a worker sends its log's frame count to the parent at most (its first and last count always go).
@@ -50,6 +55,27 @@ class FrameReporter:
 
 # Module-level because a signal handler can reach nothing else; one per worker process (each is spawned afresh).
 _state = _WorkerState()
+
+# A worker process reuses the detector it loaded for every later log with the same detector options: a local worker
+# runs log after log in one process, and Ray reuses its worker processes across tasks, so each loads its models (and
+# pays onnxruntime's first inference) once, not once a log. A few option sets at most (sidecars may give some logs
+# another model or threshold); the oldest goes first.
+MAX_DETECTORS = 2
+
+
+def _detector_for(cfg: RunConfig) -> Detector:
+    """Return this process's detector for cfg's detector options, loading it the first time."""
+    from pedlog.pipeline.runner import detector_options, load_detector
+
+    key = detector_options(cfg)
+    det = _state.detectors.get(key)
+    if det is None:
+        det = load_detector(cfg)  # a model that fails to load raises here, as it would in run(): the log's failure
+        _state.loads += 1
+        while len(_state.detectors) >= MAX_DETECTORS:
+            _state.detectors.pop(next(iter(_state.detectors)))
+        _state.detectors[key] = det
+    return det
 
 
 def _worker_signal(signum: int, _frame: object) -> None:
@@ -105,7 +131,7 @@ def run_one(cfg: RunConfig, threads: int = 1, index: int | None = None) -> LogRe
             return res
         # An earlier output that the batch redoes (not resumed): say so when other options made it.
         changed = output_complete(cfg.output) and output_options(cfg.output) != cfg.options_digest()
-        summary = run(replace(cfg, threads=threads))
+        summary = run(replace(cfg, threads=threads), detectors=_detector_for)
     except KeyboardInterrupt:
         # The pipeline has removed its temporary output; the parent is stopping the batch and reports it.
         res.reason = "interrupted"
@@ -128,4 +154,6 @@ def run_one(cfg: RunConfig, threads: int = 1, index: int | None = None) -> LogRe
     finally:
         _state.busy = False
     res.seconds = time.perf_counter() - t0
+    res.worker_pid = os.getpid()
+    res.models_loaded = _state.loads
     return res

@@ -27,8 +27,13 @@ from pedlog.pipeline.frames import FrameStages
 from pedlog.pipeline.stream import CameraFrame, CopyChunk, CopyMessage, Notice, Selection, SkippedFrame, StreamItem, stream
 
 
-def run(cfg: RunConfig) -> RunSummary:
-    """Process one log end to end and return what happened; raises PedlogError for a user's mistake."""
+def run(cfg: RunConfig, *, detectors: Callable[[RunConfig], Detector] | None = None) -> RunSummary:
+    """Process one log end to end and return what happened; raises PedlogError for a user's mistake.
+
+    The run takes its detector from `detectors(cfg)` (default: load_detector), after the input and the cameras are
+    checked; a process that runs many logs (pedlog batch's workers) passes one that reuses the detector it loaded for
+    an earlier log with the same detector_options, so that it loads its models once.
+    """
     cfg.check()
     check_input_path(cfg.input)
     log = resolve_log(cfg.input)  # a rosbag2 folder's one .mcap: the file that no output may be
@@ -36,20 +41,30 @@ def run(cfg: RunConfig) -> RunSummary:
     check_outputs(outs, [log], force=cfg.force)
     # Held from here to the end: a second run on one of these names refuses before any work (pedlog.paths).
     with hold_outputs(outs):
-        return _run(cfg, log)
+        return _run(cfg, log, detectors or load_detector)
 
 
-def _run(cfg: RunConfig, log: Path) -> RunSummary:
+def load_detector(cfg: RunConfig) -> Detector:
+    """Load the detector a run of cfg uses: its model and verifier, with its threshold, smallest height and threads."""
+    return Detector(
+        cfg.model, threshold=cfg.detector_threshold, min_height_px=cfg.min_height_px, threads=cfg.threads,
+        verifier=cfg.verifier,
+    )
+
+
+def detector_options(cfg: RunConfig) -> tuple[object, ...]:
+    """Return what load_detector(cfg) depends on: two configs with equal options can share one detector."""
+    return (cfg.model, cfg.verifier, cfg.detector_threshold, cfg.min_height_px, cfg.threads)
+
+
+def _run(cfg: RunConfig, log: Path, detectors: Callable[[RunConfig], Detector]) -> RunSummary:
     """Run the checked and locked job on `log` (the input's .mcap)."""
     t_start = time.perf_counter()
     clock = cfg.clock if cfg.clock is not None else NoClock()
     say = _progress(cfg.progress)
     with LogSource(log) as src:
         runs = open_cameras(cfg, src)
-        detector = Detector(
-            cfg.model, threshold=cfg.detector_threshold, min_height_px=cfg.min_height_px, threads=cfg.threads,
-            verifier=cfg.verifier,
-        )
+        detector = detectors(cfg)
         viz = outputs.open_viz(cfg)
         # An indexed input's chunks are copied verbatim (compression "auto": as they are); otherwise every message is
         # copied one by one.
