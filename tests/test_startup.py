@@ -39,7 +39,9 @@ import json, sys
 from pedlog.cli import main
 rc = main(sys.argv[1:])
 loaded = sorted({m.split(".")[0] for m in sys.modules})
-print(json.dumps({"rc": rc, "loaded": loaded, "scipy": sorted(m for m in sys.modules if m.split(".")[0] == "scipy")}))
+rooms = sorted({".".join(m.split(".")[:2]) for m in sys.modules if m.startswith("pedlog.")})
+print(json.dumps({"rc": rc, "loaded": loaded, "rooms": rooms,
+                  "scipy": sorted(m for m in sys.modules if m.split(".")[0] == "scipy")}))
 """
 
 # After such a run, in the same interpreter: the filterpy functions that do use scipy, then scipy itself.
@@ -99,6 +101,8 @@ def test_a_jpeg_run_loads_no_scipy_rerun_arrow_pandas_torch_av_matplotlib(people
     assert report["scipy"] == [], "scipy came in through filterpy or the tracker"
     assert not set(report["loaded"]) & set(NOT_ON_A_JPEG_RUN), set(report["loaded"]) & set(NOT_ON_A_JPEG_RUN)
     assert {"filterpy", "onnxruntime", "cv2"} <= set(report["loaded"])  # the smoother, the detector, JPEG decoding ran
+    unused = {f"pedlog.{room}" for room in ("training", "evaluation", "datasets", "testing", "tools", "batch")}
+    assert not unused & set(report["rooms"]) and "pedlog.pipeline" in report["rooms"], report["rooms"]
     # The run had people on tracks with smoothed ranges: the tracker's assignment and the Kalman filters ran.
     rows = tracks_table(out)
     tracked = [r for r in rows if r["track_id"] is not None and r["track_range_m"] is not None
