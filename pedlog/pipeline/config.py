@@ -144,7 +144,8 @@ class RunSummary:
     stage_seconds: dict[str, float] = field(default_factory=dict)  # read and decode overlap the rest when read ahead
     loop_seconds: float | None = None  # wall time of the message loop: the run without start-up and finishing
     loop_cpu_seconds: float | None = None  # CPU time of the process (all its threads) during the message loop
-    first_frame_seconds: float | None = None  # from the process's start to the first frame done (start-up included)
+    # From the process's start to the first frame done (start-up included; in a reused batch worker, from its start).
+    first_frame_seconds: float | None = None
     removed_stale_temp: str | None = None  # a temporary file left by a killed run, removed by this one
 
     def to_json(self) -> str:
