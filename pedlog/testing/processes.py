@@ -3,7 +3,8 @@
 The peak is getrusage(RUSAGE_CHILDREN).ru_maxrss read in a wrapper process that only starts the command and waits:
 the largest resident set of the command and of every process it waited for (the rerun child). A wrapper, because
 Linux carries a forking process's peak over into its child's ru_maxrss across exec, so measured straight from a big
-parent (the benchmark, pytest) the parent's own memory would be counted. Used by the memory tests and `pedlog bench`.
+parent (the benchmark, pytest) the parent's own memory would be counted. With several processes alive at once (a
+pool of workers) it is the largest one's peak, not their sum. Used by the memory tests and `pedlog bench`.
 """
 
 from __future__ import annotations
