@@ -19,8 +19,8 @@ stand-in, so the block belongs at module level of a module imported before any w
 
 `extension_alone(name)` is for the other way a package makes one function expensive: scipy.optimize's __init__
 imports all of scipy.optimize (1 s) before `from scipy.optimize import linear_sum_assignment` can take a function of
-the compiled module scipy.optimize._lsap, which needs only numpy. A compiled module runs no Python of its package, so
-it can be loaded from its file alone.
+the compiled module scipy.optimize._lsap, which needs only numpy. A compiled module runs none of its package's
+__init__ when loaded from its file alone (one that imports its package itself gets it, correct but not faster).
 """
 
 from __future__ import annotations
@@ -115,6 +115,15 @@ class LazyAttribute:
     def __repr__(self) -> str:
         state = repr(self._target) if self._resolved else "not yet imported"
         return f"<lazy {self._module}.{self._attr}: {state}>"
+
+    def __reduce__(self) -> tuple[object, tuple[str, str]]:
+        # Pickled (and deep-copied: a filterpy filter holding one) as the real object, found again by name.
+        return _real_attribute, (self._module, self._attr)
+
+
+def _real_attribute(module: str, attr: str) -> Any:
+    """Return attribute attr of the real module (what a pickled LazyAttribute becomes)."""
+    return getattr(importlib.import_module(module), attr)
 
 
 def real_module(name: str, deferral: _Deferral) -> types.ModuleType:

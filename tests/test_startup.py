@@ -247,7 +247,10 @@ def _lazy_code() -> str:
             import lightlib
         after_import = "heavypkg" in sys.modules or "HEAVYPKG_IMPORTS" in os.environ
         value = lightlib.use(5)
+        import copy, pickle
         import heavypkg.sub
+        assert copy.deepcopy(lightlib.triple) is heavypkg.sub.triple  # a proxy copies as what it stands for
+        assert pickle.loads(pickle.dumps(lightlib.triple)) is heavypkg.sub.triple
         print(json.dumps({"after_import": after_import, "value": value,
                            "imports": int(os.environ.get("HEAVYPKG_IMPORTS", "0")),
                            "real": not is_deferred(sys.modules["heavypkg.sub"]) and heavypkg.sub.SCALE == 3,
