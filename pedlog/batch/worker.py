@@ -28,7 +28,7 @@ class _WorkerState:
     frames: Any = None  # a local worker's queue to the parent for frame counts (multiprocessing.SimpleQueue), or None
     # The detectors this process has loaded, by their options (pedlog.pipeline.runner.detector_options), and how many
     # it has loaded in all (LogResult.models_loaded).
-    detectors: dict[tuple[object, ...], Detector] = field(default_factory=dict)
+    detectors: dict[tuple[object, ...], list[Detector]] = field(default_factory=dict)
     loads: int = 0
 
 
@@ -56,21 +56,21 @@ class FrameReporter:
 # Module-level because a signal handler can reach nothing else; one per worker process (each is spawned afresh).
 _state = _WorkerState()
 
-# A worker process reuses the detector it loaded for every later log with the same detector options: a local worker
+# A worker process reuses the detectors it loaded for every later log with the same detector options: a local worker
 # runs log after log in one process, and Ray reuses its worker processes across tasks, so each loads its models (and
 # pays onnxruntime's first inference) once, not once a log. A few option sets at most (sidecars may give some logs
 # another model or threshold); the oldest goes first.
 MAX_DETECTORS = 2
 
 
-def _detector_for(cfg: RunConfig) -> Detector:
-    """Return this process's detector for cfg's detector options, loading it the first time."""
-    from pedlog.pipeline.runner import detector_options, load_detector
+def _detector_for(cfg: RunConfig) -> list[Detector]:
+    """Return this process's detectors (one per detection worker) for cfg's detector options, loading them once."""
+    from pedlog.pipeline.runner import detector_options, load_detectors
 
     key = detector_options(cfg)
     det = _state.detectors.get(key)
     if det is None:
-        det = load_detector(cfg)  # a model that fails to load raises here, as it would in run(): the log's failure
+        det = load_detectors(cfg)  # a model that fails to load raises here, as it would in run(): the log's failure
         _state.loads += 1
         while len(_state.detectors) >= MAX_DETECTORS:
             _state.detectors.pop(next(iter(_state.detectors)))

@@ -44,7 +44,8 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     o.add_argument("--quiet", action="store_true", help="no progress or summary on stderr")
     add_run_options(groups)
     groups["performance"].add_argument("--threads", type=positive_int, metavar="N",
-                                       help="onnxruntime threads for the detector (default: every core)")
+                                       help="frames detected at once, each by a single-threaded detector "
+                                            "(default: every core)")
     return p
 
 

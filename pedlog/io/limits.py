@@ -49,12 +49,19 @@ MAX_DECODE_BYTES = 640_000_000
 # (besides its item count, --prefetch): a 3840x2160 frame with its message; always at least one item.
 READ_AHEAD_BYTES = 48 * MiB
 
+# Frames being detected ahead of the main thread (pedlog.pipeline.detecting): two per detection worker keep each
+# worker busy while the main thread tracks and writes (at 3840x2160, 25 MB each); and the chunks and messages to copy
+# that wait behind them, besides the first.
+AHEAD_FRAMES_PER_WORKER = 2
+AHEAD_BYTES = 48 * MiB
+
 # Frames on their way to the rerun child process (queued in pedlog's process, besides their count), and JPEG / PNG
 # bytes the rerun sink buffers between flushes (in the child, besides its frame count).
 RERUN_QUEUE_BYTES = 32 * MiB
 RERUN_BUFFER_BYTES = 32 * MiB
 
 __all__ = [
+    "AHEAD_BYTES", "AHEAD_FRAMES_PER_WORKER",
     "MAX_CHUNK_BYTES", "MAX_DECODE_BYTES", "MAX_HELD_MESSAGE_BYTES", "MAX_OUTPUT_CHUNK_BYTES", "MAX_PIXELS",
     "MAX_RECORD_BYTES", "MAX_SIDE", "READ_AHEAD_BYTES", "RERUN_BUFFER_BYTES", "RERUN_QUEUE_BYTES", "MiB",
 ]

@@ -160,8 +160,31 @@ def _crop_windows(band: np.ndarray, ys: np.ndarray, xs: np.ndarray, wh: int, ww:
     return np.ascontiguousarray(view[ys, xs])
 
 
+class _Scratch:
+    """Flat buffers reused for every pyramid level of every frame, each grown to the largest size asked of it.
+
+    A fresh multi-megabyte array per level is fresh pages from the kernel each time (glibc maps such sizes): in the
+    pipeline, converting the bands to float took 11 ms a 1242x375 frame that way, 5 ms in reused memory. Memory
+    stays what the largest level needs, as before. A Detector (and so its scratch) belongs to one thread at a time.
+    """
+
+    def __init__(self) -> None:
+        self._flat: dict[str, np.ndarray] = {}
+
+    def get(self, name: str, shape: tuple[int, ...], dtype: type[np.generic]) -> np.ndarray:
+        """Return a C-contiguous array of `shape` over buffer `name`; its previous contents are overwritten."""
+        n = int(np.prod(shape))
+        flat = self._flat.get(name)
+        if flat is None or flat.size < n or flat.dtype != dtype:
+            flat = self._flat[name] = np.empty(n, dtype)
+        return flat[:n].reshape(shape)
+
+
 class Detector:
-    """A pedestrian detector over pedlog's ONNX network (see pedlog.perception.contract for the model contract)."""
+    """A pedestrian detector over pedlog's ONNX network (see pedlog.perception.contract for the model contract).
+
+    Not for several threads at once (its buffers are its own): pedlog.pipeline.detecting gives each worker one.
+    """
 
     def __init__(
         self,
@@ -212,6 +235,7 @@ class Detector:
         self._check_shapes()
         self._sha256: str | None = None
         self._band_cache: dict[tuple[object, ...], list[Level]] = {}
+        self._scratch = _Scratch()
         self.verifier: Detector | None = None
         if isinstance(verifier, str) and verifier == "auto":
             shipped = default_model_path(DEFAULT_VERIFIER_NAME)
@@ -466,7 +490,8 @@ class Detector:
         for li, lv in enumerate(self.levels(h0, w0, feet_rows)):
             i0, i1 = lv.rows
             band = self._band_pixels(octaves, lv)
-            x = np.ascontiguousarray(band.transpose(2, 0, 1)[None], dtype=np.float32)
+            x = self._scratch.get("input", (1, 3, *band.shape[:2]), np.float32)
+            x[0] = band.transpose(2, 0, 1)  # one casting copy, into memory kept from the last frame (see _Scratch)
             s, p = self._run(x)
             s = s[0, 0, : i1 - i0 + 1]
             p = p[0, :, : i1 - i0 + 1]
@@ -504,13 +529,18 @@ class Detector:
         c = self._contract
         src = _octave(octaves, lv.octave)
         # (A single cv2.warpAffine onto the band was measured slower than resize + crop + pad here.)
-        img = src if src.shape[:2] == (lv.height, lv.width) else cv2.resize(src, (lv.width, lv.height))
+        if src.shape[:2] == (lv.height, lv.width):
+            img = src
+        else:
+            img = cv2.resize(src, (lv.width, lv.height), dst=self._scratch.get("level", (lv.height, lv.width, 3), np.uint8))
         # Rows r0..r1 of the padded level, i.e. r0 - pad_top .. r1 - pad_top of the level; pad only what lies outside.
         r0 = lv.rows[0] * c.stride - lv.pad[0]
         r1 = lv.rows[1] * c.stride + c.window_h - lv.pad[0]
         crop = img[max(r0, 0) : min(r1, lv.height)]
         top, bottom = max(0, -r0), max(0, r1 - lv.height)
-        return cv2.copyMakeBorder(crop, top, bottom, lv.pad[2], lv.pad[3], cv2.BORDER_REPLICATE)
+        shape = (crop.shape[0] + top + bottom, crop.shape[1] + lv.pad[2] + lv.pad[3], 3)
+        return cv2.copyMakeBorder(crop, top, bottom, lv.pad[2], lv.pad[3], cv2.BORDER_REPLICATE,
+                                  dst=self._scratch.get("band", shape, np.uint8))
 
     def _nominal_parts(self, n: int) -> np.ndarray:
         """Return the nominal head and feet (n, 3, 2) as fractions of the window."""
@@ -587,16 +617,21 @@ class Detector:
                     cands.append(np.stack([cx - half, bottom - nh, cx + half, bottom], axis=1))
             boxes = np.stack(cands, axis=1).reshape(-1, 4)  # (n * 2k, 4), detection-major
             windows, maps = self._aligned_windows(octaves, boxes)
-            score, win_parts = model.score_windows(windows)
+            mirrored = self.refine_flip and model.contract.parts
+            if mirrored:  # one call for the windows and their mirror images (below): half the calls' overhead
+                score, win_parts = model.score_windows(np.concatenate([windows, windows[:, :, ::-1]]))
+                f_score, f_parts = score[len(windows) :], win_parts[len(windows) :]
+                score, win_parts = score[: len(windows)], win_parts[: len(windows)]
+            else:
+                score, win_parts = model.score_windows(windows)
             if not model.contract.parts:  # a detection-only model: each window's nominal head and feet
                 win_parts = np.broadcast_to(self._contract.nominal_parts, win_parts.shape)
             m = np.asarray(maps, np.float64)  # (n * 2k, 3): sc, ox, oy per window
             img_parts = ((win_parts - m[:, None, 1:]) / m[:, None, :1]).astype(np.float32)  # x = (u - ox) / sc
             score, img_parts = score.reshape(n, 2 * k), img_parts.reshape(n, 2 * k, 3, 2)
-            if self.refine_flip and model.contract.parts:
+            if mirrored:
                 # The mirror image of each window (the networks trained on mirrored windows half the time): a
                 # second look whose head and feet errors are partly independent of the first's.
-                f_score, f_parts = model.score_windows(np.ascontiguousarray(windows[:, :, ::-1]))
                 f_parts = f_parts[:, [0, 2, 1]].copy()  # the mirror's left foot is the right one
                 f_parts[:, :, 0] = (self._contract.window_w - 1) - f_parts[:, :, 0]
                 f_img = ((f_parts - m[:, None, 1:]) / m[:, None, :1]).astype(np.float32)

@@ -40,7 +40,7 @@ class RunConfig:
     model: Path | None = None
     verifier: Path | str | None = "auto"  # "auto": the shipped verifier with the shipped model; None: one stage
     min_height_px: float = 50.0
-    threads: int | None = None  # onnxruntime intra-op threads (None: all cores); batch sets it per worker
+    threads: int | None = None  # frames detected at once, by a single-threaded detector each (None: every core)
     max_frames: int | None = None
     # The time range processed, in seconds from the log's first message (log time); frames outside it, and all but
     # every `every`-th frame of each camera inside it, are copied but not annotated.

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 from pedlog.io.limits import MAX_PIXELS
 from pedlog.io.sink import OutputLog
@@ -15,6 +16,9 @@ from pedlog.pipeline.outputs import Viz
 from pedlog.pipeline.stream import CameraFrame
 from pedlog.review import annotate
 from pedlog.types import Detections, Frame
+
+if TYPE_CHECKING:
+    from pedlog.pipeline.detecting import Ahead, DetectorPool
 
 DEFAULT_MIN_HEIGHT_PX = 50.0  # RunConfig's: the frame bound (pedlog.io.limits.MAX_PIXELS) is set for it
 
@@ -44,16 +48,33 @@ class FrameStages:
     viz: Viz | None
     clock: Clock
     say: Callable[[str], None]
+    pool: DetectorPool | None = None  # detect frames ahead on worker threads (pedlog.pipeline.detecting)
 
-    def __call__(self, cr: CameraRun, item: CameraFrame) -> None:
-        """Process one frame of camera `cr` and write what came of it."""
-        frame, t = item.frame, item.time_ns
+    def start(self, cr: CameraRun, item: CameraFrame) -> Ahead:
+        """Begin detecting one frame of camera `cr` on the pool; return its future, or why it is not searched.
+
+        Called in the stream's order, before the frames before it are through the later stages: the camera's fit to
+        the image size (which the ground-plane rows depend on) happens here, as it would at the frame's turn.
+        """
+        assert self.pool is not None
+        frame = item.frame
         too_big = _too_big_to_search(frame, self.detector.min_height_px)
+        if too_big is not None:
+            return too_big
+        cr.fit_camera(frame.image.shape[1], frame.image.shape[0], self.say)
+        return self.pool.submit(frame.image, cr.feet_rows)
+
+    def __call__(self, cr: CameraRun, item: CameraFrame, ahead: Ahead | None = None) -> None:
+        """Process one frame of camera `cr` (detected already when `ahead` is given) and write what came of it."""
+        frame, t = item.frame, item.time_ns
+        too_big = _too_big_to_search(frame, self.detector.min_height_px) if ahead is None else None
+        if isinstance(ahead, str):
+            too_big = ahead
         if too_big is not None:
             cr.skipped[too_big] += 1
             return
         cr.fit_camera(frame.image.shape[1], frame.image.shape[0], self.say)
-        dets = self._perceive(frame, cr, t)
+        dets = self._perceive(frame, cr, t, ahead)
         cr.frames += 1
         cr.detections += len(dets)
         # The outputs carry the image message's own log and publish times, and its header stamp, whatever the time
@@ -71,11 +92,17 @@ class FrameStages:
             with clock("rerun"):
                 self.viz.log_frame(frame, dets, t, events)
 
-    def _perceive(self, frame: Frame, cr: CameraRun, t: int) -> Detections:
-        """Run detection, range, tracking and smoothing on one frame."""
+    def _perceive(self, frame: Frame, cr: CameraRun, t: int, ahead: Ahead | None) -> Detections:
+        """Run detection (or wait for the pool's), range, tracking and smoothing on one frame."""
         clock = self.clock
-        with clock("detect"):
-            dets = self.detector.detect(frame.image, cr.feet_rows)
+        if ahead is None:
+            with clock("detect"):
+                dets = self.detector.detect(frame.image, cr.feet_rows)
+        else:
+            assert not isinstance(ahead, str)
+            with clock("detect_wait"):  # the main thread's wait: what the workers did not hide
+                dets, seconds = ahead.result()
+            clock.add("detect", seconds)  # the worker's own time (workers overlap: stages add up to more than the wall)
         with clock("geometry"):
             if cr.camera is not None and cr.mounting is not None:
                 dets = geometry.estimate_range(dets, cr.camera, cr.mounting, (frame.image.shape[1], frame.image.shape[0]))

@@ -8,6 +8,7 @@ opened and finished by pedlog.pipeline.outputs.
 from __future__ import annotations
 
 import contextlib
+import os
 import time
 from collections.abc import Callable, Iterable
 from pathlib import Path
@@ -23,16 +24,17 @@ from pedlog.pipeline import outputs
 from pedlog.pipeline.cameras import CameraRun, open_cameras
 from pedlog.pipeline.clock import Clock, NoClock
 from pedlog.pipeline.config import RunConfig, RunSummary
+from pedlog.pipeline.detecting import Ahead, DetectorPool, ahead
 from pedlog.pipeline.frames import FrameStages
 from pedlog.pipeline.stream import CameraFrame, CopyChunk, CopyMessage, Notice, Selection, SkippedFrame, StreamItem, stream
 
 
-def run(cfg: RunConfig, *, detectors: Callable[[RunConfig], Detector] | None = None) -> RunSummary:
+def run(cfg: RunConfig, *, detectors: Callable[[RunConfig], list[Detector]] | None = None) -> RunSummary:
     """Process one log end to end and return what happened; raises PedlogError for a user's mistake.
 
-    The run takes its detector from `detectors(cfg)` (default: load_detector), after the input and the cameras are
-    checked; a process that runs many logs (pedlog batch's workers) passes one that reuses the detector it loaded for
-    an earlier log with the same detector_options, so that it loads its models once.
+    The run takes its detectors (one per detection worker) from `detectors(cfg)` (default: load_detectors), after the
+    input and the cameras are checked; a process that runs many logs (pedlog batch's workers) passes one that reuses
+    the detectors it loaded for an earlier log with the same detector_options, so that it loads its models once.
     """
     cfg.check()
     check_input_path(cfg.input)
@@ -41,40 +43,45 @@ def run(cfg: RunConfig, *, detectors: Callable[[RunConfig], Detector] | None = N
     check_outputs(outs, [log], force=cfg.force)
     # Held from here to the end: a second run on one of these names refuses before any work (pedlog.paths).
     with hold_outputs(outs):
-        return _run(cfg, log, detectors or load_detector)
+        return _run(cfg, log, detectors or load_detectors)
 
 
-def load_detector(cfg: RunConfig) -> Detector:
-    """Load the detector a run of cfg uses: its model and verifier, with its threshold, smallest height and threads."""
-    return Detector(
-        cfg.model, threshold=cfg.detector_threshold, min_height_px=cfg.min_height_px, threads=cfg.threads,
-        verifier=cfg.verifier,
-    )
+def load_detectors(cfg: RunConfig) -> list[Detector]:
+    """Load the detectors a run of cfg uses: one per detection worker (detection_workers), with its model, verifier,
+    threshold and smallest height; single-threaded when there are several (pedlog.pipeline.detecting says why)."""
+    workers = detection_workers(cfg.threads)
+    return [
+        Detector(cfg.model, threshold=cfg.detector_threshold, min_height_px=cfg.min_height_px,
+                 threads=1 if workers > 1 else cfg.threads, verifier=cfg.verifier)
+        for _ in range(workers)
+    ]
 
 
 def detector_options(cfg: RunConfig) -> tuple[object, ...]:
-    """Return what load_detector(cfg) depends on: two configs with equal options can share one detector."""
+    """Return what load_detectors(cfg) depends on: two configs with equal options can share their detectors."""
     return (cfg.model, cfg.verifier, cfg.detector_threshold, cfg.min_height_px, cfg.threads)
 
 
-def _run(cfg: RunConfig, log: Path, detectors: Callable[[RunConfig], Detector]) -> RunSummary:
+def _run(cfg: RunConfig, log: Path, detectors: Callable[[RunConfig], list[Detector]]) -> RunSummary:
     """Run the checked and locked job on `log` (the input's .mcap)."""
     t_start = time.perf_counter()
     clock = cfg.clock if cfg.clock is not None else NoClock()
     say = _progress(cfg.progress)
     with LogSource(log) as src:
         runs = open_cameras(cfg, src)
-        detector = detectors(cfg)
+        loaded = detectors(cfg)
+        detector = loaded[0]
         viz = outputs.open_viz(cfg)
         # An indexed input's chunks are copied verbatim (compression "auto": as they are); otherwise every message is
         # copied one by one.
         verbatim = src.indexed and cfg.compression == "auto" and chunk_copy_supported()
+        pool = DetectorPool(loaded) if len(loaded) > 1 else None
         try:
             with outputs.open_output(cfg, src, runs, verbatim) as out:
                 stale = str(out.stale_temp) if out.stale_temp is not None else None
                 if verbatim:
                     out.declare_input(*src.declared_records())
-                stages = FrameStages(detector, out, outputs.add_channels(out, runs), viz, clock, say)
+                stages = FrameStages(detector, out, outputs.add_channels(out, runs), viz, clock, say, pool)
                 kinds = {cid: cr.channel.kind for cid, cr in runs.items()}
                 selection = _selection(cfg, src, say)
                 items = stream(src, kinds, chunks=verbatim, selection=selection,
@@ -93,9 +100,21 @@ def _run(cfg: RunConfig, log: Path, detectors: Callable[[RunConfig], Detector]) 
                 outputs.serve_until_interrupted(viz, say)
                 viz.close()
         finally:
+            if pool is not None:
+                pool.close()
             if viz is not None:
                 viz.abort()  # after close(), nothing; otherwise the recording is discarded with the output log
     return summary
+
+
+def detection_workers(threads: int | None) -> int:
+    """Return how many frames to detect at once: `threads` (--threads), else every core this process may use."""
+    if threads is not None:
+        return max(1, threads)
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # macOS, Windows
+        return os.cpu_count() or 1
 
 
 def _selection(cfg: RunConfig, src: LogSource, say: Callable[[str], None]) -> Selection:
@@ -124,12 +143,19 @@ def _dispatch(
     items: Iterable[StreamItem], runs: dict[int, CameraRun], stages: FrameStages, out: OutputLog, clock: Clock,
     say: Callable[[str], None], tick: Callable[[], None],
 ) -> int:
-    """Send each item where it goes; return the number of input messages copied."""
+    """Send each item where it goes; return the number of input messages copied.
+
+    With a detector pool, frames are started ahead (pedlog.pipeline.detecting.ahead) and reach the stages in order.
+    """
     copied = 0
-    for item in items:
+    if stages.pool is None:
+        paired: Iterable[tuple[StreamItem, Ahead | None]] = ((item, None) for item in items)
+    else:
+        paired = ahead(items, lambda f: stages.start(runs[f.channel_id], f), stages.pool.workers)
+    for item, started in paired:
         match item:
             case CameraFrame():
-                stages(runs[item.channel_id], item)
+                stages(runs[item.channel_id], item, started)
                 clock.frame_done()
                 tick()
             case CopyMessage():
