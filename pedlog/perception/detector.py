@@ -692,7 +692,7 @@ class Detector:
         frac = (parts_px / np.array([c.window_w, c.window_h], np.float32))[ok]
         lvl, cell = cand.level[ok], cand.cell[ok]
         parts = np.empty_like(frac)
-        for li in np.unique(lvl):
+        for li in np.flatnonzero(np.bincount(lvl)):  # the levels present, ascending (np.unique imports numpy.ma)
             sel = lvl == li
             src = frac[sel] if v.contract.parts else self._nominal_parts(int(sel.sum()))
             parts[sel] = self._to_image(src, levels[li], cell[sel, 0], cell[sel, 1])
