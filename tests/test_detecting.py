@@ -138,3 +138,31 @@ def test_a_worker_error_comes_back_at_its_frame() -> None:
         assert len(dets.score) == 0 and seconds > 0
         with pytest.raises(ValueError, match=r"image must be \(H, W, 3\) uint8 RGB"):
             bad.result()
+
+
+def test_frames_started_ahead_keep_the_intrinsics_of_their_own_size(tmp_path: Path) -> None:
+    # The stream halves its size mid-way (same aspect ratio: the calibration is scaled with a warning). Frames before
+    # the change are still in the later stages when frames after it are started: their ranges must not be computed with
+    # the refitted intrinsics.
+    frames = sample_jpegs(Path(SAMPLE_LOG), 16)
+    h, w = frames[0].shape[:2]
+    import cv2
+
+    images = frames[:8] + [cv2.resize(f, (w // 2, h // 2), interpolation=cv2.INTER_AREA) for f in frames[8:]]
+    cam = CameraModel(w, h, 0.9 * w, 0.9 * w, w / 2, h / 2, frame_id="front")
+    tf = Transform("base_footprint", "front", (0.0, 0.0, 1.5), LEVEL_OPTICAL, static=True)
+    log = tmp_path / "halves.mcap"
+    write_ros2(log, images, cam, topic="/front/image/compressed", camera_info_topic="/front/camera_info",
+               encoding="jpeg", frame_id="front", tf_static=tf)
+    outs = {}
+    warnings: dict[int, list[str]] = {}
+    for threads in (1, 2):
+        out = tmp_path / f"out{threads}.mcap"
+        warnings[threads] = []
+        summary = run(RunConfig(input=log, output=out, threads=threads, command_line="same",
+                                progress=warnings[threads].append))
+        assert sum(summary.detections.values()) > 10
+        outs[threads] = _messages(out)
+    assert outs[2] == outs[1]
+    scaled = [line for line in warnings[2] if "scaled by" in line]
+    assert scaled == [line for line in warnings[1] if "scaled by" in line] and len(scaled) == 1

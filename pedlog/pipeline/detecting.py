@@ -17,14 +17,28 @@ import time
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import dataclass
 
 from pedlog.io.limits import AHEAD_BYTES, AHEAD_FRAMES_PER_WORKER
 from pedlog.perception.detector import Detector, FeetRows
 from pedlog.pipeline.stream import CameraFrame, CopyChunk, CopyMessage, StreamItem
-from pedlog.types import Detections
+from pedlog.types import CameraModel, Detections
 
-# What a frame waits on: its detections and the worker's seconds, or why the frame is not searched.
-Ahead = Future[tuple[Detections, float]] | str
+
+@dataclass(frozen=True)
+class Started:
+    """A frame on its way through a worker: its detections to come, and the intrinsics fitted to its size then.
+
+    The later stages take the camera from here, not from the camera's current state: frames started after it may
+    have refitted that state to another image size (a stream whose size changes).
+    """
+
+    detections: Future[tuple[Detections, float]]  # the detections and the worker's seconds
+    camera: CameraModel | None
+
+
+# What a frame started ahead holds: Started, or why the frame is not searched.
+Ahead = Started | str
 
 
 class DetectorPool:

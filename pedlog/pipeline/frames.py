@@ -4,7 +4,6 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
 
 from pedlog.io.limits import MAX_PIXELS
 from pedlog.io.sink import OutputLog
@@ -12,13 +11,11 @@ from pedlog.perception import geometry
 from pedlog.perception.detector import Detector
 from pedlog.pipeline.cameras import CameraRun
 from pedlog.pipeline.clock import Clock
+from pedlog.pipeline.detecting import Ahead, DetectorPool, Started
 from pedlog.pipeline.outputs import Viz
 from pedlog.pipeline.stream import CameraFrame
 from pedlog.review import annotate
 from pedlog.types import Detections, Frame
-
-if TYPE_CHECKING:
-    from pedlog.pipeline.detecting import Ahead, DetectorPool
 
 DEFAULT_MIN_HEIGHT_PX = 50.0  # RunConfig's: the frame bound (pedlog.io.limits.MAX_PIXELS) is set for it
 
@@ -62,7 +59,7 @@ class FrameStages:
         if too_big is not None:
             return too_big
         cr.fit_camera(frame.image.shape[1], frame.image.shape[0], self.say)
-        return self.pool.submit(frame.image, cr.feet_rows)
+        return Started(self.pool.submit(frame.image, cr.feet_rows), cr.camera)
 
     def __call__(self, cr: CameraRun, item: CameraFrame, ahead: Ahead | None = None) -> None:
         """Process one frame of camera `cr` (detected already when `ahead` is given) and write what came of it."""
@@ -73,7 +70,8 @@ class FrameStages:
         if too_big is not None:
             cr.skipped[too_big] += 1
             return
-        cr.fit_camera(frame.image.shape[1], frame.image.shape[0], self.say)
+        if ahead is None:
+            cr.fit_camera(frame.image.shape[1], frame.image.shape[0], self.say)  # (done by start() otherwise)
         dets = self._perceive(frame, cr, t, ahead)
         cr.frames += 1
         cr.detections += len(dets)
@@ -96,16 +94,18 @@ class FrameStages:
         """Run detection (or wait for the pool's), range, tracking and smoothing on one frame."""
         clock = self.clock
         if ahead is None:
+            camera = cr.camera
             with clock("detect"):
                 dets = self.detector.detect(frame.image, cr.feet_rows)
         else:
             assert not isinstance(ahead, str)
+            camera = ahead.camera  # as fitted to this frame's size when it was started
             with clock("detect_wait"):  # the main thread's wait: what the workers did not hide
-                dets, seconds = ahead.result()
+                dets, seconds = ahead.detections.result()
             clock.add("detect", seconds)  # the worker's own time (workers overlap: stages add up to more than the wall)
         with clock("geometry"):
-            if cr.camera is not None and cr.mounting is not None:
-                dets = geometry.estimate_range(dets, cr.camera, cr.mounting, (frame.image.shape[1], frame.image.shape[0]))
+            if camera is not None and cr.mounting is not None:
+                dets = geometry.estimate_range(dets, camera, cr.mounting, (frame.image.shape[1], frame.image.shape[0]))
         with clock("track"):
             dets = cr.tracker.update(dets, t)
             cr.smoother.drop(cr.tracker.removed_ids)  # keep the filters in step with the tracks
