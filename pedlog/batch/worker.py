@@ -63,14 +63,14 @@ _state = _WorkerState()
 MAX_DETECTORS = 2
 
 
-def _detector_for(cfg: RunConfig) -> list[Detector]:
-    """Return this process's detectors (one per detection worker) for cfg's detector options, loading them once."""
+def _detector_for(cfg: RunConfig, workers: int) -> list[Detector]:
+    """Return this process's `workers` detectors for cfg's detector options, loading them the first time."""
     from pedlog.pipeline.runner import detector_options, load_detectors
 
-    key = detector_options(cfg)
+    key = detector_options(cfg, workers)
     det = _state.detectors.get(key)
     if det is None:
-        det = load_detectors(cfg)  # a model that fails to load raises here, as it would in run(): the log's failure
+        det = load_detectors(cfg, workers)  # a model that fails to load raises here, as it would in run(): the log's failure
         _state.loads += 1
         while len(_state.detectors) >= MAX_DETECTORS:
             _state.detectors.pop(next(iter(_state.detectors)))

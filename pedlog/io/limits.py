@@ -55,13 +55,18 @@ READ_AHEAD_BYTES = 48 * MiB
 AHEAD_FRAMES_PER_WORKER = 2
 AHEAD_BYTES = 48 * MiB
 
+# Frame pixels detected at once when --threads is not given (one frame per worker, each worker keeping its largest
+# pyramid level's buffers: about 20 bytes a frame pixel, 170 MB at 3840x2160): two 4K frames, or 18 at 1280x720. A
+# camera of unknown size counts as MAX_PIXELS.
+DETECT_PIXELS = 2 * MAX_PIXELS
+
 # Frames on their way to the rerun child process (queued in pedlog's process, besides their count), and JPEG / PNG
 # bytes the rerun sink buffers between flushes (in the child, besides its frame count).
 RERUN_QUEUE_BYTES = 32 * MiB
 RERUN_BUFFER_BYTES = 32 * MiB
 
 __all__ = [
-    "AHEAD_BYTES", "AHEAD_FRAMES_PER_WORKER",
+    "AHEAD_BYTES", "AHEAD_FRAMES_PER_WORKER", "DETECT_PIXELS",
     "MAX_CHUNK_BYTES", "MAX_DECODE_BYTES", "MAX_HELD_MESSAGE_BYTES", "MAX_OUTPUT_CHUNK_BYTES", "MAX_PIXELS",
     "MAX_RECORD_BYTES", "MAX_SIDE", "READ_AHEAD_BYTES", "RERUN_BUFFER_BYTES", "RERUN_QUEUE_BYTES", "MiB",
 ]

@@ -14,6 +14,7 @@ from collections.abc import Callable, Iterable
 from pathlib import Path
 
 from pedlog.errors import InputError
+from pedlog.io.limits import DETECT_PIXELS, MAX_PIXELS
 from pedlog.io.pixels import STDERR_LOCK
 from pedlog.io.rosbag2 import resolve_log
 from pedlog.io.sink import OutputLog, chunk_copy_supported
@@ -29,12 +30,13 @@ from pedlog.pipeline.frames import FrameStages
 from pedlog.pipeline.stream import CameraFrame, CopyChunk, CopyMessage, Notice, Selection, SkippedFrame, StreamItem, stream
 
 
-def run(cfg: RunConfig, *, detectors: Callable[[RunConfig], list[Detector]] | None = None) -> RunSummary:
+def run(cfg: RunConfig, *, detectors: Callable[[RunConfig, int], list[Detector]] | None = None) -> RunSummary:
     """Process one log end to end and return what happened; raises PedlogError for a user's mistake.
 
-    The run takes its detectors (one per detection worker) from `detectors(cfg)` (default: load_detectors), after the
-    input and the cameras are checked; a process that runs many logs (pedlog batch's workers) passes one that reuses
-    the detectors it loaded for an earlier log with the same detector_options, so that it loads its models once.
+    The run takes its detectors (one per detection worker) from `detectors(cfg, workers)` (default: load_detectors),
+    after the input and the cameras are checked; a process that runs many logs (pedlog batch's workers) passes one
+    that reuses the detectors it loaded for an earlier log with the same detector_options, so that it loads its models
+    once.
     """
     cfg.check()
     check_input_path(cfg.input)
@@ -46,10 +48,9 @@ def run(cfg: RunConfig, *, detectors: Callable[[RunConfig], list[Detector]] | No
         return _run(cfg, log, detectors or load_detectors)
 
 
-def load_detectors(cfg: RunConfig) -> list[Detector]:
-    """Load the detectors a run of cfg uses: one per detection worker (detection_workers), with its model, verifier,
-    threshold and smallest height; single-threaded when there are several (pedlog.pipeline.detecting says why)."""
-    workers = detection_workers(cfg.threads)
+def load_detectors(cfg: RunConfig, workers: int) -> list[Detector]:
+    """Load the detectors of `workers` detection workers for a run of cfg: its model, verifier, threshold and smallest
+    height; single-threaded when there are several (pedlog.pipeline.detecting says why)."""
     return [
         Detector(cfg.model, threshold=cfg.detector_threshold, min_height_px=cfg.min_height_px,
                  threads=1 if workers > 1 else cfg.threads, verifier=cfg.verifier)
@@ -57,19 +58,19 @@ def load_detectors(cfg: RunConfig) -> list[Detector]:
     ]
 
 
-def detector_options(cfg: RunConfig) -> tuple[object, ...]:
-    """Return what load_detectors(cfg) depends on: two configs with equal options can share their detectors."""
-    return (cfg.model, cfg.verifier, cfg.detector_threshold, cfg.min_height_px, cfg.threads)
+def detector_options(cfg: RunConfig, workers: int) -> tuple[object, ...]:
+    """Return what load_detectors(cfg, workers) depends on: runs with equal options can share their detectors."""
+    return (cfg.model, cfg.verifier, cfg.detector_threshold, cfg.min_height_px, cfg.threads, workers)
 
 
-def _run(cfg: RunConfig, log: Path, detectors: Callable[[RunConfig], list[Detector]]) -> RunSummary:
+def _run(cfg: RunConfig, log: Path, detectors: Callable[[RunConfig, int], list[Detector]]) -> RunSummary:
     """Run the checked and locked job on `log` (the input's .mcap)."""
     t_start = time.perf_counter()
     clock = cfg.clock if cfg.clock is not None else NoClock()
     say = _progress(cfg.progress)
     with LogSource(log) as src:
         runs = open_cameras(cfg, src)
-        loaded = detectors(cfg)
+        loaded = detectors(cfg, detection_workers(cfg.threads, _largest_frame(runs)))
         detector = loaded[0]
         viz = outputs.open_viz(cfg)
         # An indexed input's chunks are copied verbatim (compression "auto": as they are); otherwise every message is
@@ -107,14 +108,22 @@ def _run(cfg: RunConfig, log: Path, detectors: Callable[[RunConfig], list[Detect
     return summary
 
 
-def detection_workers(threads: int | None) -> int:
-    """Return how many frames to detect at once: `threads` (--threads), else every core this process may use."""
+def detection_workers(threads: int | None, frame_pixels: int = MAX_PIXELS) -> int:
+    """Return how many frames to detect at once: `threads` (--threads), else every core this process may use, but
+    no more frames of `frame_pixels` than DETECT_PIXELS holds (each worker's memory grows with its frames)."""
     if threads is not None:
         return max(1, threads)
     try:
-        return max(1, len(os.sched_getaffinity(0)))
+        cores = len(os.sched_getaffinity(0))
     except AttributeError:  # macOS, Windows
-        return os.cpu_count() or 1
+        cores = os.cpu_count() or 1
+    return max(1, min(cores, DETECT_PIXELS // max(1, frame_pixels)))
+
+
+def _largest_frame(runs: dict[int, CameraRun]) -> int:
+    """Return the pixels of the largest camera's frames by its calibration (MAX_PIXELS when any size is unknown)."""
+    sizes = [cr.camera.width * cr.camera.height if cr.camera is not None else 0 for cr in runs.values()]
+    return MAX_PIXELS if not sizes or min(sizes) <= 0 else min(max(sizes), MAX_PIXELS)
 
 
 def _selection(cfg: RunConfig, src: LogSource, say: Callable[[str], None]) -> Selection:
