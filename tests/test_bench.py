@@ -36,7 +36,8 @@ def test_quick_bench_reports_ratios_to_the_floor_first_frame_stage_shares_and_rr
             assert r["loop_runs"][i] < r["whole_runs"][i] and r["first_frame_runs"][i] < r["whole_runs"][i]
         assert r["whole_over_floor"] == pytest.approx(sum(r["whole_over_floor_runs"]) / 2)  # the median of two
         assert r["whole_over_floor"] > r["loop_over_floor"] > 1.0
-        assert 0 < r["stage_share_pct"]["detect"] <= 100.0 and {"read", "decode", "write"} <= set(r["stage_share_pct"])
+        # detect is the workers' own time: with two of them it can pass 100% of the loop.
+        assert r["stage_share_pct"]["detect"] > 0 and {"read", "decode", "write"} <= set(r["stage_share_pct"])
         assert r["ms_per_frame"]["detect"] > 0 and r["clocked_loop_s"] > 0
         assert 50 < r["peak_rss_mb"] < 1024
     assert len(one["rrd_extra_cost_runs"]) == len(one["rrd_extra_cpu_runs"]) == 2 and "rrd_extra_cost" not in rig
