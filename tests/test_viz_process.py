@@ -118,3 +118,45 @@ def test_the_wire_format_carries_frames_and_detections_exactly() -> None:
                 assert getattr(d2, name).dtype == getattr(d, name).dtype
     with pytest.raises(EOFError):
         decode(io.BytesIO(encode("close")[:-1]))  # a message cut short is the end of the stream
+
+
+def test_a_prestarted_child_is_the_one_that_records(tmp_path: Path) -> None:
+    from pedlog.review import viz_process
+
+    viz_process.prestart()
+    (spare,) = viz_process._SPARE
+    rrd = tmp_path / "pre.rrd"
+    with RerunProcess(save=rrd, thin=1) as proc:
+        assert proc._proc is spare  # taken, not a second child
+        for fr, d in frames(5, jpeg=True):
+            proc.log_frame(fr, d, fr.header_stamp)
+    assert not viz_process._SPARE
+    assert run_cli("rrd", "verify", str(rrd)).returncode == 0
+    assert spare.wait(timeout=30) == 0
+
+
+def test_a_prestarted_child_never_taken_exits_quietly_and_writes_nothing(tmp_path: Path) -> None:
+    # What `pedlog run --rerun-save X` leaves when the run fails before its rerun output opens (a bad input, say).
+    proc = subprocess.Popen(
+        [sys.executable, "-c", "from pedlog.review import viz_process; viz_process.prestart(); "
+         "print(viz_process._SPARE[0].pid, flush=True)"],
+        cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )
+    out, err = proc.communicate(timeout=60)
+    assert proc.returncode == 0 and err == ""
+    child = int(out.strip())
+    # communicate() returned, so every holder of the stderr pipe closed it: the child too, having said nothing. It saw
+    # its input end with its parent and exits by itself (a zombie until the system reaps it counts as gone).
+    import time
+
+    def gone() -> bool:
+        try:
+            return Path(f"/proc/{child}/stat").read_text().split(")")[-1].split()[0] in ("Z", "X")
+        except OSError:
+            return True
+
+    deadline = time.monotonic() + 60
+    while not gone():
+        assert time.monotonic() < deadline, "the spare rerun process outlived its parent"
+        time.sleep(0.05)
+    assert list(tmp_path.iterdir()) == []

@@ -51,6 +51,10 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
 
 def handle(args: argparse.Namespace) -> int:
     """Run the pipeline over one log; print the summary and warnings; return the exit status."""
+    if (args.rerun_save or args.rerun_spawn or args.rerun_web or args.rerun_connect) and not args.rerun_in_process:
+        from pedlog.review import viz_process
+
+        viz_process.prestart()  # rerun's import beside the pipeline's, not beside its first frames
     from pedlog.cli.progress import FrameProgress
     from pedlog.pipeline import RunConfig, run
 

@@ -140,6 +140,41 @@ def _widen_pipe(pipe: IO[bytes] | None) -> None:
         fcntl.fcntl(pipe.fileno(), setpipe, PIPE_BYTES)
 
 
+def _spawn() -> subprocess.Popen[bytes]:
+    """Start the child (`python -m pedlog.review.viz_process`) in its own session, with pipes for both ways."""
+    return subprocess.Popen(
+        [sys.executable, "-m", "pedlog.review.viz_process"],
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        start_new_session=os.name == "posix",
+    )
+
+
+# The child prestart() started before the pipeline's own imports, waiting for RerunProcess to take it (none or one).
+_SPARE: list[subprocess.Popen[bytes]] = []
+
+
+def prestart() -> None:
+    """Start the rerun child now, for the run's RerunProcess to take later: its import of rerun (about 0.6 s of CPU)
+    then runs beside the parent's own start-up, while a core is idle, not beside the detector's first frames.
+
+    The child only imports and waits for its "open" message: it touches no file before RerunProcess has checked and
+    locked the .rrd's name. Not taken (the run fails first, or the process ends), it sees its input end and exits
+    without a word. Failing to start it is left to RerunProcess to report.
+    """
+    if not _SPARE:
+        with contextlib.suppress(OSError):
+            _SPARE.append(_spawn())
+
+
+def _take_spare() -> subprocess.Popen[bytes] | None:
+    """Return the child prestart() started, if it is still there to take (once)."""
+    spare = _SPARE.pop() if _SPARE else None
+    if spare is not None and spare.poll() is not None:
+        return None  # it died (the interpreter could not start, say): RerunProcess starts its own
+    return spare
+
+
 class RerunProcess(KeptOnCleanExit):
     """RerunSink's interface (log_frame, close, abort, web_url) with the sink itself running in a child process.
 
@@ -172,13 +207,9 @@ class RerunProcess(KeptOnCleanExit):
             release(name)
 
     def _start(self, options: dict[str, object]) -> None:
+        spare = _take_spare()
         try:
-            self._proc = subprocess.Popen(
-                [sys.executable, "-m", "pedlog.review.viz_process"],
-                stdin=subprocess.PIPE,
-                stdout=subprocess.PIPE,
-                start_new_session=os.name == "posix",
-            )
+            self._proc = spare if spare is not None else _spawn()
         except OSError as err:
             msg = f"cannot start the rerun output process ({err.strerror or err}); try --rerun-in-process"
             raise OutputError(msg) from err
