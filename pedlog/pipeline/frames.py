@@ -55,23 +55,26 @@ class FrameStages:
         """
         assert self.pool is not None
         frame = item.frame
-        too_big = _too_big_to_search(frame, self.detector.min_height_px)
+        too_big = self._admit(cr, frame)
         if too_big is not None:
             return too_big
-        cr.fit_camera(frame.image.shape[1], frame.image.shape[0], self.say)
         return Started(self.pool.submit(frame.image, cr.feet_rows), cr.camera)
+
+    def _admit(self, cr: CameraRun, frame: Frame) -> str | None:
+        """Return why the frame is not searched, or fit camera `cr` to the frame's size and return None."""
+        too_big = _too_big_to_search(frame, self.detector.min_height_px)
+        if too_big is None:
+            cr.fit_camera(frame.image.shape[1], frame.image.shape[0], self.say)
+        return too_big
 
     def __call__(self, cr: CameraRun, item: CameraFrame, ahead: Ahead | None = None) -> None:
         """Process one frame of camera `cr` (detected already when `ahead` is given) and write what came of it."""
         frame, t = item.frame, item.time_ns
-        too_big = _too_big_to_search(frame, self.detector.min_height_px) if ahead is None else None
+        if ahead is None:  # not started ahead: admitted here (None, or why it is not searched)
+            ahead = self._admit(cr, frame)
         if isinstance(ahead, str):
-            too_big = ahead
-        if too_big is not None:
-            cr.skipped[too_big] += 1
+            cr.skipped[ahead] += 1
             return
-        if ahead is None:
-            cr.fit_camera(frame.image.shape[1], frame.image.shape[0], self.say)  # (done by start() otherwise)
         dets = self._perceive(frame, cr, t, ahead)
         cr.frames += 1
         cr.detections += len(dets)
