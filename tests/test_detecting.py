@@ -11,6 +11,7 @@ from mcap.records import Channel, Message
 
 from golden import sample_jpegs
 from logmakers import merge_mcaps
+from pedlog.cores import available_cores
 from pedlog.io.limits import AHEAD_BYTES, AHEAD_FRAMES_PER_WORKER, DETECT_PIXELS, MAX_PIXELS
 from pedlog.perception.detector import Detector
 from pedlog.pipeline import RunConfig, run
@@ -61,9 +62,7 @@ def test_the_output_is_the_same_whatever_the_number_of_workers(two_cameras: Path
 
 
 def test_a_run_uses_every_core_unless_told_but_not_for_more_pixels_than_its_bound() -> None:
-    import os
-
-    cores = len(os.sched_getaffinity(0))
+    cores = available_cores()
     assert detection_workers(3) == 3  # --threads is the user's
     assert detection_workers(None, 1280 * 720) == min(cores, DETECT_PIXELS // (1280 * 720))
     assert detection_workers(None, MAX_PIXELS) == min(cores, 2)  # two 4K frames at once at most

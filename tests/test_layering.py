@@ -19,7 +19,7 @@ import pytest
 PACKAGE = Path(__file__).resolve().parents[1] / "pedlog"
 
 # Room of a module: the first component below `pedlog`, with the shared base modules grouped as "base".
-BASE = {"errors", "types", "paths", "cmdline", "version", "signals", "lazyimport"}
+BASE = {"errors", "types", "paths", "cmdline", "version", "signals", "lazyimport", "cores"}
 STAGES = {"io", "perception", "tracking", "review"}
 
 # Which rooms each room may import (its own is always allowed). Stages import only the base, but for two consumer

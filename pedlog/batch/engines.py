@@ -28,6 +28,7 @@ from pedlog.batch.results import (
     progress_line,
 )
 from pedlog.batch.worker import init_local_worker, run_one
+from pedlog.cores import available_cores
 from pedlog.errors import UsageError
 
 if TYPE_CHECKING:
@@ -49,14 +50,6 @@ RAY_EXTRA_HINT = "pip install 'pedlog[ray]'"
 def default_jobs(threads: int | None) -> int:
     """Return how many logs to run at once: usable cores // threads per log (at least 1)."""
     return max(1, available_cores() // (threads or 1))
-
-
-def available_cores() -> int:
-    """Return the cores this process may use (its affinity mask where the OS has one)."""
-    try:
-        return len(os.sched_getaffinity(0))
-    except AttributeError:  # macOS, Windows
-        return os.cpu_count() or 1
 
 
 def run_batch(

@@ -8,11 +8,11 @@ opened and finished by pedlog.pipeline.outputs.
 from __future__ import annotations
 
 import contextlib
-import os
 import time
 from collections.abc import Callable, Iterable
 from pathlib import Path
 
+from pedlog.cores import available_cores
 from pedlog.errors import InputError
 from pedlog.io.limits import DETECT_PIXELS, MAX_PIXELS
 from pedlog.io.pixels import STDERR_LOCK
@@ -113,11 +113,7 @@ def detection_workers(threads: int | None, frame_pixels: int = MAX_PIXELS) -> in
     no more frames of `frame_pixels` than DETECT_PIXELS holds (each worker's memory grows with its frames)."""
     if threads is not None:
         return max(1, threads)
-    try:
-        cores = len(os.sched_getaffinity(0))
-    except AttributeError:  # macOS, Windows
-        cores = os.cpu_count() or 1
-    return max(1, min(cores, DETECT_PIXELS // max(1, frame_pixels)))
+    return max(1, min(available_cores(), DETECT_PIXELS // max(1, frame_pixels)))
 
 
 def _largest_frame(runs: dict[int, CameraRun]) -> int:
