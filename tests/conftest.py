@@ -1,4 +1,5 @@
-"""Shared fixtures: a small known image sequence, its camera, a base -> camera static transform, the shipped model."""
+"""Shared fixtures: a small known image sequence, its camera, a base -> camera static transform, the shipped model, a
+local Ray instance."""
 
 from __future__ import annotations
 
@@ -43,3 +44,15 @@ def shipped_model() -> Path:
     path = default_model_path()
     assert path.is_file(), f"the shipped model {path} is missing from the package (pedlog/models/); restore it"
     return path
+
+
+@pytest.fixture
+def local_ray():
+    """A real local Ray instance with two CPUs, shut down after the test."""
+    import ray  # in the test extra: a missing ray fails the test rather than skipping the engine
+
+    ray.init(num_cpus=2, include_dashboard=False, logging_level="WARNING")
+    try:
+        yield ray
+    finally:
+        ray.shutdown()

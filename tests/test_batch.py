@@ -223,18 +223,6 @@ def test_local_engine_pins_a_dying_worker_on_its_log(tmp_path: Path, shipped_mod
 # -- ray engine -----------------------------------------------------------------------------------------------------------
 
 
-@pytest.fixture
-def local_ray():
-    """A real local Ray instance with two CPUs, shut down after the test."""
-    import ray  # in the test extra: a missing ray fails the test rather than skipping the engine
-
-    ray.init(num_cpus=2, include_dashboard=False, logging_level="WARNING")
-    try:
-        yield ray
-    finally:
-        ray.shutdown()
-
-
 def test_ray_engine_runs_each_log_as_a_task_and_skips_on_rerun(
     local_ray, logs: Path, tmp_path: Path, shipped_model: Path
 ) -> None:

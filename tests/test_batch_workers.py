@@ -7,7 +7,6 @@ from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
-import pytest
 
 from pedlog import batch
 from pedlog.pipeline import RunConfig
@@ -54,18 +53,6 @@ def test_a_log_with_other_detector_options_loads_its_own(tmp_path: Path, shipped
     assert [r.status for r in results] == ["done"] * 3, [r.reason for r in results]
     assert len({r.worker_pid for r in results}) == 1
     assert [r.models_loaded for r in results] == [1, 2, 2]  # the third log reuses the first one's detector
-
-
-@pytest.fixture
-def local_ray():
-    """A real local Ray instance with two CPUs, shut down after the test."""
-    import ray  # in the test extra: a missing ray fails the test rather than skipping the engine
-
-    ray.init(num_cpus=2, include_dashboard=False, logging_level="WARNING")
-    try:
-        yield ray
-    finally:
-        ray.shutdown()
 
 
 def test_ray_workers_load_their_models_once_across_tasks(local_ray, tmp_path: Path, shipped_model: Path) -> None:
