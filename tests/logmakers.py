@@ -1,4 +1,5 @@
-"""Camera logs written by test-only libraries: rosbags (as `ros2 bag record -s mcap` writes) and the foxglove SDK."""
+"""Camera logs for the tests: written by test-only libraries (rosbags, as `ros2 bag record -s mcap` writes, and the
+foxglove SDK), and a cheap moving-gradient JPEG log shared by the signal and progress tests."""
 
 from __future__ import annotations
 
@@ -8,7 +9,14 @@ from typing import Any
 
 import numpy as np
 
-from pedlog.testing.logwriters import COMPRESSED_ENCODINGS, START_NS, encode_compressed, encode_raw, ros_compressed_format
+from pedlog.testing.logwriters import (
+    COMPRESSED_ENCODINGS,
+    START_NS,
+    encode_compressed,
+    encode_raw,
+    ros_compressed_format,
+    write_ros2,
+)
 from pedlog.types import CameraModel, Transform
 
 
@@ -252,3 +260,12 @@ def merge_mcaps(srcs: Iterable[Path], dst: Path, *, profile: str = "ros2") -> Pa
             w.add_message(cids[ch.topic], m.log_time, m.data, m.publish_time, m.sequence)
         w.finish()
     return dst
+
+
+def write_gradient_log(path: Path, n: int, camera: CameraModel, tf: Transform, *, step: int) -> Path:
+    """Write a ROS 2 log (pedlog.testing.logwriters, mcap_ros2) of n JPEG frames of a colour gradient whose blue
+    channel moves `step` levels a frame, with its calibration and mounting: cheap frames that still take real work."""
+    y, x = np.mgrid[: camera.height, : camera.width]
+    frames = (np.stack([x % 256, y % 256, (x + y + step * i) % 256], -1).astype(np.uint8) for i in range(n))
+    write_ros2(path, frames, camera, encoding="jpeg", tf_static=tf)
+    return path

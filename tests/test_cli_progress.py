@@ -19,12 +19,11 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
-import numpy as np
 import pytest
 
+from logmakers import write_gradient_log
 from pedlog.cli.progress import BatchProgress, FrameProgress, clock, line_every, progress_line
 from pedlog.pipeline import RunConfig, run
-from pedlog.testing.logwriters import write_ros2
 from pedlog.types import CameraModel, Transform
 
 pytestmark = pytest.mark.usefixtures("shipped_model")
@@ -39,10 +38,7 @@ LINE = re.compile(r"(\d+)/(\d+) frames \((\d+)%\), (\d+\.\d) frames/s, ETA (\d+:
 
 def write_log(path: Path, n: int) -> Path:
     """Write a ROS 2 log of n JPEG frames with its calibration and mounting (logwriters, mcap_ros2)."""
-    y, x = np.mgrid[:H, :W]
-    frames = (np.stack([x % 256, y % 256, (x + y + 5 * i) % 256], -1).astype(np.uint8) for i in range(n))
-    write_ros2(path, frames, CAM, encoding="jpeg", tf_static=MOUNT)
-    return path
+    return write_gradient_log(path, n, CAM, MOUNT, step=5)
 
 
 @pytest.fixture(scope="module")

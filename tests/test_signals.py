@@ -24,12 +24,11 @@ import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
-import numpy as np
 import pytest
 
+from logmakers import write_gradient_log
 from pedlog import signals
 from pedlog.paths import lock_path_for, temp_paths_for
-from pedlog.testing.logwriters import write_ros2
 from pedlog.types import CameraModel, Transform
 
 pytestmark = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads the process's state from /proc")
@@ -42,10 +41,7 @@ DEADLINE_S = 300.0  # how long a condition may take before the test fails (a loa
 
 def write_long_log(path: Path) -> Path:
     """Write 300 JPEG frames of 320x240: seconds of work at the least, so a signal always finds the run going on."""
-    y, x = np.mgrid[:H, :W]
-    frames = (np.stack([x % 256, y % 256, (x + y + 7 * i) % 256], -1).astype(np.uint8) for i in range(N))
-    write_ros2(path, frames, CAM, encoding="jpeg", tf_static=TF)
-    return path
+    return write_gradient_log(path, N, CAM, TF, step=7)
 
 
 @pytest.fixture(scope="module")
