@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 # The builder of contract-following toy models lives with the detector's tests (pytest puts tests/ on sys.path).
-from test_detector import build_test_model, scene
+from test_detector import META, build_test_model, scene
 
 from pedlog.errors import InputError
 from pedlog.evaluation import frames
@@ -263,6 +263,35 @@ def test_frames_command_on_a_generated_kitti_folder(tmp_path: Path, capsys: pyte
     for r in rows.values():
         assert r["images"] == 2 and r["pedestrians"] == 2
         assert r["mr_at_1"] == 0.0
+
+
+def test_frames_command_scores_ablations_behind_the_same_first_stage(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # --ablation adds verifiers to the run: each gets its own rows, on the same frames, behind the same first stage.
+    root = tmp_path / "pf"
+    (root / "images").mkdir(parents=True)
+    (root / "annotations").mkdir()
+    img = scene([(120, 60, 100)], h=240, w=320)
+    cv2.imwrite(str(root / "images" / "a.png"), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
+    b = box(120, 60, 100, aspect=0.4)
+    (root / "annotations" / "a.txt").write_text(
+        f'Bounding box for object 1 "PASpersonWalking" (Xmin, Ymin) - (Xmax, Ymax) : '
+        f"({b[0]:.0f}, {b[1]:.0f}) - ({b[2]:.0f}, {b[3]:.0f})\n"
+    )
+    model = build_test_model(tmp_path / "toy.onnx")
+    role = {"pedlog.role": "verifier", "pedlog.proposal_threshold": "0.3"}
+    v = build_test_model(tmp_path / "v.onnx", meta=dict(META, **role, **{"pedlog.name": "toy-v"}))
+    d = build_test_model(tmp_path / "d.onnx", meta=dict(META, **role, **{"pedlog.name": "toy-d", "pedlog.parts": "0"}))
+    argv = ["--pennfudan", str(root), "--model", str(model), "--verifier", str(v), "--threshold", "0.5", "--json"]
+    assert frames.main([*argv, "--bootstrap", "0", "--ablation", str(d)]) == 0
+    rows = {r["detector"]: r for r in json.loads(capsys.readouterr().out)}
+    assert set(rows) == {"toy", "toy+toy-v", "toy+toy-d"}
+    assert all(r["images"] == 1 and r["pedestrians"] == 1 for r in rows.values())
+    # Two models of one name would give rows that cannot be told apart: refused in one line.
+    assert frames.main([*argv, "--ablation", str(v)]) == 1
+    err = capsys.readouterr().err
+    assert "both named 'toy+toy-v'" in err and len(err.strip().splitlines()) == 1
 
 
 def test_frames_command_reports_bad_folders(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

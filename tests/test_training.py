@@ -2,18 +2,21 @@
 
 from __future__ import annotations
 
+import argparse
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch  # the train extra, which CI installs with the test extra
+from test_detector import build_test_model, scene
 
 from pedlog.datasets import loaders, windowsets
 from pedlog.datasets.window import STRIDE, WIN_H, WIN_W
 from pedlog.perception.detector import Detector
+from pedlog.training import train
 from pedlog.training.export import export_onnx
 from pedlog.training.model import ExportNet, PedNet
-from pedlog.training.validation import fit_temperature
+from pedlog.training.validation import fit_temperature, mine_proposals
 
 
 def _net(seed: int = 0) -> PedNet:
@@ -231,3 +234,20 @@ def test_quantize_in_place_keeps_the_metadata_and_the_scores(tmp_path: Path) -> 
     assert det.name == "q-net-int8" and det.contract.parts
     after, _ = det.score_windows(windows)
     assert np.abs(after - before).max() < 0.1  # int8, not a different network
+
+
+def test_proposal_scale_sets_mine_each_frame_at_its_own_share_of_the_scales(tmp_path: Path) -> None:
+    # --proposal-scale-sets K: frame i is mined at the sorted scales [i mod K :: K] only, sets in turn; K = 1 is all.
+    model = build_test_model(tmp_path / "toy.onnx")
+    frames = [loaders.NegativeFrame(scene([(60 + 30 * i, 40, 90)], h=200, w=240), None) for i in range(4)]
+    scales = (1.3, 0.8, 1.0, 1.6)  # unsorted on purpose
+    args = argparse.Namespace(proposals=model, proposal_threshold=0.3, hard_max=10**6, threads=1, proposal_scale_sets=2)
+    got = train._mine_training_proposals(args, frames, scales)
+    want = np.concatenate([
+        mine_proposals(model, frames[0::2], 0.3, (0.8, 1.3), 10**6, 1),
+        mine_proposals(model, frames[1::2], 0.3, (1.0, 1.6), 10**6, 1),
+    ])
+    assert len(want) > 0 and np.array_equal(got, want)
+    args.proposal_scale_sets = 1
+    every = train._mine_training_proposals(args, frames, scales)
+    assert np.array_equal(every, mine_proposals(model, frames, 0.3, scales, 10**6, 1)) and len(every) > len(got)

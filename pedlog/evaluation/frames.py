@@ -187,6 +187,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--limit", type=int, default=None, help="evaluate only the first N images of each set")
     ap.add_argument("--json", action="store_true", help="print JSON instead of a table")
     add_verifier_options(ap, evaluation=True)
+    ap.add_argument("--ablation", type=Path, nargs="+", default=[], metavar="ONNX",
+                    help="more verifiers, each scored behind the same first stage in the same run (for example the "
+                         "detection-only ablation, trained with --no-parts); their rows carry their model names")
     args = ap.parse_args(argv)
     if args.kitti is None and args.pennfudan is None and args.camvid is None:
         ap.error("give --kitti DIR, --pennfudan DIR and/or --camvid DIR")
@@ -218,6 +221,13 @@ def run(args: argparse.Namespace) -> list[Result]:
     det = make(verifier_choice(args))
     # With a verifier, the first stage alone is scored too: the verifier's effect on the same frames.
     detectors = [make(None), det] if det.verifier is not None else [det]
+    # Ablations run behind the same first stage and on the same frames, so their rows compare with the cascade's.
+    detectors += [make(v.resolve()) for v in args.ablation]
+    names = [d.name for d in detectors]
+    if len(set(names)) < len(names):
+        dup = max(set(names), key=names.count)
+        msg = f"two evaluated detectors are both named {dup!r}: give each model its own name (export --name)"
+        raise PedlogError(msg)
     hog = HogBaseline(args.min_height) if args.hog else None
     sets: list[tuple[str, list[FrameTruth]]] = []
     if args.kitti is not None:

@@ -172,6 +172,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                     help="the negative frames are resized by these factors before the first stage proposes on them")
     ap.add_argument("--proposal-every", type=int, default=1,
                     help="mine the proposals on every Nth training negative frame only (the mining's cost)")
+    ap.add_argument("--proposal-scale-sets", type=int, default=1,
+                    help="K > 1: deal the sorted --proposal-scales round-robin into K sets and mine frame i at set i mod K "
+                         "only (1/K of the mining's cost, every scale still seen)")
     ap.add_argument("--hue", type=float, default=0.0, help="rotate the hue of half the windows by up to this (deg)")
     ap.add_argument("--reg-only", type=int, default=0,
                     help="Market windows per epoch placed within +-35%% scale / +-10 px with part targets only (no class)")
@@ -227,10 +230,7 @@ def build_data(args: argparse.Namespace, t0: float) -> TrainingData:
         if cache.exists():  # a restarted run of the same recipe: the first stage's proposals do not change
             hard = np.load(cache)
         else:
-            hard = mine_proposals(
-                args.proposals, negs[:: args.proposal_every], args.proposal_threshold, scales, args.hard_max,
-                args.threads,
-            )
+            hard = _mine_training_proposals(args, negs[:: args.proposal_every], scales)
             cache.parent.mkdir(parents=True, exist_ok=True)
             np.save(cache, hard)
         print(f"first-stage proposals on negative frames: {len(hard)} train ({time.time() - t0:.0f}s)", flush=True)
@@ -244,6 +244,26 @@ def build_data(args: argparse.Namespace, t0: float) -> TrainingData:
         print(f"CamVid training frames: {len(data.driving)}, {len(data.people)} single pedestrians; height = "
               f"{data.height_row[0]:.3f} x (feet row - {data.height_row[1]:.1f}) ({time.time() - t0:.0f}s)", flush=True)
     return data
+
+
+def _mine_training_proposals(args: argparse.Namespace, negs: list[NegativeFrame], scales: tuple[float, ...]) -> np.ndarray:
+    """Return the first stage's proposals on the training negative frames, at every scale or dealt in K sets."""
+    k = max(1, args.proposal_scale_sets)
+    if k == 1:
+        return mine_proposals(args.proposals, negs, args.proposal_threshold, scales, args.hard_max, args.threads)
+    # Mining every frame at all 14 scales took over an hour on two cores; frame i at set i mod K sees each structure
+    # at K times fewer sizes, and the frames together still cover every size. Sets are mined in turn, so the pool's
+    # order (and the epochs drawn from it) is the same whatever K processes mined it.
+    ordered = sorted(scales)
+    pools = [
+        mine_proposals(args.proposals, negs[j::k], args.proposal_threshold, tuple(ordered[j::k]), args.hard_max,
+                       args.threads)
+        for j in range(k)
+    ]
+    pool = np.concatenate(pools)
+    if len(pool) > args.hard_max:
+        pool = pool[np.random.default_rng(0).permutation(len(pool))[: args.hard_max]]
+    return pool
 
 
 def _repeat_false_positives(model: Path, hard: np.ndarray, times: int) -> np.ndarray:
