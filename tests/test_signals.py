@@ -267,6 +267,32 @@ def test_batch_ctrl_c_mid_run_stops_every_process(two_logs: Path, tmp_path: Path
     assert_stopped(*stop(p, signal.SIGINT, group=True), signal.SIGINT, out_dir, BATCH_LINE)
 
 
+def _alive(pid: int) -> bool:
+    """Say whether a process exists and is not a zombie (an orphan's zombie may wait for a reaper that never comes)."""
+    state = next((ln.split()[1] for ln in _proc(pid, "status").splitlines() if ln.startswith("State:")), "")
+    return state not in ("", "Z", "X")
+
+
+def test_batch_killed_outright_takes_its_workers_and_their_outputs_with_it(two_logs: Path, tmp_path: Path) -> None:
+    """SIGKILL to the batch (kill -9, the OOM killer) leaves no worker going on with its log, and no file behind."""
+    out_dir = tmp_path / "out"
+    p = batch(two_logs, out_dir)
+    wait_for(p, temp_outputs(out_dir), "a worker's temporary output")
+    # Children of every thread of the batch (a pool may start its workers from a thread other than the main one).
+    workers = [int(c) for t in Path(f"/proc/{p.pid}/task").iterdir() for c in _proc(p.pid, f"task/{t.name}/children").split()]
+    assert workers
+    p.kill()
+    # The workers hold the parent's stderr pipe: it ends when the last of them has.
+    _, err = p.communicate(timeout=DEADLINE_S)
+    deadline = time.monotonic() + DEADLINE_S
+    while any(_alive(w) for w in workers) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert not any(_alive(w) for w in workers)
+    assert "Traceback" not in err, err
+    # Each worker was stopped inside its log and removed its temporary output; none finished a log unseen.
+    assert sorted(q.name for q in out_dir.iterdir()) == []
+
+
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=lambda s: s.name)
 def test_batch_signal_while_the_workers_start(two_logs: Path, tmp_path: Path, sig: signal.Signals) -> None:
     """A signal to the group as the first worker process starts (before its handlers): no traceback from any process."""

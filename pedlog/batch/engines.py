@@ -164,7 +164,7 @@ def _run_local(
     frames = ctx.SimpleQueue()
     broken: list[tuple[int, RunConfig]] = []
     pool = ProcessPoolExecutor(
-        max_workers=jobs, mp_context=ctx, initializer=init_local_worker, initargs=(threads, frames)
+        max_workers=jobs, mp_context=ctx, initializer=init_local_worker, initargs=(threads, frames, os.getpid())
     )
     try:
         # submit() starts the workers. They start with the stop signals blocked, so that one sent to the whole group
@@ -210,7 +210,7 @@ def _run_isolated(
         if signals.received() is not None:
             return LogResult(str(cfg.input), str(cfg.output), Status.FAILED, reason="interrupted")
         with ProcessPoolExecutor(
-            max_workers=1, mp_context=ctx, initializer=init_local_worker, initargs=(threads, frames)
+            max_workers=1, mp_context=ctx, initializer=init_local_worker, initargs=(threads, frames, os.getpid())
         ) as p:  # type: ignore[arg-type]
             try:
                 with signals.blocked():  # as in _run_local: the worker starts with the stop signals pending

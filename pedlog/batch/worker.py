@@ -30,6 +30,7 @@ class _WorkerState:
     # it has loaded in all (LogResult.models_loaded).
     detectors: dict[tuple[object, ...], list[Detector]] = field(default_factory=dict)
     loads: int = 0
+    parent: int | None = None  # a local worker's parent (the batch) pid: its death is signalled to the worker
 
 
 # How often a worker sends its log's frame count to the parent at most (its first and last count always go).
@@ -86,18 +87,52 @@ def _worker_signal(signum: int, _frame: object) -> None:
     starts no log after it (run_one), and the parent, which is stopping the batch, ends the process. Raising while idle
     would end the worker with a traceback in multiprocessing's loop.
     """
+    if _parent_gone():
+        # The batch was killed outright (SIGKILL, the OOM killer): nobody will take this worker's results, so it must not
+        # go on burning the cores or start another log. Busy, it raises as for any stop (the pipeline removes its
+        # temporary output) and run_one then exits; idle, it has nothing to clean up.
+        if _state.busy:
+            signals.stop(signum)
+        os._exit(128 + signum)
     if _state.busy:
         signals.stop(signum)
     else:
         signals.note(signum)
 
 
-def init_local_worker(threads: int, frames: Any = None) -> None:
-    """Set up a local worker process: quiet stop-signal handling, thread pools sized to share the cores, and the
-    queue (multiprocessing's) that takes its frame counts to the parent, if any.
+# prctl(2)'s PR_SET_PDEATHSIG: Linux sends the signal to this process when the thread that started it ends.
+_PR_SET_PDEATHSIG = 1
+
+
+def _parent_gone() -> bool:
+    return _state.parent is not None and os.getppid() != _state.parent
+
+
+def _signal_on_parent_death(parent: int | None) -> None:
+    """Have the kernel send SIGTERM to this worker when the batch process dies (Linux); elsewhere do nothing.
+
+    Without it, a batch killed with SIGKILL left its workers running their logs to the end, unseen.
+    """
+    import ctypes
+    import signal
+    import sys
+
+    if parent is None or not sys.platform.startswith("linux"):
+        return
+    _state.parent = parent
+    with contextlib.suppress(OSError, AttributeError):
+        ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, int(signal.SIGTERM), 0, 0, 0)
+    if _parent_gone():  # it died before the request above was in place: no signal will come
+        os._exit(128 + int(signal.SIGTERM))
+
+
+def init_local_worker(threads: int, frames: Any = None, parent: int | None = None) -> None:
+    """Set up a local worker process: quiet stop-signal handling, thread pools sized to share the cores, the
+    queue (multiprocessing's) that takes its frame counts to the parent, if any, and an end with its parent (pid).
     """
     _state.frames = frames
     signals.install(_worker_signal)
+    _signal_on_parent_death(parent)
     # The parent starts its workers with the stop signals blocked (pedlog.batch.engines): one sent before the
     # handler above was in place waits, pending, and arrives now.
     signals.unblock()
@@ -153,6 +188,8 @@ def run_one(cfg: RunConfig, threads: int = 1, index: int | None = None) -> LogRe
             res.reason = "; ".join(r for r in ("redone: its output was made with other options", res.reason) if r)
     finally:
         _state.busy = False
+    if _parent_gone():  # interrupted because the batch died (_worker_signal): its output is removed; nobody waits
+        os._exit(128 + (signals.received() or 15))
     res.seconds = time.perf_counter() - t0
     res.worker_pid = os.getpid()
     res.models_loaded = _state.loads

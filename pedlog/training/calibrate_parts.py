@@ -206,10 +206,11 @@ def calibrate(
         raise ValueError(msg)
     if len(fit_rows.head) < MIN_PEOPLE:
         return [f"{det.name}: only {len(fit_rows.head)} of {fit_rows.people} people detected in {fit_name}; no fit"]
-    checks = {
-        "INRIA test": inria_part_rows(det, loaders.load_inria(root, "test")),
-        f"CamVid {'+'.join(CAMVID_CHECK)}": camvid_part_rows(det, root, CAMVID_CHECK),
-    }
+    # Each CamVid check sequence is reported on its own: 0006R0 is validation (where choices are made), Seq05VD test
+    # (issue 16's head / feet figure on driving-frame people, read once per shipped model).
+    checks = {"INRIA test": inria_part_rows(det, loaders.load_inria(root, "test"))}
+    for seq, split in zip(CAMVID_CHECK, ("validation", "test"), strict=True):
+        checks[f"CamVid {seq} ({split})"] = camvid_part_rows(det, root, (seq,))
     gain, shift = fit(fit_rows)
     lines = [
         f"{det.name}: fit on {fit_name}, {len(fit_rows.head)} of {fit_rows.people} people detected",
