@@ -42,6 +42,7 @@ import cv2
 import numpy as np
 
 from pedlog.io import decode
+from pedlog.io.images import camera_images
 from pedlog.io.source import LogSource
 from pedlog.io.video import VideoDecoder
 from pedlog.pipeline.clock import NoClock
@@ -111,14 +112,7 @@ class StageClock(NoClock):
 
 def sample_frames() -> list[np.ndarray]:
     """Decode the bundled sample log's frames (RGB)."""
-    dec = decode.MessageDecoder()
-    out = []
-    with LogSource(SAMPLE_LOG) as src:
-        (cam,) = src.cameras()
-        for schema, channel, message in src.topic_messages(cam.topic):
-            obj = dec.decode(schema, channel, message.data)
-            out.append(decode.frame_from(cam.kind, obj, channel.topic, message.log_time, message.publish_time, 0).image)
-    return out
+    return list(camera_images(SAMPLE_LOG))
 
 
 def _fit(img: np.ndarray, w: int, h: int) -> np.ndarray:
