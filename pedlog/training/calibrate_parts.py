@@ -23,11 +23,12 @@ the training targets put them (3/52 of the height inside the top and the soles).
 and `Detector.detect` then reports y' = mid + shift * span + gain * (y - mid) (`pedlog.perception.boxes.calibrate_parts`). They
 are written into the final stage's ONNX metadata (`pedlog.part_gain`, `pedlog.part_shift`): the verifier's for the
 cascade, the first stage's for `--no-verifier`. INRIA's test split and CamVid's validation and test sequences
-(0006R0, Seq05VD) are reported before and after, as checks.
+(0006R0, Seq05VD) are reported before and after, as checks; the test sets (INRIA test, Seq05VD) only with --test.
 
     python -m pedlog.training.calibrate_parts                      # the shipped cascade: fit and print
     python -m pedlog.training.calibrate_parts --write              # ... and record it in pedlog-verifier.onnx
     python -m pedlog.training.calibrate_parts --no-verifier --write  # the first stage alone, in pedlog-mtnet.onnx
+    python -m pedlog.training.calibrate_parts --test               # ... with the test sets: once per shipped model
 """
 
 from __future__ import annotations
@@ -188,12 +189,14 @@ def calibrate(
     threshold: float = 0.5,
     write: bool = False,
     source: str = "camvid",
+    test: bool = False,
 ) -> list[str]:
     """Fit the calibration of a model (with its verifier); return the report lines.
 
-    source "camvid" fits on the people of CamVid's training sequences, "inria" on INRIA validation positives. Both
-    held-out checks are reported before and after: INRIA test and CamVid's validation and test sequences. With
-    `write`, record the fit in the final stage's ONNX file (the verifier's when there is one).
+    source "camvid" fits on the people of CamVid's training sequences, "inria" on INRIA validation positives. The
+    held-out checks are reported before and after: CamVid's validation sequence, and with `test` the test sets too
+    (INRIA test, CamVid's test sequence). With `write`, record the fit in the final stage's ONNX file (the
+    verifier's when there is one).
     """
     det = Detector(model, threshold=threshold, verifier=verifier, part_calibration=False)
     final = det.verifier if det.verifier is not None else det
@@ -206,11 +209,13 @@ def calibrate(
         raise ValueError(msg)
     if len(fit_rows.head) < MIN_PEOPLE:
         return [f"{det.name}: only {len(fit_rows.head)} of {fit_rows.people} people detected in {fit_name}; no fit"]
-    # Each CamVid check sequence is reported on its own: 0006R0 is validation (where choices are made), Seq05VD test
-    # (issue 16's head / feet figure on driving-frame people, read once per shipped model).
-    checks = {"INRIA test": inria_part_rows(det, loaders.load_inria(root, "test"))}
-    for seq, split in zip(CAMVID_CHECK, ("validation", "test"), strict=True):
-        checks[f"CamVid {seq} ({split})"] = camvid_part_rows(det, root, (seq,))
+    # The checks are held-out people, each set on its own: CamVid 0006R0 is validation (where choices are made); the
+    # test sets (INRIA test, CamVid Seq05VD: issue 16's head / feet figure on driving-frame people) only with `test`,
+    # which the protocol reads once per shipped model.
+    checks = {f"CamVid {CAMVID_CHECK[0]} (validation)": camvid_part_rows(det, root, CAMVID_CHECK[:1])}
+    if test:
+        checks["INRIA test"] = inria_part_rows(det, loaders.load_inria(root, "test"))
+        checks[f"CamVid {CAMVID_CHECK[1]} (test)"] = camvid_part_rows(det, root, CAMVID_CHECK[1:])
     gain, shift = fit(fit_rows)
     lines = [
         f"{det.name}: fit on {fit_name}, {len(fit_rows.head)} of {fit_rows.people} people detected",
@@ -252,8 +257,11 @@ def main(argv: list[str] | None = None) -> int:
         help="people to fit on: CamVid's training sequences (driving frames, default) or INRIA validation crops",
     )
     ap.add_argument("--write", action="store_true", help="record the fit in the final stage's ONNX metadata")
+    ap.add_argument("--test", action="store_true",
+                    help="also report the test sets (INRIA test, CamVid Seq05VD): once per shipped model")
     args = ap.parse_args(argv)
-    for line in calibrate(args.data, args.model, verifier_choice(args), args.threshold, args.write, args.fit_on):
+    lines = calibrate(args.data, args.model, verifier_choice(args), args.threshold, args.write, args.fit_on, args.test)
+    for line in lines:
         print(line)
     return 0
 
