@@ -5,6 +5,8 @@ from __future__ import annotations
 import contextlib
 import math
 import os
+import signal
+import sys
 import time
 import traceback
 from dataclasses import dataclass, field, replace
@@ -111,11 +113,10 @@ def _parent_gone() -> bool:
 def _signal_on_parent_death(parent: int | None) -> None:
     """Have the kernel send SIGTERM to this worker when the batch process dies (Linux); elsewhere do nothing.
 
-    Without it, a batch killed with SIGKILL left its workers running their logs to the end, unseen.
+    Without it, the workers of a batch killed with SIGKILL were still there 300 s later, each holding the temporary
+    output of its log (tests/test_signals.py).
     """
-    import ctypes
-    import signal
-    import sys
+    import ctypes  # only here: the one use
 
     if parent is None or not sys.platform.startswith("linux"):
         return
@@ -189,7 +190,7 @@ def run_one(cfg: RunConfig, threads: int = 1, index: int | None = None) -> LogRe
     finally:
         _state.busy = False
     if _parent_gone():  # interrupted because the batch died (_worker_signal): its output is removed; nobody waits
-        os._exit(128 + (signals.received() or 15))
+        os._exit(128 + (signals.received() or int(signal.SIGTERM)))
     res.seconds = time.perf_counter() - t0
     res.worker_pid = os.getpid()
     res.models_loaded = _state.loads
