@@ -277,7 +277,10 @@ def test_batch_killed_outright_takes_its_workers_and_their_outputs_with_it(two_l
     """SIGKILL to the batch (kill -9, the OOM killer) leaves no worker going on with its log, and no file behind."""
     out_dir = tmp_path / "out"
     p = batch(two_logs, out_dir)
-    wait_for(p, temp_outputs(out_dir), "a worker's temporary output")
+    # Both workers inside their logs: a worker still being spawned when its parent dies fails in multiprocessing's own
+    # start-up (a traceback of Python's, before any of pedlog's code runs), which is not what this test is about.
+    both = lambda: out_dir.is_dir() and sum(q.name.endswith(".pedlog-tmp") for q in out_dir.iterdir()) >= 2  # noqa: E731
+    wait_for(p, both, "both workers' temporary outputs")
     # Children of every thread of the batch (a pool may start its workers from a thread other than the main one).
     workers = [int(c) for t in Path(f"/proc/{p.pid}/task").iterdir() for c in _proc(p.pid, f"task/{t.name}/children").split()]
     assert workers
