@@ -251,3 +251,33 @@ def test_proposal_scale_sets_mine_each_frame_at_its_own_share_of_the_scales(tmp_
     args.proposal_scale_sets = 1
     every = train._mine_training_proposals(args, frames, scales)
     assert np.array_equal(every, mine_proposals(model, frames, 0.3, scales, 10**6, 1)) and len(every) > len(got)
+
+
+def test_calibrating_parts_reads_the_test_sets_only_when_asked(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    # The protocol: test sets are read once per shipped model. Fitting a candidate's calibration (train's last step,
+    # or calibrate_parts without --test) must not run the detector over INRIA test or CamVid Seq05VD.
+    from pedlog.training import calibrate_parts as cp
+
+    read: list[str] = []
+    rows = cp.PartRows(*(np.full(30, v) for v in (10.0, 90.0, 12.0, 88.0, 100.0)), 30)
+
+    def camvid(_det: object, _root: Path, sequences: tuple[str, ...], scales: tuple[float, ...] = (1.0,)) -> cp.PartRows:
+        read.extend(sequences)
+        return rows
+
+    def inria(_det: object, _images: object) -> cp.PartRows:
+        return rows
+
+    def load_inria(_root: Path, split: str) -> list[np.ndarray]:
+        read.append(f"inria-{split}")
+        return []
+
+    monkeypatch.setattr(cp, "camvid_part_rows", camvid)
+    monkeypatch.setattr(cp, "inria_part_rows", inria)
+    monkeypatch.setattr(cp.loaders, "load_inria", load_inria)
+    lines = cp.calibrate(tmp_path, None, None)
+    assert read == ["0001TP", "0016E5", "0006R0"] and not any("test" in line for line in lines)
+    read.clear()
+    lines = cp.calibrate(tmp_path, None, None, test=True)
+    assert read == ["0001TP", "0016E5", "0006R0", "inria-test", "Seq05VD"]
+    assert any("Seq05VD (test)" in line for line in lines) and any("INRIA test" in line for line in lines)
