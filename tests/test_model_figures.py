@@ -2,9 +2,9 @@
 model or pipeline change that moves them fails here.
 
 The model card (pedlog/models/MODEL_CARD.md) records the shipped cascade's validation figures, measured on the
-validation split only: the verifier's score at 1e-3 / 3e-4 / 1e-4 false positives per window (0.9214 / 0.9870 / 0.9988),
-on 36,664 windows (session 6's default threshold was the 3e-4 one; since session 7 scores are calibrated on full-frame
-detections and ``pedlog.operating_threshold`` is their F1 optimum, pedlog.training.calibrate_scores):
+validation split only (for pedlog-verifier-v8, session 6: the verifier's score at 1e-3 / 3e-4 / 1e-4 false positives
+per window, 0.9214 / 0.9870 / 0.9988, on 36,664 windows; since session 7 scores are calibrated on full-frame detections
+and ``pedlog.operating_threshold`` is their F1 optimum, pedlog.training.calibrate_scores), on
 ``pedlog.training.validation.validation_windows`` (3,000 Market + 1,000 INRIA positives and 30,000 negatives, 5,000 of
 them misaligned people, seed 7) and the first stage's proposals at >= 0.3 on the validation frames at four scales.
 Drawing all of that takes about three minutes on 2 cores, so these tests draw a fifth of it in the same way, from the
@@ -14,7 +14,7 @@ They also run the whole detector (pyramid, cascade, refinement, part calibration
 0006R0, as ``pedlog.training.calibrate_parts`` checks its calibration (there on 0006R0 and the test sequence together).
 
 The constants below are those subsamples' figures, computed from the shipped models (pedlog-mtnet-v2-int8, sha256
-155cb035af24...; pedlog-verifier-v8 with session 7's score calibration, d98dc6faf092...). Each tolerance says why
+155cb035af24...; pedlog-verifier-v10 with its score calibration, da6d3a245bc0..., since session 9). Each tolerance says why
 it is what it is. After a deliberate
 change (a new model, a new window draw), recompute them with
 
@@ -50,16 +50,16 @@ NEEDED = ("market1501/keypoints-train.csv", "market1501/images/train", "inria_po
 # The card's figures on the full validation set, which the subsample's below lie near (a fifth as many windows).
 # The default threshold, in calibrated units since session 7: the F1 optimum of the calibrated scores on CamVid
 # 0006R0's full-frame validation detections (python -m pedlog.training.calibrate_scores; the card's "0.295").
-CARD_OPERATING_THRESHOLD = 0.2951
+CARD_OPERATING_THRESHOLD = 0.2961
 # The subsample's figures (python tests/test_model_figures.py).
 PROPOSALS = 196  # first-stage windows at >= 0.3 on 17 validation frames at 4 scales (the card's 166 frames: 2,664)
-MISSED_AT_OPERATING = 45  # positives the cascade scores below its operating threshold (5.6%; 105 at session 6's 0.987)
-SCORE_AT_1E3 = 0.910492  # the cascade's score that lets 1e-3 of the negatives through (the card's verifier: 0.9214)
+MISSED_AT_OPERATING = 83  # positives the cascade scores below its operating threshold (10.4%; v8: 45 at its 0.295)
+SCORE_AT_1E3 = 0.961094  # the cascade's score that lets 1e-3 of the negatives through (v8: 0.910492)
 CAMVID_PEOPLE = 42  # upright, whole, >= 40 px labelled pedestrians in the 0006R0 frames (labels only: no model)
-CAMVID_FOUND = 23  # of them, matched by a detection at IoU >= 0.5 (native 480x360; the detector's floor is 50 px)
+CAMVID_FOUND = 24  # of them, matched by a detection at IoU >= 0.5 (native 480x360; the detector's floor is 50 px)
 # Their head and feet rows' error (detected - target) as a fraction of height, median and mean |.|, as detect() reports
 # them (calibrated): calibrate_parts.errors, the card's "median / mean abs" (on 0006R0 and Seq05VD at 1x and 2x there).
-CAMVID_ERRORS = {"head_median": 0.0788, "head_mean_abs": 0.0872, "feet_median": 0.0142, "feet_mean_abs": 0.0376}
+CAMVID_ERRORS = {"head_median": 0.0321, "head_mean_abs": 0.0569, "feet_median": -0.0160, "feet_mean_abs": 0.0277}
 
 
 @dataclass
