@@ -251,9 +251,9 @@ def _mine_training_proposals(args: argparse.Namespace, negs: list[NegativeFrame]
     k = max(1, args.proposal_scale_sets)
     if k == 1:
         return mine_proposals(args.proposals, negs, args.proposal_threshold, scales, args.hard_max, args.threads)
-    # Mining every frame at all 14 scales took over an hour on two cores; frame i at set i mod K sees each structure
-    # at K times fewer sizes, and the frames together still cover every size. Sets are mined in turn, so the pool's
-    # order (and the epochs drawn from it) is the same whatever K processes mined it.
+    # Mining every frame at all 14 scales was on course for about 70 min on two cores (stopped after 14). Frame i at
+    # set i mod K sees each structure at K times fewer sizes, and the frames together still cover every size. Sets are
+    # mined in turn, so the pool's order (and the epochs drawn from it) is the same whatever K processes mined it.
     ordered = sorted(scales)
     pools = [
         mine_proposals(args.proposals, negs[j::k], args.proposal_threshold, tuple(ordered[j::k]), args.hard_max,
