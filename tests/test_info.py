@@ -158,7 +158,8 @@ def test_info_on_a_pedlog_output_names_the_model_and_counts_frames_tracks_and_ev
     # The counts, against pedlog's own readers of the output.
     rows = pedlog.tracks_table(out)
     confirmed = {r["track_id"] for r in rows if r["confirmed"]}
-    tentative = {r["track_id"] for r in rows if r["track_id"] >= 0} - confirmed
+    # A detection the tracker took into no track is written without an id (None): the new verifier leaves some.
+    tentative = {r["track_id"] for r in rows if r["track_id"] is not None and r["track_id"] >= 0} - confirmed
     (topic,) = section["cameras"]
     cam = section["cameras"][topic]
     assert (cam["frames"], cam["detections"]) == (6, len(rows)) and rows
