@@ -146,9 +146,8 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     try:
         regions = load_regions(args.regions)
-        verifier = verifier_choice(args)
-        default = Detector(args.model, verifier=verifier, threads=args.threads).threshold
-        low = Detector(args.model, threshold=LOW_THRESHOLD, verifier=verifier, threads=args.threads)
+        low = Detector(args.model, threshold=LOW_THRESHOLD, verifier=verifier_choice(args), threads=args.threads)
+        default = low.default_threshold
         results = score_regions(regions, low, default)
     except PedlogError as err:
         print(f"pedlog.evaluation.known_fp: {err}", file=sys.stderr)

@@ -220,7 +220,7 @@ class Detector:
             msg = f"min_height_px must be positive (got {min_height_px:g})"
             raise ValueError(msg)
         self.path = Path(model_path) if model_path is not None else default_model_path()
-        self.threshold = 0.5 if threshold is None else float(threshold)
+        self.threshold = 0.5 if threshold is None else float(threshold)  # None: default_threshold, once loaded
         self.min_height_px = float(min_height_px)
         self.max_height_px = None if max_height_px is None else float(max_height_px)
         self.scale_step = float(scale_step)
@@ -252,8 +252,14 @@ class Detector:
                     "a verifier must rescore the first stage's own windows"
                 )
                 raise ModelError(msg)
-        if threshold is None and self.final_contract.operating_threshold is not None:
-            self.threshold = self.final_contract.operating_threshold
+        if threshold is None:
+            self.threshold = self.default_threshold
+
+    @property
+    def default_threshold(self) -> float:
+        """The threshold `threshold=None` takes: the final stage's operating point (its metadata), else 0.5."""
+        op = self.final_contract.operating_threshold
+        return 0.5 if op is None else op
 
     # -- scores --------------------------------------------------------------------------------------------------
 

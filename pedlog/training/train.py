@@ -48,6 +48,7 @@ from pedlog.training.export import export_onnx
 from pedlog.training.model import PedNet, predict, predict_logits, to_tensor
 from pedlog.training.validation import (
     VAL_PROPOSAL_SCALES,
+    cap_pool,
     fit_temperature,
     mine_proposals,
     operating_threshold,
@@ -260,10 +261,7 @@ def _mine_training_proposals(args: argparse.Namespace, negs: list[NegativeFrame]
                        args.threads)
         for j in range(k)
     ]
-    pool = np.concatenate(pools)
-    if len(pool) > args.hard_max:
-        pool = pool[np.random.default_rng(0).permutation(len(pool))[: args.hard_max]]
-    return pool
+    return cap_pool(np.concatenate(pools), args.hard_max)
 
 
 def _repeat_false_positives(model: Path, hard: np.ndarray, times: int) -> np.ndarray:

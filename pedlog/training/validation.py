@@ -44,7 +44,11 @@ def mine_proposals(
                 inside = ii[y1, x1] - ii[y0, x1] - ii[y1, x0] + ii[y0, x0]
                 keep = inside == 0
             found.append(cand.windows[keep])
-    pool = np.concatenate(found) if found else np.zeros((0, WIN_H, WIN_W, 3), np.uint8)
+    return cap_pool(np.concatenate(found) if found else np.zeros((0, WIN_H, WIN_W, 3), np.uint8), limit)
+
+
+def cap_pool(pool: np.ndarray, limit: int) -> np.ndarray:
+    """Return at most `limit` windows of a pool, a fixed random draw (seed 0) when it holds more."""
     if len(pool) > limit:
         pool = pool[np.random.default_rng(0).permutation(len(pool))[:limit]]
     return pool
