@@ -21,12 +21,12 @@ from pedlog.evaluation.common import FrameMatch, bootstrap_lamr, curve, load_cam
 from pedlog.perception.detector import Detector
 from pedlog.training import calibrate_scores as cs
 from pedlog.training.export import export_onnx
-from pedlog.training.model import ExportNet, PedNet
+from pedlog.training.model import ARCHS, ExportNet, PedNet
 
 
-def _net(seed: int) -> PedNet:
+def _net(seed: int, arch: str = "classic") -> PedNet:
     torch.manual_seed(seed)
-    return PedNet().eval()
+    return PedNet(arch=arch).eval()
 
 
 def _set_meta(path: Path, **items: str) -> None:
@@ -155,8 +155,9 @@ def test_write_calibration_records_the_map_and_threshold(tmp_path: Path) -> None
 # -- fine-tuning from an export -----------------------------------------------------------------------------------
 
 
-def test_from_onnx_reads_an_export_back_exactly(tmp_path: Path) -> None:
-    net = _net(4)
+@pytest.mark.parametrize("arch", sorted(ARCHS))
+def test_from_onnx_reads_an_export_back_exactly(tmp_path: Path, arch: str) -> None:
+    net = _net(4, arch)
     for m in net.modules():  # non-trivial batch norm, so that the fused read-back is tested on more than identity
         if isinstance(m, torch.nn.BatchNorm2d):
             m.running_mean.uniform_(-0.2, 0.2)
@@ -164,7 +165,7 @@ def test_from_onnx_reads_an_export_back_exactly(tmp_path: Path) -> None:
     path = tmp_path / "m.onnx"
     export_onnx(net, path, parts=True, history=[], args={}, temperature=1.3, name="m")
     back, t = PedNet.from_onnx(path)
-    assert t == pytest.approx(1.3) and back.fused
+    assert t == pytest.approx(1.3) and back.fused and back.arch == arch
     x = torch.rand(2, 3, WIN_H + 16, WIN_W + 24) * 255
     with torch.no_grad():
         a, b = ExportNet(net, 1.3).eval()(x)

@@ -15,13 +15,17 @@ from pedlog.datasets.window import STRIDE, WIN_H, WIN_W
 from pedlog.perception.detector import Detector
 from pedlog.training import train
 from pedlog.training.export import export_onnx
-from pedlog.training.model import ExportNet, PedNet
+from pedlog.training.model import ARCHS, ExportNet, PedNet
 from pedlog.training.validation import fit_temperature, mine_proposals
 
 
-def _net(seed: int = 0) -> PedNet:
+# The receptive field of each trunk: the classic one's three valid 3x3 / 2 layers see 71x39 of the 72x40 window.
+FIELD = {"classic": (71, 39), "patchify": (WIN_H, WIN_W)}
+
+
+def _net(seed: int = 0, arch: str = "classic") -> PedNet:
     torch.manual_seed(seed)
-    net = PedNet()
+    net = PedNet(arch=arch)
     # Non-trivial batch-norm statistics, so that folding and export are tested on more than the identity.
     for m in net.modules():
         if isinstance(m, torch.nn.BatchNorm2d):
@@ -30,26 +34,45 @@ def _net(seed: int = 0) -> PedNet:
     return net.eval()
 
 
-def test_one_window_gives_one_output_and_images_slide_at_the_stride() -> None:
-    net = _net()
+@pytest.mark.parametrize("arch", sorted(ARCHS))
+def test_one_window_gives_one_output_and_images_slide_at_the_stride(arch: str) -> None:
+    net = _net(arch=arch)
     logits, parts = net(torch.zeros(1, 3, WIN_H, WIN_W))
     assert logits.shape == (1, 2, 1, 1) and parts.shape == (1, 6, 1, 1)
-    h, w = 200, 333
-    logits, _ = net(torch.zeros(1, 3, h, w))
-    assert logits.shape[2:] == ((h - 71) // STRIDE + 1, (w - 39) // STRIDE + 1)
+    fh, fw = FIELD[arch]
+    for h, w in ((200, 333), (WIN_H + 7, WIN_W + 15), (WIN_H + 8, WIN_W + 16)):
+        logits, _ = net(torch.zeros(1, 3, h, w))
+        assert logits.shape[2:] == ((h - fh) // STRIDE + 1, (w - fw) // STRIDE + 1)
 
 
-def test_window_at_a_grid_cell_scores_as_the_crop_does() -> None:
+def test_the_patchify_trunk_is_the_cheaper_one_per_window() -> None:
+    # Why it exists (issue 19): fewer multiply-adds per pixel than the classic trunk, most of them in the stem.
+    def macs(net: PedNet) -> int:
+        total = 0
+        x = torch.zeros(1, 3, WIN_H, WIN_W)
+        for block in net.trunk:
+            y = block(x)
+            conv = block[0]
+            total += y.numel() * conv.in_channels * conv.kernel_size[0] * conv.kernel_size[1]
+            x = y
+        return total
+
+    assert macs(_net(arch="patchify")) < 0.5 * macs(_net(arch="classic"))
+
+
+@pytest.mark.parametrize("arch", sorted(ARCHS))
+def test_window_at_a_grid_cell_scores_as_the_crop_does(arch: str) -> None:
     """Valid convolutions: the full-image output at cell (i, j) equals the output on the crop at (8i, 8j)."""
-    net = _net(1)
+    net = _net(1, arch)
     img = torch.rand(1, 3, 120, 96) * 255
     full = torch.softmax(net(img)[0], 1)[0, 1]
     crop = torch.softmax(net(img[:, :, 16 : 16 + WIN_H, 24 : 24 + WIN_W])[0], 1)[0, 1, 0, 0]
     assert float(full[2, 3].detach()) == pytest.approx(float(crop.detach()), abs=1e-5)
 
 
-def test_folding_the_input_normalisation_is_exact() -> None:
-    net = _net(2)
+@pytest.mark.parametrize("arch", sorted(ARCHS))
+def test_folding_the_input_normalisation_is_exact(arch: str) -> None:
+    net = _net(2, arch)
     x = torch.rand(2, 3, 90, 70) * 255
     before = [t.detach().clone() for t in net(x)]
     net.fold_input_normalisation()
@@ -67,8 +90,9 @@ def test_fit_temperature_recovers_a_known_overconfidence() -> None:
     assert fit_temperature(logits, y) == pytest.approx(4.0, rel=0.15)
 
 
-def test_export_matches_torch_and_loads_in_the_detector(tmp_path: Path) -> None:
-    net = _net(3)
+@pytest.mark.parametrize("arch", sorted(ARCHS))
+def test_export_matches_torch_and_loads_in_the_detector(tmp_path: Path, arch: str) -> None:
+    net = _net(3, arch)
     out = tmp_path / "m.onnx"
     export_onnx(net, out, parts=True, history=[{"epoch": 0}], args={"seed": 1}, temperature=1.7, name="test-net")
     det = Detector(out, threshold=0.0)
@@ -212,7 +236,8 @@ def test_camvid_people_keeps_whole_upright_people_and_fits_only_the_named_sequen
     assert len(rows.head) == 0  # a grey frame holds nobody to detect
 
 
-def test_quantize_in_place_keeps_the_metadata_and_the_scores(tmp_path: Path) -> None:
+@pytest.mark.parametrize("arch", sorted(ARCHS))
+def test_quantize_in_place_keeps_the_metadata_and_the_scores(tmp_path: Path, arch: str) -> None:
     import cv2
 
     from pedlog.training.quantize import quantize
@@ -226,7 +251,7 @@ def test_quantize_in_place_keeps_the_metadata_and_the_scores(tmp_path: Path) -> 
     for i in range(40):
         cv2.imwrite(str(root / "inria_pos" / f"p{i:03d}.jpg"), (rng.random((160, 96, 3)) * 255).astype(np.uint8))
     model = tmp_path / "m.onnx"
-    export_onnx(_net(6), model, parts=True, history=[], args={}, temperature=1.3, name="q-net")
+    export_onnx(_net(6, arch), model, parts=True, history=[], args={}, temperature=1.3, name="q-net")
     windows = (rng.random((8, WIN_H, WIN_W, 3)) * 255).astype(np.uint8)
     before, _ = Detector(model, threshold=0.0, verifier=None).score_windows(windows)
     quantize(model, model, root)  # in place

@@ -120,7 +120,7 @@ def main(argv: list[str] | None = None) -> None:
     # weights_only: a checkpoint is data; the only non-tensor objects allowed in are the paths among the arguments.
     with torch.serialization.safe_globals([PosixPath]):
         ck = torch.load(a.checkpoint, weights_only=True)
-    net = PedNet(width=ck["width"], fused=bool(ck.get("fused", False)))
+    net = PedNet(width=ck["width"], fused=bool(ck.get("fused", False)), arch=ck.get("arch", "classic"))
     net.load_state_dict(ck["state"])
     net.eval()
     order = ck["args"].get("feet_order", "anatomical")

@@ -24,19 +24,29 @@ def _block(cin: int, cout: int, k: int, stride: int, fused: bool = False) -> nn.
     return nn.Sequential(nn.Conv2d(cin, cout, k, stride=stride, bias=False), nn.BatchNorm2d(cout), nn.ReLU(inplace=True))
 
 
+# The trunks, as (kernel, stride, channels at width 1) per block. Both slide at stride 8 over an image and see exactly
+# one 72x40 window per output (the classic one 71x39 of it).
+# "classic": three 3x3 / 2 convolutions, the first over every full-resolution pixel (session 1's network).
+# "patchify": a 4x4 / 4 stem that cuts the image into non-overlapping patches (issue 19: the full-resolution layer and
+# its int8 glue were most of the first stage's time per pixel), then 2x2 / 2 and two 3x3 / 1.
+ARCHS: dict[str, tuple[tuple[int, int, int], ...]] = {
+    "classic": ((3, 2, 12), (3, 2, 24), (3, 2, 32), (3, 1, 48)),  # 72x40 -> 35x19 -> 17x9 -> 8x4 -> 6x2
+    "patchify": ((4, 4, 16), (2, 2, 24), (3, 1, 32), (3, 1, 48)),  # 72x40 -> 18x10 -> 9x5 -> 7x3 -> 5x1
+}
+FC_CHANNELS = 64
+
+
 class PedNet(nn.Module):
     """Image (N,3,H,W) float RGB 0..255 -> pedestrian probability (N,1,h,w) and parts (N,6,h,w) in window units."""
 
-    def __init__(self, width: float = 1.0, dropout: float = 0.3, fused: bool = False) -> None:
+    def __init__(self, width: float = 1.0, dropout: float = 0.3, fused: bool = False, arch: str = "classic") -> None:
         super().__init__()
-        c = [max(8, round(v * width)) for v in (12, 24, 32, 48, 64)]
+        spec = ARCHS[arch]
+        c = [max(8, round(v * width)) for v in [ch for _, _, ch in spec] + [FC_CHANNELS]]
         self.fused = fused
-        self.trunk = nn.Sequential(
-            _block(3, c[0], 3, 2, fused),  # 72x40 -> 35x19
-            _block(c[0], c[1], 3, 2, fused),  # -> 17x9
-            _block(c[1], c[2], 3, 2, fused),  # -> 8x4
-            _block(c[2], c[3], 3, 1, fused),  # -> 6x2
-        )
+        self.arch = arch
+        cin = [3, *c[:3]]
+        self.trunk = nn.Sequential(*(_block(cin[i], c[i], k, s, fused) for i, (k, s, _) in enumerate(spec)))
         with torch.no_grad():
             fh, fw = self.trunk(torch.zeros(1, 3, WIN_H, WIN_W)).shape[2:]
         # The paper's fully connected layer, as a conv over the whole 6x2 map.
@@ -88,8 +98,9 @@ class PedNet(nn.Module):
         inits = {i.name: numpy_helper.to_array(i) for i in m.graph.initializer}
         convs = [n for n in m.graph.node if n.op_type == "Conv"]
         weights = [(inits[n.input[1]], inits[n.input[2]]) for n in convs]
-        width = weights[0][0].shape[0] / 12
-        net = PedNet(width=width, fused=True)
+        arch = next((a for a, spec in ARCHS.items() if spec[0][0] == weights[0][0].shape[-1]), "classic")
+        width = weights[0][0].shape[0] / ARCHS[arch][0][2]
+        net = PedNet(width=width, fused=True, arch=arch)
         targets = [net.trunk[i][0] for i in range(4)] + [net.fc[0], net.cls, net.reg]
         if len(targets) != len(weights):
             msg = f"{path}: expected {len(targets)} convolutions, found {len(weights)}"

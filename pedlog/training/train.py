@@ -45,7 +45,7 @@ from pedlog.datasets.windowsets import IGNORE, Jitter, WindowSet, flip, make_win
 from pedlog.evaluation.windows import miss_rate_at_fppw
 from pedlog.training.calibrate_parts import calibrate
 from pedlog.training.export import export_onnx
-from pedlog.training.model import PedNet, predict, predict_logits, to_tensor
+from pedlog.training.model import ARCHS, PedNet, predict, predict_logits, to_tensor
 from pedlog.training.validation import (
     VAL_PROPOSAL_SCALES,
     cap_pool,
@@ -161,6 +161,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ap.add_argument("--hard-every", type=int, default=4, help="mine hard negatives every N epochs")
     ap.add_argument("--hard-max", type=int, default=40000)
     ap.add_argument("--width", type=float, default=1.0)
+    ap.add_argument("--arch", choices=sorted(ARCHS), default="classic",
+                    help="the trunk (pedlog.training.model.ARCHS): classic 3x3 / 2 layers, or a 4x4 / 4 patchify stem")
     ap.add_argument("--reg-weight", type=float, default=10.0)
     ap.add_argument("--no-parts", action="store_true", help="detection-only ablation (no regression loss)")
     ap.add_argument("--lr", type=float, default=3e-3)
@@ -288,9 +290,10 @@ def start_optimisation(args: argparse.Namespace, pool: int) -> Optimisation:
     """Build the network, AdamW and a one-cycle schedule sized for --epochs epochs of windows plus `pool` hard ones."""
     if args.init is not None:
         net, _ = PedNet.from_onnx(args.init)
-        args.width = net.trunk[0][0].out_channels / 12
+        args.width = net.trunk[0][0].out_channels / ARCHS[net.arch][0][2]
+        args.arch = net.arch
     else:
-        net = PedNet(width=args.width)
+        net = PedNet(width=args.width, arch=args.arch)
     opt = torch.optim.AdamW(net.parameters(), lr=args.lr, weight_decay=1e-4)
     extra = args.camvid_pos + args.paste_pos + args.object_neg
     steps_per_epoch = (args.market + args.inria + args.neg + pool + args.reg_only + extra) // args.batch
@@ -372,7 +375,7 @@ def save_checkpoint(net: PedNet, args: argparse.Namespace, history: list[dict[st
     ckpt = args.out.with_suffix(".pt")
     ckpt.parent.mkdir(parents=True, exist_ok=True)
     options = {k: str(v) for k, v in vars(args).items()}
-    state = {"state": net.state_dict(), "width": args.width, "fused": net.fused, "history": history, "args": options}
+    state = {"state": net.state_dict(), "width": args.width, "arch": args.arch, "fused": net.fused, "history": history, "args": options}
     torch.save(state, ckpt)
     # Each epoch's weights too (OUT.eN.pt), so that the epoch can be chosen on validation frames afterwards.
     torch.save(state, ckpt.with_suffix(f".e{len(history) - 1}.pt"))
