@@ -18,7 +18,6 @@ from pedlog.training.export import export_onnx
 from pedlog.training.model import ARCHS, ExportNet, PedNet
 from pedlog.training.validation import fit_temperature, mine_proposals
 
-
 # The receptive field of each trunk: the classic one's three valid 3x3 / 2 layers see 71x39 of the 72x40 window.
 FIELD = {"classic": (71, 39), "patchify": (WIN_H, WIN_W)}
 

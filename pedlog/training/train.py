@@ -375,7 +375,10 @@ def save_checkpoint(net: PedNet, args: argparse.Namespace, history: list[dict[st
     ckpt = args.out.with_suffix(".pt")
     ckpt.parent.mkdir(parents=True, exist_ok=True)
     options = {k: str(v) for k, v in vars(args).items()}
-    state = {"state": net.state_dict(), "width": args.width, "arch": args.arch, "fused": net.fused, "history": history, "args": options}
+    state = {
+        "state": net.state_dict(), "width": args.width, "arch": args.arch, "fused": net.fused, "history": history,
+        "args": options,
+    }
     torch.save(state, ckpt)
     # Each epoch's weights too (OUT.eN.pt), so that the epoch can be chosen on validation frames afterwards.
     torch.save(state, ckpt.with_suffix(f".e{len(history) - 1}.pt"))
