@@ -40,6 +40,7 @@ import numpy as np
 import onnxruntime as ort
 
 from pedlog.errors import ModelError
+from pedlog.perception import search
 from pedlog.perception.boxes import BOX_ASPECT, boxes_from_parts, calibrate_parts, fitted_boxes, image_order_feet, nms
 from pedlog.perception.contract import (
     DEFAULT_MODEL_NAME,
@@ -201,6 +202,7 @@ class Detector:
         part_calibration: bool = True,
         refine_flip: bool = True,
         score_calibration: bool = True,
+        coarse_threshold: float | None = None,
     ) -> None:
         """Load a model (default: the shipped one) and, with `verifier`, a second stage that rescores its proposals.
 
@@ -211,7 +213,9 @@ class Detector:
         feet that detect() reports (off only to fit them). `refine_flip` also scores the mirror image of each
         refinement window (see refine()). `score_calibration` maps the final stage's scores through its
         ``pedlog.score_table`` or ``pedlog.score_slope`` / ``score_offset`` (off only to fit them; the threshold is
-        then in raw units).
+        then in raw units). `coarse_threshold` searches coarse to fine (pedlog.perception.search): every other
+        level whole, the levels between only around the windows of the coarse ones that score at least this; None
+        scores every level whole.
         """
         if scale_step <= 1.0:
             msg = f"scale_step must be > 1 (got {scale_step:g})"
@@ -230,6 +234,7 @@ class Detector:
         self.part_calibration = bool(part_calibration)
         self.refine_flip = bool(refine_flip)
         self.score_calibration = bool(score_calibration)
+        self.coarse_threshold = None if coarse_threshold is None else float(coarse_threshold)
         self._session = self._open(self.path, threads)
         self._contract = read_contract(self.path, self._session.get_modelmeta().custom_metadata_map)
         self._check_shapes()
@@ -493,26 +498,20 @@ class Detector:
         h0, w0 = image.shape[:2]
         res: dict[str, list[np.ndarray]] = {"score": [], "parts": [], "nominal": [], "level": [], "cell": [], "win": []}
         octaves = [image]  # image, then halved by 2x2 box filtering: cheap, anti-aliased sources for every level
-        for li, lv in enumerate(self.levels(h0, w0, feet_rows)):
-            i0, i1 = lv.rows
-            band = self._band_pixels(octaves, lv)
-            x = self._scratch.get("input", (1, 3, *band.shape[:2]), np.float32)
-            x[0] = band.transpose(2, 0, 1)  # one casting copy, into memory kept from the last frame (see _Scratch)
-            s, p = self._run(x)
-            s = s[0, 0, : i1 - i0 + 1]
-            p = p[0, :, : i1 - i0 + 1]
-            ii, jj = np.nonzero(s >= thr)
-            if ii.size == 0:
-                continue
-            nominal = self._nominal_parts(len(ii))
-            part = p[:, ii, jj].T.reshape(-1, 3, 2) if c.parts else nominal  # fractions of the window
-            res["parts"].append(self._to_image(part, lv, ii + i0, jj))
-            res["nominal"].append(self._to_image(nominal, lv, ii + i0, jj))
-            res["score"].append(s[ii, jj])
-            res["level"].append(np.full(ii.size, li))
-            res["cell"].append(np.stack([ii + i0, jj], axis=1))
-            if with_windows:
-                res["win"].append(_crop_windows(band, ii * c.stride, jj * c.stride, c.window_h, c.window_w))
+        levels = self.levels(h0, w0, feet_rows)
+        found: dict[int, list[tuple[np.ndarray, ...]]] = {}  # level -> its candidates' arrays, kept in level order
+        if self.coarse_threshold is None:
+            for li, lv in enumerate(levels):
+                band = self._band_pixels(octaves, lv)
+                found[li] = [self._score_region(band, lv, li, (lv.rows[0], lv.rows[1], 0, None), thr, with_windows)]
+        else:
+            found = self._coarse_to_fine(octaves, levels, thr, with_windows)
+        for li in sorted(found):
+            for part in found[li]:
+                if part[0].size == 0:
+                    continue
+                for key, value in zip(("score", "parts", "nominal", "level", "cell", "win"), part, strict=True):
+                    res[key].append(value)
         if not res["score"]:
             return Candidates.empty((c.window_h, c.window_w) if with_windows else None)
         parts = np.concatenate(res["parts"]).astype(np.float32)
@@ -529,6 +528,82 @@ class Detector:
             np.concatenate(res["cell"]),
             np.concatenate(res["win"]) if with_windows else None,
         )
+
+    def _score_region(
+        self, band: np.ndarray, lv: Level, li: int, cells: tuple[int, int, int, int | None], thr: float,
+        with_windows: bool, seed_threshold: float | None = None,
+    ) -> tuple[np.ndarray, ...]:
+        """Score the windows of rows cells[0]..cells[1], columns cells[2]..cells[3] (None: all) of a level's band.
+
+        Returns (score, parts, nominal parts, level, cell, windows) of the windows at or above thr and, with
+        seed_threshold, a seventh array: the image (x, y) centres of the windows at or above it (coarse-to-fine seeds).
+        The band's row 0 is window row lv.rows[0]; a region is cut at multiples of the stride, so valid convolutions
+        score its windows exactly as they score them in the whole band.
+        """
+        c = self._contract
+        r0, r1, c0, c1 = cells
+        top, left = (r0 - lv.rows[0]) * c.stride, c0 * c.stride
+        bottom = (r1 - lv.rows[0]) * c.stride + c.window_h
+        right = band.shape[1] if c1 is None else min(band.shape[1], c1 * c.stride + c.window_w)
+        region = band[top:bottom, left:right]
+        x = self._scratch.get("input", (1, 3, *region.shape[:2]), np.float32)
+        x[0] = region.transpose(2, 0, 1)  # one casting copy, into memory kept from the last frame (see _Scratch)
+        s, p = self._run(x)
+        ncols = s.shape[3] if c1 is None else c1 - c0 + 1
+        s = s[0, 0, : r1 - r0 + 1, :ncols]
+        p = p[0, :, : r1 - r0 + 1, :ncols]
+        low = thr if seed_threshold is None else min(thr, seed_threshold)
+        ii, jj = np.nonzero(s >= low)
+        sc = s[ii, jj]
+        seeds = None
+        if seed_threshold is not None:
+            seed = sc >= seed_threshold
+            centre = np.full((int(seed.sum()), 1, 2), 0.5, np.float32)  # the window's centre, in window fractions
+            seeds = self._to_image(centre, lv, ii[seed] + r0, jj[seed] + c0)[:, 0]
+            keep = sc >= thr
+            ii, jj, sc = ii[keep], jj[keep], sc[keep]
+        nominal = self._nominal_parts(len(ii))
+        part = p[:, ii, jj].T.reshape(-1, 3, 2) if c.parts else nominal  # fractions of the window
+        wins = _crop_windows(region, ii * c.stride, jj * c.stride, c.window_h, c.window_w) if with_windows else None
+        out = (
+            sc, self._to_image(part, lv, ii + r0, jj + c0), self._to_image(nominal, lv, ii + r0, jj + c0),
+            np.full(ii.size, li), np.stack([ii + r0, jj + c0], axis=1), wins,
+        )
+        return out if seeds is None else (*out, seeds)
+
+    def _coarse_to_fine(
+        self, octaves: list[np.ndarray], levels: list[Level], thr: float, with_windows: bool
+    ) -> dict[int, list[tuple[np.ndarray, ...]]]:
+        """Score the coarse levels whole, then the fine levels around the coarse windows that seed them (search.py)."""
+        c = self._contract
+        assert self.coarse_threshold is not None
+        index = [search.level_index(lv.person_px, self.min_height_px, self.scale_step) for lv in levels]
+        found: dict[int, list[tuple[np.ndarray, ...]]] = {}
+        seeds: dict[int, np.ndarray] = {}
+        for li, lv in enumerate(levels):
+            if search.is_coarse(index[li]):
+                band = self._band_pixels(octaves, lv)
+                *part, seeds[index[li]] = self._score_region(
+                    band, lv, li, (lv.rows[0], lv.rows[1], 0, None), thr, with_windows, self.coarse_threshold
+                )
+                found[li] = [tuple(part)]
+        for li, lv in enumerate(levels):
+            k = index[li]
+            if search.is_coarse(k):
+                continue
+            near = [seeds[j] for j in (k - 1, k + 1) if j in seeds and len(seeds[j])]
+            if not near:
+                continue
+            ncols = (lv.width + lv.pad[2] + lv.pad[3] - c.window_w) // c.stride + 1
+            cells = search.seed_cells(
+                np.concatenate(near), (lv.sx, lv.sy), (lv.pad[0], lv.pad[2]), (c.window_h, c.window_w), c.stride
+            )
+            boxes = search.regions(cells, lv.rows, ncols)
+            if not boxes:
+                continue
+            band = self._band_pixels(octaves, lv)
+            found[li] = [self._score_region(band, lv, li, box, thr, with_windows) for box in boxes]
+        return found
 
     def _band_pixels(self, octaves: list[np.ndarray], lv: Level) -> np.ndarray:
         """Return the padded level's rows that hold the windows of lv.rows (edge-replicated beyond the image)."""
