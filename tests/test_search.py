@@ -64,7 +64,7 @@ def test_levels_are_coarse_every_few_levels_from_the_smallest() -> None:
 
 def test_coarse_to_fine_scores_a_subset_of_the_full_pyramid_exactly(model: Path) -> None:  # noqa: F811
     img = scene([(60, 20, 150), (200, 40, 90), (270, 150, 60)])
-    full = Detector(model, threshold=0.3, verifier=None)
+    full = Detector(model, threshold=0.3, verifier=None, coarse_threshold=None)
     c2f = Detector(model, threshold=0.3, verifier=None, coarse_threshold=0.1)
     a, b = _keyed(full.candidates(img)), _keyed(c2f.candidates(img))
     assert b and set(b) <= set(a)
@@ -77,7 +77,7 @@ def test_coarse_to_fine_with_every_window_a_seed_is_the_full_pyramid() -> None:
     # The shipped first stage on a real frame: with threshold 0 every coarse window seeds its neighbours, so the fine
     # levels are scored whole and nothing may differ, not even the order.
     img = sample_frames()[0]
-    full = Detector(threshold=0.3, verifier=None, threads=1)
+    full = Detector(threshold=0.3, verifier=None, threads=1, coarse_threshold=None)
     everything = Detector(threshold=0.3, verifier=None, threads=1, coarse_threshold=0.0)
     a, b = full.candidates(img), everything.candidates(img)
     assert np.array_equal(a.level, b.level) and np.array_equal(a.cell, b.cell)

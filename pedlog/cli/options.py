@@ -131,6 +131,9 @@ def add_run_options(groups: dict[str, argparse._ArgumentGroup], *, single_log: b
     add_verifier_options(d)
     d.add_argument("--min-height", type=min_height, default=50.0, metavar="PX",
                    help=f"smallest pedestrian height searched for, in pixels (at least {MIN_HEIGHT_PX})")
+    d.add_argument("--full-pyramid", action="store_true",
+                   help="score every pyramid level whole. By default every third level is, and the levels between "
+                        "only around its likely windows: the same windows near people, about 0.6 of the time")
     g = groups["mounting"]
     g.add_argument("--camera-height", type=positive_number, metavar="M", help="camera height above the ground (m)")
     g.add_argument("--camera-pitch", type=mounting_angle, metavar="DEG", help="camera pitch, positive looking down (degrees)")
@@ -190,6 +193,7 @@ def per_log_config(args: argparse.Namespace) -> dict[str, Any]:
         "model": args.model,
         "verifier": verifier_choice(args),
         "min_height_px": args.min_height,
+        "full_pyramid": args.full_pyramid,
         "max_frames": args.max_frames,
         "start_s": args.start,
         "end_s": args.end,

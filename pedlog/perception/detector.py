@@ -202,7 +202,7 @@ class Detector:
         part_calibration: bool = True,
         refine_flip: bool = True,
         score_calibration: bool = True,
-        coarse_threshold: float | None = None,
+        coarse_threshold: float | None = search.COARSE_THRESHOLD,
     ) -> None:
         """Load a model (default: the shipped one) and, with `verifier`, a second stage that rescores its proposals.
 
@@ -213,9 +213,9 @@ class Detector:
         feet that detect() reports (off only to fit them). `refine_flip` also scores the mirror image of each
         refinement window (see refine()). `score_calibration` maps the final stage's scores through its
         ``pedlog.score_table`` or ``pedlog.score_slope`` / ``score_offset`` (off only to fit them; the threshold is
-        then in raw units). `coarse_threshold` searches coarse to fine (pedlog.perception.search): every other
-        level whole, the levels between only around the windows of the coarse ones that score at least this; None
-        scores every level whole.
+        then in raw units). `coarse_threshold` searches coarse to fine (pedlog.perception.search): every few
+        levels whole, the levels between only around the windows of the coarse ones that score at least this; None
+        scores every level whole (the full pyramid).
         """
         if scale_step <= 1.0:
             msg = f"scale_step must be > 1 (got {scale_step:g})"
@@ -507,9 +507,12 @@ class Detector:
         else:
             found = self._coarse_to_fine(octaves, levels, thr, with_windows)
         for li in sorted(found):
-            for part in found[li]:
-                if part[0].size == 0:
-                    continue
+            parts = [part for part in found[li] if part[0].size]
+            if len(parts) > 1:  # regions of one level: back into the whole level's row-major order
+                joined = [np.concatenate(arrays) if arrays[0] is not None else None for arrays in zip(*parts, strict=True)]
+                order = np.lexsort((joined[4][:, 1], joined[4][:, 0]))
+                parts = [tuple(a[order] if a is not None else None for a in joined)]
+            for part in parts:
                 for key, value in zip(("score", "parts", "nominal", "level", "cell", "win"), part, strict=True):
                     res[key].append(value)
         if not res["score"]:
@@ -580,8 +583,10 @@ class Detector:
         index = [search.level_index(lv.person_px, self.min_height_px, self.scale_step) for lv in levels]
         found: dict[int, list[tuple[np.ndarray, ...]]] = {}
         seeds: dict[int, np.ndarray] = {}
+        # The top level is coarse too: the smallest image, and the only neighbour of a top level that is not.
+        coarse = {k for k in index if search.is_coarse(k)} | {max(index, default=0)}
         for li, lv in enumerate(levels):
-            if search.is_coarse(index[li]):
+            if index[li] in coarse:
                 band = self._band_pixels(octaves, lv)
                 *part, seeds[index[li]] = self._score_region(
                     band, lv, li, (lv.rows[0], lv.rows[1], 0, None), thr, with_windows, self.coarse_threshold
@@ -589,9 +594,11 @@ class Detector:
                 found[li] = [tuple(part)]
         for li, lv in enumerate(levels):
             k = index[li]
-            if search.is_coarse(k):
+            if k in coarse:
                 continue
-            near = [seeds[j] for j in (k - 1, k + 1) if j in seeds and len(seeds[j])]
+            # Seeds from the nearest coarse level(s): one step of scale away, or two when levels in between are gone.
+            gap = min(abs(j - k) for j in coarse)
+            near = [seeds[j] for j in sorted(coarse) if abs(j - k) == gap and len(seeds[j])]
             if not near:
                 continue
             ncols = (lv.width + lv.pad[2] + lv.pad[3] - c.window_w) // c.stride + 1

@@ -40,6 +40,7 @@ class RunConfig:
     model: Path | None = None
     verifier: Path | str | None = "auto"  # "auto": the shipped verifier with the shipped model; None: one stage
     min_height_px: float = 50.0
+    full_pyramid: bool = False  # score every pyramid level whole (default: coarse to fine, pedlog.perception.search)
     threads: int | None = None  # frames detected at once, by a single-threaded detector each (None: every core)
     max_frames: int | None = None
     # The time range processed, in seconds from the log's first message (log time); frames outside it, and all but

@@ -103,6 +103,7 @@ def _metadata(cfg: RunConfig, detector: Detector, runs: dict[int, CameraRun], su
         "model_sha256": detector.sha256,
         "detector_threshold": str(detector.threshold),
         "verifier_sha256": detector.verifier.sha256 if detector.verifier is not None else "",
+        "detector_search": "full pyramid" if detector.coarse_threshold is None else "coarse to fine",
         "time_source": cfg.time_source,
         "options_sha256": cfg.options_digest(),  # a batch resumes an output only when its options are the same
         "cameras": json.dumps(cams, default=float),

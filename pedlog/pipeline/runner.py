@@ -20,6 +20,7 @@ from pedlog.io.rosbag2 import resolve_log
 from pedlog.io.sink import OutputLog, chunk_copy_supported
 from pedlog.io.source import LogSource
 from pedlog.paths import check_input_path, check_outputs, hold_outputs
+from pedlog.perception import search
 from pedlog.perception.detector import Detector
 from pedlog.pipeline import outputs
 from pedlog.pipeline.cameras import CameraRun, open_cameras
@@ -53,14 +54,15 @@ def load_detectors(cfg: RunConfig, workers: int) -> list[Detector]:
     height; single-threaded when there are several (pedlog.pipeline.detecting says why)."""
     return [
         Detector(cfg.model, threshold=cfg.detector_threshold, min_height_px=cfg.min_height_px,
-                 threads=1 if workers > 1 else cfg.threads, verifier=cfg.verifier)
+                 threads=1 if workers > 1 else cfg.threads, verifier=cfg.verifier,
+                 coarse_threshold=None if cfg.full_pyramid else search.COARSE_THRESHOLD)
         for _ in range(workers)
     ]
 
 
 def detector_options(cfg: RunConfig, workers: int) -> tuple[object, ...]:
     """Return what load_detectors(cfg, workers) depends on: runs with equal options can share their detectors."""
-    return (cfg.model, cfg.verifier, cfg.detector_threshold, cfg.min_height_px, cfg.threads, workers)
+    return (cfg.model, cfg.verifier, cfg.detector_threshold, cfg.min_height_px, cfg.full_pyramid, cfg.threads, workers)
 
 
 def _run(cfg: RunConfig, log: Path, detectors: Callable[[RunConfig, int], list[Detector]]) -> RunSummary:

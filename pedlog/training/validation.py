@@ -26,7 +26,8 @@ def mine_proposals(
     threads: int | None = None,
 ) -> np.ndarray:
     """Return the windows a first-stage ONNX model proposes on person-free frames (what a verifier must reject)."""
-    det = Detector(model, threshold=threshold, threads=threads)
+    # The full pyramid, as when the recorded recipes mined their pools: a superset of what coarse to fine proposes.
+    det = Detector(model, threshold=threshold, threads=threads, coarse_threshold=None)
     found: list[np.ndarray] = []
     for f in frames:
         h, w = f.image.shape[:2]
