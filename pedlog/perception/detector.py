@@ -14,6 +14,9 @@ with their feet in that range can occupy is scored. ``feet_rows`` must be a pure
 also take an array of heights and return two arrays (as ``pedlog.perception.geometry.feet_rows`` does), and an infinite limit
 leaves that side unconstrained. The bands are cached per constraint (equal ``functools.partial`` objects of hashable
 arguments count as one) and image size, so the constraint is evaluated once per camera, not once per frame.
+By default the pyramid is searched coarse to fine (``coarse_threshold``, pedlog.perception.search): every third level
+and the top one are scored whole, the levels between only around the windows of their nearest coarse level that
+score at least ``coarse_threshold``, with exactly the pixels the whole level would give there.
 Windows above ``threshold`` are decoded: the parts to image pixels, the box from the parts (top = head_y - 3/46 span,
 bottom = ankle_y + 3/46 span, width 0.41 x height; for detection-only models the window's nominal box), then greedy
 NMS at ``nms_iou``, which also drops detections mostly (``nms_contained``) inside a better one. With a verifier, the
