@@ -3,6 +3,7 @@ score is exactly what the full pyramid scores there."""
 
 from __future__ import annotations
 
+import functools
 import itertools
 from pathlib import Path
 
@@ -10,9 +11,10 @@ import numpy as np
 import pytest
 from test_detector import model, scene  # noqa: F401  (model is a fixture)
 
-from pedlog.perception import search
+from pedlog.perception import geometry, search
 from pedlog.perception.detector import Candidates, Detector
-from pedlog.tools.bench import sample_frames
+from pedlog.tools.bench import SIZES, _fit, sample_frames
+from pedlog.types import Mounting
 
 
 def _keyed(c: Candidates) -> dict[tuple[int, int, int], float]:
@@ -87,3 +89,21 @@ def test_coarse_to_fine_with_every_window_a_seed_is_the_full_pyramid() -> None:
     ref = _keyed(a)
     assert set(c2f) <= set(ref) and all(c2f[k] == pytest.approx(ref[k], abs=1e-5) for k in c2f)
     assert len(c2f) >= 0.8 * len(ref)
+
+
+def test_with_the_ground_plane_a_coarse_level_seeds_people_below_its_own_band() -> None:
+    # The bench's 1242x375 camera at 1.65 m and frame 56 of its log: the one person there is best found at a fine
+    # level, and stands lower in the frame than the band of its nearest coarse level reaches (that band holds the
+    # feet of people of the coarse level's own height). Only the coarse level's wider seeding band scores the window
+    # that seeds the person's level. The first version lacked it and lost this person (and 40 of the bench log's
+    # 165 detections); the full pyramid and coarse to fine now detect the same.
+    camera, height = SIZES["1242x375"]
+    feet_rows = functools.partial(geometry.feet_rows, camera, Mounting(height))
+    img = _fit(sample_frames()[56], camera.width, camera.height)
+    full = Detector(threads=1, coarse_threshold=None)
+    c2f = Detector(threads=1)
+    want, got = full.detect(img, feet_rows), c2f.detect(img, feet_rows)
+    assert len(want) == 1 and len(got) == 1
+    assert np.allclose(got.xyxy, want.xyxy, atol=1e-3) and np.allclose(got.score, want.score, atol=1e-5)
+    a, b = _keyed(full.candidates(img, feet_rows)), _keyed(c2f.candidates(img, feet_rows))
+    assert set(b) <= set(a) and all(b[k] == pytest.approx(a[k], abs=1e-5) for k in b)

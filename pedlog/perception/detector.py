@@ -408,16 +408,24 @@ class Detector:
 
     # -- frames --------------------------------------------------------------------------------------------------
 
-    def levels(self, height: int, width: int, feet_rows: FeetRows | None = None) -> list[Level]:
-        """Plan the pyramid for an image of this size: one Level per scale (the band of rows when feet_rows is given)."""
+    def levels(
+        self, height: int, width: int, feet_rows: FeetRows | None = None, spread: float = 0.5
+    ) -> list[Level]:
+        """Plan the pyramid for an image of this size: one Level per scale (the band of rows when feet_rows is given).
+
+        A level's band holds the feet of people within `spread` pyramid steps of its height (0.5: those nearer this
+        level than any other). Coarse to fine asks its coarse levels for their neighbours' bands too (1.5), so that
+        they can seed them.
+        """
         if feet_rows is None:
             return self._plan(height, width)
         key = _cache_key(feet_rows, height, width)
+        key = None if key is None else (*key, spread)
         if key is not None and key in self._band_cache:
             return self._band_cache[key]
         plan = self._plan(height, width)
         # Sample each level's range of heights; one vectorised call where feet_rows takes arrays (geometry.feet_rows).
-        half_step = np.sqrt(self.scale_step)
+        half_step = self.scale_step**spread
         heights = np.concatenate([np.geomspace(lv.person_px / half_step, lv.person_px * half_step, 5) for lv in plan])
         lo, hi = _feet_limits(feet_rows, heights)
         out = []
@@ -508,7 +516,8 @@ class Detector:
                 band = self._band_pixels(octaves, lv)
                 found[li] = [self._score_region(band, lv, li, (lv.rows[0], lv.rows[1], 0, None), thr, with_windows)]
         else:
-            found = self._coarse_to_fine(octaves, levels, thr, with_windows)
+            wide = levels if feet_rows is None else self.levels(h0, w0, feet_rows, spread=1.5)
+            found = self._coarse_to_fine(octaves, levels, wide, thr, with_windows)
         for li in sorted(found):
             parts = [part for part in found[li] if part[0].size]
             if len(parts) > 1:  # regions of one level: back into the whole level's row-major order
@@ -578,10 +587,17 @@ class Detector:
         return out if seeds is None else (*out, seeds)
 
     def _coarse_to_fine(
-        self, octaves: list[np.ndarray], levels: list[Level], thr: float, with_windows: bool
+        self, octaves: list[np.ndarray], levels: list[Level], wide: list[Level], thr: float, with_windows: bool
     ) -> dict[int, list[tuple[np.ndarray, ...]]]:
-        """Score the coarse levels whole, then the fine levels around the coarse windows that seed them (search.py)."""
+        """Score the coarse levels whole, then the fine levels around the coarse windows that seed them (search.py).
+
+        `wide` is the same pyramid with the bands of the coarse levels' neighbours (levels(spread=1.5)): with the
+        ground plane, a person of a fine level's height stands lower in the frame than the coarse level's own band
+        reaches, and only the wide band scores the coarse window that seeds it. Candidates stay in each level's own
+        band, as the full pyramid's do.
+        """
         c = self._contract
+        by_height = {lv.person_px: lv for lv in wide}
         assert self.coarse_threshold is not None
         index = [search.level_index(lv.person_px, self.min_height_px, self.scale_step) for lv in levels]
         found: dict[int, list[tuple[np.ndarray, ...]]] = {}
@@ -590,11 +606,13 @@ class Detector:
         coarse = {k for k in index if search.is_coarse(k)} | {max(index, default=0)}
         for li, lv in enumerate(levels):
             if index[li] in coarse:
-                band = self._band_pixels(octaves, lv)
+                wl = by_height.get(lv.person_px, lv)
+                band = self._band_pixels(octaves, wl)
                 *part, seeds[index[li]] = self._score_region(
-                    band, lv, li, (lv.rows[0], lv.rows[1], 0, None), thr, with_windows, self.coarse_threshold
+                    band, wl, li, (wl.rows[0], wl.rows[1], 0, None), thr, with_windows, self.coarse_threshold
                 )
-                found[li] = [tuple(part)]
+                own = (part[4][:, 0] >= lv.rows[0]) & (part[4][:, 0] <= lv.rows[1])
+                found[li] = [tuple(a[own] if a is not None else None for a in part)]
         for li, lv in enumerate(levels):
             k = index[li]
             if k in coarse:
