@@ -133,7 +133,7 @@ def add_run_options(groups: dict[str, argparse._ArgumentGroup], *, single_log: b
                    help=f"smallest pedestrian height searched for, in pixels (at least {MIN_HEIGHT_PX})")
     d.add_argument("--full-pyramid", action="store_true",
                    help="score every pyramid level whole. By default every third level is, and the levels between "
-                        "only around its likely windows: the same windows near people, about 0.6 of the time")
+                        "only around its likely windows: the same windows near people in 0.6-0.8 of the run time")
     g = groups["mounting"]
     g.add_argument("--camera-height", type=positive_number, metavar="M", help="camera height above the ground (m)")
     g.add_argument("--camera-pitch", type=mounting_angle, metavar="DEG", help="camera pitch, positive looking down (degrees)")

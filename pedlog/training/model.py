@@ -49,7 +49,7 @@ class PedNet(nn.Module):
         self.trunk = nn.Sequential(*(_block(cin[i], c[i], k, s, fused) for i, (k, s, _) in enumerate(spec)))
         with torch.no_grad():
             fh, fw = self.trunk(torch.zeros(1, 3, WIN_H, WIN_W)).shape[2:]
-        # The paper's fully connected layer, as a conv over the whole 6x2 map.
+        # The paper's fully connected layer, as a conv over the whole remaining map (6x2 classic, 5x1 patchify).
         self.fc = nn.Sequential(nn.Conv2d(c[3], c[4], (fh, fw)), nn.ReLU(inplace=True), nn.Dropout(dropout))
         self.cls = nn.Conv2d(c[4], 2, 1)  # pedestrian / background logits (softmax)
         # x/128 - 1 inside the graph until fold_input_normalisation(); a fused network has it folded already.
