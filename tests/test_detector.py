@@ -272,7 +272,8 @@ def test_feet_rows_called_once_per_camera(model: Path) -> None:
     img = scene([(150, 60, 100)])
     a = d.detect(img, functools.partial(rows, 1.5))
     b = d.detect(img, functools.partial(rows, 1.5))  # a new but equal partial, as the pipeline makes per frame
-    assert len(calls) == 1 and calls[0] == (5 * len(d.levels(*img.shape[:2])),)  # one vectorised call
+    # One vectorised call, for the levels' own bands and coarse to fine's seeding bands (pedlog.perception.search).
+    assert len(calls) == 1 and calls[0] == (2 * 5 * len(d.levels(*img.shape[:2])),)
     np.testing.assert_array_equal(a.xyxy, b.xyxy)
     d.detect(img, functools.partial(rows, 1.6))
     assert len(calls) == 2

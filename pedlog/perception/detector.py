@@ -414,30 +414,36 @@ class Detector:
         """Plan the pyramid for an image of this size: one Level per scale (the band of rows when feet_rows is given).
 
         A level's band holds the feet of people within `spread` pyramid steps of its height (0.5: those nearer this
-        level than any other). Coarse to fine asks its coarse levels for their neighbours' bands too (1.5), so that
-        they can seed them.
+        level than any other). Coarse to fine asks its coarse levels for their neighbours' bands too
+        (search.SEED_SPREAD), so that they can seed them; both are computed, and cached, together.
         """
         if feet_rows is None:
             return self._plan(height, width)
         key = _cache_key(feet_rows, height, width)
-        key = None if key is None else (*key, spread)
-        if key is not None and key in self._band_cache:
-            return self._band_cache[key]
+        if key is not None and (*key, spread) in self._band_cache:
+            return self._band_cache[(*key, spread)]
         plan = self._plan(height, width)
-        # Sample each level's range of heights; one vectorised call where feet_rows takes arrays (geometry.feet_rows).
-        half_step = self.scale_step**spread
-        heights = np.concatenate([np.geomspace(lv.person_px / half_step, lv.person_px * half_step, 5) for lv in plan])
+        # Sample each level's range of heights, for its own band and coarse to fine's seeding band at once: one
+        # vectorised call where feet_rows takes arrays (geometry.feet_rows), once per camera.
+        spreads = sorted({0.5, search.SEED_SPREAD, spread})
+        heights = np.concatenate([
+            np.geomspace(lv.person_px / self.scale_step**sp, lv.person_px * self.scale_step**sp, 5)
+            for sp in spreads for lv in plan
+        ])
         lo, hi = _feet_limits(feet_rows, heights)
-        out = []
-        for k, lv in enumerate(plan):
-            band = self._band(float(np.min(lo[5 * k : 5 * k + 5])), float(np.max(hi[5 * k : 5 * k + 5])), lv)
-            if band is not None:
-                out.append(replace(lv, rows=band))
-        if key is not None:
-            if len(self._band_cache) >= 16:
-                self._band_cache.pop(next(iter(self._band_cache)))
-            self._band_cache[key] = out
-        return out
+        bands: dict[float, list[Level]] = {}
+        for si, sp in enumerate(spreads):
+            out = bands[sp] = []
+            for k, lv in enumerate(plan):
+                at = 5 * (si * len(plan) + k)
+                band = self._band(float(np.min(lo[at : at + 5])), float(np.max(hi[at : at + 5])), lv)
+                if band is not None:
+                    out.append(replace(lv, rows=band))
+            if key is not None:
+                if len(self._band_cache) >= 16:
+                    self._band_cache.pop(next(iter(self._band_cache)))
+                self._band_cache[(*key, sp)] = out
+        return bands[spread]
 
     def _plan(self, height: int, width: int) -> list[Level]:
         """Return every level of the full pyramid for an image of this size."""
@@ -516,7 +522,7 @@ class Detector:
                 band = self._band_pixels(octaves, lv)
                 found[li] = [self._score_region(band, lv, li, (lv.rows[0], lv.rows[1], 0, None), thr, with_windows)]
         else:
-            wide = levels if feet_rows is None else self.levels(h0, w0, feet_rows, spread=1.5)
+            wide = levels if feet_rows is None else self.levels(h0, w0, feet_rows, spread=search.SEED_SPREAD)
             found = self._coarse_to_fine(octaves, levels, wide, thr, with_windows)
         for li in sorted(found):
             parts = [part for part in found[li] if part[0].size]
@@ -591,7 +597,7 @@ class Detector:
     ) -> dict[int, list[tuple[np.ndarray, ...]]]:
         """Score the coarse levels whole, then the fine levels around the coarse windows that seed them (search.py).
 
-        `wide` is the same pyramid with the bands of the coarse levels' neighbours (levels(spread=1.5)): with the
+        `wide` is the same pyramid with the bands of the coarse levels' neighbours (search.SEED_SPREAD): with the
         ground plane, a person of a fine level's height stands lower in the frame than the coarse level's own band
         reaches, and only the wide band scores the coarse window that seeds it. Candidates stay in each level's own
         band, as the full pyramid's do.

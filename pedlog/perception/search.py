@@ -25,6 +25,10 @@ COARSE_EVERY = 3  # levels 0, 3, 6, ... are coarse: every fine level is next to 
 MARGIN_CELLS = 2  # cells (stride steps) around a seed's nearest window that the fine levels score
 MERGE_CELLS = 2  # seeds' regions this close are scored in one pass (one network call each costs ~0.1 ms)
 FULL_SHARE = 0.6  # when the regions cover this share of a band's cells, scoring the band whole is cheaper
+# With the ground plane, a coarse level scores the feet rows of people within this many pyramid steps of its height
+# (its own band: 0.5), for seeds only: a person of a neighbouring fine level's height stands where the coarse
+# level's own band does not reach.
+SEED_SPREAD = 1.5
 
 
 def level_index(person_px: float, min_height_px: float, scale_step: float) -> int:
