@@ -2,15 +2,16 @@
 
 Why: the first stage's cost is the pixels of its pyramid (issue 19), and most windows of a driving frame hold no one.
 A pedestrian whose height lies between two levels still scores well above the background at the nearer levels
-(the networks were trained with +-12% of scale jitter), so the search scores every other level ("coarse", even
-indices from the smallest people up) whole, and the levels between them ("fine", odd indices) only around the
-windows where a neighbouring coarse level scored at least ``COARSE_THRESHOLD``.
+(the networks were trained with +-12% of scale jitter), so the search scores every COARSE_EVERY-th level and the top
+one ("coarse") whole, and each level between them ("fine") only around the windows where its nearest coarse level
+scored at least ``COARSE_THRESHOLD``.
 
-On the validation frames (CamVid 0006R0 at 2x) every one of the 66 people the full pyramid proposes had a coarse
-window of score >= 0.1 within IoU 0.3 of it (pedlog/models/MODEL_CARD.md); windows far from any such seed are
-dropped, and with them the fine levels' isolated false positives. Near the seeds the windows scored are exactly
-the full pyramid's: the same level pixels, cut at multiples of the stride, so valid convolutions give the same
-outputs.
+On the validation frames (CamVid 0006R0 at 2x), with every other level coarse, every one of the 66 people the full
+pyramid proposes had a coarse window of score >= 0.1 within IoU 0.3 of it; every third level at 0.1 kept the
+cascade's validation LAMR (pedlog/models/MODEL_CARD.md, "Coarse-to-fine search"). Windows far from any seed are
+dropped, and with them the fine levels' isolated false positives (and, on the bundled sample, 2 of 693 detections
+of far people). Near the seeds the windows scored are exactly the full pyramid's: the same level pixels, cut at
+multiples of the stride, so valid convolutions give the same outputs.
 """
 
 from __future__ import annotations
