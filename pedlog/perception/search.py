@@ -76,9 +76,7 @@ def regions(cells: np.ndarray, rows: tuple[int, int], ncols: int) -> list[tuple[
     # component, then each component's box is shrunk back by that half gap.
     grow = m + MERGE_CELLS // 2 + MERGE_CELLS % 2
     mask = np.zeros((nrows + 2 * grow, ncols + 2 * grow), np.uint8)
-    rr = np.clip(r[near] + grow, 0, mask.shape[0] - 1)
-    cc = np.clip(c[near] + grow, 0, mask.shape[1] - 1)
-    mask[rr, cc] = 1
+    mask[r[near] + grow, c[near] + grow] = 1  # near seeds lie within the margin, so inside the grown mask
     mask = cv2.dilate(mask, np.ones((2 * grow + 1, 2 * grow + 1), np.uint8))
     n, _, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
     out = []
