@@ -279,7 +279,10 @@ def hold(path: PathLike, what: str) -> NameLock:
         if entry is not None:
             entry.count += 1
             return entry
-        entry = NameLock(p, lock_path_for(p), _take_lock(p, what))
+        entry = NameLock(p, lock_path_for(p), -1)
+        # No call between the two stores: a stop signal (raised only where the interpreter checks, at calls and
+        # loops) cannot fall between the lock taken and its entry kept, where nobody would remove its file.
+        entry.fd = _take_lock(p, what)
         _held[key] = entry
     try:
         entry.removed = [t for t in temp_paths_for(p) if _unlink_if_unlocked(t)]
@@ -296,11 +299,20 @@ def release(entry: NameLock) -> None:
         if entry.count > 0:
             return
         _held.pop(_key(entry.path), None)
+    try:
+        _remove_lock_file(entry)
+    except BaseException:
+        _remove_lock_file(entry)  # a stop signal cut it short (only the first raises): the file must not stay
+        raise
+    finally:
+        with contextlib.suppress(OSError):
+            os.close(entry.fd)
+
+
+def _remove_lock_file(entry: NameLock) -> None:
     with contextlib.suppress(OSError):
         if _same_inode(entry.lock, entry.fd):  # still ours under the name: removed while locked, then unlocked
             entry.lock.unlink()
-    with contextlib.suppress(OSError):
-        os.close(entry.fd)
 
 
 def _take_lock(p: Path, what: str) -> int:

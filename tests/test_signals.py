@@ -296,6 +296,33 @@ def test_batch_killed_outright_takes_its_workers_and_their_outputs_with_it(two_l
     assert sorted(q.name for q in out_dir.iterdir()) == []
 
 
+# A worker whose first stop signal came while its batch still looked alive (PR_SET_PDEATHSIG fires when the thread that
+# started it dies; the batch's other threads live on a moment), and whose second comes, with the batch gone, while the
+# first unwinds: the clean-up must finish. It exited on the second, leaving the temporary and lock files (CI, 1 in 5).
+_WORKER_TWICE = """
+import os, signal
+from pedlog import signals
+from pedlog.batch import worker
+signals.install(worker._worker_signal)
+worker._state.busy = True
+worker._state.parent = os.getppid()
+try:
+    signal.raise_signal(signal.SIGTERM)
+    for _ in range(10_000): pass
+except KeyboardInterrupt:
+    worker._state.parent = -1  # the batch is gone now
+    signal.raise_signal(signal.SIGTERM)
+    for _ in range(10_000): pass
+    print("cleaned up")
+"""
+
+
+def test_a_second_signal_while_a_worker_of_a_killed_batch_cleans_up_lets_it_finish() -> None:
+    done = subprocess.run([sys.executable, "-c", _WORKER_TWICE], check=False, capture_output=True, text=True,
+                          timeout=DEADLINE_S)
+    assert done.stdout.strip() == "cleaned up", (done.returncode, done.stderr)
+
+
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=lambda s: s.name)
 def test_batch_signal_while_the_workers_start(two_logs: Path, tmp_path: Path, sig: signal.Signals) -> None:
     """A signal to the group as the first worker process starts (before its handlers): no traceback from any process."""

@@ -89,15 +89,17 @@ def _worker_signal(signum: int, _frame: object) -> None:
     starts no log after it (run_one), and the parent, which is stopping the batch, ends the process. Raising while idle
     would end the worker with a traceback in multiprocessing's loop.
     """
-    if _parent_gone():
-        # The batch was killed outright (SIGKILL, the OOM killer): nobody will take this worker's results, so it must not
-        # go on burning the cores or start another log. Busy, it raises as for any stop (the pipeline removes its
-        # temporary output) and run_one then exits; idle, it has nothing to clean up.
-        if _state.busy:
-            signals.stop(signum)
-        os._exit(128 + signum)
     if _state.busy:
+        # The first raises; later ones, while it unwinds, are only noted, so that the removal of the temporary output
+        # and the lock file finishes, even when the batch is gone (run_one exits after it). A killed batch can send two:
+        # PR_SET_PDEATHSIG fires when the *thread* that started this worker dies, while the batch's other threads still
+        # live (getppid unchanged: it looks like an ordinary stop), and again when the batch itself is gone. Exiting on
+        # the second left the output's temporary and lock files behind (CI; tests/test_signals.py).
         signals.stop(signum)
+    elif _parent_gone():
+        # The batch was killed outright (SIGKILL, the OOM killer): nobody will take this worker's results, so it must not
+        # go on burning the cores or start another log; idle, it has nothing to clean up.
+        os._exit(128 + signum)
     else:
         signals.note(signum)
 
