@@ -18,6 +18,7 @@ from pedlog.datasets.window import WIN_H, WIN_W
 from pedlog.datasets.windowsets import Jitter
 from pedlog.errors import ModelError
 from pedlog.evaluation.common import FrameMatch, bootstrap_lamr, curve, load_camvid
+from pedlog.perception import detector
 from pedlog.perception.detector import Detector
 from pedlog.training import calibrate_scores as cs
 from pedlog.training.export import export_onnx
@@ -150,6 +151,43 @@ def test_write_calibration_records_the_map_and_threshold(tmp_path: Path) -> None
     det = Detector(path)
     assert det.contract.score_table is None and det.contract.score_slope == pytest.approx(0.7)
     assert det.threshold == pytest.approx(0.3)
+
+
+def test_rescoring_follows_the_score_source_and_the_threshold_applies_to_the_new_score(tmp_path: Path) -> None:
+    path = tmp_path / "m.onnx"
+    export_onnx(_net(4), path, parts=True, history=[], args={}, name="m")
+    img = (np.random.default_rng(5).random((200, 160, 3)) * 255).astype(np.uint8)
+    assert not Detector(path).rescore  # no pedlog.score_source: the window's score, as before
+    # The proposals a rescoring detector refines: the window-score detections at its floor, after the first NMS (a
+    # greedy NMS over the top of the ranking keeps what it kept over all of it).
+    floor = Detector(path, threshold=detector.RESCORE_FLOOR, refine_steps=0, rescore=False, score_calibration=False)
+    proposals = floor.detect(img)
+    assert len(proposals) >= 3
+    _, _, around = floor._refine(img, proposals.xyxy, proposals.parts, 0)
+    z = np.log(around / (1 - around))
+    w = np.exp(z - z.max(axis=1, keepdims=True))
+    want = 1 / (1 + np.exp(-(w * z).sum(axis=1) / w.sum(axis=1)))
+    assert not np.allclose(want, proposals.score, atol=1e-3)  # a different score, not the window's again
+    t = float(np.median(want))
+    cs.write_calibration(path, cs.Calibration("platt", 1.0, 0.0, (), t), "refined")  # identity map, threshold t
+    det = Detector(path, refine_steps=0)
+    assert det.rescore and det.threshold == pytest.approx(t) and det.contract.score_source == "refined"
+    assert not Detector(path, rescore=False).rescore
+    got = det.detect(img)
+    # Each detection is one of the proposals with its rescored score; the threshold cut the new scores, not the old.
+    assert 0 < len(got) < len(proposals)
+    for box, score in zip(got.xyxy, got.score, strict=True):
+        i = int(np.argmin(np.abs(proposals.xyxy - box).sum(axis=1)))
+        assert np.allclose(proposals.xyxy[i], box, atol=1e-3)
+        assert score == pytest.approx(want[i], abs=1e-5) and score >= t - 1e-6
+
+
+def test_a_bad_score_source_is_refused_naming_the_key(tmp_path: Path) -> None:
+    path = tmp_path / "m.onnx"
+    export_onnx(_net(5), path, parts=True, history=[], args={}, name="m")
+    _set_meta(path, score_source="aligned")
+    with pytest.raises(ModelError, match=r"pedlog\.score_source='aligned' must be one of window, refined"):
+        Detector(path)
 
 
 # -- fine-tuning from an export -----------------------------------------------------------------------------------

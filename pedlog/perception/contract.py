@@ -25,8 +25,11 @@ is given (that of the verifier when there is one); ``pedlog.part_gain`` and ``pe
 the reported head and feet rows fitted on held-out frames (``pedlog.training.calibrate_parts``; the final stage's
 applies); ``pedlog.score_slope`` and ``pedlog.score_offset``, a calibration of the final score fitted on full-frame
 validation detections (``pedlog.training.calibrate_scores``: reported = sigmoid(slope * logit(s) + offset); the
-threshold is in reported units), or ``pedlog.score_table``, the same as a monotonic table of [logit(s), reported].
-Whatever a model's order, pedlog reports ``left_foot`` as the foot
+threshold is in reported units), or ``pedlog.score_table``, the same as a monotonic table of [logit(s), reported];
+and ``pedlog.score_source``, what s is: "window" (the default), the final stage's score of the proposal window, or
+"refined", its scores of the refinement windows around the detection averaged in logit with the refinement's odds
+weights (``Detector.detect``), which
+the calibration was fitted on. Whatever a model's order, pedlog reports ``left_foot`` as the foot
 on the image's left.
 
 A verifier follows the same contract and the same window geometry as the first stage. It is not slid over the frame:
@@ -52,6 +55,7 @@ from pedlog.perception.boxes import PART_INSET
 DEFAULT_MODEL_NAME = "pedlog-mtnet.onnx"
 DEFAULT_VERIFIER_NAME = "pedlog-verifier.onnx"
 REQUIRED_META = ("window_h", "window_w", "stride", "person_top", "person_bottom", "center_x")
+SCORE_SOURCES = ("window", "refined")  # pedlog.score_source: what the final stage's score (and its calibration) is of
 
 
 def default_model_path(name: str = DEFAULT_MODEL_NAME) -> Path:
@@ -90,6 +94,9 @@ class ModelContract:
     # Or a monotonic table (pedlog.score_table, JSON [[logit(s), reported], ...], both strictly increasing) from
     # isotonic regression, interpolated in logit (table_score); it takes precedence over slope / offset.
     score_table: tuple[tuple[float, float], ...] | None = None
+    # What the final score is (pedlog.score_source, SCORE_SOURCES): the proposal window's own score, or the refinement
+    # windows' scores around the detection, averaged in logit. The calibration above belongs to one of them.
+    score_source: str = "window"
 
     @property
     def score_calibrated(self) -> bool:
@@ -224,6 +231,12 @@ def read_contract(path: Path, meta: dict[str, str]) -> ModelContract:
         c = replace(c, score_offset=_meta_number(path, meta, "score_offset", -1e3, 1e3))
     if "pedlog.score_table" in meta:
         c = replace(c, score_table=_score_table(path, meta["pedlog.score_table"]))
+    if "pedlog.score_source" in meta:
+        source = meta["pedlog.score_source"].strip()
+        if source not in SCORE_SOURCES:
+            msg = f"{path}: metadata pedlog.score_source={source!r} must be one of {', '.join(SCORE_SOURCES)}"
+            raise ModelError(msg)
+        c = replace(c, score_source=source)
     if meta.get("pedlog.role", "").strip() == "verifier":
         raw = meta.get("pedlog.proposal_threshold", "")
         try:

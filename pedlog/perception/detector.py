@@ -23,8 +23,12 @@ NMS at ``nms_iou``, which also drops detections mostly (``nms_contained``) insid
 windows above its proposal threshold are rescored (and their parts regressed) by it before NMS. Each kept detection is
 then refined (``refine_steps``): windows at six scales around it (on its feet and on its centre) are scored, their
 head and feet are averaged with weights in proportion to each window's odds, and a second NMS merges detections that
-now coincide. Last, the final stage's part calibration (``pedlog.part_gain``, ``pedlog.part_shift``) is applied and
-the box rebuilt from the calibrated parts.
+now coincide. With ``rescore`` (the default for a final stage whose metadata says ``pedlog.score_source``
+"refined"), the detection's score becomes the final stage's scores of those refinement windows (and their mirror
+images), averaged in logit with the same odds weights, which the score calibration was fitted on; the proposals
+refined are then those whose own score is at least RESCORE_FLOOR, and ``threshold`` applies to the new score. Last,
+the final stage's part calibration (``pedlog.part_gain``, ``pedlog.part_shift``) is applied and the box rebuilt from
+the calibrated parts.
 
 Sessions run sequentially with ``threads`` intra-op threads (default: all cores) and without busy-waiting.
 """
@@ -60,6 +64,10 @@ from pedlog.types import Detections
 
 # Box heights, relative to a detection's, that Detector.refine scores around it (the pyramid's step is 1.25).
 REFINE_SCALES = (0.85, 0.92, 1.0, 1.08, 1.17, 1.27)
+# With rescoring, the final stage's score of its proposal window that a detection needs to be refined and rescored
+# (before NMS). Chosen on validation frames (CamVid 0006R0 at 2x; MODEL_CARD "Rescoring"): the highest of 0.003, 0.01,
+# 0.05, 0.1, 0.3, 0.5 and 0.9 that kept the lowest LAMR; 0.5 lost a person.
+RESCORE_FLOOR = 0.3
 
 FeetRows = Callable[[float], tuple[float, float]]
 
@@ -206,6 +214,7 @@ class Detector:
         refine_flip: bool = True,
         score_calibration: bool = True,
         coarse_threshold: float | None = search.COARSE_THRESHOLD,
+        rescore: bool | None = None,
     ) -> None:
         """Load a model (default: the shipped one) and, with `verifier`, a second stage that rescores its proposals.
 
@@ -218,7 +227,9 @@ class Detector:
         ``pedlog.score_table`` or ``pedlog.score_slope`` / ``score_offset`` (off only to fit them; the threshold is
         then in raw units). `coarse_threshold` searches coarse to fine (pedlog.perception.search): every few
         levels whole, the levels between only around the windows of the coarse ones that score at least this; None
-        scores every level whole (the full pyramid).
+        scores every level whole (the full pyramid). `rescore` scores each detection by its refinement windows (see
+        the module's docstring); None does so when the final stage's metadata says its calibration was fitted so
+        (``pedlog.score_source`` "refined").
         """
         if scale_step <= 1.0:
             msg = f"scale_step must be > 1 (got {scale_step:g})"
@@ -262,6 +273,7 @@ class Detector:
                 raise ModelError(msg)
         if threshold is None:
             self.threshold = self.default_threshold
+        self.rescore = self.final_contract.score_source == "refined" if rescore is None else bool(rescore)
 
     @property
     def default_threshold(self) -> float:
@@ -673,13 +685,25 @@ class Detector:
 
     def detect(self, image: np.ndarray, feet_rows: FeetRows | None = None) -> Detections:
         """Find pedestrians in an (H, W, 3) uint8 RGB image; feet_rows(height_px) -> (y_lo, y_hi) limits the search."""
-        cand = self.verified(image, feet_rows) if self.verifier is not None else self.candidates(image, feet_rows)
+        floor = RESCORE_FLOOR if self.rescore else None  # else the threshold (in the proposals' own units)
+        if self.verifier is not None:
+            cand = self.verified(image, feet_rows, floor)
+        else:
+            cand = self.candidates(image, feet_rows, threshold=floor)
         if len(cand.score) == 0:
             return Detections.empty()
         keep = nms(cand.xyxy, cand.score, self.nms_iou, self.nms_contained)
         xyxy, score, parts = cand.xyxy[keep], cand.score[keep], cand.parts[keep]
-        if self.refine_steps > 0:
-            xyxy, parts = self.refine(image, xyxy, parts)
+        if self.refine_steps > 0 or self.rescore:
+            xyxy, parts, around = self._refine(image, xyxy, parts, self.refine_steps)
+            if self.rescore:
+                # The refinement windows' logits, averaged with the refinement's own odds weights: a look at the
+                # person over six scales, two anchors and the mirror, led by the windows that fit them best, where
+                # the proposal's one window sat wherever the pyramid's grid put it.
+                z = np.einsum("nw,nw->n", _odds_weights(around), logit(around))
+                score = sigmoid(z).astype(np.float32)
+                kept = score >= self.raw_threshold(self.threshold)
+                xyxy, score, parts = xyxy[kept], score[kept], parts[kept]
             again = nms(xyxy, score, self.nms_iou, self.nms_contained)  # refined boxes of one person now coincide
             xyxy, score, parts = xyxy[again], score[again], parts[again]
         final = self.final_contract
@@ -709,18 +733,31 @@ class Detector:
         CamVid people it cut the mean head and feet error by about a tenth; pedlog/models/MODEL_CARD.md). With
         `refine_flip` (the default) the mirror image of each window is scored too, its parts mapped back, and all 24
         averaged alike: on CamVid's fit sequences the calibrated head and feet errors fell by 5-7% more.
-        The detection's score is kept (the decision is made); only its geometry changes. `steps` repeats the search
+        The detection's score is kept here; detect() with `rescore` replaces it by these windows' (Detector.__init__).
+        `steps` repeats the search
         around the new box. Uses the verifier where there is one; a detection-only model's windows give their
         nominal head and feet.
         """
-        model = self.verifier or self
         steps = self.refine_steps if steps is None else int(steps)
         if len(xyxy) == 0 or steps <= 0:
             return xyxy, parts
+        xyxy, parts, _ = self._refine(image, xyxy, parts, steps)
+        return xyxy, parts
+
+    def _refine(
+        self, image: np.ndarray, xyxy: np.ndarray, parts: np.ndarray, steps: int
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """refine(), also returning the last search's window scores (n, windows); steps 0 scores without moving.
+
+        The scores are those of the windows around the boxes that the last step started from (the given boxes when
+        steps <= 1).
+        """
+        model = self.verifier or self
         octaves = [image]
         xyxy, parts = np.array(xyxy, np.float32), np.array(parts, np.float32)
         n, k = len(xyxy), len(REFINE_SCALES)
-        for _ in range(steps):
+        score = np.zeros((n, 0), np.float32)
+        for step in range(max(steps, 1)):
             h = xyxy[:, 3] - xyxy[:, 1]
             cx = (xyxy[:, 0] + xyxy[:, 2]) / 2
             cands = []
@@ -752,11 +789,13 @@ class Detector:
                 f_img = ((f_parts - m[:, None, 1:]) / m[:, None, :1]).astype(np.float32)
                 score = np.concatenate([score, f_score.reshape(n, 2 * k)], axis=1)
                 img_parts = np.concatenate([img_parts, f_img.reshape(n, 2 * k, 3, 2)], axis=1)
+            if step >= steps:  # steps 0: the scores only
+                break
             weights = _odds_weights(score)
             new = np.einsum("nw,nwpc->npc", weights, img_parts).astype(np.float32)
             fitted, ok = fitted_boxes(new)
             parts[ok], xyxy[ok] = new[ok], fitted[ok]
-        return xyxy, parts
+        return xyxy, parts, score
 
     def _aligned_windows(
         self, octaves: list[np.ndarray], xyxy: np.ndarray
@@ -789,8 +828,13 @@ class Detector:
             maps.append((sc, ox, oy))
         return out, maps
 
-    def verified(self, image: np.ndarray, feet_rows: FeetRows | None = None) -> Candidates:
-        """Return the first stage's proposals rescored by the verifier, those at or above threshold, before NMS."""
+    def verified(
+        self, image: np.ndarray, feet_rows: FeetRows | None = None, floor: float | None = None
+    ) -> Candidates:
+        """Return the first stage's proposals rescored by the verifier, those at or above threshold, before NMS.
+
+        `floor` overrides the threshold with a score in the verifier's own (uncalibrated) units.
+        """
         assert self.verifier is not None
         v = self.verifier
         # Propose at the verifier's training threshold, whatever the final threshold: the verifier was trained on
@@ -799,7 +843,7 @@ class Detector:
         if len(cand.score) == 0 or cand.windows is None:
             return cand
         score, parts_px = v.score_windows(cand.windows)
-        ok = score >= self.raw_threshold(self.threshold)
+        ok = score >= (self.raw_threshold(self.threshold) if floor is None else floor)
         if not ok.any():
             return Candidates.empty()
         c = self._contract

@@ -104,6 +104,8 @@ def _metadata(cfg: RunConfig, detector: Detector, runs: dict[int, CameraRun], su
         "detector_threshold": str(detector.threshold),
         "verifier_sha256": detector.verifier.sha256 if detector.verifier is not None else "",
         "detector_search": "full pyramid" if detector.coarse_threshold is None else "coarse to fine",
+        # What the reported scores are of (the calibration belongs to it): pedlog.perception.contract SCORE_SOURCES.
+        "detector_score": "refined" if detector.rescore else "window",
         "time_source": cfg.time_source,
         "options_sha256": cfg.options_digest(),  # a batch resumes an output only when its options are the same
         "cameras": json.dumps(cams, default=float),

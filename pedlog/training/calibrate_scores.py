@@ -4,7 +4,9 @@ Why: the verifier's temperature is fitted on windows (a few per cent of them pos
 driving frames every detection it reports scores 0.99-1.00 and `--detector-threshold` has no usable range (issue
 16). What a reviewer needs is a score that means "about this share of detections like this one are pedestrians".
 
-What: the whole detector (cascade, refinement, no ground plane, threshold 0.05) runs over validation frames: CamVid's
+What: the whole detector (cascade, refinement, no ground plane, threshold 0.05; with `--score-source refined`, the
+default since session 11, each detection scored by its refinement windows: pedlog.perception.detector) runs over
+validation frames: CamVid's
 validation sequence 0006R0 at 2x (its mask truth: pedlog.evaluation.common.load_camvid). Each detection >= 40 px is
 matched (IoU 0.5; detections on groups, cyclists and unlabelled pixels are ignored), and a logistic regression of
 "is a pedestrian" on z = logit(s), s the final stage's own score, gives
@@ -16,7 +18,7 @@ error (10 equal-width bins) is reported cross-fitted: the fit on the first half 
 half and the reverse, so the figure is not the fit's own data; the method with the lower figure is kept. The default
 threshold is the reported score that maximises F1 on the validation detections. `--write` records the map and that
 threshold in the final stage's ONNX metadata (pedlog.score_slope and pedlog.score_offset, or pedlog.score_table; and
-pedlog.operating_threshold).
+pedlog.operating_threshold), with the score they belong to (pedlog.score_source).
 
     python -m pedlog.training.calibrate_scores                 # the shipped cascade: fit and print
     python -m pedlog.training.calibrate_scores --write         # ... and record it in pedlog-verifier.onnx
@@ -37,7 +39,7 @@ from pedlog.cmdline import add_verifier_options, verifier_choice
 from pedlog.datasets import loaders
 from pedlog.evaluation.common import FrameTruth, load_camvid, match_frame
 from pedlog.evaluation.frames import read_rgb
-from pedlog.perception.contract import logit, sigmoid, table_score
+from pedlog.perception.contract import SCORE_SOURCES, logit, sigmoid, table_score
 from pedlog.perception.detector import Detector
 
 MIN_HEIGHT = 50.0  # px at the validation frames' scale, as the frame evaluation counts people
@@ -163,11 +165,15 @@ def best_f1_threshold(p: np.ndarray, label: np.ndarray, n_truth: int) -> tuple[f
     return float(p[order][i]), float(prec[i]), float(rec[i])
 
 
-CALIBRATION_KEYS = ("pedlog.score_slope", "pedlog.score_offset", "pedlog.score_table", "pedlog.operating_threshold")
+CALIBRATION_KEYS = ("pedlog.score_slope", "pedlog.score_offset", "pedlog.score_table", "pedlog.operating_threshold",
+                    "pedlog.score_source")
 
 
-def write_calibration(path: Path, fit: Calibration) -> None:
-    """Record a calibration and its threshold in an ONNX model's metadata (the weights are untouched)."""
+def write_calibration(path: Path, fit: Calibration, source: str = "window") -> None:
+    """Record a calibration, its threshold and the score it maps (`source`, SCORE_SOURCES) in an ONNX model's metadata.
+
+    The weights are untouched.
+    """
     import onnx  # training extra
 
     m = onnx.load(str(path))
@@ -177,7 +183,7 @@ def write_calibration(path: Path, fit: Calibration) -> None:
     else:
         new = [("pedlog.score_slope", f"{fit.slope:.6f}"), ("pedlog.score_offset", f"{fit.offset:.6f}")]
     del m.metadata_props[:]
-    for k, v in [*keep, *new, ("pedlog.operating_threshold", f"{fit.threshold:.6f}")]:
+    for k, v in [*keep, *new, ("pedlog.operating_threshold", f"{fit.threshold:.6f}"), ("pedlog.score_source", source)]:
         m.metadata_props.add(key=k, value=v)
     onnx.save(m, str(path))
 
@@ -245,9 +251,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--sequences", nargs="+", default=["0006R0"], help="CamVid validation sequences")
     ap.add_argument("--write", action="store_true", help="record the fit in the final stage's ONNX metadata")
     ap.add_argument("--json", action="store_true")
+    ap.add_argument("--score-source", choices=SCORE_SOURCES, default="refined",
+                    help="the score to calibrate: the proposal window's (window) or the refinement windows' (refined), "
+                         "the shipped cascade's since session 11; recorded as pedlog.score_source")
     add_verifier_options(ap, evaluation=True)
     args = ap.parse_args(argv)
-    det = Detector(args.model, threshold=0.05, verifier=verifier_choice(args), score_calibration=False)
+    det = Detector(args.model, threshold=0.05, verifier=verifier_choice(args), score_calibration=False,
+                   rescore=args.score_source == "refined")
     frames = load_camvid(args.data / "camvid", tuple(args.sequences), 2.0, MIN_HEIGHT)
     scored = collect(det, frames)
     out, fit = report(scored)
@@ -270,7 +280,7 @@ def main(argv: list[str] | None = None) -> int:
               f"recall {out['recall_at_threshold']:.3f})")
     if args.write:
         final = det.verifier.path if det.verifier is not None else det.path
-        write_calibration(final, fit)
+        write_calibration(final, fit, args.score_source)
         print(f"recorded in {final}")
     return 0
 
