@@ -734,9 +734,8 @@ class Detector:
         `refine_flip` (the default) the mirror image of each window is scored too, its parts mapped back, and all 24
         averaged alike: on CamVid's fit sequences the calibrated head and feet errors fell by 5-7% more.
         The detection's score is kept here; detect() with `rescore` replaces it by these windows' (Detector.__init__).
-        `steps` repeats the search
-        around the new box. Uses the verifier where there is one; a detection-only model's windows give their
-        nominal head and feet.
+        `steps` repeats the search around the new box. Uses the verifier where there is one; a detection-only model's
+        windows give their nominal head and feet.
         """
         steps = self.refine_steps if steps is None else int(steps)
         if len(xyxy) == 0 or steps <= 0:
