@@ -13,7 +13,7 @@ from test_detector import model, scene  # noqa: F401  (model is a fixture)
 
 from pedlog.perception import geometry, search
 from pedlog.perception.detector import Candidates, Detector
-from pedlog.tools.bench import SIZES, _fit, sample_frames
+from pedlog.tools.bench import SIZES, fit_frame, sample_frames
 from pedlog.types import Mounting
 
 
@@ -99,7 +99,7 @@ def test_with_the_ground_plane_a_coarse_level_seeds_people_below_its_own_band() 
     # 165 detections); the full pyramid and coarse to fine now detect the same.
     camera, height = SIZES["1242x375"]
     feet_rows = functools.partial(geometry.feet_rows, camera, Mounting(height))
-    img = _fit(sample_frames()[56], camera.width, camera.height)
+    img = fit_frame(sample_frames()[56], camera.width, camera.height)
     full = Detector(threads=1, coarse_threshold=None)
     c2f = Detector(threads=1)
     want, got = full.detect(img, feet_rows), c2f.detect(img, feet_rows)

@@ -115,7 +115,7 @@ def sample_frames() -> list[np.ndarray]:
     return list(camera_images(SAMPLE_LOG))
 
 
-def _fit(img: np.ndarray, w: int, h: int) -> np.ndarray:
+def fit_frame(img: np.ndarray, w: int, h: int) -> np.ndarray:
     """Scale and centre-crop to w x h so people keep their proportions."""
     s = max(w / img.shape[1], h / img.shape[0])
     big = cv2.resize(img, (round(img.shape[1] * s), round(img.shape[0] * s)), interpolation=cv2.INTER_LINEAR)
@@ -125,7 +125,7 @@ def _fit(img: np.ndarray, w: int, h: int) -> np.ndarray:
 
 def _cycle(frames: list[np.ndarray], camera: CameraModel) -> list[np.ndarray]:
     """Return the frames fitted to the camera, forward and back (so that a long log has no jump)."""
-    fitted = [_fit(f, camera.width, camera.height) for f in frames]
+    fitted = [fit_frame(f, camera.width, camera.height) for f in frames]
     return fitted + fitted[-2:0:-1]
 
 
