@@ -26,11 +26,10 @@ the reported head and feet rows fitted on held-out frames (``pedlog.training.cal
 applies); ``pedlog.score_slope`` and ``pedlog.score_offset``, a calibration of the final score fitted on full-frame
 validation detections (``pedlog.training.calibrate_scores``: reported = sigmoid(slope * logit(s) + offset); the
 threshold is in reported units), or ``pedlog.score_table``, the same as a monotonic table of [logit(s), reported];
-and ``pedlog.score_source``, what s is: "window" (the default), the final stage's score of the proposal window, or
-"refined", its scores of the refinement windows around the detection averaged in logit with the refinement's odds
-weights (``Detector.detect``), which
-the calibration was fitted on. Whatever a model's order, pedlog reports ``left_foot`` as the foot
-on the image's left.
+and ``pedlog.score_source``, what s is, which the calibration was fitted on: "window" (the default), the final
+stage's score of the proposal window, or "refined", its scores of the refinement windows around the detection
+averaged in logit with the refinement's odds weights (``Detector.detect``). Whatever a model's order, pedlog reports
+``left_foot`` as the foot on the image's left.
 
 A verifier follows the same contract and the same window geometry as the first stage. It is not slid over the frame:
 it rescores only the windows the first stage proposes (score >= its proposal threshold), and its score and parts

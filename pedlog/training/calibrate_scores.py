@@ -6,10 +6,9 @@ driving frames every detection it reports scores 0.99-1.00 and `--detector-thres
 
 What: the whole detector (cascade, refinement, no ground plane, threshold 0.05; with `--score-source refined`, the
 default since session 11, each detection scored by its refinement windows: pedlog.perception.detector) runs over
-validation frames: CamVid's
-validation sequence 0006R0 at 2x (its mask truth: pedlog.evaluation.common.load_camvid). Each detection >= 40 px is
-matched (IoU 0.5; detections on groups, cyclists and unlabelled pixels are ignored), and a logistic regression of
-"is a pedestrian" on z = logit(s), s the final stage's own score, gives
+validation frames: CamVid's validation sequence 0006R0 at 2x (its mask truth: pedlog.evaluation.common.load_camvid).
+Each detection >= 40 px is matched (IoU 0.5; detections on groups, cyclists and unlabelled pixels are ignored), and
+a logistic regression of "is a pedestrian" on z = logit(s), s the final stage's own score, gives
 
     reported = sigmoid(slope * z + offset)                      (Platt 1999; monotonic, so ranking is unchanged)
 
