@@ -143,14 +143,16 @@ def test_write_calibration_records_the_map_and_threshold(tmp_path: Path) -> None
     path = tmp_path / "m.onnx"
     export_onnx(_net(3), path, parts=True, history=[], args={}, name="m", operating=0.99)
     fit = cs.Calibration("isotonic", 1.0, 0.0, ((-1.0, 0.05), (2.0, 0.5), (5.0, 0.95)), 0.42)
-    cs.write_calibration(path, fit)
+    cs.write_calibration(path, fit, source="window")
     det = Detector(path)
     assert det.threshold == pytest.approx(0.42)
     assert det.contract.score_table == ((-1.0, 0.05), (2.0, 0.5), (5.0, 0.95))
-    cs.write_calibration(path, cs.Calibration("platt", 0.7, -0.3, (), 0.3))  # replaces, never piles up
+    cs.write_calibration(path, cs.Calibration("platt", 0.7, -0.3, (), 0.3), source="window")  # replaces, never piles up
     det = Detector(path)
     assert det.contract.score_table is None and det.contract.score_slope == pytest.approx(0.7)
     assert det.threshold == pytest.approx(0.3)
+    with pytest.raises(ValueError, match="'proposal'"):
+        cs.write_calibration(path, fit, source="proposal")
 
 
 def test_rescoring_follows_the_score_source_and_the_threshold_applies_to_the_new_score(tmp_path: Path) -> None:
@@ -169,7 +171,7 @@ def test_rescoring_follows_the_score_source_and_the_threshold_applies_to_the_new
     want = 1 / (1 + np.exp(-(w * z).sum(axis=1) / w.sum(axis=1)))
     assert not np.allclose(want, proposals.score, atol=1e-3)  # a different score, not the window's again
     t = float(np.median(want))
-    cs.write_calibration(path, cs.Calibration("platt", 1.0, 0.0, (), t), "refined")  # identity map, threshold t
+    cs.write_calibration(path, cs.Calibration("platt", 1.0, 0.0, (), t), source="refined")  # identity map, threshold t
     det = Detector(path, refine_steps=0)
     assert det.rescore and det.threshold == pytest.approx(t) and det.contract.score_source == "refined"
     assert not Detector(path, rescore=False).rescore

@@ -168,11 +168,15 @@ CALIBRATION_KEYS = ("pedlog.score_slope", "pedlog.score_offset", "pedlog.score_t
                     "pedlog.score_source")
 
 
-def write_calibration(path: Path, fit: Calibration, source: str = "window") -> None:
+def write_calibration(path: Path, fit: Calibration, *, source: str) -> None:
     """Record a calibration, its threshold and the score it maps (`source`, SCORE_SOURCES) in an ONNX model's metadata.
 
-    The weights are untouched.
+    The weights are untouched. `source` has no default: a calibration fitted on one score and recorded as the other
+    would make the detector map the wrong score (the CLI's default is "refined", the shipped cascade's).
     """
+    if source not in SCORE_SOURCES:
+        msg = f"score source {source!r} is not one of {', '.join(SCORE_SOURCES)}"
+        raise ValueError(msg)
     import onnx  # training extra
 
     m = onnx.load(str(path))
@@ -279,7 +283,7 @@ def main(argv: list[str] | None = None) -> int:
               f"recall {out['recall_at_threshold']:.3f})")
     if args.write:
         final = det.verifier.path if det.verifier is not None else det.path
-        write_calibration(final, fit, args.score_source)
+        write_calibration(final, fit, source=args.score_source)
         print(f"recorded in {final}")
     return 0
 
