@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -72,7 +73,9 @@ def test_the_members_calibrations_are_dropped_and_their_geometry_kept(tmp_path: 
     meta = {p.key: p.value for p in merged.metadata_props}
     src = {p.key: p.value for p in onnx.load(str(DEFAULT_VERIFIER)).metadata_props}
     assert meta["pedlog.name"] == "pedlog-verifier-e"
-    assert "perturbed.onnx" in meta["pedlog.training"]
+    members = json.loads(meta["pedlog.training"])["ensemble"]
+    assert [m["file"] for m in members] == [DEFAULT_VERIFIER.name, "perturbed.onnx"]
+    assert members[0]["training"] == json.loads(src["pedlog.training"])  # each member's recipe is kept
     for key in ("pedlog.window_h", "pedlog.window_w", "pedlog.feet_order", "pedlog.role", "pedlog.proposal_threshold"):
         assert meta[key] == src[key]
     assert not {k for k in meta if k in DROPPED_KEYS} - {"pedlog.name", "pedlog.training"}

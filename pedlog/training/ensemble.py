@@ -10,7 +10,7 @@ members must agree on everything the detector reads from the window (its size, s
 the feet order). Each member's score keeps its own softmax temperature inside its branch; the mean of the members'
 logits is the ensemble's raw score. The members' head and feet calibrations and score calibrations do not carry
 over: the merged model has none until `calibrate_parts` and `calibrate_scores` fit them on the ensemble itself
-(until then it is refused as a shipped model would be only by those figures, not by the contract).
+(until then the detector reports its raw score, with threshold 0.5, and uncalibrated head and feet).
 """
 
 from __future__ import annotations
@@ -78,6 +78,16 @@ def _check_members(paths: list[Path], models: list[onnx.ModelProto]) -> None:
             raise EnsembleError(f"{path}: inputs {inputs} / outputs {outputs}, expected image -> score[, parts]")
 
 
+def _member_record(path: Path, model: onnx.ModelProto) -> dict[str, object]:
+    """What the merged model keeps of a member: its file, name and training record (its recipe, to reproduce it)."""
+    meta = _meta(model)
+    try:
+        training = json.loads(meta["pedlog.training"]) if "pedlog.training" in meta else None
+    except json.JSONDecodeError:
+        training = meta["pedlog.training"]
+    return {"file": path.name, "name": meta.get("pedlog.name", path.stem), "training": training}
+
+
 def merge(paths: list[Path], name: str) -> onnx.ModelProto:
     """The ensemble of the verifiers at `paths` (two or more), as one model with their shared input and outputs."""
     if len(paths) < 2:
@@ -131,9 +141,7 @@ def merge(paths: list[Path], name: str) -> onnx.ModelProto:
     merged.ir_version = models[0].ir_version
     meta = {k: v for k, v in _meta(models[0]).items() if k not in DROPPED_KEYS}
     meta["pedlog.name"] = name
-    meta["pedlog.training"] = json.dumps(
-        {"ensemble": [{"file": p.name, "name": _meta(m).get("pedlog.name", p.stem)} for p, m in zip(paths, models, strict=True)]}
-    )
+    meta["pedlog.training"] = json.dumps({"ensemble": [_member_record(p, m) for p, m in zip(paths, models, strict=True)]})
     for key, value in meta.items():
         merged.metadata_props.add(key=key, value=value)
     onnx.checker.check_model(merged)
