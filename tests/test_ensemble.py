@@ -87,6 +87,21 @@ def test_the_members_calibrations_are_dropped_and_their_geometry_kept(tmp_path: 
     assert "pedlog-verifier-e" in det.name
 
 
+def test_detection_only_members_merge_and_keep_their_unused_parts_output(tmp_path: Path) -> None:
+    # The --no-parts ablation has a parts output but pedlog.parts 0: its ensemble is the ablation of the shipped one.
+    m = onnx.load(str(DEFAULT_VERIFIER))
+    for p in m.metadata_props:
+        if p.key == "pedlog.parts":
+            p.value = "0"
+    detonly = tmp_path / "detonly.onnx"
+    onnx.save(m, str(detonly))
+    merged = merge([detonly, detonly], "d")
+    assert [o.name for o in merged.graph.output] == ["score", "parts"]
+    assert {p.key: p.value for p in merged.metadata_props}["pedlog.parts"] == "0"
+    with pytest.raises(EnsembleError, match=r"metadata pedlog\.parts"):
+        merge([detonly, DEFAULT_VERIFIER], "d")
+
+
 def test_members_that_disagree_on_the_window_are_refused_with_the_key(tmp_path: Path) -> None:
     with pytest.raises(EnsembleError, match=r"metadata pedlog\.feet_order is None"):
         merge([DEFAULT_VERIFIER, DEFAULT_MODEL], "e")

@@ -74,8 +74,10 @@ def _check_members(paths: list[Path], models: list[onnx.ModelProto]) -> None:
     for path, model in zip(paths, models, strict=True):
         inputs = [i.name for i in model.graph.input]
         outputs = [o.name for o in model.graph.output]
-        if inputs != ["image"] or outputs[:1] != ["score"] or ("parts" in outputs) != (first.get("pedlog.parts") == "1"):
-            raise EnsembleError(f"{path}: inputs {inputs} / outputs {outputs}, expected image -> score[, parts]")
+        # A detection-only model (pedlog.parts 0) may still have a parts output, which the detector ignores.
+        needs_parts = first.get("pedlog.parts") == "1"
+        if inputs != ["image"] or outputs[:1] != ["score"] or (needs_parts and outputs[1:2] != ["parts"]):
+            raise EnsembleError(f"{path}: inputs {inputs} / outputs {outputs}, expected image -> score, parts")
 
 
 def _member_record(path: Path, model: onnx.ModelProto) -> dict[str, object]:
@@ -94,7 +96,8 @@ def merge(paths: list[Path], name: str) -> onnx.ModelProto:
         raise EnsembleError("an ensemble needs at least two member models")
     models = [onnx.load(str(p)) for p in paths]
     _check_members(paths, models)
-    has_parts = _meta(models[0]).get("pedlog.parts") == "1"
+    # Parts are averaged when every member has them (always, when pedlog.parts is 1: _check_members).
+    has_parts = all([o.name for o in m.graph.output][1:2] == ["parts"] for m in models)
     opset = max(o.version for m in models for o in m.opset_import if o.domain in ("", "ai.onnx"))
 
     nodes: list[onnx.NodeProto] = []
