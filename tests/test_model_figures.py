@@ -14,8 +14,8 @@ They also run the whole detector (pyramid, cascade, refinement, part calibration
 0006R0, as ``pedlog.training.calibrate_parts`` checks its calibration (there on 0006R0 and the test sequence together).
 
 The constants below are those subsamples' figures, computed from the shipped models (pedlog-mtnet-v2-int8, sha256
-155cb035af24...; pedlog-verifier-v10 with its score calibration of the rescored detections, eaeb08e32dfb..., since
-session 11). Each tolerance says why
+155cb035af24...; pedlog-verifier-v12, the ensemble of three verifiers with its score calibration of the rescored
+detections, a435371a726b..., since session 12). Each tolerance says why
 it is what it is. After a deliberate
 change (a new model, a new window draw), recompute them with
 
@@ -51,19 +51,20 @@ NEEDED = ("market1501/keypoints-train.csv", "market1501/images/train", "inria_po
 # The card's figures on the full validation set, which the subsample's below lie near (a fifth as many windows).
 # The default threshold, in calibrated units since session 7: the F1 optimum of the calibrated scores on CamVid
 # 0006R0's full-frame validation detections, rescored since session 11 (python -m pedlog.training.calibrate_scores).
-CARD_OPERATING_THRESHOLD = 0.2787
+CARD_OPERATING_THRESHOLD = 0.4511
 # The subsample's figures (python tests/test_model_figures.py).
 PROPOSALS = 196  # first-stage windows at >= 0.3 on 17 validation frames at 4 scales (the card's 166 frames: 2,664)
-# Positives whose window score is below the operating threshold's raw score (9.4%). Since session 11 that raw score
+# Positives whose window score is below the operating threshold's raw score (10.8%). Since session 11 that raw score
 # is in the units of the rescored detections (pedlog.score_source "refined"), which windows do not have: a fixed
-# point of the window figures, not the share of people detect() misses (v10 before rescoring: 83; v8: 45 at 0.295).
-MISSED_AT_OPERATING = 75
-SCORE_AT_1E3 = 0.961094  # the cascade's score that lets 1e-3 of the negatives through (v8: 0.910492)
+# point of the window figures, not the share of people detect() misses (v10: 75; v10 before rescoring: 83; v8: 45 at
+# 0.295).
+MISSED_AT_OPERATING = 86
+SCORE_AT_1E3 = 0.945594  # the cascade's score that lets 1e-3 of the negatives through (v10: 0.961094, v8: 0.910492)
 CAMVID_PEOPLE = 42  # upright, whole, >= 40 px labelled pedestrians in the 0006R0 frames (labels only: no model)
-CAMVID_FOUND = 25  # of them, matched by a detection at IoU >= 0.5 (native 480x360; the detector's floor is 50 px)
+CAMVID_FOUND = 24  # of them, matched by a detection at IoU >= 0.5 (native 480x360; the detector's floor is 50 px)
 # Their head and feet rows' error (detected - target) as a fraction of height, median and mean |.|, as detect() reports
 # them (calibrated): calibrate_parts.errors, the card's "median / mean abs" (on 0006R0 and Seq05VD at 1x and 2x there).
-CAMVID_ERRORS = {"head_median": 0.0336, "head_mean_abs": 0.0569, "feet_median": -0.0131, "feet_mean_abs": 0.0287}
+CAMVID_ERRORS = {"head_median": 0.0324, "head_mean_abs": 0.0628, "feet_median": -0.0169, "feet_mean_abs": 0.0294}
 
 
 @dataclass
@@ -134,7 +135,7 @@ def figures() -> Figures:
 
 
 def test_the_default_threshold_is_the_validation_operating_point_the_card_records() -> None:
-    # The card rounds to 3 places; the metadata holds 6 (0.278701).
+    # The card rounds to 3 places; the metadata holds 6 (0.451096).
     assert Detector().threshold == pytest.approx(CARD_OPERATING_THRESHOLD, abs=5e-5)
 
 
