@@ -112,3 +112,14 @@ def test_members_that_disagree_on_the_window_are_refused_with_the_key(tmp_path: 
     assert r.returncode != 0 and "Traceback" not in r.stderr
     assert len(r.stderr.strip().splitlines()) == 1 and "pedlog.feet_order" in r.stderr
     assert not (tmp_path / "x.onnx").exists()
+    # A file that is not an ONNX model: one line naming it, not a traceback.
+    junk = tmp_path / "junk.onnx"
+    junk.write_bytes(b"not a model")
+    r = subprocess.run(
+        [sys.executable, "-m", "pedlog.training.ensemble", str(junk), str(DEFAULT_VERIFIER), "--out", str(tmp_path / "y.onnx")],
+        capture_output=True,
+        text=True,
+        check=False,
+    )
+    assert r.returncode != 0 and "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    assert "junk.onnx" in r.stderr

@@ -20,6 +20,7 @@ import json
 from pathlib import Path
 
 import onnx
+from google.protobuf.message import DecodeError
 from onnx import TensorProto, helper
 
 # Metadata every member must share: the window geometry and outputs the detector interprets.
@@ -62,6 +63,9 @@ def _meta(model: onnx.ModelProto) -> dict[str, str]:
 
 
 def _check_members(paths: list[Path], models: list[onnx.ModelProto]) -> None:
+    for path, model in zip(paths, models, strict=True):
+        if "pedlog.contract" not in _meta(model):
+            raise EnsembleError(f"{path}: not a pedlog model (no pedlog.contract metadata); give exported verifiers")
     first = _meta(models[0])
     for path, model in zip(paths[1:], models[1:], strict=True):
         meta = _meta(model)
@@ -90,11 +94,18 @@ def _member_record(path: Path, model: onnx.ModelProto) -> dict[str, object]:
     return {"file": path.name, "name": meta.get("pedlog.name", path.stem), "training": training}
 
 
+def _load(path: Path) -> onnx.ModelProto:
+    try:
+        return onnx.load(str(path))
+    except DecodeError as e:
+        raise EnsembleError(f"{path}: not an ONNX model ({e})") from None
+
+
 def merge(paths: list[Path], name: str) -> onnx.ModelProto:
     """The ensemble of the verifiers at `paths` (two or more), as one model with their shared input and outputs."""
     if len(paths) < 2:
         raise EnsembleError("an ensemble needs at least two member models")
-    models = [onnx.load(str(p)) for p in paths]
+    models = [_load(p) for p in paths]
     _check_members(paths, models)
     # Parts are averaged when every member has them (always, when pedlog.parts is 1: _check_members).
     has_parts = all([o.name for o in m.graph.output][1:2] == ["parts"] for m in models)
@@ -159,9 +170,9 @@ def main(argv: list[str] | None = None) -> None:
     args = ap.parse_args(argv)
     try:
         merged = merge(args.members, args.name or args.out.stem)
+        onnx.save(merged, str(args.out))
     except (EnsembleError, OSError, onnx.checker.ValidationError) as e:
         raise SystemExit(f"pedlog.training.ensemble: {e}") from None
-    onnx.save(merged, str(args.out))
     print(f"wrote {args.out}: {len(args.members)} members, {len(merged.graph.node)} nodes")
 
 
