@@ -33,8 +33,11 @@ averaged in logit with the refinement's odds weights (``Detector.detect``). What
 
 A verifier follows the same contract and the same window geometry as the first stage. It is not slid over the frame:
 it rescores only the windows the first stage proposes (score >= its proposal threshold), and its score and parts
-replace the first stage's. The shipped model comes with a shipped verifier (``pedlog-verifier.onnx``), a wider network
-that could not be evaluated densely within the speed budget but costs little on a few dozen proposals per frame.
+replace the first stage's. The shipped model comes with a shipped verifier (``pedlog-verifier.onnx``), wider networks
+that could not be evaluated densely within the speed budget but cost little on a few dozen proposals per frame. It is
+an ensemble of three: ``pedlog.training.ensemble`` merges verifiers that share this window geometry into one file
+that follows this same contract (the mean of their score logits, the mean of their parts), so the detector runs an
+ensemble as it runs one network.
 
 How the detector searches a frame with such a model is told in ``pedlog.perception.detector``.
 """
