@@ -2,6 +2,6 @@
 
 from __future__ import annotations
 
-from pedlog.cli import main
+from pedlog.cli import entry
 
-raise SystemExit(main())
+entry()

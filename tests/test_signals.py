@@ -323,6 +323,40 @@ def test_a_second_signal_while_a_worker_of_a_killed_batch_cleans_up_lets_it_fini
     assert done.stdout.strip() == "cleaned up", (done.returncode, done.stderr)
 
 
+# The process after a stop signal: pedlog's one line is out, and a finaliser left for the interpreter's exit stands for
+# a C extension's half-built globals (onnxruntime's, when the signal cut its import short), whose destruction at
+# exit aborted the process with std::terminate (status -6 instead of 128 + the signal, about 1 run in 15 when the
+# signal came as the output opened). entry() leaves without them.
+_EXIT_AFTER_A_SIGNAL = """
+import atexit, os, signal, sys
+from pedlog import cli, signals
+atexit.register(lambda: os.write(1, b"finaliser ran"))
+def main():
+    signals.note(signal.SIGTERM)
+    print("pedlog: interrupted by SIGTERM; no output written", file=sys.stderr, end="")  # unflushed: entry flushes
+    sys.stderr = open(2, "w", closefd=False, buffering=1 << 16)
+    print("pedlog: interrupted by SIGTERM; no output written", file=sys.stderr)
+    return signals.exit_code(signal.SIGTERM)
+cli.main = main
+cli.entry()
+"""
+
+
+def test_after_a_stop_signal_the_process_leaves_without_the_finalisers_and_with_its_line() -> None:
+    done = subprocess.run([sys.executable, "-c", _EXIT_AFTER_A_SIGNAL], check=False, capture_output=True, text=True,
+                          timeout=DEADLINE_S)
+    assert done.returncode == 128 + signal.SIGTERM, done.stderr
+    assert "finaliser ran" not in done.stdout
+    assert done.stderr.endswith("pedlog: interrupted by SIGTERM; no output written\n")
+
+
+def test_without_a_signal_the_process_exits_normally() -> None:
+    code = "import atexit, os\nfrom pedlog import cli\natexit.register(lambda: os.write(1, b'finaliser ran'))\n"
+    code += "cli.main = lambda: 3\ncli.entry()\n"
+    done = subprocess.run([sys.executable, "-c", code], check=False, capture_output=True, text=True, timeout=DEADLINE_S)
+    assert (done.returncode, done.stdout) == (3, "finaliser ran"), done.stderr
+
+
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=lambda s: s.name)
 def test_batch_signal_while_the_workers_start(two_logs: Path, tmp_path: Path, sig: signal.Signals) -> None:
     """A signal to the group as the first worker process starts (before its handlers): no traceback from any process."""

@@ -13,9 +13,11 @@ during any import after that still gives the one line.
 
 from __future__ import annotations
 
+import contextlib
+import os
 import sys
 from types import ModuleType
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, NoReturn
 
 from pedlog import signals
 from pedlog.errors import EXIT_ERROR, EXIT_INTERRUPTED, EXIT_USAGE, PedlogError
@@ -73,6 +75,24 @@ def main(argv: list[str] | None = None) -> int:
     if status == EXIT_INTERRUPTED and signum is not None:
         return signals.exit_code(signum)  # `pedlog batch` reports its interrupt itself, as Ctrl-C's status
     return status
+
+
+def entry() -> NoReturn:
+    """The `pedlog` process (the console script and `python -m pedlog`): run main() and exit with its status.
+
+    After a stop signal the process leaves with os._exit, once stdout and stderr are flushed: a signal can cut a C
+    extension's start-up short (onnxruntime's import, whose C++ globals are then half built), and destroying those at
+    the interpreter's exit calls std::terminate, which aborts the process (status -6, "terminate called without an
+    active exception") in place of 128 + the signal. Everything pedlog writes or removes is settled when main()
+    returns; what is skipped is the interpreter's and the libraries' own finalisers.
+    """
+    status = main()
+    if signals.received() is not None:
+        for stream in (sys.stdout, sys.stderr):
+            with contextlib.suppress(OSError, ValueError):  # a closed pipe or stream: nothing more to say there
+                stream.flush()
+        os._exit(status)
+    sys.exit(status)
 
 
 def _failed(err: BaseException) -> int:
