@@ -23,7 +23,10 @@ import onnx
 from google.protobuf.message import DecodeError
 from onnx import TensorProto, helper
 
-# Metadata every member must share: the window geometry and outputs the detector interprets.
+from pedlog.errors import ModelError
+from pedlog.perception.contract import read_contract
+
+# Metadata every member must share: the window geometry and outputs the detector interprets (compared as it reads them).
 SHARED_KEYS = (
     "pedlog.contract",
     "pedlog.window_h",
@@ -62,31 +65,50 @@ def _meta(model: onnx.ModelProto) -> dict[str, str]:
     return {p.key: p.value for p in model.metadata_props}
 
 
-def _check_members(paths: list[Path], models: list[onnx.ModelProto]) -> None:
-    for path, model in zip(paths, models, strict=True):
-        if "pedlog.contract" not in _meta(model):
+def _has_parts_output(model: onnx.ModelProto) -> bool:
+    return [o.name for o in model.graph.output][1:2] == ["parts"]
+
+
+def _shared_values(path: Path, meta: dict[str, str]) -> dict[str, object]:
+    """SHARED_KEYS' values as the detector reads them (pedlog.perception.contract), so that 72 and 72.0 agree.
+
+    read_contract also refuses a member whose metadata is missing or malformed, in the detector's own words.
+    """
+    c = read_contract(path, meta)
+    values: dict[str, object] = {
+        "pedlog.contract": meta.get("pedlog.contract"),
+        "pedlog.parts": c.parts,
+        "pedlog.feet_order": c.feet_order,
+        "pedlog.role": meta.get("pedlog.role", "").strip(),
+        "pedlog.proposal_threshold": c.proposal_threshold,
+    }
+    geometry = ("window_h", "window_w", "stride", "person_top", "person_bottom", "center_x")
+    values.update({f"pedlog.{k}": v for k, v in zip(geometry, c.geometry, strict=True)})
+    return values
+
+
+def _check_members(paths: list[Path], models: list[onnx.ModelProto], metas: list[dict[str, str]]) -> None:
+    for path, meta in zip(paths, metas, strict=True):
+        if "pedlog.contract" not in meta:
             raise EnsembleError(f"{path}: not a pedlog model (no pedlog.contract metadata); give exported verifiers")
-    first = _meta(models[0])
-    for path, model in zip(paths[1:], models[1:], strict=True):
-        meta = _meta(model)
+    shared = [_shared_values(p, m) for p, m in zip(paths, metas, strict=True)]
+    for path, meta, values in zip(paths[1:], metas[1:], shared[1:], strict=True):
         for key in SHARED_KEYS:
-            if meta.get(key) != first.get(key):
+            if values[key] != shared[0][key]:
                 raise EnsembleError(
-                    f"{path}: metadata {key} is {meta.get(key)!r}, {paths[0]} has {first.get(key)!r}; "
+                    f"{path}: metadata {key} is {meta.get(key)!r}, {paths[0]} has {metas[0].get(key)!r}; "
                     "ensemble members must share the window geometry and outputs"
                 )
     for path, model in zip(paths, models, strict=True):
         inputs = [i.name for i in model.graph.input]
         outputs = [o.name for o in model.graph.output]
         # A detection-only model (pedlog.parts 0) may still have a parts output, which the detector ignores.
-        needs_parts = first.get("pedlog.parts") == "1"
-        if inputs != ["image"] or outputs[:1] != ["score"] or (needs_parts and outputs[1:2] != ["parts"]):
+        if inputs != ["image"] or outputs[:1] != ["score"] or (shared[0]["pedlog.parts"] and not _has_parts_output(model)):
             raise EnsembleError(f"{path}: inputs {inputs} / outputs {outputs}, expected image -> score, parts")
 
 
-def _member_record(path: Path, model: onnx.ModelProto) -> dict[str, object]:
+def _member_record(path: Path, meta: dict[str, str]) -> dict[str, object]:
     """What the merged model keeps of a member: its file, name and training record (its recipe, to reproduce it)."""
-    meta = _meta(model)
     try:
         training = json.loads(meta["pedlog.training"]) if "pedlog.training" in meta else None
     except json.JSONDecodeError:
@@ -106,9 +128,10 @@ def merge(paths: list[Path], name: str) -> onnx.ModelProto:
     if len(paths) < 2:
         raise EnsembleError("an ensemble needs at least two member models")
     models = [_load(p) for p in paths]
-    _check_members(paths, models)
+    metas = [_meta(m) for m in models]
+    _check_members(paths, models, metas)
     # Parts are averaged when every member has them (always, when pedlog.parts is 1: _check_members).
-    has_parts = all([o.name for o in m.graph.output][1:2] == ["parts"] for m in models)
+    has_parts = all(_has_parts_output(m) for m in models)
     opset = max(o.version for m in models for o in m.opset_import if o.domain in ("", "ai.onnx"))
 
     nodes: list[onnx.NodeProto] = []
@@ -153,9 +176,9 @@ def merge(paths: list[Path], name: str) -> onnx.ModelProto:
     graph = helper.make_graph(nodes, name, [models[0].graph.input[0]], outputs, initializer=inits)
     merged = helper.make_model(graph, opset_imports=[helper.make_opsetid("", opset)], producer_name="pedlog.training.ensemble")
     merged.ir_version = models[0].ir_version
-    meta = {k: v for k, v in _meta(models[0]).items() if k not in DROPPED_KEYS}
+    meta = {k: v for k, v in metas[0].items() if k not in DROPPED_KEYS}
     meta["pedlog.name"] = name
-    meta["pedlog.training"] = json.dumps({"ensemble": [_member_record(p, m) for p, m in zip(paths, models, strict=True)]})
+    meta["pedlog.training"] = json.dumps({"ensemble": [_member_record(p, m) for p, m in zip(paths, metas, strict=True)]})
     for key, value in meta.items():
         merged.metadata_props.add(key=key, value=value)
     onnx.checker.check_model(merged)
@@ -171,7 +194,7 @@ def main(argv: list[str] | None = None) -> None:
     try:
         merged = merge(args.members, args.name or args.out.stem)
         onnx.save(merged, str(args.out))
-    except (EnsembleError, OSError, onnx.checker.ValidationError) as e:
+    except (EnsembleError, ModelError, OSError, onnx.checker.ValidationError) as e:
         raise SystemExit(f"pedlog.training.ensemble: {e}") from None
     print(f"wrote {args.out}: {len(args.members)} members, {len(merged.graph.node)} nodes")
 
