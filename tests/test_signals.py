@@ -333,8 +333,7 @@ from pedlog import cli, signals
 atexit.register(lambda: os.write(1, b"finaliser ran"))
 def main():
     signals.note(signal.SIGTERM)
-    print("pedlog: interrupted by SIGTERM; no output written", file=sys.stderr, end="")  # unflushed: entry flushes
-    sys.stderr = open(2, "w", closefd=False, buffering=1 << 16)
+    sys.stderr = open(2, "w", closefd=False, buffering=1 << 16)  # fully buffered: the line is out only if entry flushes
     print("pedlog: interrupted by SIGTERM; no output written", file=sys.stderr)
     return signals.exit_code(signal.SIGTERM)
 cli.main = main
