@@ -537,6 +537,76 @@ def test_truncated_png(tmp_path: Path, frames: list[np.ndarray]) -> None:
         compressed(tmp_path, buf.tobytes()[: buf.size // 2], "png")
 
 
+def _opencv_rgb(data: bytes) -> np.ndarray:
+    """What pedlog decoded a JPEG to before simplejpeg: cv2.imdecode, then BGR (or grey) -> RGB."""
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+    return cv2.cvtColor(img, cv2.COLOR_GRAY2RGB if img.ndim == 2 else cv2.COLOR_BGR2RGB)
+
+
+@pytest.mark.parametrize(
+    ("what", "params"),
+    [
+        ("4:2:0", [cv2.IMWRITE_JPEG_QUALITY, 90]),
+        ("4:4:4", [cv2.IMWRITE_JPEG_SAMPLING_FACTOR, cv2.IMWRITE_JPEG_SAMPLING_FACTOR_444]),
+        ("progressive", [cv2.IMWRITE_JPEG_PROGRESSIVE, 1]),
+        ("restart markers", [cv2.IMWRITE_JPEG_RST_INTERVAL, 2]),
+        ("grey", []),
+    ],
+)
+def test_jpeg_pixels_are_opencvs_to_the_bit(what: str, params: list[int]) -> None:
+    # The detector's goldens were made from OpenCV's pixels: the decoder that replaced it must give the same ones.
+    rng = np.random.default_rng(7)
+    img = cv2.GaussianBlur(rng.integers(0, 256, (97, 131, 3), dtype=np.uint8), (5, 5), 0)  # odd sizes: edge blocks
+    if what == "grey":
+        img = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
+    ok, buf = cv2.imencode(".jpg", img, params)
+    assert ok
+    data = buf.tobytes()
+    got, kind = decode_compressed(data, "jpeg", topic="/cam")
+    assert kind == "jpeg" and got.shape == (97, 131, 3) and got.flags.c_contiguous
+    np.testing.assert_array_equal(got, _opencv_rgb(data))
+    stored_rgb, _ = decode_compressed(data, "rgb8; jpeg compressed rgb8", topic="/cam")  # channels as stored
+    np.testing.assert_array_equal(stored_rgb, got[..., ::-1])
+
+
+def test_jpeg_with_a_damaged_scan_is_refused_in_libjpegs_words(
+    tmp_path: Path, frames: list[np.ndarray], capfd: pytest.CaptureFixture[str]
+) -> None:
+    # 200 bytes cut from the middle of the scan: SOI, tables, SOS and EOI are all there. OpenCV printed libjpeg's
+    # warning on stderr and returned the frame with its lost blocks made up; pedlog reported nothing.
+    big = cv2.resize(frames[0], (320, 240))
+    data = jpeg_bytes(big)
+    sos = data.index(b"\xff\xda")
+    mid = (sos + len(data)) // 2
+    damaged = data[:mid] + data[mid + 200 :]
+    assert cv2.imdecode(np.frombuffer(damaged, np.uint8), cv2.IMREAD_COLOR) is not None  # OpenCV's made-up frame
+    capfd.readouterr()
+    with pytest.raises(DecodeError, match=r"/cam/image: field 'data' is a corrupt JPEG \(\d+ bytes; libjpeg: Corrupt JPEG"):
+        compressed(tmp_path, damaged)
+    assert capfd.readouterr() == ("", "")  # nothing of libjpeg's own on stderr
+
+
+def test_jpeg_with_extraneous_bytes_before_a_marker_decodes_whole(tmp_path: Path, frames: list[np.ndarray]) -> None:
+    # Junk between the scan and EOI: libjpeg warns ("N extraneous bytes before marker 0xd9") and loses no pixel.
+    data = jpeg_bytes(cv2.cvtColor(frames[0], cv2.COLOR_RGB2BGR))
+    fr = compressed(tmp_path, data[:-2] + b"\x00\x01\x02\x03" + data[-2:])
+    np.testing.assert_array_equal(fr.image, compressed(tmp_path, data).image)
+
+
+def test_a_jpeg_decode_leaves_stderr_alone(monkeypatch: pytest.MonkeyPatch, frames: list[np.ndarray]) -> None:
+    # fd 2 belongs to the whole process: while it pointed at /dev/null, another thread's fatal message (a C++
+    # library's abort) was lost. JPEGs, nearly every camera frame, no longer take that path; PNGs still do.
+    from pedlog.io import pixels
+
+    monkeypatch.setattr(pixels, "_fd2_silenced", lambda: pytest.fail("a JPEG decode silenced fd 2"))
+    img, _ = decode_compressed(jpeg_bytes(frames[0]), "jpeg", topic="/cam")
+    assert img.shape == frames[0].shape
+    ok, png = cv2.imencode(".png", frames[0])
+    assert ok
+    with pytest.raises(pytest.fail.Exception, match="silenced fd 2"):
+        decode_compressed(png.tobytes(), "png", topic="/cam")
+
+
 def test_garbage_jpeg(tmp_path: Path) -> None:
     with pytest.raises(DecodeError, match=r"/cam/image: field 'data' is not a valid JPEG"):
         compressed(tmp_path, b"this is not an image at all")

@@ -57,6 +57,8 @@ OWNED_LIBRARIES: dict[str, tuple[str, ...]] = {
     "ray": ("pedlog.batch.engines",),
     # PyAV: decoding in pedlog.io.video, encoding in the test logs' writer.
     "av": ("pedlog.io.video", "pedlog.testing.videologs"),
+    # JPEG decoding (OpenCV stays free to use: images are its trade everywhere).
+    "simplejpeg": ("pedlog.io.pixels",),
 }
 
 

@@ -534,8 +534,8 @@ def test_a_jpeg_with_a_forged_sof_is_skipped_as_suspicious(
     assert len(forged) < 5 << 10
     log = write_log(tmp_path / "in.mcap", n=7, images={2: forged, 4: huge})
     decoded: list[bytes] = []
-    real = pixels._imdecode_quietly
-    monkeypatch.setattr(pixels, "_imdecode_quietly", lambda data: decoded.append(bytes(data)) or real(data))
+    real = pixels._decode_jpeg  # the JPEG decoder (PNGs go through _imdecode_quietly)
+    monkeypatch.setattr(pixels, "_decode_jpeg", lambda data, *a: decoded.append(bytes(data)) or real(data, *a))
     out = tmp_path / "out.mcap"
     rc, err, summary = run(log, out, capsys)
     assert rc == 0, err
@@ -600,7 +600,8 @@ def test_a_claim_beyond_what_the_bytes_can_code_is_refused_before_decoding(
         struct.pack_into(">II", buf, 16, *claim)
         struct.pack_into(">I", buf, 29, zlib.crc32(bytes(buf[12:29])))  # a valid IHDR CRC: only the size lies
         data = bytes(buf)
-    monkeypatch.setattr(pixels, "_imdecode_quietly", lambda _d: pytest.fail("the forged image reached the decoder"))
+    for decoder in ("_imdecode_quietly", "_decode_jpeg"):
+        monkeypatch.setattr(pixels, decoder, lambda *_a: pytest.fail("the forged image reached the decoder"))
     with pytest.raises(DecodeError, match=match):
         pixels.decode_compressed(data, kind, topic="/cam")
 

@@ -1,7 +1,10 @@
-"""Pixels: raw image encodings and JPEG / PNG bytes -> (H, W, 3) uint8 RGB arrays; pedlog.io's only OpenCV user.
+"""Pixels: raw image encodings and JPEG / PNG bytes -> (H, W, 3) uint8 RGB arrays; pedlog.io's only image decoder.
 
-Sizes are checked before any pixel buffer is allocated, and the C libraries' warnings on stderr are kept off it
-meanwhile (STDERR_LOCK): a damaged image is reported as one DecodeError line, by pedlog.
+Sizes are checked before any pixel buffer is allocated, and a damaged image is reported as one DecodeError line, by
+pedlog. JPEGs are decoded by simplejpeg (libjpeg-turbo's TurboJPEG API), which hands libjpeg's warnings back as
+errors instead of printing them: a corrupt scan ("Corrupt JPEG data: premature end of data segment") is refused by
+name, where OpenCV printed the warning on stderr and returned the frame with its lost blocks made up. PNGs (and JPEGs of
+other than 8 bits) still go through OpenCV, whose libpng prints on fd 2: that is silenced meanwhile (STDERR_LOCK).
 
 A JPEG or PNG header states the image's size, and a decoder allocates that size before it reads any pixel data: a
 5 KiB JPEG whose header was forged to say 16000x6000 decodes as a 96-megapixel grey frame (1.8 GB, 23 s). So the
@@ -32,6 +35,7 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+import simplejpeg
 
 from pedlog.errors import DecodeError
 from pedlog.io.limits import MAX_DECODE_BYTES, MAX_PIXELS, MAX_SIDE
@@ -353,6 +357,34 @@ def _imdecode_quietly(data: bytes | memoryview) -> np.ndarray | None:
             log.setLogLevel(level)
 
 
+# libjpeg's warnings (jerror.h, JWRN_*) after which every pixel is still the encoder's: bytes between two segments
+# (UVC cameras pad their MJPEG buffers so), an unknown JFIF revision or Adobe transform code, a damaged ICC profile
+# (pedlog ignores it). Every other warning means pixels lost or made up (a premature end of a data segment, a bad
+# Huffman or arithmetic code, a lost restart marker, a premature end of the file), and the frame is refused.
+_HARMLESS_JPEG_WARNINGS = ("extraneous bytes before marker", "unknown JFIF revision", "bad ICC marker", "Adobe color transform")
+
+
+def _decode_jpeg(data: bytes | memoryview, stored_as_rgb: bool, topic: str) -> np.ndarray:
+    """Decode an 8-bit JPEG to (H, W, 3) RGB, refusing it by libjpeg's own words when pixels are lost.
+
+    simplejpeg gives the same pixels as cv2.imdecode (both libjpeg-turbo, the accurate DCT, fancy upsampling: tests/
+    test_decode.py), converts to RGB in the decoder itself, releases the GIL, and prints nothing. `stored_as_rgb`
+    (the producer fed RGB to an encoder that takes BGR) asks for the channels in the decoder's BGR order.
+    """
+    colorspace = "BGR" if stored_as_rgb else "RGB"
+    try:
+        return simplejpeg.decode_jpeg(data, colorspace=colorspace, strict=True)
+    except ValueError as err:  # strict: a warning stops the decode and is raised with libjpeg's message
+        reason = str(err).strip().splitlines()[0] if str(err).strip() else "undecodable"
+    if any(w in reason for w in _HARMLESS_JPEG_WARNINGS):
+        try:
+            return simplejpeg.decode_jpeg(data, colorspace=colorspace, strict=False)
+        except ValueError as err:
+            reason = str(err).strip().splitlines()[0] if str(err).strip() else "undecodable"
+    msg = f"{topic}: field 'data' is a corrupt JPEG ({len(data)} bytes; libjpeg: {reason[:120]})"
+    raise DecodeError(msg)
+
+
 def decode_compressed(data: bytes | memoryview, fmt: str, *, topic: str = "") -> tuple[np.ndarray, str]:
     """Decode JPEG / PNG bytes into an (H, W, 3) uint8 RGB array; return it and "jpeg" or "png"."""
     parsed = compressed_kind(fmt)
@@ -376,6 +408,12 @@ def decode_compressed(data: bytes | memoryview, fmt: str, *, topic: str = "") ->
         if sos < 0 or raw.rfind(b"\xff\xd9") < sos:
             msg = f"{topic}: field 'data' is a truncated JPEG (no scan or no end-of-image marker after it, {len(data)} bytes)"
             raise DecodeError(msg)
+    if kind == "jpeg" and head.bit_depth == 8:
+        img = _decode_jpeg(data, stored_as_rgb, topic)
+        if img.shape[0] != height or img.shape[1] != width:
+            msg = f"{topic}: field 'data' is a corrupt JPEG ({len(data)} bytes, header says {width}x{height})"
+            raise DecodeError(msg)
+        return img, kind
     img = _imdecode_quietly(data)
     if img is None or img.shape[0] != height or img.shape[1] != width:
         msg = f"{topic}: field 'data' is a corrupt {kind.upper()} ({len(data)} bytes, header says {width}x{height})"

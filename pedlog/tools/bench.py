@@ -3,7 +3,9 @@
 This machine's speed swings by about three times from hour to hour, so the figures that count are ratios taken within
 one run: the wall time of a whole `pedlog run LOG -o OUT --camera-height H` process, launched as a user launches it
 (`python -m pedlog`, start-up included, rerun off), over the decode floor, the seconds needed to read and decode the
-same JPEGs once with OpenCV (pedlog's own reader and decoder, nothing else). The pure `cv2.imdecode` of the JPEG bytes
+same JPEGs once with OpenCV (pedlog's own reader and message decoder, then cv2.imdecode and the conversion to RGB, as
+pedlog decoded them until session 13; it now decodes JPEGs with simplejpeg, a few per cent faster, and the floor stays
+the issue's OpenCV one so that ratios compare across sessions). The pure `cv2.imdecode` of the JPEG bytes
 held in memory is reported beside it, so that the two floors can be compared. Each round measures, for every size in
 turn, the floors, the plain run and the run that also saves an .rrd, so that each ratio compares figures taken a few
 seconds apart; the report gives the medians of the rounds and each round's figure.
@@ -180,14 +182,19 @@ def build_video_log(path: Path, size: str, n: int, frames: list[np.ndarray]) -> 
 
 
 def decode_floor(path: Path) -> float:
-    """Return the seconds to read and decode every image of a log (every camera), and nothing else."""
+    """Return the seconds to read every image of a log (every camera) and decode it with OpenCV, and nothing else.
+
+    Issue 19's floor: pedlog's reader and message decoder, then cv2.imdecode and BGR -> RGB for the JPEGs (the bench's
+    logs hold nothing else), as pedlog's own decoder did before it took simplejpeg.
+    """
     dec = decode.MessageDecoder()
     t0 = time.perf_counter()
     with LogSource(path) as src:
         for cam in src.cameras():
             for schema, channel, message in src.topic_messages(cam.topic):
-                decode.frame_from(cam.kind, dec.decode(schema, channel, message.data), channel.topic, message.log_time,
-                                  message.publish_time, 0)
+                obj = dec.decode(schema, channel, message.data)
+                bgr = cv2.imdecode(np.frombuffer(obj.data, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
+                cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
     return time.perf_counter() - t0
 
 
