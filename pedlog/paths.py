@@ -31,6 +31,7 @@ import os
 import re
 import stat
 import threading
+import time
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from types import TracebackType
@@ -83,6 +84,25 @@ def aux_paths_for(path: PathLike) -> list[Path]:
     """Return this output's temporary files and its lock file, those that exist now: what a run leaves while it runs."""
     lock = lock_path_for(path)
     return temp_paths_for(path) + ([lock] if lock.exists() or lock.is_symlink() else [])
+
+
+def remove_leftovers(path: PathLike, wait_s: float = 0.0) -> list[Path]:
+    """Remove this output's temporary files and lock file whose locks are free (their runs are gone); return them.
+
+    For a batch that has stopped its workers: one killed where it stood (Ray's forced cancel, or a local cluster shut
+    down while the worker was still removing its files) leaves them behind. Its locks are free only once the kernel
+    has reaped the process, a moment after the kill, so files still locked are tried again until `wait_s` has passed;
+    any still locked then belong to a live run (a task on another node finishing its own clean-up) and stay.
+    """
+    deadline = time.monotonic() + wait_s
+    removed: list[Path] = []
+    while True:
+        left = []
+        for q in aux_paths_for(path):  # the temporary files, then the lock file
+            (removed if _unlink_if_unlocked(q) else left).append(q)
+        if not left or time.monotonic() >= deadline:
+            return removed
+        time.sleep(0.05)
 
 
 def file_kind(mode: int) -> str | None:
@@ -581,5 +601,5 @@ __all__ = [
     "LOCK_SUFFIX", "TEMP_SUFFIX", "KeptOnCleanExit", "NameLock", "OutputLocks", "TempFile", "aux_paths_for",
     "check_input_path",
     "check_output_path", "check_outputs", "file_kind", "fsync_dir", "hold", "hold_outputs", "is_temp_of",
-    "lock_path_for", "new_temp_path", "release", "same_file", "temp_paths_for", "write_atomic",
+    "lock_path_for", "new_temp_path", "release", "remove_leftovers", "same_file", "temp_paths_for", "write_atomic",
 ]

@@ -38,6 +38,7 @@ from pedlog.paths import (
     hold_outputs,
     lock_path_for,
     new_temp_path,
+    remove_leftovers,
     temp_paths_for,
     write_atomic,
 )
@@ -234,6 +235,29 @@ def test_a_held_name_refuses_every_writer_and_changes_nothing(tmp_path: Path) ->
     assert holder.returncode == 0 and os.listdir(tmp_path) == []  # the lock file went with the lock
     write_atomic(out, '{"again": 2}', what="summary JSON")
     assert json.loads(out.read_text()) == {"again": 2} and temps(tmp_path) == []
+
+
+def test_a_killed_writers_leftovers_go_and_a_live_ones_stay(tmp_path: Path) -> None:
+    """What an interrupted Ray batch does for its tasks (pedlog.batch.engines): only files whose locks are free go."""
+    out = tmp_path / "a.annotated.mcap"
+    code = ("import sys\nfrom pedlog.paths import TempFile, hold_outputs\n"
+            "with hold_outputs({'output log': sys.argv[1]}):\n"
+            "    import os; t = TempFile(sys.argv[1], 'output log'); os.write(t.take(), b'half')\n"
+            "    print('writing', flush=True)\n    sys.stdin.read()\n")
+    child = subprocess.Popen([sys.executable, "-c", code, str(out)], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    try:
+        assert child.stdout is not None and child.stdout.readline() == "writing\n"
+        left = sorted(os.listdir(tmp_path))
+        assert [n.endswith(LOCK_SUFFIX) for n in left] == [False, True]  # the temporary output, the lock file
+        assert remove_leftovers(out, wait_s=0.2) == [] and sorted(os.listdir(tmp_path)) == left  # alive: they stay
+        child.kill()  # SIGKILL: no clean-up of its own
+        child.wait()
+        removed = remove_leftovers(out, wait_s=5.0)
+        assert sorted(p.name for p in removed) == left and os.listdir(tmp_path) == []
+    finally:
+        if child.poll() is None:
+            child.kill()
+            child.wait()
 
 
 def test_each_writer_has_a_temporary_name_of_its_own_and_the_lock_is_reentrant(tmp_path: Path) -> None:

@@ -30,6 +30,7 @@ from pedlog.batch.results import (
 from pedlog.batch.worker import init_local_worker, run_one
 from pedlog.cores import available_cores
 from pedlog.errors import UsageError
+from pedlog.paths import remove_leftovers
 
 if TYPE_CHECKING:
     from pedlog.pipeline import RunConfig
@@ -320,10 +321,19 @@ def _run_ray(
     finally:
         if started:
             ray.shutdown()
+        # A task's result can be in before its worker has finished removing its files, and shutting a local cluster
+        # down, or a forced cancel, kills the worker where it stands: the files whose locks are free now go.
+        for _i, cfg in inflight.values():
+            for path in (cfg.output, cfg.rerun_save):
+                if path is not None:
+                    remove_leftovers(path, wait_s=RAY_REAP_S)
 
 
 # How long an interrupted batch waits for its Ray tasks to remove their temporary outputs before it kills them.
 RAY_STOP_S = 60.0
+# How long it then waits for a killed task's locks to come free (the kernel reaping its worker) before it leaves
+# its files to whoever still holds them.
+RAY_REAP_S = 5.0
 
 
 def _stop_ray_tasks(ray: Any, refs: list[Any]) -> None:
