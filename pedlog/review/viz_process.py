@@ -398,6 +398,8 @@ def _serve(inp: IO[bytes], replies: IO[bytes]) -> int:
             elif kind == "close":
                 sink.close()
                 reply("closed")
+                if not (options.get("spawn") or options.get("connect") or options.get("serve_web")):
+                    _leave_settled()
                 return 0
             else:
                 sink.abort()
@@ -407,6 +409,20 @@ def _serve(inp: IO[bytes], replies: IO[bytes]) -> int:
         if isinstance(err, Exception):
             return failed(err)
         raise
+
+
+def _leave_settled() -> None:
+    """End this process at once: the .rrd is complete, fsynced and renamed, and the parent has been told.
+
+    The interpreter's finalisation collects rerun's and pyarrow's objects and runs rerun's exit hooks: 0.2-0.3 s on
+    two busy cores (BENCHMARKS.md, session 13), all on the run's critical path, since RerunProcess.close() waits
+    for this process to exit. Only for a recording saved to a file: a live viewer's connection is left to rerun's
+    own shutdown, which flushes what is still in flight.
+    """
+    for stream in (sys.stdout, sys.stderr):
+        with contextlib.suppress(Exception):
+            stream.flush()
+    os._exit(0)
 
 
 class _WithoutPandas:
