@@ -26,7 +26,7 @@ import sys
 import threading
 from collections.abc import Callable, Iterator
 from types import FrameType
-from typing import Any
+from typing import Any, NoReturn
 
 # SIGINT first: once SIGHUP and SIGTERM are caught, so is SIGINT (a test reads the caught set from /proc).
 STOP_SIGNALS: tuple[signal.Signals, ...] = tuple(
@@ -183,3 +183,15 @@ def unblock() -> None:
     """Unblock the stop signals in this thread (a child started inside blocked(), once its handlers are installed)."""
     if hasattr(signal, "pthread_sigmask"):
         signal.pthread_sigmask(signal.SIG_UNBLOCK, STOP_SIGNALS)
+
+
+def exit_at_once(status: int) -> NoReturn:
+    """Flush stdout and stderr, then end the process with `status` without the interpreter's finalisation.
+
+    For a process whose work is settled (every output written or removed): the finalisers it skips are the
+    interpreter's and the libraries' own (pedlog.cli.entry after a stop signal, the rerun process after its .rrd).
+    """
+    for stream in (sys.stdout, sys.stderr):
+        with contextlib.suppress(OSError, ValueError):  # a closed pipe or stream: nothing more to say there
+            stream.flush()
+    os._exit(status)

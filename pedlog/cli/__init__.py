@@ -13,8 +13,6 @@ during any import after that still gives the one line.
 
 from __future__ import annotations
 
-import contextlib
-import os
 import sys
 from types import ModuleType
 from typing import TYPE_CHECKING, NoReturn
@@ -88,10 +86,7 @@ def entry() -> NoReturn:
     """
     status = main()
     if signals.received() is not None:
-        for stream in (sys.stdout, sys.stderr):
-            with contextlib.suppress(OSError, ValueError):  # a closed pipe or stream: nothing more to say there
-                stream.flush()
-        os._exit(status)
+        signals.exit_at_once(status)
     sys.exit(status)
 
 

@@ -364,6 +364,11 @@ def _imdecode_quietly(data: bytes | memoryview) -> np.ndarray | None:
 _HARMLESS_JPEG_WARNINGS = ("extraneous bytes before marker", "unknown JFIF revision", "bad ICC marker", "Adobe color transform")
 
 
+def _first_line(err: Exception) -> str:
+    text = str(err).strip()
+    return text.splitlines()[0] if text else "undecodable"
+
+
 def _decode_jpeg(data: bytes | memoryview, stored_as_rgb: bool, topic: str) -> np.ndarray:
     """Decode an 8-bit JPEG to (H, W, 3) RGB, refusing it by libjpeg's own words when pixels are lost.
 
@@ -375,12 +380,12 @@ def _decode_jpeg(data: bytes | memoryview, stored_as_rgb: bool, topic: str) -> n
     try:
         return simplejpeg.decode_jpeg(data, colorspace=colorspace, strict=True)
     except ValueError as err:  # strict: a warning stops the decode and is raised with libjpeg's message
-        reason = str(err).strip().splitlines()[0] if str(err).strip() else "undecodable"
+        reason = _first_line(err)
     if any(w in reason for w in _HARMLESS_JPEG_WARNINGS):
         try:
             return simplejpeg.decode_jpeg(data, colorspace=colorspace, strict=False)
         except ValueError as err:
-            reason = str(err).strip().splitlines()[0] if str(err).strip() else "undecodable"
+            reason = _first_line(err)
     msg = f"{topic}: field 'data' is a corrupt JPEG ({len(data)} bytes; libjpeg: {reason[:120]})"
     raise DecodeError(msg)
 
@@ -408,16 +413,13 @@ def decode_compressed(data: bytes | memoryview, fmt: str, *, topic: str = "") ->
         if sos < 0 or raw.rfind(b"\xff\xd9") < sos:
             msg = f"{topic}: field 'data' is a truncated JPEG (no scan or no end-of-image marker after it, {len(data)} bytes)"
             raise DecodeError(msg)
-    if kind == "jpeg" and head.bit_depth == 8:
-        img = _decode_jpeg(data, stored_as_rgb, topic)
-        if img.shape[0] != height or img.shape[1] != width:
-            msg = f"{topic}: field 'data' is a corrupt JPEG ({len(data)} bytes, header says {width}x{height})"
-            raise DecodeError(msg)
-        return img, kind
-    img = _imdecode_quietly(data)
+    turbo = kind == "jpeg" and head.bit_depth == 8  # simplejpeg: RGB (or the stored order) straight from the decoder
+    img = _decode_jpeg(data, stored_as_rgb, topic) if turbo else _imdecode_quietly(data)
     if img is None or img.shape[0] != height or img.shape[1] != width:
         msg = f"{topic}: field 'data' is a corrupt {kind.upper()} ({len(data)} bytes, header says {width}x{height})"
         raise DecodeError(msg)
+    if turbo:
+        return img, kind
     if img.dtype == np.uint16:  # 16-bit PNG: same fixed scaling as mono16 (shifted in place: no second 16-bit copy)
         img = np.right_shift(img, 8, out=img).astype(np.uint8)
     elif img.dtype != np.uint8:

@@ -35,7 +35,7 @@ except ImportError:  # not POSIX
 
 import numpy as np
 
-from pedlog import errors
+from pedlog import errors, signals
 from pedlog.errors import OutputError, PedlogError, UsageError
 from pedlog.io.limits import RERUN_QUEUE_BYTES
 from pedlog.paths import KeptOnCleanExit, NameLock, check_output_path, hold, release
@@ -419,10 +419,7 @@ def _leave_settled() -> None:
     for this process to exit. Only for a recording saved to a file: a live viewer's connection is left to rerun's
     own shutdown, which flushes what is still in flight.
     """
-    for stream in (sys.stdout, sys.stderr):
-        with contextlib.suppress(Exception):
-            stream.flush()
-    os._exit(0)
+    signals.exit_at_once(0)
 
 
 class _WithoutPandas:
