@@ -44,6 +44,7 @@ from pedlog.datasets.window import STRIDE, WIN_H, WIN_W
 from pedlog.datasets.windowsets import IGNORE, Jitter, WindowSet, flip, make_windows, regression_windows
 from pedlog.evaluation.windows import miss_rate_at_fppw
 from pedlog.training.calibrate_parts import calibrate
+from pedlog.training.distill import Teacher, soft_parts_loss, soft_score_loss
 from pedlog.training.export import export_onnx
 from pedlog.training.model import ARCHS, PedNet, predict, predict_logits, to_tensor
 from pedlog.training.validation import (
@@ -197,6 +198,13 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                          "many times per epoch")
     ap.add_argument("--no-calibrate-parts", action="store_true",
                     help="skip the head and feet calibration at the end (run pedlog.training.calibrate_parts later)")
+    ap.add_argument("--distill", type=Path, default=None,
+                    help="train a student of this exported verifier (an ensemble too): its scores and parts on the "
+                         "same augmented windows are targets beside the labels (pedlog.training.distill)")
+    ap.add_argument("--distill-weight", type=float, default=0.5,
+                    help="the teacher's share of the classification loss (the labels' is 1 minus it)")
+    ap.add_argument("--distill-temperature", type=float, default=2.0,
+                    help="both scores are divided by this before the teacher's is matched")
     ap.add_argument("--seed", type=int, default=1501)
     return ap.parse_args(argv)
 
@@ -283,6 +291,7 @@ class Optimisation:
     opt: torch.optim.Optimizer
     sched: torch.optim.lr_scheduler.OneCycleLR
     reg_weight: float
+    teacher: Teacher | None = None
     step: int = 0
 
 
@@ -298,7 +307,8 @@ def start_optimisation(args: argparse.Namespace, pool: int) -> Optimisation:
     extra = args.camvid_pos + args.paste_pos + args.object_neg
     steps_per_epoch = (args.market + args.inria + args.neg + pool + args.reg_only + extra) // args.batch
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=args.lr, total_steps=args.epochs * steps_per_epoch + 10)
-    return Optimisation(net, opt, sched, 0.0 if args.no_parts else args.reg_weight)
+    teacher = Teacher(args.distill, args.threads) if args.distill is not None else None
+    return Optimisation(net, opt, sched, 0.0 if args.no_parts else args.reg_weight, teacher)
 
 
 def epoch_windows(args: argparse.Namespace, d: TrainingData, hard: np.ndarray, rng: np.random.Generator) -> WindowSet:
@@ -348,6 +358,11 @@ def train_epoch(
         loss_cls = F.cross_entropy(logits[:, :, 0, 0], y) if bool(labelled.any()) else torch.zeros(())
         has = torch.from_numpy(ws.has_parts[idx])
         loss_reg = F.mse_loss(reg[has, :, 0, 0], norm_parts(ws.parts[idx][has.numpy()])) if has.any() else torch.zeros(())
+        if o.teacher is not None:
+            t = o.teacher(x)
+            a = args.distill_weight
+            loss_cls = (1 - a) * loss_cls + a * soft_score_loss(logits[:, :, 0, 0], t.logit, args.distill_temperature)
+            loss_reg = loss_reg + soft_parts_loss(reg[:, :, 0, 0], t, has)
         loss = loss_cls + o.reg_weight * loss_reg
         o.opt.zero_grad()
         loss.backward()
