@@ -373,7 +373,7 @@ def test_a_first_stage_model_is_refused_as_verifier(model: Path) -> None:
 def test_a_verifier_with_other_window_geometry_is_refused(tmp_path: Path, model: Path) -> None:
     meta = dict(META, **{"pedlog.role": "verifier", "pedlog.proposal_threshold": "0.3", "pedlog.center_x": "19"})
     vpath = build_test_model(tmp_path / "v.onnx", meta=meta)
-    with pytest.raises(ModelError, match=r"window geometry .* differs"):
+    with pytest.raises(ModelError, match=r"window geometry .* does not contain"):
         Detector(model, verifier=vpath)
 
 

@@ -31,7 +31,9 @@ stage's score of the proposal window, or "refined", its scores of the refinement
 averaged in logit with the refinement's odds weights (``Detector.detect``). Whatever a model's order, pedlog reports
 ``left_foot`` as the foot on the image's left.
 
-A verifier follows the same contract and the same window geometry as the first stage. It is not slid over the frame:
+A verifier follows the same contract and the same window geometry as the first stage, or a larger window around
+the same nominal pedestrian (its ``person_top`` and ``center_x`` moved by whole pixels, ``person_bottom - person_top``
+unchanged: ``ModelContract.context_margins``), which then shows it the scene around each proposal. It is not slid over the frame:
 it rescores only the windows the first stage proposes (score >= its proposal threshold), and its score and parts
 replace the first stage's. The shipped model comes with a shipped verifier (``pedlog-verifier.onnx``), wider networks
 that could not be evaluated densely within the speed budget but cost little on a few dozen proposals per frame. It is
@@ -66,6 +68,24 @@ def default_model_path(name: str = DEFAULT_MODEL_NAME) -> Path:
         return Path(str(resources.files("pedlog") / "models" / name))
     except (ModuleNotFoundError, TypeError):  # unusual loaders: fall back to the source tree
         return Path(__file__).resolve().parents[1] / "models" / name
+
+
+@dataclass(frozen=True)
+class Margins:
+    """Pixels a verifier's window adds to the first stage's on each side (ModelContract.context_margins)."""
+
+    top: int = 0
+    bottom: int = 0
+    left: int = 0
+    right: int = 0
+
+    @property
+    def any(self) -> bool:
+        """Whether the verifier sees anything beyond the first stage's window."""
+        return bool(self.top or self.bottom or self.left or self.right)
+
+
+NO_MARGINS = Margins()
 
 
 @dataclass(frozen=True)
@@ -109,6 +129,26 @@ class ModelContract:
     def geometry(self) -> tuple[float, ...]:
         """The window geometry a first stage and its verifier must share."""
         return (self.window_h, self.window_w, self.stride, self.person_top, self.person_bottom, self.center_x)
+
+    def context_margins(self, verifier: ModelContract) -> Margins | None:
+        """Return how many px a verifier's window reaches beyond this first stage's on each side, or None.
+
+        A verifier may see more of the scene around the person than the first stage slides over the frame (context:
+        a sign post's top, the ground under the feet): the same nominal pedestrian at the same size, in a window
+        wider or taller by whole pixels on each side. None when it is not such a window (another person size, the
+        person placed off by a fraction of a pixel, or a smaller window).
+        """
+        if verifier.person_height != self.person_height:
+            return None
+        sides = (
+            verifier.person_top - self.person_top,
+            (verifier.window_h - verifier.person_bottom) - (self.window_h - self.person_bottom),
+            verifier.center_x - self.center_x,
+            (verifier.window_w - verifier.center_x) - (self.window_w - self.center_x),
+        )
+        if any(m < 0 or m != int(m) for m in sides):
+            return None
+        return Margins(*(int(m) for m in sides))
 
     @property
     def person_height(self) -> float:

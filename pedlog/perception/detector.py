@@ -52,6 +52,8 @@ from pedlog.perception.boxes import BOX_ASPECT, boxes_from_parts, calibrate_part
 from pedlog.perception.contract import (
     DEFAULT_MODEL_NAME,
     DEFAULT_VERIFIER_NAME,
+    NO_MARGINS,
+    Margins,
     ModelContract,
     default_model_path,
     logit,
@@ -95,7 +97,8 @@ class Candidates:
     xyxy: np.ndarray
     level: np.ndarray  # (n,) int
     cell: np.ndarray  # (n, 2) int: output row, column in the full (uncropped) level
-    windows: np.ndarray | None = None  # (n, window_h, window_w, 3) uint8: the pixels each score was computed on
+    # (n, h, w, 3) uint8: the pixels each score was computed on, with the context margins asked for around them
+    windows: np.ndarray | None = None
 
     @staticmethod
     def empty(window_shape: tuple[int, int] | None = None) -> Candidates:
@@ -256,6 +259,8 @@ class Detector:
         self._band_cache: dict[tuple[object, ...], list[Level]] = {}
         self._scratch = _Scratch()
         self.verifier: Detector | None = None
+        # How far the verifier's window reaches beyond the first stage's (a verifier that sees context); none else.
+        self._margins = NO_MARGINS
         if isinstance(verifier, str) and verifier == "auto":
             shipped = default_model_path(DEFAULT_VERIFIER_NAME)
             verifier = shipped if model_path is None and shipped.is_file() else None
@@ -265,12 +270,15 @@ class Detector:
             if vc.proposal_threshold is None:
                 msg = f"{verifier}: not a verifier (metadata pedlog.role is not 'verifier'); pass it as the model instead"
                 raise ModelError(msg)
-            if vc.geometry != self._contract.geometry:
+            margins = self._contract.context_margins(vc)
+            if margins is None:
                 msg = (
-                    f"{verifier}: its window geometry {vc.geometry} differs from the model's {self._contract.geometry}; "
-                    "a verifier must rescore the first stage's own windows"
+                    f"{verifier}: its window geometry {vc.geometry} does not contain the model's "
+                    f"{self._contract.geometry}; a verifier must see the first stage's windows (the same person size "
+                    "and place, with whole pixels of context around them at most)"
                 )
                 raise ModelError(msg)
+            self._margins = margins
         if threshold is None:
             self.threshold = self.default_threshold
         self.rescore = self.final_contract.score_source == "refined" if rescore is None else bool(rescore)
@@ -408,6 +416,12 @@ class Detector:
         verifier this is score_windows. The feet come in image order (left foot = the image-left one), and a
         detection-only final stage gives the window's nominal head and feet.
         """
+        if self._margins.any:
+            msg = (
+                f"{self.verifier.path if self.verifier else ''}: this verifier sees context beyond the first stage's "
+                "window, which window crops do not have; score frames with detect() or candidates()"
+            )
+            raise ValueError(msg)
         score, parts = self.score_windows(windows, batch)
         final = self.verifier or self
         if self.verifier is not None and len(score):
@@ -510,11 +524,14 @@ class Detector:
         feet_rows: FeetRows | None = None,
         with_windows: bool = False,
         threshold: float | None = None,
+        margins: Margins | None = None,
     ) -> Candidates:
         """Score every pyramid window of an (H, W, 3) uint8 RGB image and return those above threshold, before NMS.
 
         This is the first stage alone. With `with_windows` the candidates also carry their window crops (what a
-        second-stage model rescores); `threshold` overrides the detector's own.
+        second-stage model rescores), grown by `margins` on each side (default: the verifier's context margins, so
+        that the crops are the verifier's windows), with the level's own pixels there and edge replication beyond
+        the image, as the level is padded; `threshold` overrides the detector's own.
         """
         # The threshold is in reported units: a first stage that is the final stage compares its own scores with the
         # raw score it corresponds to.
@@ -524,6 +541,7 @@ class Detector:
             thr = self.raw_threshold(self.threshold) if self.verifier is None else self.threshold
         image = self._check_image(image)
         c = self._contract
+        m = (self._margins if margins is None else margins) if with_windows else NO_MARGINS
         h0, w0 = image.shape[:2]
         res: dict[str, list[np.ndarray]] = {"score": [], "parts": [], "nominal": [], "level": [], "cell": [], "win": []}
         octaves = [image]  # image, then halved by 2x2 box filtering: cheap, anti-aliased sources for every level
@@ -531,11 +549,12 @@ class Detector:
         found: dict[int, list[tuple[np.ndarray, ...]]] = {}  # level -> its candidates' arrays, kept in level order
         if self.coarse_threshold is None:
             for li, lv in enumerate(levels):
-                band = self._band_pixels(octaves, lv)
-                found[li] = [self._score_region(band, lv, li, (lv.rows[0], lv.rows[1], 0, None), thr, with_windows)]
+                band = self._band_pixels(octaves, lv, m)
+                cells = (lv.rows[0], lv.rows[1], 0, None)
+                found[li] = [self._score_region(band, lv, li, cells, thr, with_windows, margins=m)]
         else:
             wide = levels if feet_rows is None else self.levels(h0, w0, feet_rows, spread=search.SEED_SPREAD)
-            found = self._coarse_to_fine(octaves, levels, wide, thr, with_windows)
+            found = self._coarse_to_fine(octaves, levels, wide, thr, with_windows, m)
         for li in sorted(found):
             parts = [part for part in found[li] if part[0].size]
             if len(parts) > 1:  # regions of one level: back into the whole level's row-major order
@@ -546,7 +565,8 @@ class Detector:
                 for key, value in zip(("score", "parts", "nominal", "level", "cell", "win"), part, strict=True):
                     res[key].append(value)
         if not res["score"]:
-            return Candidates.empty((c.window_h, c.window_w) if with_windows else None)
+            shape = (c.window_h + m.top + m.bottom, c.window_w + m.left + m.right)
+            return Candidates.empty(shape if with_windows else None)
         parts = np.concatenate(res["parts"]).astype(np.float32)
         boxes = boxes_from_parts(parts)
         # A trained model can still put the head below the feet on an odd window: use the window's box there.
@@ -564,21 +584,24 @@ class Detector:
 
     def _score_region(
         self, band: np.ndarray, lv: Level, li: int, cells: tuple[int, int, int, int | None], thr: float,
-        with_windows: bool, seed_threshold: float | None = None,
+        with_windows: bool, seed_threshold: float | None = None, margins: Margins = NO_MARGINS,
     ) -> tuple[np.ndarray, ...]:
         """Score the windows of rows cells[0]..cells[1], columns cells[2]..cells[3] (None: all) of a level's band.
 
         Returns (score, parts, nominal parts, level, cell, windows) of the windows at or above thr and, with
         seed_threshold, a seventh array: the image (x, y) centres of the windows at or above it (coarse-to-fine seeds).
-        The band's row 0 is window row lv.rows[0]; a region is cut at multiples of the stride, so valid convolutions
-        score its windows exactly as they score them in the whole band.
+        The band's row 0 is window row lv.rows[0] (after `margins.top` rows of context, and `margins.left` columns
+        of it, which the first stage does not score: _band_pixels); a region is cut at multiples of the stride, so
+        valid convolutions score its windows exactly as they score them in the whole band. The windows are cut with
+        the margins around them.
         """
         c = self._contract
         r0, r1, c0, c1 = cells
+        inner_w = band.shape[1] - margins.left - margins.right
         top, left = (r0 - lv.rows[0]) * c.stride, c0 * c.stride
         bottom = (r1 - lv.rows[0]) * c.stride + c.window_h
-        right = band.shape[1] if c1 is None else min(band.shape[1], c1 * c.stride + c.window_w)
-        region = band[top:bottom, left:right]
+        right = inner_w if c1 is None else min(inner_w, c1 * c.stride + c.window_w)
+        region = band[margins.top + top : margins.top + bottom, margins.left + left : margins.left + right]
         x = self._scratch.get("input", (1, 3, *region.shape[:2]), np.float32)
         x[0] = region.transpose(2, 0, 1)  # one casting copy, into memory kept from the last frame (see _Scratch)
         s, p = self._run(x)
@@ -597,7 +620,10 @@ class Detector:
             ii, jj, sc = ii[keep], jj[keep], sc[keep]
         nominal = self._nominal_parts(len(ii))
         part = p[:, ii, jj].T.reshape(-1, 3, 2) if c.parts else nominal  # fractions of the window
-        wins = _crop_windows(region, ii * c.stride, jj * c.stride, c.window_h, c.window_w) if with_windows else None
+        wins = None
+        if with_windows:  # the band holds each window's context at the same offsets: cut window and margins at once
+            wh, ww = c.window_h + margins.top + margins.bottom, c.window_w + margins.left + margins.right
+            wins = _crop_windows(band, top + ii * c.stride, left + jj * c.stride, wh, ww)
         out = (
             sc, self._to_image(part, lv, ii + r0, jj + c0), self._to_image(nominal, lv, ii + r0, jj + c0),
             np.full(ii.size, li), np.stack([ii + r0, jj + c0], axis=1), wins,
@@ -605,7 +631,8 @@ class Detector:
         return out if seeds is None else (*out, seeds)
 
     def _coarse_to_fine(
-        self, octaves: list[np.ndarray], levels: list[Level], wide: list[Level], thr: float, with_windows: bool
+        self, octaves: list[np.ndarray], levels: list[Level], wide: list[Level], thr: float, with_windows: bool,
+        margins: Margins = NO_MARGINS,
     ) -> dict[int, list[tuple[np.ndarray, ...]]]:
         """Score the coarse levels whole, then the fine levels around the coarse windows that seed them (search.py).
 
@@ -625,9 +652,9 @@ class Detector:
         for li, lv in enumerate(levels):
             if index[li] in coarse:
                 wl = by_height.get(lv.person_px, lv)
-                band = self._band_pixels(octaves, wl)
+                band = self._band_pixels(octaves, wl, margins)
                 *part, seeds[index[li]] = self._score_region(
-                    band, wl, li, (wl.rows[0], wl.rows[1], 0, None), thr, with_windows, self.coarse_threshold
+                    band, wl, li, (wl.rows[0], wl.rows[1], 0, None), thr, with_windows, self.coarse_threshold, margins
                 )
                 own = (part[4][:, 0] >= lv.rows[0]) & (part[4][:, 0] <= lv.rows[1])
                 found[li] = [tuple(a[own] if a is not None else None for a in part)]
@@ -647,12 +674,16 @@ class Detector:
             boxes = search.regions(cells, lv.rows, ncols)
             if not boxes:
                 continue
-            band = self._band_pixels(octaves, lv)
-            found[li] = [self._score_region(band, lv, li, box, thr, with_windows) for box in boxes]
+            band = self._band_pixels(octaves, lv, margins)
+            found[li] = [self._score_region(band, lv, li, box, thr, with_windows, margins=margins) for box in boxes]
         return found
 
-    def _band_pixels(self, octaves: list[np.ndarray], lv: Level) -> np.ndarray:
-        """Return the padded level's rows that hold the windows of lv.rows (edge-replicated beyond the image)."""
+    def _band_pixels(self, octaves: list[np.ndarray], lv: Level, margins: Margins = NO_MARGINS) -> np.ndarray:
+        """Return the padded level's rows that hold the windows of lv.rows (edge-replicated beyond the image).
+
+        `margins` grows the band by that many px of the level on each side: the context a verifier sees around the
+        first stage's windows, the level's own pixels where it has them.
+        """
         c = self._contract
         src = _octave(octaves, lv.octave)
         # (A single cv2.warpAffine onto the band was measured slower than resize + crop + pad here.)
@@ -661,12 +692,13 @@ class Detector:
         else:
             img = cv2.resize(src, (lv.width, lv.height), dst=self._scratch.get("level", (lv.height, lv.width, 3), np.uint8))
         # Rows r0..r1 of the padded level, i.e. r0 - pad_top .. r1 - pad_top of the level; pad only what lies outside.
-        r0 = lv.rows[0] * c.stride - lv.pad[0]
-        r1 = lv.rows[1] * c.stride + c.window_h - lv.pad[0]
+        r0 = lv.rows[0] * c.stride - lv.pad[0] - margins.top
+        r1 = lv.rows[1] * c.stride + c.window_h - lv.pad[0] + margins.bottom
         crop = img[max(r0, 0) : min(r1, lv.height)]
         top, bottom = max(0, -r0), max(0, r1 - lv.height)
-        shape = (crop.shape[0] + top + bottom, crop.shape[1] + lv.pad[2] + lv.pad[3], 3)
-        return cv2.copyMakeBorder(crop, top, bottom, lv.pad[2], lv.pad[3], cv2.BORDER_REPLICATE,
+        left, right = lv.pad[2] + margins.left, lv.pad[3] + margins.right
+        shape = (crop.shape[0] + top + bottom, crop.shape[1] + left + right, 3)
+        return cv2.copyMakeBorder(crop, top, bottom, left, right, cv2.BORDER_REPLICATE,
                                   dst=self._scratch.get("band", shape, np.uint8))
 
     def _nominal_parts(self, n: int) -> np.ndarray:
@@ -767,7 +799,7 @@ class Detector:
                     half = BOX_ASPECT * nh / 2
                     cands.append(np.stack([cx - half, bottom - nh, cx + half, bottom], axis=1))
             boxes = np.stack(cands, axis=1).reshape(-1, 4)  # (n * 2k, 4), detection-major
-            windows, maps = self._aligned_windows(octaves, boxes)
+            windows, maps = self._aligned_windows(octaves, boxes, model.contract)
             mirrored = self.refine_flip and model.contract.parts
             if mirrored:  # one call for the windows and their mirror images (below): half the calls' overhead
                 score, win_parts = model.score_windows(np.concatenate([windows, windows[:, :, ::-1]]))
@@ -776,7 +808,7 @@ class Detector:
             else:
                 score, win_parts = model.score_windows(windows)
             if not model.contract.parts:  # a detection-only model: each window's nominal head and feet
-                win_parts = np.broadcast_to(self._contract.nominal_parts, win_parts.shape)
+                win_parts = np.broadcast_to(model.contract.nominal_parts, win_parts.shape)
             m = np.asarray(maps, np.float64)  # (n * 2k, 3): sc, ox, oy per window
             img_parts = ((win_parts - m[:, None, 1:]) / m[:, None, :1]).astype(np.float32)  # x = (u - ox) / sc
             score, img_parts = score.reshape(n, 2 * k), img_parts.reshape(n, 2 * k, 3, 2)
@@ -784,7 +816,7 @@ class Detector:
                 # The mirror image of each window (the networks trained on mirrored windows half the time): a
                 # second look whose head and feet errors are partly independent of the first's.
                 f_parts = f_parts[:, [0, 2, 1]].copy()  # the mirror's left foot is the right one
-                f_parts[:, :, 0] = (self._contract.window_w - 1) - f_parts[:, :, 0]
+                f_parts[:, :, 0] = (model.contract.window_w - 1) - f_parts[:, :, 0]
                 f_img = ((f_parts - m[:, None, 1:]) / m[:, None, :1]).astype(np.float32)
                 score = np.concatenate([score, f_score.reshape(n, 2 * k)], axis=1)
                 img_parts = np.concatenate([img_parts, f_img.reshape(n, 2 * k, 3, 2)], axis=1)
@@ -797,14 +829,14 @@ class Detector:
         return xyxy, parts, score
 
     def _aligned_windows(
-        self, octaves: list[np.ndarray], xyxy: np.ndarray
+        self, octaves: list[np.ndarray], xyxy: np.ndarray, c: ModelContract
     ) -> tuple[np.ndarray, list[tuple[float, float, float]]]:
-        """Cut the window that puts each box where the nominal pedestrian stands; also return each map (scale, ox, oy).
+        """Cut the window of geometry `c` (the model that scores it) that puts each box where its nominal pedestrian
+        stands; also return each map (scale, ox, oy).
 
         Image px map to window px as u = sc * x + ox, v = sc * y + oy, sc = person_height / box height, sampled
         from the image halved by box filtering as often as keeps the rest of the scale in (0.5, 1], as the pyramid is.
         """
-        c = self._contract
         out = np.empty((len(xyxy), c.window_h, c.window_w, 3), np.uint8)
         maps = []
         for i, (x1, y1, x2, y2) in enumerate(np.asarray(xyxy, np.float64)):
@@ -847,7 +879,9 @@ class Detector:
             return Candidates.empty()
         c = self._contract
         levels = self.levels(*image.shape[:2], feet_rows)
-        frac = (parts_px / np.array([c.window_w, c.window_h], np.float32))[ok]
+        # The verifier's px are the first stage's window px shifted by the context it sees above and to the left.
+        origin = np.array([self._margins.left, self._margins.top], np.float32)
+        frac = ((parts_px - origin) / np.array([c.window_w, c.window_h], np.float32))[ok]
         lvl, cell = cand.level[ok], cand.cell[ok]
         parts = np.empty_like(frac)
         for li in np.flatnonzero(np.bincount(lvl)):  # the levels present, ascending (np.unique imports numpy.ma)
