@@ -20,7 +20,7 @@ import cv2
 import numpy as np
 
 from pedlog.datasets.loaders import PartCrop
-from pedlog.datasets.window import CENTER_X, HEAD_Y, PERSON_BOTTOM, PERSON_HEIGHT, PERSON_TOP, WIN_H, WIN_W
+from pedlog.datasets.window import CANONICAL, HEAD_Y, PERSON_BOTTOM, PERSON_HEIGHT, PERSON_TOP, Geometry
 from pedlog.datasets.windowsets import Jitter, market_positive
 
 POLE, ROAD, PAVEMENT, TREE, SIGN, PEDESTRIAN, CYCLIST, UNLABELLED = 2, 3, 4, 5, 6, 9, 10, 11
@@ -117,32 +117,42 @@ def load_people(frames: list[DrivingFrame]) -> list[DrivingPerson]:
     return out
 
 
-def _window_affine(center_x: float, top: float, height: float, log_s: float, shift: np.ndarray) -> np.ndarray:
-    """Return the 2x3 matrix mapping frame pixels to a window where a person of `height` from `top` is canonical."""
+def _window_affine(
+    center_x: float, top: float, height: float, log_s: float, shift: np.ndarray, geo: Geometry = CANONICAL
+) -> np.ndarray:
+    """Return the 2x3 matrix mapping frame pixels to a window where a person of `height` from `top` is nominal."""
     s = PERSON_HEIGHT / height * np.exp(log_s)
     m = np.array([[s, 0.0, 0.0], [0.0, s, 0.0]])
-    m[:, 2] = np.array([CENTER_X, PERSON_TOP]) + shift - s * np.array([center_x, top])
+    m[:, 2] = np.array([geo.center_x, geo.person_top]) + shift - s * np.array([center_x, top])
     return m
 
 
+def _window_box(cx: float, top: float, height: float, geo: Geometry) -> tuple[float, float, float, float]:
+    """Return the frame px (x0, y0, x1, y1) of the window in which a person of `height` from `top` at `cx` is nominal."""
+    scale = height / PERSON_HEIGHT
+    wx0, wy0 = cx - geo.center_x * scale, top - geo.person_top * scale
+    return wx0, wy0, wx0 + geo.win_w * scale, wy0 + geo.win_h * scale
+
+
 def person_windows(
-    frames: list[DrivingFrame], people: list[DrivingPerson], n: int, rng: np.random.Generator, jit: Jitter
+    frames: list[DrivingFrame], people: list[DrivingPerson], n: int, rng: np.random.Generator, jit: Jitter,
+    geo: Geometry = CANONICAL,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Draw n jittered windows on CamVid people: (n, 72, 40, 3) uint8 and their part targets (n, 6) px, some mirrored."""
-    xs = np.zeros((n, WIN_H, WIN_W, 3), np.uint8)
+    """Draw n jittered windows on CamVid people: (n, h, w, 3) uint8 and their part targets (n, 6) px, some mirrored."""
+    xs = np.zeros((n, geo.win_h, geo.win_w, 3), np.uint8)
     parts = np.zeros((n, 6), np.float32)
     for i in range(n):
         p = people[int(rng.integers(len(people)))]
         f = frames[p.frame]
         x0, y0, x1, y1 = p.box
         m = _window_affine((x0 + x1) / 2, y0, y1 - y0, rng.uniform(-jit.log_scale, jit.log_scale),
-                           rng.uniform(-jit.shift, jit.shift, 2))
+                           rng.uniform(-jit.shift, jit.shift, 2), geo)
         interp = cv2.INTER_AREA if m[0, 0] < 1 else cv2.INTER_LINEAR
-        win = cv2.warpAffine(f.image, m, (WIN_W, WIN_H), flags=interp, borderMode=cv2.BORDER_REFLECT_101)
+        win = cv2.warpAffine(f.image, m, (geo.win_w, geo.win_h), flags=interp, borderMode=cv2.BORDER_REFLECT_101)
         pts = np.hstack([p.parts, np.ones((3, 1), np.float32)]) @ m.T
         if rng.random() < 0.5:  # mirrored: x -> W-1-x, and the image-order feet swap
             win = win[:, ::-1]
-            pts[:, 0] = WIN_W - 1 - pts[:, 0]
+            pts[:, 0] = geo.win_w - 1 - pts[:, 0]
             pts = pts[[0, 2, 1]]
         xs[i], parts[i] = win, pts.reshape(-1)
     return xs, parts
@@ -162,16 +172,16 @@ def fit_height_row(people: list[DrivingPerson]) -> tuple[float, float]:
 
 def pasted_windows(
     frames: list[DrivingFrame], market: list[PartCrop], n: int, rng: np.random.Generator, jit: Jitter,
-    height_row: tuple[float, float],
+    height_row: tuple[float, float], geo: Geometry = CANONICAL,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Paste Market people into CamVid frames where the ground puts a standing person's feet, at the height it gives.
 
     A road or pavement pixel clear of people is drawn as the feet; the height at that row comes from `height_row`
     (with +-10% for people's heights); the window a canonical person of that height would have there is cut from the
-    frame and the Market crop is pasted into it with the usual jitter. Returns windows (n, 72, 40, 3) and parts (n, 6).
+    frame and the Market crop is pasted into it with the usual jitter. Returns windows (n, h, w, 3) and parts (n, 6).
     """
     a, horizon = height_row
-    xs = np.zeros((n, WIN_H, WIN_W, 3), np.uint8)
+    xs = np.zeros((n, geo.win_h, geo.win_w, 3), np.uint8)
     parts = np.zeros((n, 6), np.float32)
     ground = [_ground_pixels(f) for f in frames]
     usable = [k for k, g in enumerate(ground) if len(g)]
@@ -188,10 +198,8 @@ def pasted_windows(
         top = fy - height
         if top < 0:
             continue
-        # The canonical window around such a person, in frame pixels; refuse it where it meets a real person.
-        scale = height / PERSON_HEIGHT
-        wx0, wy0 = fx - CENTER_X * scale, top - PERSON_TOP * scale
-        wx1, wy1 = wx0 + WIN_W * scale, wy0 + WIN_H * scale
+        # The window around such a person, in frame pixels; refuse it where it meets a real person.
+        wx0, wy0, wx1, wy1 = _window_box(fx, top, height, geo)
         hh, ww = f.label.shape
         if wx0 < 0 or wy0 < 0 or wx1 > ww or wy1 > hh:
             continue
@@ -200,9 +208,9 @@ def pasted_windows(
         if ii[by1, bx1] - ii[by0, bx1] - ii[by1, bx0] + ii[by0, bx0] > 0:
             continue
         patch = f.image[by0:by1, bx0:bx1]
-        interp = cv2.INTER_AREA if patch.shape[0] > WIN_H else cv2.INTER_LINEAR
-        bg = cv2.resize(patch, (WIN_W, WIN_H), interpolation=interp)
-        win, p = market_positive(market[int(rng.integers(len(market)))], bg, rng, jit)
+        interp = cv2.INTER_AREA if patch.shape[0] > geo.win_h else cv2.INTER_LINEAR
+        bg = cv2.resize(patch, (geo.win_w, geo.win_h), interpolation=interp)
+        win, p = market_positive(market[int(rng.integers(len(market)))], bg, rng, jit, geo=geo)
         xs[i], parts[i] = win, p.reshape(-1)
         i += 1
     return xs[:i], parts[:i]
@@ -229,8 +237,10 @@ def _object_blobs(f: DrivingFrame) -> list[np.ndarray]:
     return f.objects
 
 
-def object_windows(frames: list[DrivingFrame], n: int, rng: np.random.Generator) -> np.ndarray:
-    """Cut n windows centred on poles, sign posts and tree trunks at pedestrian sizes, clear of people: (n, 72, 40, 3).
+def object_windows(
+    frames: list[DrivingFrame], n: int, rng: np.random.Generator, geo: Geometry = CANONICAL
+) -> np.ndarray:
+    """Cut n windows centred on poles, sign posts and tree trunks at pedestrian sizes, clear of people: (n, h, w, 3).
 
     These are what the first recipes' cascade fired on in driving frames (a round sign on a post reads as a head on a
     body). The window's person box spans 0.5-1.3 of the object's visible height, so both "the whole post" and "the top
@@ -239,7 +249,7 @@ def object_windows(frames: list[DrivingFrame], n: int, rng: np.random.Generator)
     blobs: list[tuple[int, np.ndarray]] = []
     for i, f in enumerate(frames):
         blobs.extend((i, st) for st in _object_blobs(f))
-    out = np.zeros((n, WIN_H, WIN_W, 3), np.uint8)
+    out = np.zeros((n, geo.win_h, geo.win_w, 3), np.uint8)
     got = 0
     for _ in range(n * 20):
         if got == n or not blobs:
@@ -249,12 +259,9 @@ def object_windows(frames: list[DrivingFrame], n: int, rng: np.random.Generator)
         height = max(h, 12) * float(np.exp(rng.uniform(np.log(0.5), np.log(1.3))))
         if height < 16:
             continue
-        cx = x + w / 2 + rng.uniform(-0.15, 0.15) * height * WIN_W / WIN_H
+        cx = x + w / 2 + rng.uniform(-0.15, 0.15) * height * 40 / 72  # within 0.15 of the canonical window's width
         top = y + rng.uniform(-0.15, 0.3) * height
-        scale = height / PERSON_HEIGHT
-        wx0, wy0 = cx - CENTER_X * scale, top - PERSON_TOP * scale
-        bx0, by0 = int(wx0), int(wy0)
-        bx1, by1 = int(wx0 + WIN_W * scale), int(wy0 + WIN_H * scale)
+        bx0, by0, bx1, by1 = (int(v) for v in _window_box(cx, top, height, geo))
         hh, ww = f.label.shape
         if bx0 < 0 or by0 < 0 or bx1 > ww or by1 > hh or bx1 - bx0 < 4:
             continue
@@ -262,8 +269,8 @@ def object_windows(frames: list[DrivingFrame], n: int, rng: np.random.Generator)
         if ii[by1, bx1] - ii[by0, bx1] - ii[by1, bx0] + ii[by0, bx0] > 0:
             continue
         patch = f.image[by0:by1, bx0:bx1]
-        interp = cv2.INTER_AREA if patch.shape[0] > WIN_H else cv2.INTER_LINEAR
-        win = cv2.resize(patch, (WIN_W, WIN_H), interpolation=interp)
+        interp = cv2.INTER_AREA if patch.shape[0] > geo.win_h else cv2.INTER_LINEAR
+        win = cv2.resize(patch, (geo.win_w, geo.win_h), interpolation=interp)
         out[got] = win[:, ::-1] if rng.random() < 0.5 else win
         got += 1
     return out[:got]

@@ -1,5 +1,9 @@
 """Labelled 72x40 windows drawn from the loaded sources: jittered positives with part targets, clean and pasted
 negatives, misaligned people; the same draws for training and for the evaluation's fixed test windows.
+
+Every draw takes a `geo` (pedlog.datasets.window.Geometry): the canonical window, or one grown by some px of context
+on every side around the same nominal pedestrian (a context verifier's). The person's placement, jitter and
+misplacements are in px of the person, so they are the same in either.
 """
 
 from __future__ import annotations
@@ -10,19 +14,22 @@ import cv2
 import numpy as np
 
 from pedlog.datasets.loaders import NegativeFrame, PartCrop
-from pedlog.datasets.window import ANKLE_Y, CENTER_X, HEAD_TO_ANKLE, HEAD_Y, PERSON_HEIGHT, PERSON_TOP, WIN_H, WIN_W
+from pedlog.datasets.window import CANONICAL, HEAD_TO_ANKLE, PERSON_HEIGHT, Geometry
 
 
-def random_background(frames: list[NegativeFrame], rng: np.random.Generator, tries: int = 20) -> np.ndarray:
-    """Cut one clean 72x40 window from a random negative frame at a random scale."""
+def random_background(
+    frames: list[NegativeFrame], rng: np.random.Generator, tries: int = 20, geo: Geometry = CANONICAL
+) -> np.ndarray:
+    """Cut one clean window (72x40, or geo's) from a random negative frame at a random scale."""
+    win_h, win_w = geo.win_h, geo.win_w
     for _ in range(tries):
         f = frames[rng.integers(len(frames))]
         h, w = f.image.shape[:2]
-        max_h = min(h, int(w * WIN_H / WIN_W), 420)
-        if max_h < WIN_H * 0.75:
+        max_h = min(h, int(w * win_h / win_w), 420)
+        if max_h < win_h * 0.75:
             continue
-        wh = int(np.exp(rng.uniform(np.log(WIN_H * 0.75), np.log(max_h))))
-        ww = max(round(wh * WIN_W / WIN_H), 2)
+        wh = int(np.exp(rng.uniform(np.log(win_h * 0.75), np.log(max_h))))
+        ww = max(round(wh * win_w / win_h), 2)
         y = int(rng.integers(0, h - wh + 1))
         x = int(rng.integers(0, w - ww + 1))
         if f.forbidden is not None:
@@ -30,9 +37,9 @@ def random_background(frames: list[NegativeFrame], rng: np.random.Generator, tri
             if ii[y + wh, x + ww] - ii[y, x + ww] - ii[y + wh, x] + ii[y, x] > 0:
                 continue
         patch = f.image[y : y + wh, x : x + ww]
-        interp = cv2.INTER_AREA if wh > WIN_H else cv2.INTER_LINEAR
-        return cv2.resize(patch, (WIN_W, WIN_H), interpolation=interp)
-    return np.full((WIN_H, WIN_W, 3), 127, np.uint8)
+        interp = cv2.INTER_AREA if wh > win_h else cv2.INTER_LINEAR
+        return cv2.resize(patch, (win_w, win_h), interpolation=interp)
+    return np.full((win_h, win_w, 3), 127, np.uint8)
 
 
 def _similarity(scale: float, angle_deg: float, src: np.ndarray, dst: np.ndarray) -> np.ndarray:
@@ -66,8 +73,9 @@ def market_positive(
     rng: np.random.Generator,
     jit: Jitter,
     placement: tuple[float, np.ndarray] | None = None,
+    geo: Geometry = CANONICAL,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Warp one Market crop into a window over a real background; return the window and 6 part targets (px).
+    """Warp one Market crop into a window over a real background (of geo's size); return it and 6 part targets (px).
 
     `placement` (log scale offset, (dx, dy) px) overrides the jitter: misaligned negatives use it.
     """
@@ -78,10 +86,12 @@ def market_positive(
     )
     scale = HEAD_TO_ANKLE / span * np.exp(log_s)
     mid = (crop.head + feet) / 2
-    dst = np.array([CENTER_X, (HEAD_Y + ANKLE_Y) / 2]) + shift
+    dst = np.array([geo.center_x, (geo.head_y + geo.ankle_y) / 2]) + shift
     m = _similarity(scale, rng.uniform(-jit.angle, jit.angle), mid, dst)
-    fg = cv2.warpAffine(crop.image, m, (WIN_W, WIN_H), flags=cv2.INTER_AREA, borderMode=cv2.BORDER_REPLICATE)
-    alpha = cv2.warpAffine(_feather(128, 64, 6), m, (WIN_W, WIN_H), flags=cv2.INTER_LINEAR)[..., None]
+    size = (geo.win_w, geo.win_h)
+    fg = cv2.warpAffine(crop.image, m, size, flags=cv2.INTER_AREA, borderMode=cv2.BORDER_REPLICATE)
+    # The feather also hides the crop's edge replication: around the person the window shows the background.
+    alpha = cv2.warpAffine(_feather(128, 64, 6), m, size, flags=cv2.INTER_LINEAR)[..., None]
     win = (fg * alpha + bg * (1 - alpha)).astype(np.uint8)
     pts = np.stack([crop.head, crop.left_foot, crop.right_foot]).astype(np.float64)
     pts = pts @ m[:, :2].T + m[:, 2]
@@ -89,7 +99,8 @@ def market_positive(
 
 
 def inria_positive(
-    img: np.ndarray, rng: np.random.Generator, jit: Jitter, placement: tuple[float, np.ndarray] | None = None
+    img: np.ndarray, rng: np.random.Generator, jit: Jitter, placement: tuple[float, np.ndarray] | None = None,
+    geo: Geometry = CANONICAL,
 ) -> np.ndarray:
     """Warp one INRIA 96x160 positive (person 96 px tall from row 32, centred at column 48) into a window."""
     log_s, shift = placement if placement is not None else (
@@ -97,26 +108,27 @@ def inria_positive(
     )
     scale = PERSON_HEIGHT / 96.0 * np.exp(log_s)
     src = np.array([48.0, 80.0])
-    dst = np.array([CENTER_X, PERSON_TOP + PERSON_HEIGHT / 2]) + shift
+    dst = np.array([geo.center_x, geo.person_top + PERSON_HEIGHT / 2]) + shift
     m = _similarity(scale, rng.uniform(-jit.angle, jit.angle), src, dst)
-    return cv2.warpAffine(img, m, (WIN_W, WIN_H), flags=cv2.INTER_AREA, borderMode=cv2.BORDER_REFLECT101)
+    return cv2.warpAffine(img, m, (geo.win_w, geo.win_h), flags=cv2.INTER_AREA, borderMode=cv2.BORDER_REFLECT101)
 
 
-def pasted_negative(frames: list[NegativeFrame], rng: np.random.Generator) -> np.ndarray:
+def pasted_negative(frames: list[NegativeFrame], rng: np.random.Generator, geo: Geometry = CANONICAL) -> np.ndarray:
     """Paste a feathered background patch over another, as Market positives are pasted.
 
     Without these the network could learn 'a feathered rectangle means pedestrian'.
     """
-    bg = random_background(frames, rng)
-    patch = random_background(frames, rng)
+    win_h, win_w = geo.win_h, geo.win_w
+    bg = random_background(frames, rng, geo=geo)
+    patch = random_background(frames, rng, geo=geo)
     scale = rng.uniform(0.6, 1.0)
-    h, w = int(WIN_H * scale), min(int(WIN_W * scale * rng.uniform(0.8, 1.2)), WIN_W)
+    h, w = int(win_h * scale), min(int(win_w * scale * rng.uniform(0.8, 1.2)), win_w)
     patch = cv2.resize(patch, (max(w, 4), max(h, 4)))
     alpha = _feather(patch.shape[0], patch.shape[1], 3)[..., None]
-    y = int(rng.integers(0, WIN_H - patch.shape[0] + 1))
-    x = int(rng.integers(0, max(WIN_W - patch.shape[1], 0) + 1))
+    y = int(rng.integers(0, win_h - patch.shape[0] + 1))
+    x = int(rng.integers(0, max(win_w - patch.shape[1], 0) + 1))
     out = bg.astype(np.float32)
-    ph, pw = min(patch.shape[0], WIN_H - y), min(patch.shape[1], WIN_W - x)
+    ph, pw = min(patch.shape[0], win_h - y), min(patch.shape[1], win_w - x)
     region = out[y : y + ph, x : x + pw]
     out[y : y + ph, x : x + pw] = patch[:ph, :pw] * alpha[:ph, :pw] + region * (1 - alpha[:ph, :pw])
     return out.astype(np.uint8)
@@ -146,7 +158,8 @@ def misplacement(rng: np.random.Generator, allow_smaller: bool = True) -> tuple[
 
 @dataclass
 class WindowSet:
-    """Windows with labels: x (n, 72, 40, 3) uint8 RGB, y (n,) 1 = pedestrian, parts (n, 6) px, has_parts (n,)."""
+    """Windows with labels: x (n, h, w, 3) uint8 RGB (72x40, or a Geometry's), y (n,) 1 = pedestrian, parts (n, 6) px,
+    has_parts (n,)."""
 
     x: np.ndarray
     y: np.ndarray
@@ -180,6 +193,7 @@ def regression_windows(
     rng: np.random.Generator,
     max_log_scale: float = 0.35,
     max_shift: float = 10.0,
+    geo: Geometry = CANONICAL,
 ) -> WindowSet:
     """Draw Market pedestrians placed anywhere within +-max_log_scale and +-max_shift px: parts targets, no class.
 
@@ -191,12 +205,12 @@ def regression_windows(
     xs, parts = [], []
     for i in rng.integers(len(market), size=n):
         placement = (rng.uniform(-max_log_scale, max_log_scale), rng.uniform(-max_shift, max_shift, 2))
-        w, pts = market_positive(market[i], random_background(negatives, rng), rng, Jitter(), placement)
+        w, pts = market_positive(market[i], random_background(negatives, rng, geo=geo), rng, Jitter(), placement, geo)
         xs.append(w)
         parts.append(pts)
     if not xs:
         return WindowSet(
-            np.zeros((0, WIN_H, WIN_W, 3), np.uint8), np.zeros(0, np.int64), np.zeros((0, 6), np.float32),
+            np.zeros((0, geo.win_h, geo.win_w, 3), np.uint8), np.zeros(0, np.int64), np.zeros((0, 6), np.float32),
             np.zeros(0, bool),
         )
     return WindowSet(np.stack(xs), np.full(n, IGNORE, np.int64), np.stack(parts), np.ones(n, bool))
@@ -206,7 +220,7 @@ def flip(ws: WindowSet, which: np.ndarray) -> None:
     """Mirror the chosen windows in place, swapping the left and right foot."""
     ws.x[which] = ws.x[which][:, :, ::-1]
     p = ws.parts[which].reshape(-1, 3, 2).copy()
-    p[:, :, 0] = (WIN_W - 1) - p[:, :, 0]
+    p[:, :, 0] = (ws.x.shape[2] - 1) - p[:, :, 0]  # about the window's own axis, whatever its width
     p = p[:, [0, 2, 1]]
     ws.parts[which] = p.reshape(-1, 6)
 
@@ -222,6 +236,7 @@ def make_windows(
     jit: Jitter | None = None,
     hard: np.ndarray | None = None,
     n_misaligned: int = 0,
+    geo: Geometry = CANONICAL,
 ) -> WindowSet:
     """Draw a fresh augmented set of windows (the paper grew its positives the same way).
 
@@ -231,26 +246,27 @@ def make_windows(
     xs: list[np.ndarray] = []
     parts: list[np.ndarray] = []
     for i in rng.integers(len(market), size=n_market):
-        w, p = market_positive(market[i], random_background(negatives, rng), rng, jit)
+        w, p = market_positive(market[i], random_background(negatives, rng, geo=geo), rng, jit, geo=geo)
         xs.append(w)
         parts.append(p)
     for i in rng.integers(len(inria), size=n_inria):
-        xs.append(inria_positive(inria[i], rng, jit))
+        xs.append(inria_positive(inria[i], rng, jit, geo=geo))
         parts.append(np.zeros(6, np.float32))
     for k in range(n_misaligned):
         if k % 3 == 2 and inria:  # INRIA has real context, but only enough of it for zooming in
-            xs.append(inria_positive(inria[rng.integers(len(inria))], rng, jit, misplacement(rng, allow_smaller=False)))
+            xs.append(inria_positive(inria[rng.integers(len(inria))], rng, jit, misplacement(rng, allow_smaller=False), geo))
         else:
             c = market[rng.integers(len(market))]
-            xs.append(market_positive(c, random_background(negatives, rng), rng, jit, misplacement(rng))[0])
+            bg = random_background(negatives, rng, geo=geo)
+            xs.append(market_positive(c, bg, rng, jit, misplacement(rng), geo)[0])
         parts.append(np.zeros(6, np.float32))
     n_neg = max(n_neg - n_misaligned, 0)
     n_paste = n_neg // 4
     for _ in range(n_neg - n_paste):
-        xs.append(random_background(negatives, rng))
+        xs.append(random_background(negatives, rng, geo=geo))
         parts.append(np.zeros(6, np.float32))
     for _ in range(n_paste):
-        xs.append(pasted_negative(negatives, rng))
+        xs.append(pasted_negative(negatives, rng, geo))
         parts.append(np.zeros(6, np.float32))
     n_pos = n_market + n_inria
     n_all_neg = n_neg + n_misaligned

@@ -42,11 +42,21 @@ class Teacher:
         self._input = self._session.get_inputs()[0].name
         self.name = self._session.get_modelmeta().custom_metadata_map.get("pedlog.name", path.name)
 
-    def __call__(self, x: torch.Tensor) -> TeacherOutput:
+    def __call__(self, x: torch.Tensor, context: int = 0) -> TeacherOutput:
+        """Score windows; a student that sees `context` px more on every side gives the teacher its own window of them.
+
+        The parts come back in fractions of the student's window.
+        """
+        student = np.array([x.shape[3], x.shape[2]] * 3, np.float32)
+        if context:
+            x = x[:, :, context:-context, context:-context]
         score, parts = self._session.run(None, {self._input: np.ascontiguousarray(x.numpy(), np.float32)})
         p = np.clip(score[:, 0, 0, 0].astype(np.float64), _EPS, 1.0 - _EPS)
         logit = np.log(p) - np.log1p(-p)
-        return TeacherOutput(torch.from_numpy(logit.astype(np.float32)), torch.from_numpy(parts[:, :, 0, 0].copy()))
+        frac = parts[:, :, 0, 0]
+        if context:  # teacher px, moved by the context, over the student's size
+            frac = (frac * np.array([x.shape[3], x.shape[2]] * 3, np.float32) + context) / student
+        return TeacherOutput(torch.from_numpy(logit.astype(np.float32)), torch.from_numpy(np.ascontiguousarray(frac)))
 
 
 def soft_score_loss(student_logits: torch.Tensor, teacher_logit: torch.Tensor, temperature: float) -> torch.Tensor:

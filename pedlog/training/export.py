@@ -14,7 +14,7 @@ import onnxruntime as ort
 import torch
 
 from pedlog.datasets import loaders
-from pedlog.datasets.window import CENTER_X, PERSON_BOTTOM, PERSON_TOP, STRIDE, WIN_H, WIN_W
+from pedlog.datasets.window import CANONICAL, STRIDE, Geometry
 from pedlog.training.model import ExportNet, PedNet, predict_logits
 from pedlog.training.validation import (
     OPERATING_FPPW,
@@ -36,18 +36,20 @@ def export_onnx(
     feet_order: str = "anatomical",
     verifier_threshold: float | None = None,
     operating: float | None = None,
+    geo: Geometry = CANONICAL,
 ) -> None:
     """Write `out` (ONNX, opset 17, dynamic N/H/W) and fail if onnxruntime disagrees with torch.
 
     `verifier_threshold`: the model is a second stage trained on first-stage proposals at or above this score.
     `operating`: the score threshold pedlog uses when none is given (pedlog.operating_threshold).
+    `geo`: the window the network was trained on (a context verifier's is larger; the detector reads it back).
     """
     net.eval()
     reference = ExportNet(net, temperature).eval()
     folded = copy.deepcopy(net)
     folded.fold_input_normalisation()
     model = ExportNet(folded, temperature).eval()
-    dummy = torch.zeros(1, 3, 96, 200)
+    dummy = torch.zeros(1, 3, max(96, geo.win_h + 8), 200)
     out.parent.mkdir(parents=True, exist_ok=True)
     torch.onnx.export(
         model,
@@ -64,12 +66,12 @@ def export_onnx(
     m = onnx.load(str(out))
     meta = {
         "pedlog.contract": "1",
-        "pedlog.window_h": str(WIN_H),
-        "pedlog.window_w": str(WIN_W),
+        "pedlog.window_h": str(geo.win_h),
+        "pedlog.window_w": str(geo.win_w),
         "pedlog.stride": str(STRIDE),
-        "pedlog.person_top": str(PERSON_TOP),
-        "pedlog.person_bottom": str(PERSON_BOTTOM),
-        "pedlog.center_x": str(CENTER_X),
+        "pedlog.person_top": str(geo.person_top),
+        "pedlog.person_bottom": str(geo.person_bottom),
+        "pedlog.center_x": str(geo.center_x),
         "pedlog.parts": "1" if parts else "0",
         "pedlog.temperature": f"{temperature:.4f}",
         "pedlog.feet_order": feet_order,
@@ -87,16 +89,16 @@ def export_onnx(
     m.producer_name = "pedlog.training"
     onnx.checker.check_model(m)
     onnx.save(m, str(out))
-    check_parity(reference, out)  # the shipped (folded) graph against the network as trained
+    check_parity(reference, out, window=(geo.win_h, geo.win_w))  # the shipped (folded) graph against the trained net
 
 
-def check_parity(model: ExportNet, path: Path, tol: float = 2e-4) -> float:
-    """Run torch and onnxruntime on the same random images; raise if they differ by more than `tol`."""
+def check_parity(model: ExportNet, path: Path, tol: float = 2e-4, window: tuple[int, int] = (72, 40)) -> float:
+    """Run torch and onnxruntime on one window and a larger image; raise if they differ by more than `tol`."""
     model.eval()  # torch.onnx.export restores the mode it found, recursively: be explicit
     sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
     rng = np.random.default_rng(0)
     worst = 0.0
-    for shape in [(1, 3, 72, 40), (2, 3, 120, 333)]:
+    for shape in [(1, 3, *window), (2, 3, window[0] + 48, 333)]:
         x = rng.uniform(0, 255, shape).astype(np.float32)
         with torch.no_grad():
             ts, tp = (t.numpy() for t in model(torch.from_numpy(x)))
@@ -120,7 +122,9 @@ def main(argv: list[str] | None = None) -> None:
     # weights_only: a checkpoint is data; the only non-tensor objects allowed in are the paths among the arguments.
     with torch.serialization.safe_globals([PosixPath]):
         ck = torch.load(a.checkpoint, weights_only=True)
-    net = PedNet(width=ck["width"], fused=bool(ck.get("fused", False)), arch=ck.get("arch", "classic"))
+    geo = Geometry(int(ck["args"].get("context", "0")))
+    net = PedNet(width=ck["width"], fused=bool(ck.get("fused", False)), arch=ck.get("arch", "classic"),
+                 window=(geo.win_h, geo.win_w))
     net.load_state_dict(ck["state"])
     net.eval()
     order = ck["args"].get("feet_order", "anatomical")
@@ -129,7 +133,7 @@ def main(argv: list[str] | None = None) -> None:
     val = validation_windows(
         loaders.load_market(a.data, "val", feet_order=order), loaders.load_inria(a.data, "val"),
         loaders.load_negatives(a.data, "val"), None if verifier_threshold is None else Path(proposals),
-        verifier_threshold or 0.0,
+        verifier_threshold or 0.0, geo=geo,
     )
     logits = predict_logits(net, val.x)
     t = fit_temperature(logits, val.y)
@@ -144,7 +148,7 @@ def main(argv: list[str] | None = None) -> None:
     export_onnx(
         net, a.out, parts=not no_parts, history=ck["history"], args=ck["args"], temperature=t, name=a.name,
         feet_order=order, verifier_threshold=verifier_threshold,
-        operating=operating_threshold(logits, val.y, t),
+        operating=operating_threshold(logits, val.y, t), geo=geo,
     )
 
 

@@ -39,7 +39,10 @@ FC_CHANNELS = 64
 class PedNet(nn.Module):
     """Image (N,3,H,W) float RGB 0..255 -> pedestrian probability (N,1,h,w) and parts (N,6,h,w) in window units."""
 
-    def __init__(self, width: float = 1.0, dropout: float = 0.3, fused: bool = False, arch: str = "classic") -> None:
+    def __init__(
+        self, width: float = 1.0, dropout: float = 0.3, fused: bool = False, arch: str = "classic",
+        window: tuple[int, int] = (WIN_H, WIN_W),
+    ) -> None:
         super().__init__()
         spec = ARCHS[arch]
         c = [max(8, round(v * width)) for v in [ch for _, _, ch in spec] + [FC_CHANNELS]]
@@ -48,7 +51,7 @@ class PedNet(nn.Module):
         cin = [3, *c[:3]]
         self.trunk = nn.Sequential(*(_block(cin[i], c[i], k, s, fused) for i, (k, s, _) in enumerate(spec)))
         with torch.no_grad():
-            fh, fw = self.trunk(torch.zeros(1, 3, WIN_H, WIN_W)).shape[2:]
+            fh, fw = self.trunk(torch.zeros(1, 3, *window)).shape[2:]  # a context verifier's window is larger
         # The paper's fully connected layer, as a conv over the whole remaining map (6x2 classic, 5x1 patchify).
         self.fc = nn.Sequential(nn.Conv2d(c[3], c[4], (fh, fw)), nn.ReLU(inplace=True), nn.Dropout(dropout))
         self.cls = nn.Conv2d(c[4], 2, 1)  # pedestrian / background logits (softmax)
@@ -100,7 +103,9 @@ class PedNet(nn.Module):
         weights = [(inits[n.input[1]], inits[n.input[2]]) for n in convs]
         arch = next((a for a, spec in ARCHS.items() if spec[0][0] == weights[0][0].shape[-1]), "classic")
         width = weights[0][0].shape[0] / ARCHS[arch][0][2]
-        net = PedNet(width=width, fused=True, arch=arch)
+        meta = {p.key: p.value for p in m.metadata_props}
+        window = (int(meta.get("pedlog.window_h", WIN_H)), int(meta.get("pedlog.window_w", WIN_W)))
+        net = PedNet(width=width, fused=True, arch=arch, window=window)
         targets = [net.trunk[i][0] for i in range(4)] + [net.fc[0], net.cls, net.reg]
         if len(targets) != len(weights):
             msg = f"{path}: expected {len(targets)} convolutions, found {len(weights)}"
@@ -109,7 +114,6 @@ class PedNet(nn.Module):
             for conv, (w, b) in zip(targets, weights, strict=True):
                 conv.weight.copy_(torch.from_numpy(w.copy()))
                 conv.bias.copy_(torch.from_numpy(b.copy()))
-        meta = {p.key: p.value for p in m.metadata_props}
         return net, float(meta.get("pedlog.temperature", "1"))
 
 
@@ -145,7 +149,7 @@ def predict(net: PedNet, x: np.ndarray, batch: int = 2048) -> tuple[np.ndarray, 
             logits, reg = net(to_tensor(x[i : i + batch]))
             probs.append(torch.softmax(logits, 1)[:, 1, 0, 0].numpy())
             parts.append(reg[:, :, 0, 0].numpy())
-    scale = np.array([WIN_W, WIN_H] * 3, np.float32)
+    scale = np.array([x.shape[2], x.shape[1]] * 3, np.float32)  # the windows' own size
     return np.concatenate(probs), np.concatenate(parts) * scale
 
 

@@ -40,7 +40,7 @@ import torch.nn.functional as F
 
 from pedlog.datasets import driving, loaders
 from pedlog.datasets.loaders import NegativeFrame, PartCrop
-from pedlog.datasets.window import STRIDE, WIN_H, WIN_W
+from pedlog.datasets.window import STRIDE, WIN_H, WIN_W, Geometry
 from pedlog.datasets.windowsets import IGNORE, Jitter, WindowSet, flip, make_windows, regression_windows
 from pedlog.evaluation.windows import miss_rate_at_fppw
 from pedlog.training.calibrate_parts import calibrate
@@ -100,9 +100,9 @@ def blur_some(ws: WindowSet, rng: np.random.Generator, frac: float = 0.2) -> Non
         ws.x[i] = cv2.GaussianBlur(ws.x[i], (k, k), 0) if rng.random() < 0.5 else cv2.blur(ws.x[i], (k, 1))
 
 
-def norm_parts(p: np.ndarray) -> torch.Tensor:
-    """Parts in px (n, 6) -> fractions of the window."""
-    scale = np.array([WIN_W, WIN_H] * 3, np.float32)
+def norm_parts(p: np.ndarray, window: tuple[int, int] = (WIN_H, WIN_W)) -> torch.Tensor:
+    """Parts in px (n, 6) -> fractions of the (h, w) window."""
+    scale = np.array([window[1], window[0]] * 3, np.float32)
     return torch.from_numpy(p / scale)
 
 
@@ -205,8 +205,16 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                     help="the teacher's share of the classification loss (the labels' is 1 minus it)")
     ap.add_argument("--distill-temperature", type=float, default=2.0,
                     help="both scores are divided by this before the teacher's is matched")
+    ap.add_argument("--context", type=int, default=0,
+                    help="a verifier that sees this many px of the scene around the first stage's window on every "
+                         "side (the same person size; pedlog.datasets.window.Geometry)")
     ap.add_argument("--seed", type=int, default=1501)
-    return ap.parse_args(argv)
+    args = ap.parse_args(argv)
+    if args.context < 0 or (args.context and args.proposals is None):
+        ap.error("--context must be >= 0 and is for a verifier (--proposals): a first stage slides its own window")
+    if args.context and args.hard_every > 0:
+        ap.error("--context needs --hard-every 0: self-mining cuts the first stage's window")
+    return args
 
 
 @dataclass
@@ -233,8 +241,9 @@ def build_data(args: argparse.Namespace, t0: float) -> TrainingData:
     vn = loaders.load_negatives(args.data, "val")
     print(f"train: {len(market)} market, {len(inria)} inria, {len(negs)} negative frames; "
           f"val: {len(vm)}, {len(vi)}, {len(vn)} ({time.time() - t0:.0f}s)", flush=True)
-    val = validation_windows(vm, vi, vn, args.proposals, args.proposal_threshold, args.threads)
-    hard = np.zeros((0, WIN_H, WIN_W, 3), np.uint8)
+    geo = Geometry(args.context)
+    val = validation_windows(vm, vi, vn, args.proposals, args.proposal_threshold, args.threads, geo)
+    hard = np.zeros((0, geo.win_h, geo.win_w, 3), np.uint8)
     if args.proposals is not None:
         scales = tuple(args.proposal_scales)
         cache = args.out.with_suffix(".proposals.npy")
@@ -260,15 +269,16 @@ def build_data(args: argparse.Namespace, t0: float) -> TrainingData:
 def _mine_training_proposals(args: argparse.Namespace, negs: list[NegativeFrame], scales: tuple[float, ...]) -> np.ndarray:
     """Return the first stage's proposals on the training negative frames, at every scale or dealt in K sets."""
     k = max(1, args.proposal_scale_sets)
+    geo = Geometry(getattr(args, "context", 0))
     if k == 1:
-        return mine_proposals(args.proposals, negs, args.proposal_threshold, scales, args.hard_max, args.threads)
+        return mine_proposals(args.proposals, negs, args.proposal_threshold, scales, args.hard_max, args.threads, geo)
     # Mining every frame at all 14 scales was on course for about 70 min on two cores (stopped after 14). Frame i at
     # set i mod K sees each structure at K times fewer sizes, and the frames together still cover every size. Sets are
     # mined in turn, so the pool's order (and the epochs drawn from it) is the same whatever K processes mined it.
     ordered = sorted(scales)
     pools = [
         mine_proposals(args.proposals, negs[j::k], args.proposal_threshold, tuple(ordered[j::k]), args.hard_max,
-                       args.threads)
+                       args.threads, geo)
         for j in range(k)
     ]
     return cap_pool(np.concatenate(pools), args.hard_max)
@@ -302,7 +312,8 @@ def start_optimisation(args: argparse.Namespace, pool: int) -> Optimisation:
         args.width = net.trunk[0][0].out_channels / ARCHS[net.arch][0][2]
         args.arch = net.arch
     else:
-        net = PedNet(width=args.width, arch=args.arch)
+        geo = Geometry(getattr(args, "context", 0))
+        net = PedNet(width=args.width, arch=args.arch, window=(geo.win_h, geo.win_w))
     opt = torch.optim.AdamW(net.parameters(), lr=args.lr, weight_decay=1e-4)
     extra = args.camvid_pos + args.paste_pos + args.object_neg
     steps_per_epoch = (args.market + args.inria + args.neg + pool + args.reg_only + extra) // args.batch
@@ -313,25 +324,27 @@ def start_optimisation(args: argparse.Namespace, pool: int) -> Optimisation:
 
 def epoch_windows(args: argparse.Namespace, d: TrainingData, hard: np.ndarray, rng: np.random.Generator) -> WindowSet:
     """Draw one epoch's fresh windows: positives, negatives, the hard pool and any regression-only ones, some blurred."""
+    geo = Geometry(args.context)
     ws = make_windows(
-        d.market, d.inria, d.negatives, args.market, args.inria, args.neg, rng, hard=hard, n_misaligned=args.misaligned
+        d.market, d.inria, d.negatives, args.market, args.inria, args.neg, rng, hard=hard, n_misaligned=args.misaligned,
+        geo=geo,
     )
     if args.reg_only > 0:
-        extra = regression_windows(d.market, d.negatives, args.reg_only, rng)
+        extra = regression_windows(d.market, d.negatives, args.reg_only, rng, geo=geo)
         flip(extra, rng.random(len(extra.y)) < 0.5)
         ws = WindowSet.concat([ws, extra])
     parts: list[WindowSet] = [ws]
     jit = Jitter()
     if args.camvid_pos > 0 and d.people:
-        x, p = driving.person_windows(d.driving, d.people, args.camvid_pos, rng, jit)
+        x, p = driving.person_windows(d.driving, d.people, args.camvid_pos, rng, jit, geo)
         parts.append(WindowSet(x, np.ones(len(x), np.int64), p, np.ones(len(x), bool)))
     if args.paste_pos > 0 and d.driving:
-        x, p = driving.pasted_windows(d.driving, d.market, args.paste_pos, rng, jit, d.height_row)
+        x, p = driving.pasted_windows(d.driving, d.market, args.paste_pos, rng, jit, d.height_row, geo)
         pasted = WindowSet(x, np.ones(len(x), np.int64), p, np.ones(len(x), bool))
         flip(pasted, rng.random(len(x)) < 0.5)
         parts.append(pasted)
     if args.object_neg > 0 and d.driving:
-        parts.append(WindowSet.negatives(driving.object_windows(d.driving, args.object_neg, rng)))
+        parts.append(WindowSet.negatives(driving.object_windows(d.driving, args.object_neg, rng, geo)))
     ws = WindowSet.concat(parts) if len(parts) > 1 else ws
     blur_some(ws, rng)
     return ws
@@ -357,9 +370,11 @@ def train_epoch(
         # Regression-only windows (--reg-only) carry no class: the classification loss skips them.
         loss_cls = F.cross_entropy(logits[:, :, 0, 0], y) if bool(labelled.any()) else torch.zeros(())
         has = torch.from_numpy(ws.has_parts[idx])
-        loss_reg = F.mse_loss(reg[has, :, 0, 0], norm_parts(ws.parts[idx][has.numpy()])) if has.any() else torch.zeros(())
+        window = (ws.x.shape[1], ws.x.shape[2])
+        target = norm_parts(ws.parts[idx][has.numpy()], window)
+        loss_reg = F.mse_loss(reg[has, :, 0, 0], target) if has.any() else torch.zeros(())
         if o.teacher is not None:
-            t = o.teacher(x)
+            t = o.teacher(x, context=getattr(args, "context", 0))
             a = args.distill_weight
             loss_cls = (1 - a) * loss_cls + a * soft_score_loss(logits[:, :, 0, 0], t.logit, args.distill_temperature)
             loss_reg = loss_reg + soft_parts_loss(reg[:, :, 0, 0], t, has)
@@ -441,7 +456,7 @@ def export(
     export_onnx(
         net, args.out, parts=not args.no_parts, history=history, args=vars(args), temperature=temperature,
         feet_order=args.feet_order, verifier_threshold=args.proposal_threshold if args.proposals is not None else None,
-        operating=operating,
+        operating=operating, geo=Geometry(args.context),
     )
     print(f"exported {args.out} after {time.time() - t0:.0f}s", flush=True)
 

@@ -13,8 +13,9 @@ import cv2
 import numpy as np
 
 from pedlog.datasets.loaders import NegativeFrame, PartCrop
-from pedlog.datasets.window import WIN_H, WIN_W
+from pedlog.datasets.window import CANONICAL, Geometry
 from pedlog.datasets.windowsets import WindowSet, make_windows
+from pedlog.perception.contract import Margins
 from pedlog.perception.detector import Detector
 
 VAL_PROPOSAL_SCALES = (1.0, 0.8, 1.25, 1.6)  # the validation proposals, whatever the training ones
@@ -23,9 +24,14 @@ OPERATING_FPPW = 3e-4  # the validation false-positive rate per window the defau
 
 def mine_proposals(
     model: Path, frames: list[NegativeFrame], threshold: float, scales: tuple[float, ...], limit: int,
-    threads: int | None = None,
+    threads: int | None = None, geo: Geometry = CANONICAL,
 ) -> np.ndarray:
-    """Return the windows a first-stage ONNX model proposes on person-free frames (what a verifier must reject)."""
+    """Return the windows a first-stage ONNX model proposes on person-free frames (what a verifier must reject).
+
+    With a `geo` of some context the windows come with that many px of the frame around them, as the detector cuts
+    them for a verifier that sees context.
+    """
+    margins = Margins(geo.context, geo.context, geo.context, geo.context)
     # The full pyramid, as when the recorded recipes mined their pools: a superset of what coarse to fine proposes.
     det = Detector(model, threshold=threshold, threads=threads, coarse_threshold=None)
     found: list[np.ndarray] = []
@@ -34,7 +40,7 @@ def mine_proposals(
         for s in scales:
             size = (round(w * s), round(h * s))
             img = f.image if s == 1.0 else cv2.resize(f.image, size, interpolation=cv2.INTER_LINEAR)
-            cand = det.candidates(img, with_windows=True)
+            cand = det.candidates(img, with_windows=True, margins=margins)
             if cand.windows is None or not len(cand.score):
                 continue
             keep = np.ones(len(cand.score), bool)
@@ -45,7 +51,7 @@ def mine_proposals(
                 inside = ii[y1, x1] - ii[y0, x1] - ii[y1, x0] + ii[y0, x0]
                 keep = inside == 0
             found.append(cand.windows[keep])
-    return cap_pool(np.concatenate(found) if found else np.zeros((0, WIN_H, WIN_W, 3), np.uint8), limit)
+    return cap_pool(np.concatenate(found) if found else np.zeros((0, geo.win_h, geo.win_w, 3), np.uint8), limit)
 
 
 def cap_pool(pool: np.ndarray, limit: int) -> np.ndarray:
@@ -62,16 +68,17 @@ def validation_windows(
     proposals: Path | None = None,
     proposal_threshold: float = 0.3,
     threads: int | None = None,
+    geo: Geometry = CANONICAL,
 ) -> WindowSet:
     """Return the fixed validation windows (seed 7) that training reports on and export calibrates on.
 
     A verifier (`proposals`: its first-stage model) is validated on what it will see: the first stage's proposals on
     the validation frames too.
     """
-    val = make_windows(market, inria, negatives, 3000, 1000, 30000, np.random.default_rng(7), n_misaligned=5000)
+    val = make_windows(market, inria, negatives, 3000, 1000, 30000, np.random.default_rng(7), n_misaligned=5000, geo=geo)
     if proposals is None:
         return val
-    vhard = mine_proposals(proposals, negatives, proposal_threshold, VAL_PROPOSAL_SCALES, 20000, threads)
+    vhard = mine_proposals(proposals, negatives, proposal_threshold, VAL_PROPOSAL_SCALES, 20000, threads, geo)
     print(f"first-stage proposals on validation frames: {len(vhard)}", flush=True)
     return WindowSet.concat([val, WindowSet.negatives(vhard)])
 
