@@ -99,3 +99,13 @@ def test_a_context_verifier_trains_exports_and_rescores_the_first_stages_proposa
         ref = torch.softmax(back(torch.from_numpy(cand.windows).permute(0, 3, 1, 2).float())[0], 1)[:, 1, 0, 0]
     np.testing.assert_allclose(score, ref.numpy(), atol=1e-4)
     assert len(det.detect(img).score) >= 0  # the whole cascade runs with the larger window
+
+
+def test_the_geometry_for_a_verifiers_margins_is_its_context_on_every_side() -> None:
+    import pytest
+
+    from pedlog.datasets.window import geometry_for
+
+    assert geometry_for(Margins(C, C, C, C)) == GEO and geometry_for(Margins()) == CANONICAL
+    with pytest.raises(ValueError, match="differ between sides"):
+        geometry_for(Margins(8, 8, 4, 4))

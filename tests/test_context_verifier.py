@@ -120,8 +120,11 @@ def test_the_verifier_windows_are_the_first_stage_windows_with_the_frames_pixels
         seen = ctx.windows[left, :, :M].max(axis=(1, 2, 3)) == 255
         clean = plain.windows[left, :, :2].max(axis=(1, 2, 3)) == 0
         assert (seen & clean).any()
-    with pytest.raises(ValueError, match="context"):
-        det.score_cascade(plain.windows)
+    # Window crops of the verifier's size go through both stages: the first stage scores their middle.
+    score, _ = det.score_cascade(ctx.windows)
+    vs, _ = det.verifier.score_windows(ctx.windows)
+    np.testing.assert_allclose(score, vs, atol=1e-6)  # all proposed at >= 0.3, so all the verifier's
+    assert det.context_margins == Margins(M, M, M, M)
 
 
 def test_a_context_verifier_drops_the_person_its_context_contradicts(tmp_path: Path, first: Path) -> None:

@@ -37,6 +37,7 @@ import numpy as np
 import pytest
 
 from pedlog.datasets import loaders
+from pedlog.datasets.window import geometry_for
 from pedlog.datasets.windowsets import WindowSet, make_windows
 from pedlog.perception.detector import Detector
 from pedlog.training import calibrate_parts
@@ -103,12 +104,14 @@ def compute(root: Path) -> Figures:
     market = loaders.load_market(root, "val", feet_order="image")
     inria = loaders.load_inria(root, "val")
     negatives = loaders.load_negatives(root, "val")
+    geo = geometry_for(det.context_margins)  # the windows the shipped verifier scores (context, if it sees any)
     windows = make_windows(
         market, inria, negatives, 3000 // FRACTION, 1000 // FRACTION, 30000 // FRACTION,
-        np.random.default_rng(VAL_SEED), n_misaligned=5000 // FRACTION,
+        np.random.default_rng(VAL_SEED), n_misaligned=5000 // FRACTION, geo=geo,
     )
     proposals = mine_proposals(
-        det.path, negatives[::FRAME_STEP], det.verifier.contract.proposal_threshold, VAL_PROPOSAL_SCALES, 20000 // FRACTION
+        det.path, negatives[::FRAME_STEP], det.verifier.contract.proposal_threshold, VAL_PROPOSAL_SCALES, 20000 // FRACTION,
+        geo=geo,
     )
     val = WindowSet.concat([windows, WindowSet.negatives(proposals)])
     score, _ = det.score_cascade(val.x)

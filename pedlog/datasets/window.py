@@ -9,6 +9,10 @@ ankles at row 59, so the head-to-ankle span is 46 px.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from pedlog.perception.contract import Margins
 
 WIN_H = 72
 WIN_W = 40
@@ -63,3 +67,12 @@ class Geometry:
 
 
 CANONICAL = Geometry()
+
+
+def geometry_for(margins: Margins) -> Geometry:
+    """Return the training geometry whose windows a verifier with these context margins scores (equal on every side)."""
+    sides = {margins.top, margins.bottom, margins.left, margins.right}
+    if len(sides) != 1:
+        msg = f"context margins {margins} differ between sides: pedlog draws windows with the same context on every side"
+        raise ValueError(msg)
+    return Geometry(sides.pop())

@@ -26,6 +26,7 @@ import numpy as np
 
 from pedlog.cmdline import add_verifier_options, verifier_choice
 from pedlog.datasets import loaders
+from pedlog.datasets.window import geometry_for
 from pedlog.datasets.windowsets import Jitter, make_windows
 from pedlog.errors import InputError, PedlogError
 from pedlog.perception.boxes import image_order_feet
@@ -86,7 +87,8 @@ def run(
         msg = f"{root}: the test split is empty ({len(market)} Market crops, {len(inria)} INRIA, {len(negs)} negative frames)"
         raise InputError(msg)
     rng = np.random.default_rng(seed)
-    ws = make_windows(market, inria, negs, len(market), len(inria), n_neg, rng)
+    geo = geometry_for(det.context_margins)  # a verifier that sees context scores windows with it
+    ws = make_windows(market, inria, negs, len(market), len(inria), n_neg, rng, geo=geo)
     t_build = time.perf_counter() - t0
     t1 = time.perf_counter()
     score, _ = det.score_cascade(ws.x)
@@ -105,7 +107,7 @@ def run(
     parts: dict[str, object] = {}
     jitters = {"no_jitter": Jitter(shift=0, log_scale=0, angle=0), "default_jitter": Jitter()}
     for key, jit in jitters.items():
-        pw = make_windows(market, inria[:1], negs, len(market), 0, 0, np.random.default_rng(seed + 1), jit=jit)
+        pw = make_windows(market, inria[:1], negs, len(market), 0, 0, np.random.default_rng(seed + 1), jit=jit, geo=geo)
         _, pred = det.score_cascade(pw.x)
         true = image_order_feet(pw.parts.reshape(-1, 3, 2))
         nominal = np.broadcast_to(det.contract.nominal_parts, true.shape)

@@ -389,6 +389,11 @@ class Detector:
         """The model's window geometry and whether its parts output is trained."""
         return self._contract
 
+    @property
+    def context_margins(self) -> Margins:
+        """How many px the verifier's window reaches beyond the first stage's on each side (none without one)."""
+        return self._margins
+
     # -- windows -------------------------------------------------------------------------------------------------
 
     def score_windows(self, windows: np.ndarray, batch: int = 1024) -> tuple[np.ndarray, np.ndarray]:
@@ -413,23 +418,22 @@ class Detector:
         """Score window crops through both stages: what detect() would report for each window (see score_windows).
 
         A window the first stage does not propose scores 0; the others get the verifier's score and parts. Without a
-        verifier this is score_windows. The feet come in image order (left foot = the image-left one), and a
-        detection-only final stage gives the window's nominal head and feet.
+        verifier this is score_windows. The windows are the final stage's size: with a verifier that sees context
+        (`context_margins`), the first stage scores their middle. The feet come in image order (left foot = the
+        image-left one) in the final stage's window px, and a detection-only final stage gives the window's nominal
+        head and feet.
         """
-        if self._margins.any:
-            msg = (
-                f"{self.verifier.path if self.verifier else ''}: this verifier sees context beyond the first stage's "
-                "window, which window crops do not have; score frames with detect() or candidates()"
-            )
-            raise ValueError(msg)
-        score, parts = self.score_windows(windows, batch)
+        m = self._margins
+        windows = np.asarray(windows)
+        inner = windows[:, m.top : windows.shape[1] - m.bottom, m.left : windows.shape[2] - m.right] if m.any else windows
+        score, parts = self.score_windows(inner, batch)
         final = self.verifier or self
         if self.verifier is not None and len(score):
             proposed = score >= float(self.verifier.contract.proposal_threshold)
             vs, parts = self.verifier.score_windows(windows, batch)
             score = np.where(proposed, vs, 0.0).astype(np.float32)
         if not final.contract.parts:  # untrained parts: the nominal ones, as detect() reports them
-            parts = np.broadcast_to(self._contract.nominal_parts, parts.shape)
+            parts = np.broadcast_to(final.contract.nominal_parts, parts.shape)
         return score, image_order_feet(parts)
 
     # -- frames --------------------------------------------------------------------------------------------------
