@@ -189,7 +189,9 @@ def test_on_a_terminal_run_draws_a_bar_with_total_percent_rate_and_eta(log120: P
     code, text = on_a_terminal(["run", str(log120), "-o", str(tmp_path / "o.mcap")])
     assert code == 0, text
     frames = [f for f in text.split("\r") if f.strip()]
-    bars = [f for f in frames if re.search(r"\d+%\|.*\| *\d+/120 \[\d\d:\d\d<\d\d:\d\d, +(\d+\.\d\d|\?) frames/s\]", f)]
+    # The first bar has no ETA yet ("<?"): a run faster than the bar's refresh interval draws only it and the last.
+    bar = r"\d+%\|.*\| *\d+/120 \[\d\d:\d\d<(\d\d:\d\d|\?), +(\d+\.\d\d|\?) frames/s\]"
+    bars = [f for f in frames if re.search(bar, f)]
     assert len(bars) >= 2, text  # redrawn in place (carriage returns), not one line per frame
     assert re.search(r"100%\|█+\| 120/120 \[", text), text
     assert not LINE.search(text)  # no plain lines on a terminal
