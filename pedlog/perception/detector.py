@@ -20,7 +20,8 @@ score at least ``coarse_threshold``, with exactly the pixels the whole level wou
 Windows above ``threshold`` are decoded: the parts to image pixels, the box from the parts (top = head_y - 3/46 span,
 bottom = ankle_y + 3/46 span, width 0.41 x height; for detection-only models the window's nominal box), then greedy
 NMS at ``nms_iou``, which also drops detections mostly (``nms_contained``) inside a better one. With a verifier, the
-windows above its proposal threshold are rescored (and their parts regressed) by it before NMS. Each kept detection is
+windows above its proposal threshold are rescored (and their parts regressed) by it before NMS; a verifier whose
+window is larger (``ModelContract.context_margins``) gets each window with that much of the level around it. Each kept detection is
 then refined (``refine_steps``): windows at six scales around it (on its feet and on its centre) are scored, their
 head and feet are averaged with weights in proportion to each window's odds, and a second NMS merges detections that
 now coincide. With ``rescore`` (the default for a final stage whose metadata says ``pedlog.score_source``
