@@ -21,15 +21,15 @@ Windows above ``threshold`` are decoded: the parts to image pixels, the box from
 bottom = ankle_y + 3/46 span, width 0.41 x height; for detection-only models the window's nominal box), then greedy
 NMS at ``nms_iou``, which also drops detections mostly (``nms_contained``) inside a better one. With a verifier, the
 windows above its proposal threshold are rescored (and their parts regressed) by it before NMS; a verifier whose
-window is larger (``ModelContract.context_margins``) gets each window with that much of the level around it. Each kept detection is
-then refined (``refine_steps``): windows at six scales around it (on its feet and on its centre) are scored, their
-head and feet are averaged with weights in proportion to each window's odds, and a second NMS merges detections that
-now coincide. With ``rescore`` (the default for a final stage whose metadata says ``pedlog.score_source``
-"refined"), the detection's score becomes the final stage's scores of those refinement windows (and their mirror
-images), averaged in logit with the same odds weights, which the score calibration was fitted on; the proposals
-refined are then those whose own score is at least RESCORE_FLOOR, and ``threshold`` applies to the new score. Last,
-the final stage's part calibration (``pedlog.part_gain``, ``pedlog.part_shift``) is applied and the box rebuilt from
-the calibrated parts.
+window is larger (``ModelContract.context_margins``) gets each window with that much of the level around it. Each kept
+detection is then refined (``refine_steps``): windows at six scales around it (on its feet and on its centre) are
+scored, their head and feet are averaged with weights in proportion to each window's odds, and a second NMS merges
+detections that now coincide. With ``rescore`` (the default for a final stage whose metadata says
+``pedlog.score_source`` "refined"), the detection's score becomes the final stage's scores of those refinement windows
+(and their mirror images), averaged in logit with the same odds weights, which the score calibration was fitted on;
+the proposals refined are then those whose own score is at least RESCORE_FLOOR, and ``threshold`` applies to the new
+score. Last, the final stage's part calibration (``pedlog.part_gain``, ``pedlog.part_shift``) is applied and the box
+rebuilt from the calibrated parts.
 
 Sessions run sequentially with ``threads`` intra-op threads (default: all cores) and without busy-waiting.
 """
