@@ -7,8 +7,7 @@ from pathlib import Path
 import numpy as np
 import onnx
 import pytest
-from onnx import TensorProto, helper, numpy_helper
-from test_detector import META, build_test_model, iou, scene
+from test_detector import META, build_test_model, iou, scene, write_toy_model
 
 from pedlog.errors import ModelError
 from pedlog.perception.contract import NO_MARGINS, Margins, read_contract
@@ -50,32 +49,7 @@ def build_context_verifier(path: Path, marker_weight: float) -> Path:
     w[:, :, inner & ~bar] = -k / (3 * (inner & ~bar).sum() * 255.0)
     w[:, :, marker] = marker_weight * k / (3 * marker.sum() * 255.0)
     parts = np.array([20 + M, 13 + M, 20 + M, 59 + M, 20 + M, 59 + M], np.float32) / np.array([CTX_W, CTX_H] * 3)
-    nodes = [
-        helper.make_node("Conv", ["image", "w", "b"], ["logit"], strides=[8, 8]),
-        helper.make_node("Sigmoid", ["logit"], ["score"]),
-        helper.make_node("Conv", ["image", "wp", "bp"], ["parts"], strides=[8, 8]),
-    ]
-    inits = [
-        numpy_helper.from_array(w, "w"),
-        numpy_helper.from_array(np.array([-k / 2], np.float32), "b"),
-        numpy_helper.from_array(np.zeros((6, 3, CTX_H, CTX_W), np.float32), "wp"),
-        numpy_helper.from_array(parts.astype(np.float32), "bp"),
-    ]
-    graph = helper.make_graph(
-        nodes, "toy-context",
-        [helper.make_tensor_value_info("image", TensorProto.FLOAT, ["n", 3, "h", "w"])],
-        [
-            helper.make_tensor_value_info("score", TensorProto.FLOAT, ["n", 1, "oh", "ow"]),
-            helper.make_tensor_value_info("parts", TensorProto.FLOAT, ["n", 6, "oh", "ow"]),
-        ],
-        inits,
-    )
-    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
-    model.ir_version = 8
-    for key, value in CTX_META.items():
-        model.metadata_props.add(key=key, value=value)
-    onnx.save(model, str(path))
-    return path
+    return write_toy_model(path, w, -k / 2, parts, CTX_META)
 
 
 @pytest.fixture(scope="module")

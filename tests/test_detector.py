@@ -54,15 +54,25 @@ def build_test_model(
     inside[10:62, 10:31] = True
     w[:, :, inside] = k / (3 * inside.sum() * 255.0)
     w[:, :, ~inside] = -k / (3 * (~inside).sum() * 255.0)
+    return write_toy_model(path, w, -k / 2, parts_bias, META if meta is None else meta, input_name)
+
+
+def write_toy_model(
+    path: Path, w: np.ndarray, bias: float, parts_bias: np.ndarray, meta: dict[str, str], input_name: str = "image"
+) -> Path:
+    """Write a one-convolution model: score = sigmoid(w * window + bias) and constant parts, at stride 8.
+
+    `w` is (1, 3, window_h, window_w); the window is its size, and `meta` the model's metadata.
+    """
     nodes = [
         helper.make_node("Conv", [input_name, "w", "b"], ["logit"], strides=[STRIDE, STRIDE]),
         helper.make_node("Sigmoid", ["logit"], ["score"]),
         helper.make_node("Conv", [input_name, "wp", "bp"], ["parts"], strides=[STRIDE, STRIDE]),
     ]
     inits = [
-        numpy_helper.from_array(w, "w"),
-        numpy_helper.from_array(np.array([-k / 2], np.float32), "b"),
-        numpy_helper.from_array(np.zeros((6, 3, WIN_H, WIN_W), np.float32), "wp"),
+        numpy_helper.from_array(w.astype(np.float32), "w"),
+        numpy_helper.from_array(np.array([bias], np.float32), "b"),
+        numpy_helper.from_array(np.zeros((6, *w.shape[1:]), np.float32), "wp"),
         numpy_helper.from_array(parts_bias.astype(np.float32), "bp"),
     ]
     graph = helper.make_graph(
@@ -77,7 +87,7 @@ def build_test_model(
     )
     model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
     model.ir_version = 8
-    for key, value in (META if meta is None else meta).items():
+    for key, value in meta.items():
         model.metadata_props.add(key=key, value=value)
     onnx.checker.check_model(model)
     onnx.save(model, str(path))
