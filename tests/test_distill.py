@@ -73,7 +73,7 @@ def test_a_student_trained_only_on_the_teacher_comes_to_rank_windows_as_it_does(
     args = argparse.Namespace(
         width=1.0, arch="classic", init=None, lr=3e-3, market=0, inria=0, neg=len(x), reg_only=0, camvid_pos=0,
         paste_pos=0, object_neg=0, batch=64, epochs=8, no_parts=False, reg_weight=10.0, distill=teacher_file,
-        threads=1, hue=0.0, distill_weight=1.0, distill_temperature=1.0,
+        threads=1, hue=0.0, distill_weight=1.0, distill_temperature=1.0, context=0,
     )
     torch.manual_seed(1)
     o = train.start_optimisation(args, pool=0)

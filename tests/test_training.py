@@ -265,7 +265,9 @@ def test_proposal_scale_sets_mine_each_frame_at_its_own_share_of_the_scales(tmp_
     model = build_test_model(tmp_path / "toy.onnx")
     frames = [loaders.NegativeFrame(scene([(60 + 30 * i, 40, 90)], h=200, w=240), None) for i in range(4)]
     scales = (1.3, 0.8, 1.0, 1.6)  # unsorted on purpose
-    args = argparse.Namespace(proposals=model, proposal_threshold=0.3, hard_max=10**6, threads=1, proposal_scale_sets=2)
+    args = argparse.Namespace(
+        proposals=model, proposal_threshold=0.3, hard_max=10**6, threads=1, proposal_scale_sets=2, context=0
+    )
     got = train._mine_training_proposals(args, frames, scales)
     want = np.concatenate([
         mine_proposals(model, frames[0::2], 0.3, (0.8, 1.3), 10**6, 1),

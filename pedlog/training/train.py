@@ -269,7 +269,7 @@ def build_data(args: argparse.Namespace, t0: float) -> TrainingData:
 def _mine_training_proposals(args: argparse.Namespace, negs: list[NegativeFrame], scales: tuple[float, ...]) -> np.ndarray:
     """Return the first stage's proposals on the training negative frames, at every scale or dealt in K sets."""
     k = max(1, args.proposal_scale_sets)
-    geo = Geometry(getattr(args, "context", 0))
+    geo = Geometry(args.context)
     if k == 1:
         return mine_proposals(args.proposals, negs, args.proposal_threshold, scales, args.hard_max, args.threads, geo)
     # Mining every frame at all 14 scales was on course for about 70 min on two cores (stopped after 14). Frame i at
@@ -312,7 +312,7 @@ def start_optimisation(args: argparse.Namespace, pool: int) -> Optimisation:
         args.width = net.trunk[0][0].out_channels / ARCHS[net.arch][0][2]
         args.arch = net.arch
     else:
-        geo = Geometry(getattr(args, "context", 0))
+        geo = Geometry(args.context)
         net = PedNet(width=args.width, arch=args.arch, window=(geo.win_h, geo.win_w))
     opt = torch.optim.AdamW(net.parameters(), lr=args.lr, weight_decay=1e-4)
     extra = args.camvid_pos + args.paste_pos + args.object_neg
@@ -374,7 +374,7 @@ def train_epoch(
         target = norm_parts(ws.parts[idx][has.numpy()], window)
         loss_reg = F.mse_loss(reg[has, :, 0, 0], target) if has.any() else torch.zeros(())
         if o.teacher is not None:
-            t = o.teacher(x, context=getattr(args, "context", 0))
+            t = o.teacher(x, context=args.context)
             a = args.distill_weight
             loss_cls = (1 - a) * loss_cls + a * soft_score_loss(logits[:, :, 0, 0], t.logit, args.distill_temperature)
             loss_reg = loss_reg + soft_parts_loss(reg[:, :, 0, 0], t, has)
