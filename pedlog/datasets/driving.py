@@ -238,13 +238,19 @@ def _object_blobs(f: DrivingFrame) -> list[np.ndarray]:
 
 
 def object_windows(
-    frames: list[DrivingFrame], n: int, rng: np.random.Generator, geo: Geometry = CANONICAL
+    frames: list[DrivingFrame], n: int, rng: np.random.Generator, geo: Geometry = CANONICAL, standing: float = 0.0
 ) -> np.ndarray:
     """Cut n windows centred on poles, sign posts and tree trunks at pedestrian sizes, clear of people: (n, h, w, 3).
 
     These are what the first recipes' cascade fired on in driving frames (a round sign on a post reads as a head on a
     body). The window's person box spans 0.5-1.3 of the object's visible height, so both "the whole post" and "the top
     of a post" are shown.
+
+    A share `standing` of the windows instead stands the person box on the object's foot, 1.0-2.4 times its height:
+    a short post (a bollard) read as a person's legs and body with the head in the empty air above. That is where
+    v12's cascade put its false positives on CamVid's validation bollards (box bottoms within 4 px of the post's, box
+    1.1-2.2 times its height), and the draws above never show it. With `standing` 0 the draws (and the generator's
+    sequence) are exactly those of the recipes before it.
     """
     blobs: list[tuple[int, np.ndarray]] = []
     for i, f in enumerate(frames):
@@ -256,11 +262,14 @@ def object_windows(
             break
         fi, (x, y, w, h, _a) = blobs[int(rng.integers(len(blobs)))]
         f = frames[fi]
-        height = max(h, 12) * float(np.exp(rng.uniform(np.log(0.5), np.log(1.3))))
+        on_foot = standing > 0 and rng.random() < standing
+        span = (1.0, 2.4) if on_foot else (0.5, 1.3)
+        height = max(h, 12) * float(np.exp(rng.uniform(np.log(span[0]), np.log(span[1]))))
         if height < 16:
             continue
         cx = x + w / 2 + rng.uniform(-0.15, 0.15) * height * 40 / 72  # within 0.15 of the canonical window's width
-        top = y + rng.uniform(-0.15, 0.3) * height
+        # On foot, the box's bottom is the post's foot; else its top is near the post's top.
+        top = y + h + rng.uniform(-0.05, 0.05) * height - height if on_foot else y + rng.uniform(-0.15, 0.3) * height
         bx0, by0, bx1, by1 = (int(v) for v in _window_box(cx, top, height, geo))
         hh, ww = f.label.shape
         if bx0 < 0 or by0 < 0 or bx1 > ww or by1 > hh or bx1 - bx0 < 4:

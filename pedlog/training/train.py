@@ -193,6 +193,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                     help="windows per epoch of Market people pasted into CamVid frames where the ground puts them")
     ap.add_argument("--object-neg", type=int, default=0,
                     help="negative windows per epoch on CamVid's poles, sign posts and trees at pedestrian sizes")
+    ap.add_argument("--object-standing", type=float, default=0.0,
+                    help="the share of --object-neg windows whose person box stands on the object's foot, 1-2.4 times "
+                         "its height (a bollard read as legs and body: pedlog.datasets.driving.object_windows)")
     ap.add_argument("--hard-repeat", type=int, default=1,
                     help="a verifier's proposals that --init already scores >= 0.5 (its false positives) appear this "
                          "many times per epoch")
@@ -344,7 +347,7 @@ def epoch_windows(args: argparse.Namespace, d: TrainingData, hard: np.ndarray, r
         flip(pasted, rng.random(len(x)) < 0.5)
         parts.append(pasted)
     if args.object_neg > 0 and d.driving:
-        parts.append(WindowSet.negatives(driving.object_windows(d.driving, args.object_neg, rng, geo)))
+        parts.append(WindowSet.negatives(driving.object_windows(d.driving, args.object_neg, rng, geo, args.object_standing)))
     ws = WindowSet.concat(parts) if len(parts) > 1 else ws
     blur_some(ws, rng)
     return ws
