@@ -593,18 +593,87 @@ def test_jpeg_with_extraneous_bytes_before_a_marker_decodes_whole(tmp_path: Path
     np.testing.assert_array_equal(fr.image, compressed(tmp_path, data).image)
 
 
-def test_a_jpeg_decode_leaves_stderr_alone(monkeypatch: pytest.MonkeyPatch, frames: list[np.ndarray]) -> None:
+def test_jpeg_and_png_decodes_leave_stderr_alone(monkeypatch: pytest.MonkeyPatch, frames: list[np.ndarray]) -> None:
     # fd 2 belongs to the whole process: while it pointed at /dev/null, another thread's fatal message (a C++
-    # library's abort) was lost. JPEGs, nearly every camera frame, no longer take that path; PNGs still do.
+    # library's abort) was lost. JPEGs (simplejpeg) and PNGs (Pillow) no longer take that path, damaged ones neither.
     from pedlog.io import pixels
 
-    monkeypatch.setattr(pixels, "_fd2_silenced", lambda: pytest.fail("a JPEG decode silenced fd 2"))
+    monkeypatch.setattr(pixels, "_fd2_silenced", lambda: pytest.fail("a decode silenced fd 2"))
     img, _ = decode_compressed(jpeg_bytes(frames[0]), "jpeg", topic="/cam")
     assert img.shape == frames[0].shape
     ok, png = cv2.imencode(".png", frames[0])
     assert ok
-    with pytest.raises(pytest.fail.Exception, match="silenced fd 2"):
-        decode_compressed(png.tobytes(), "png", topic="/cam")
+    img, _ = decode_compressed(png.tobytes(), "png", topic="/cam")
+    assert img.shape == frames[0].shape
+    with pytest.raises(DecodeError, match="corrupt PNG"):
+        decode_compressed(png.tobytes()[: png.size // 2], "png", topic="/cam")
+
+
+def _libpng_rgb(data: bytes, stored_as_rgb: bool) -> np.ndarray:
+    """What pedlog made of a PNG through OpenCV (libpng) until session 15: the reference for Pillow's pixels."""
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+    if img.dtype == np.uint16:
+        img = (img >> 8).astype(np.uint8)
+    if img.ndim == 2 or img.shape[2] == 1:
+        return cv2.cvtColor(img, cv2.COLOR_GRAY2RGB)
+    if img.shape[2] == 4:
+        return cv2.cvtColor(img, cv2.COLOR_RGBA2RGB if stored_as_rgb else cv2.COLOR_BGRA2RGB)
+    return np.ascontiguousarray(img) if stored_as_rgb else cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
+def _png_variants(rgb: np.ndarray) -> dict[str, bytes]:
+    """The same picture as PNGs of every colour type and bit depth a camera driver or a converter writes."""
+    import io
+
+    from PIL import Image
+
+    def cv(img: np.ndarray, *params: int) -> bytes:
+        ok, buf = cv2.imencode(".png", img, list(params))
+        assert ok
+        return buf.tobytes()
+
+    def pil(img: Image.Image, **kw: object) -> bytes:
+        out = io.BytesIO()
+        img.save(out, format="PNG", **kw)
+        return out.getvalue()
+
+    bgr = cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)
+    grey = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
+    alpha = np.linspace(0, 255, rgb.shape[1], dtype=np.uint8)[None].repeat(rgb.shape[0], 0)
+    im = Image.fromarray(rgb)
+    return {
+        "rgb8": cv(bgr),
+        "rgba8": cv(np.dstack([bgr, alpha])),
+        "grey8": cv(grey),
+        "grey16": cv(grey.astype(np.uint16) * 257 + 3),
+        "rgb16": cv(bgr.astype(np.uint16) * 257 + 5),
+        "rgba16": cv(np.dstack([bgr, alpha]).astype(np.uint16) * 256),
+        "bilevel": cv(grey, cv2.IMWRITE_PNG_BILEVEL, 1),
+        "grey+alpha": pil(Image.fromarray(np.dstack([grey, alpha]), "LA")),
+        "palette": pil(im.quantize(64)),
+        "palette+transparency": pil(im.quantize(16), transparency=3),
+        "grey4": pil(Image.fromarray(grey // 17 * 17), bits=4),
+        "grey2": pil(Image.fromarray(grey // 85 * 85), bits=2),
+    }
+
+
+@pytest.mark.parametrize("stored_as_rgb", [False, True])
+def test_png_pixels_are_libpng_s_for_every_colour_type(frames: list[np.ndarray], stored_as_rgb: bool) -> None:
+    fmt = "rgb8; png compressed rgb8" if stored_as_rgb else "bgr8; png compressed bgr8"
+    for name, data in _png_variants(frames[0]).items():
+        image, kind = decode_compressed(data, fmt, topic="/cam")
+        assert kind == "png" and image.dtype == np.uint8 and image.flags.c_contiguous, name
+        np.testing.assert_array_equal(image, _libpng_rgb(data, stored_as_rgb), err_msg=name)
+
+
+def test_a_png_with_a_damaged_stream_is_refused_with_the_reason(frames: list[np.ndarray]) -> None:
+    ok, buf = cv2.imencode(".png", frames[0])
+    assert ok
+    data = bytearray(buf.tobytes())
+    idat = data.index(b"IDAT")
+    data[idat + 10] ^= 0xFF  # one flipped byte inside the compressed pixels: zlib cannot inflate them
+    with pytest.raises(DecodeError, match=r"^/cam: field 'data' is a corrupt PNG \(\d+ bytes, header says 64x48\): \w"):
+        decode_compressed(bytes(data), "png", topic="/cam")
 
 
 def test_garbage_jpeg(tmp_path: Path) -> None:

@@ -3,8 +3,11 @@
 Sizes are checked before any pixel buffer is allocated, and a damaged image is reported as one DecodeError line, by
 pedlog. JPEGs are decoded by simplejpeg (libjpeg-turbo's TurboJPEG API), which hands libjpeg's warnings back as
 errors instead of printing them: a corrupt scan ("Corrupt JPEG data: premature end of data segment") is refused by
-name, where OpenCV printed the warning on stderr and returned the frame with its lost blocks made up. PNGs (and JPEGs of
-other than 8 bits) still go through OpenCV, whose libpng prints on fd 2: that is silenced meanwhile (STDERR_LOCK).
+name, where OpenCV printed the warning on stderr and returned the frame with its lost blocks made up. PNGs are decoded
+by Pillow (its own PNG reader over zlib), which raises on a truncated or undecodable stream and prints nothing;
+through OpenCV, libpng printed its warnings on fd 2, which had to be pointed at /dev/null meanwhile, and that is
+process-wide: another thread's message written then was lost. Only JPEGs of other than 8 bits (12-bit and lossless
+ones, which neither simplejpeg nor Pillow reads) still go through OpenCV with fd 2 silenced (STDERR_LOCK).
 
 A JPEG or PNG header states the image's size, and a decoder allocates that size before it reads any pixel data: a
 5 KiB JPEG whose header was forged to say 16000x6000 decodes as a 96-megapixel grey frame (1.8 GB, 23 s). So the
@@ -26,6 +29,7 @@ so are a frame's pixels (MAX_PIXELS: the detector's memory grows with them); bot
 from __future__ import annotations
 
 import contextlib
+import io
 import os
 import re
 import struct
@@ -390,6 +394,35 @@ def _decode_jpeg(data: bytes | memoryview, stored_as_rgb: bool, topic: str) -> n
     raise DecodeError(msg)
 
 
+def _decode_png(data: bytes | memoryview, stored_as_rgb: bool, topic: str, head: ImageHeader) -> np.ndarray:
+    """Decode a PNG of any colour type and bit depth to (H, W, 3) uint8 RGB, refusing a damaged one by Pillow's words.
+
+    The pixels are libpng's through OpenCV, to the bit (tests/test_decode.py holds every colour type against it):
+    16-bit samples keep their high byte, 1-, 2- and 4-bit grey are scaled to 0-255, a palette is expanded, alpha is
+    dropped. `stored_as_rgb` (the producer fed RGB to an encoder that takes BGR) swaps the file's channels back.
+    """
+    # Pillow comes with rerun-sdk too; imported here, where the first PNG needs it. The PNG reader itself, not
+    # Image.open: that one folds every reader's reason into "cannot identify image file".
+    from PIL import PngImagePlugin
+
+    try:
+        with PngImagePlugin.PngImageFile(io.BytesIO(data)) as png:
+            png.load()
+            mode = png.mode
+            # A palette expanded, alpha dropped, 1-bit grey to 0 / 255: as libpng hands them to OpenCV.
+            out = png.convert("L" if mode in ("1", "LA") else "RGB") if mode in ("1", "P", "PA", "LA", "RGBA") else png
+            arr = np.asarray(out)
+    except Exception as err:  # Pillow reports damage as OSError, SyntaxError, ValueError, EOFError, zlib.error
+        size = f"{len(data)} bytes, header says {head.width}x{head.height}"
+        msg = f"{topic}: field 'data' is a corrupt PNG ({size}): {_first_line(err)[:120]}"
+        raise DecodeError(msg) from None
+    if arr.dtype != np.uint8:  # 16-bit grey ("I;16", or "I" in older Pillow): the same fixed scaling as mono16
+        arr = np.right_shift(arr, 8).astype(np.uint8)
+    if arr.ndim == 2:
+        return cv2.cvtColor(arr, cv2.COLOR_GRAY2RGB)
+    return np.ascontiguousarray(arr[..., ::-1]) if stored_as_rgb else arr
+
+
 def decode_compressed(data: bytes | memoryview, fmt: str, *, topic: str = "") -> tuple[np.ndarray, str]:
     """Decode JPEG / PNG bytes into an (H, W, 3) uint8 RGB array; return it and "jpeg" or "png"."""
     parsed = compressed_kind(fmt)
@@ -413,14 +446,20 @@ def decode_compressed(data: bytes | memoryview, fmt: str, *, topic: str = "") ->
         if sos < 0 or raw.rfind(b"\xff\xd9") < sos:
             msg = f"{topic}: field 'data' is a truncated JPEG (no scan or no end-of-image marker after it, {len(data)} bytes)"
             raise DecodeError(msg)
-    turbo = kind == "jpeg" and head.bit_depth == 8  # simplejpeg: RGB (or the stored order) straight from the decoder
+    if kind == "png":
+        img = _decode_png(data, stored_as_rgb, topic, head)
+        if img.shape[:2] != (height, width):
+            msg = f"{topic}: field 'data' is a corrupt PNG ({len(data)} bytes, header says {width}x{height})"
+            raise DecodeError(msg)
+        return img, kind
+    turbo = head.bit_depth == 8  # simplejpeg: RGB (or the stored order) straight from the decoder
     img = _decode_jpeg(data, stored_as_rgb, topic) if turbo else _imdecode_quietly(data)
     if img is None or img.shape[0] != height or img.shape[1] != width:
         msg = f"{topic}: field 'data' is a corrupt {kind.upper()} ({len(data)} bytes, header says {width}x{height})"
         raise DecodeError(msg)
     if turbo:
         return img, kind
-    if img.dtype == np.uint16:  # 16-bit PNG: same fixed scaling as mono16 (shifted in place: no second 16-bit copy)
+    if img.dtype == np.uint16:  # OpenCV's >8-bit JPEG: the fixed scaling of mono16 (in place: no second 16-bit copy)
         img = np.right_shift(img, 8, out=img).astype(np.uint8)
     elif img.dtype != np.uint8:
         msg = f"{topic}: {kind.upper()} has {img.dtype} pixels, expected 8 or 16 bit"
