@@ -289,29 +289,35 @@ def test_object_and_pasted_windows_stay_off_people(tmp_path: Path) -> None:
     assert not ((x[..., 1] > 150) & (x[..., 0] < 80)).any()
 
 
-def _bollard_rows(tmp_path: Path, standing: float) -> tuple[np.ndarray, np.ndarray]:
-    """object_windows on one white post 40 px tall: the top and bottom row of the post in each window."""
+def _bollard_rows(tmp_path: Path, standing: float) -> tuple[np.ndarray, np.ndarray, int]:
+    """object_windows on one white post 40 px tall on the road and a blue sign on a wall: the top and bottom row of
+    the post in each window that shows it, and how many windows show the sign instead."""
     root = tmp_path / "camvid"
     for sub in ("images", "labels"):
         (root / sub).mkdir(parents=True, exist_ok=True)
     label = np.full((360, 480), driving.ROAD, np.uint8)
+    label[:150] = 1  # building
     label[200:240, 300:306] = driving.POLE
+    label[60:90, 100:110] = driving.SIGN
     img = np.full((360, 480, 3), 100, np.uint8)
     img[label == driving.POLE] = 250
+    img[label == driving.SIGN] = (250, 0, 0)  # BGR: blue
     cv2.imwrite(str(root / "labels" / "0016E5_000001.png"), label)
     cv2.imwrite(str(root / "images" / "0016E5_000001.jpg"), img)
     frames = driving.load_frames(tmp_path, ("0016E5",))
     win = driving.object_windows(frames, 60, np.random.default_rng(3), standing=standing)
     assert len(win) == 60
-    rows = [np.flatnonzero((w[..., 0] > 200).any(axis=1)) for w in win]
-    return np.array([r.min() for r in rows]), np.array([r.max() for r in rows])
+    sign = np.array([((w[..., 2] > 200) & (w[..., 0] < 80)).any() for w in win])
+    rows = [np.flatnonzero((w[..., 0] > 200).any(axis=1)) for w in win[~sign]]
+    return np.array([r.min() for r in rows]), np.array([r.max() for r in rows]), int(sign.sum())
 
 
 def test_standing_object_windows_put_the_person_box_on_the_post_s_foot(tmp_path: Path) -> None:
     # The cascade's false positives on bollards stand on the post's foot, 1.1-2.2 times its height (MODEL_CARD).
     from pedlog.datasets.window import CANONICAL as geo
 
-    top, bottom = _bollard_rows(tmp_path, standing=1.0)
+    top, bottom, signs = _bollard_rows(tmp_path, standing=1.0)
+    assert signs == 0  # only posts that stand on the ground: never the sign on the wall
     span = geo.person_bottom - geo.person_top
     # The post's foot is the person box's bottom (+-5% of the box, and a pixel of resampling) ...
     assert np.all(np.abs(bottom + 1 - geo.person_bottom) <= 0.05 * span + 1.5)
@@ -320,7 +326,8 @@ def test_standing_object_windows_put_the_person_box_on_the_post_s_foot(tmp_path:
     assert np.median(top - geo.person_top) > 0.2 * span
     # The recipe's own draws put the person box's top at most 0.15 of it above the post's top (the post may run out
     # of the window's top): their feet are seldom the post's.
-    top0, bottom0 = _bollard_rows(tmp_path, standing=0.0)
+    top0, bottom0, signs0 = _bollard_rows(tmp_path, standing=0.0)
+    assert signs0 > 0  # the recipe's draws take signs too
     assert np.all(top0 <= geo.person_top + 0.15 * span + 1.5)
     assert np.mean(np.abs(bottom0 + 1 - geo.person_bottom) > 0.05 * span + 1.5) > 0.5
 

@@ -42,6 +42,7 @@ class DrivingFrame:
     forbidden: np.ndarray  # (H+1, W+1) int32
     ground: np.ndarray | None = None  # (n, 2) row, col of road / pavement pixels on a grid, filled on first use
     objects: list[np.ndarray] | None = None  # connected-component stats of poles, signs, trees, filled on first use
+    posts: list[np.ndarray] | None = None  # the same of the poles that stand on road or pavement, filled on first use
 
 
 @dataclass
@@ -237,6 +238,22 @@ def _object_blobs(f: DrivingFrame) -> list[np.ndarray]:
     return f.objects
 
 
+def _grounded_posts(f: DrivingFrame) -> list[np.ndarray]:
+    """Return the stats (x, y, w, h, area) of the frame's upright poles whose foot is on road or pavement (cached).
+
+    Bollards, sign posts and lamp posts standing on the ground; not a sign on a wall nor a pole cut by a car.
+    """
+    if f.posts is None:
+        f.posts = []
+        k, _, stats, _ = cv2.connectedComponentsWithStats((f.label == POLE).astype(np.uint8), connectivity=8)
+        for st in stats[1:k]:
+            x, y, w, h, _a = (int(v) for v in st)
+            below = f.label[y + h : y + h + 3, x : x + w]
+            if h >= 8 and h >= 1.5 * w and below.size and np.isin(below, (ROAD, PAVEMENT)).mean() >= 0.5:
+                f.posts.append(st)
+    return f.posts
+
+
 def object_windows(
     frames: list[DrivingFrame], n: int, rng: np.random.Generator, geo: Geometry = CANONICAL, standing: float = 0.0
 ) -> np.ndarray:
@@ -246,23 +263,25 @@ def object_windows(
     body). The window's person box spans 0.5-1.3 of the object's visible height, so both "the whole post" and "the top
     of a post" are shown.
 
-    A share `standing` of the windows instead stands the person box on the object's foot, 1.0-2.4 times its height:
-    a short post (a bollard) read as a person's legs and body with the head in the empty air above. That is where
-    v12's cascade put its false positives on CamVid's validation bollards (box bottoms within 4 px of the post's, box
-    1.1-2.2 times its height), and the draws above never show it. With `standing` 0 the draws (and the generator's
-    sequence) are exactly those of the recipes before it.
+    A share `standing` of the windows instead stands the person box on the foot of a post that stands on the road or
+    pavement (`_grounded_posts`), 1.0-2.4 times its height: a short post (a bollard) read as a person's legs and body
+    with the head in the empty air above. That is where v12's cascade put its false positives on CamVid's validation
+    bollards (box bottoms within 4 px of the post's, box 1.1-2.2 times its height), and the draws above never show it.
+    With `standing` 0 the draws (and the generator's sequence) are exactly those of the recipes before it.
     """
     blobs: list[tuple[int, np.ndarray]] = []
     for i, f in enumerate(frames):
         blobs.extend((i, st) for st in _object_blobs(f))
+    posts = [(i, st) for i, f in enumerate(frames) for st in _grounded_posts(f)] if standing > 0 else []
     out = np.zeros((n, geo.win_h, geo.win_w, 3), np.uint8)
     got = 0
     for _ in range(n * 20):
         if got == n or not blobs:
             break
-        fi, (x, y, w, h, _a) = blobs[int(rng.integers(len(blobs)))]
+        on_foot = bool(posts) and rng.random() < standing  # (no draw at all without posts: the recipes' sequence)
+        pool = posts if on_foot else blobs
+        fi, (x, y, w, h, _a) = pool[int(rng.integers(len(pool)))]
         f = frames[fi]
-        on_foot = standing > 0 and rng.random() < standing
         span = (1.0, 2.4) if on_foot else (0.5, 1.3)
         height = max(h, 12) * float(np.exp(rng.uniform(np.log(span[0]), np.log(span[1]))))
         if height < 16:
