@@ -194,8 +194,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ap.add_argument("--object-neg", type=int, default=0,
                     help="negative windows per epoch on CamVid's poles, sign posts and trees at pedestrian sizes")
     ap.add_argument("--object-standing", type=float, default=0.0,
-                    help="the share of --object-neg windows whose person box stands on the object's foot, 1-2.4 times "
-                         "its height (a bollard read as legs and body: pedlog.datasets.driving.object_windows)")
+                    help="the share of --object-neg windows whose person box stands on the foot of a post on the road "
+                         "or pavement, 1-2.4 times its height (a bollard read as legs and body: "
+                         "pedlog.datasets.driving.object_windows)")
     ap.add_argument("--hard-repeat", type=int, default=1,
                     help="a verifier's proposals that --init already scores >= 0.5 (its false positives) appear this "
                          "many times per epoch")
