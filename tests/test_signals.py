@@ -39,6 +39,21 @@ TF = Transform("base_footprint", "cam_optical", (1.0, 0.0, 1.5), (-0.5, 0.5, -0.
 DEADLINE_S = 300.0  # how long a condition may take before the test fails (a loaded machine is slow, never this slow)
 
 
+@pytest.fixture(autouse=True)
+def _signals_left_as_found() -> Iterator[None]:
+    """Give later tests this process's signal state as it was: some tests here take signals in-process, and a stop
+    noted in pedlog.signals made the next in-process batch report its logs 'interrupted' (test_batch.py, run after
+    this file)."""
+    handlers = {s: signal.getsignal(s) for s in signals.STOP_SIGNALS}
+    hook = sys.unraisablehook
+    yield
+    st = signals._state
+    st.received, st.raised, st.held, st.redelivered, st.previous_hook = None, False, 0, 0, None
+    for s, h in handlers.items():
+        signal.signal(s, h)
+    sys.unraisablehook = hook
+
+
 def write_long_log(path: Path) -> Path:
     """Write 300 JPEG frames of 320x240: seconds of work at the least, so a signal always finds the run going on."""
     return write_gradient_log(path, N, CAM, TF, step=7)
@@ -321,6 +336,31 @@ def test_a_second_signal_while_a_worker_of_a_killed_batch_cleans_up_lets_it_fini
     done = subprocess.run([sys.executable, "-c", _WORKER_TWICE], check=False, capture_output=True, text=True,
                           timeout=DEADLINE_S)
     assert done.stdout.strip() == "cleaned up", (done.returncode, done.stderr)
+
+
+# A worker idle when the only SIGTERM of a killed batch arrives, while getppid still names the dying batch: the
+# signal is noted, then the batch is gone and nothing else comes. The worker must not wait on for a task.
+_WORKER_IDLE_THEN_ORPHANED = """
+import os, signal, time
+from pedlog import signals
+from pedlog.batch import worker
+signals.install(worker._worker_signal)
+worker._state.parent = os.getppid()
+signal.raise_signal(signal.SIGTERM)
+for _ in range(10_000): pass
+print("noted", flush=True)
+worker._state.parent = -1  # the batch is gone now
+time.sleep(30)
+print("still here", flush=True)
+"""
+
+
+def test_an_idle_worker_signalled_as_its_batch_dies_leaves_when_the_batch_is_gone() -> None:
+    t0 = time.monotonic()
+    done = subprocess.run([sys.executable, "-c", _WORKER_IDLE_THEN_ORPHANED], check=False, capture_output=True,
+                          text=True, timeout=DEADLINE_S)
+    assert (done.returncode, done.stdout) == (128 + signal.SIGTERM, "noted\n"), done.stderr
+    assert time.monotonic() - t0 < 20  # within PARENT_WATCH_S of the batch's end, not after the 30 s sleep
 
 
 # The process after a stop signal: pedlog's one line is out, and a finaliser left for the interpreter's exit stands for

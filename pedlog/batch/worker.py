@@ -102,6 +102,35 @@ def _worker_signal(signum: int, _frame: object) -> None:
         os._exit(128 + signum)
     else:
         signals.note(signum)
+        _exit_if_the_parent_goes(signum)
+
+
+# How long an idle worker that was signalled while its batch still looked alive watches for the batch to be gone.
+PARENT_WATCH_S = 10.0
+
+
+def _exit_if_the_parent_goes(signum: int) -> None:
+    """Watch, on a thread, for the batch to be gone after a stop signal found this worker idle; then exit.
+
+    A batch killed outright may send only the one SIGTERM of PR_SET_PDEATHSIG, as the thread that started the worker
+    dies, while getppid still names the dying batch: the signal looks like an ordinary stop and is only noted. An
+    ordinary stop ends with the batch ending the worker. A killed batch never does, and the worker waited for a task
+    on a pipe that a sibling worker still held open: it outlived the batch by minutes, holding the batch's stderr
+    (tests/test_signals.py, about once in a full run on a loaded machine).
+    """
+    import threading  # only here: the one use
+
+    if _state.parent is None:
+        return
+
+    def watch() -> None:
+        end = time.monotonic() + PARENT_WATCH_S
+        while time.monotonic() < end:
+            if _parent_gone() and not _state.busy:
+                os._exit(128 + signum)
+            time.sleep(0.05)
+
+    threading.Thread(target=watch, name="pedlog-parent-watch", daemon=True).start()
 
 
 # prctl(2)'s PR_SET_PDEATHSIG: Linux sends the signal to this process when the thread that started it ends.
