@@ -356,11 +356,10 @@ print("still here", flush=True)
 
 
 def test_an_idle_worker_signalled_as_its_batch_dies_leaves_when_the_batch_is_gone() -> None:
-    t0 = time.monotonic()
+    # Without the watch the worker sleeps its 30 s out and says "still here" (exit 0).
     done = subprocess.run([sys.executable, "-c", _WORKER_IDLE_THEN_ORPHANED], check=False, capture_output=True,
                           text=True, timeout=DEADLINE_S)
     assert (done.returncode, done.stdout) == (128 + signal.SIGTERM, "noted\n"), done.stderr
-    assert time.monotonic() - t0 < 20  # within PARENT_WATCH_S of the batch's end, not after the 30 s sleep
 
 
 # The process after a stop signal: pedlog's one line is out, and a finaliser left for the interpreter's exit stands for

@@ -114,9 +114,9 @@ def _exit_if_the_parent_goes(signum: int) -> None:
 
     A batch killed outright may send only the one SIGTERM of PR_SET_PDEATHSIG, as the thread that started the worker
     dies, while getppid still names the dying batch: the signal looks like an ordinary stop and is only noted. An
-    ordinary stop ends with the batch ending the worker. A killed batch never does, and the worker waited for a task
-    on a pipe that a sibling worker still held open: it outlived the batch by minutes, holding the batch's stderr
-    (tests/test_signals.py, about once in a full run on a loaded machine).
+    ordinary stop ends with the batch ending the worker. A killed batch never does, and the worker would wait for a
+    task that never comes, holding the batch's stderr: a worker outlived its SIGKILLed batch by 300 s once, in a full
+    test run on a loaded machine (tests/test_signals.py), which is how this case was found.
     """
     import threading  # only here: the one use
 
