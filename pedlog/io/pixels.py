@@ -446,18 +446,16 @@ def decode_compressed(data: bytes | memoryview, fmt: str, *, topic: str = "") ->
         if sos < 0 or raw.rfind(b"\xff\xd9") < sos:
             msg = f"{topic}: field 'data' is a truncated JPEG (no scan or no end-of-image marker after it, {len(data)} bytes)"
             raise DecodeError(msg)
+    # Pillow (PNG) and simplejpeg (8-bit JPEG) hand back RGB (or the stored order); OpenCV's >8-bit JPEG is converted below.
+    rgb = kind == "png" or head.bit_depth == 8
     if kind == "png":
         img = _decode_png(data, stored_as_rgb, topic, head)
-        if img.shape[:2] != (height, width):
-            msg = f"{topic}: field 'data' is a corrupt PNG ({len(data)} bytes, header says {width}x{height})"
-            raise DecodeError(msg)
-        return img, kind
-    turbo = head.bit_depth == 8  # simplejpeg: RGB (or the stored order) straight from the decoder
-    img = _decode_jpeg(data, stored_as_rgb, topic) if turbo else _imdecode_quietly(data)
+    else:
+        img = _decode_jpeg(data, stored_as_rgb, topic) if rgb else _imdecode_quietly(data)
     if img is None or img.shape[0] != height or img.shape[1] != width:
         msg = f"{topic}: field 'data' is a corrupt {kind.upper()} ({len(data)} bytes, header says {width}x{height})"
         raise DecodeError(msg)
-    if turbo:
+    if rgb:
         return img, kind
     if img.dtype == np.uint16:  # OpenCV's >8-bit JPEG: the fixed scaling of mono16 (in place: no second 16-bit copy)
         img = np.right_shift(img, 8, out=img).astype(np.uint8)
