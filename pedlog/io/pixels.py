@@ -462,8 +462,6 @@ def decode_compressed(data: bytes | memoryview, fmt: str, *, topic: str = "") ->
     elif img.dtype != np.uint8:
         msg = f"{topic}: {kind.upper()} has {img.dtype} pixels, expected 8 or 16 bit"
         raise DecodeError(msg)
-    if img.ndim == 2 or img.shape[2] == 1:
+    if img.ndim == 2 or img.shape[2] == 1:  # (a JPEG has no alpha: OpenCV gives grey or BGR, CMYK converted)
         return cv2.cvtColor(img, cv2.COLOR_GRAY2RGB), kind
-    if img.shape[2] == 4:
-        return cv2.cvtColor(img, cv2.COLOR_RGBA2RGB if stored_as_rgb else cv2.COLOR_BGRA2RGB), kind
     return (np.ascontiguousarray(img) if stored_as_rgb else cv2.cvtColor(img, cv2.COLOR_BGR2RGB)), kind
