@@ -224,9 +224,6 @@ def test_from_onnx_reads_an_export_back_exactly(tmp_path: Path, arch: str) -> No
 
 def _camvid(tmp_path: Path, seqs: tuple[str, ...] = ("0016E5", "0006R0")) -> Path:
     """Write a tiny CamVid folder: one person 80 px tall on a pavement, a pole, a group, a cyclist."""
-    root = tmp_path / "camvid"
-    for sub in ("images", "labels"):
-        (root / sub).mkdir(parents=True)
     label = np.full((360, 480), driving.ROAD, np.uint8)
     label[:150] = 1  # building
     label[100:180, 50:80] = driving.PEDESTRIAN  # one person: feet wider than the head
@@ -238,6 +235,14 @@ def _camvid(tmp_path: Path, seqs: tuple[str, ...] = ("0016E5", "0006R0")) -> Pat
     label[200:300, 350:385] = driving.CYCLIST
     img = np.full((360, 480, 3), 100, np.uint8)
     img[label == driving.PEDESTRIAN] = (20, 200, 20)
+    return _write_camvid(tmp_path, label, img, seqs)
+
+
+def _write_camvid(tmp_path: Path, label: np.ndarray, img: np.ndarray, seqs: tuple[str, ...]) -> Path:
+    """Write one frame (BGR image and its class labels) of each sequence into a CamVid folder under tmp_path."""
+    root = tmp_path / "camvid"
+    for sub in ("images", "labels"):
+        (root / sub).mkdir(parents=True, exist_ok=True)
     for seq in seqs:
         cv2.imwrite(str(root / "labels" / f"{seq}_000001.png"), label)
         cv2.imwrite(str(root / "images" / f"{seq}_000001.jpg"), img)
@@ -292,9 +297,6 @@ def test_object_and_pasted_windows_stay_off_people(tmp_path: Path) -> None:
 def _bollard_rows(tmp_path: Path, standing: float) -> tuple[np.ndarray, np.ndarray, int]:
     """object_windows on one white post 40 px tall on the road and a blue sign on a wall: the top and bottom row of
     the post in each window that shows it, and how many windows show the sign instead."""
-    root = tmp_path / "camvid"
-    for sub in ("images", "labels"):
-        (root / sub).mkdir(parents=True, exist_ok=True)
     label = np.full((360, 480), driving.ROAD, np.uint8)
     label[:150] = 1  # building
     label[200:240, 300:306] = driving.POLE
@@ -302,8 +304,7 @@ def _bollard_rows(tmp_path: Path, standing: float) -> tuple[np.ndarray, np.ndarr
     img = np.full((360, 480, 3), 100, np.uint8)
     img[label == driving.POLE] = 250
     img[label == driving.SIGN] = (250, 0, 0)  # BGR: blue
-    cv2.imwrite(str(root / "labels" / "0016E5_000001.png"), label)
-    cv2.imwrite(str(root / "images" / "0016E5_000001.jpg"), img)
+    _write_camvid(tmp_path, label, img, ("0016E5",))
     frames = driving.load_frames(tmp_path, ("0016E5",))
     win = driving.object_windows(frames, 60, np.random.default_rng(3), standing=standing)
     assert len(win) == 60
