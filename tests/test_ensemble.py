@@ -74,8 +74,13 @@ def test_the_members_calibrations_are_dropped_and_their_geometry_kept(tmp_path: 
     src = {p.key: p.value for p in onnx.load(str(DEFAULT_VERIFIER)).metadata_props}
     assert meta["pedlog.name"] == "pedlog-verifier-e"
     members = json.loads(meta["pedlog.training"])["ensemble"]
-    assert [m["file"] for m in members] == [DEFAULT_VERIFIER.name, "perturbed.onnx"]
-    assert members[0]["training"] == json.loads(src["pedlog.training"])  # each member's recipe is kept
+    # Both files are ensembles of three: six networks, each with its own recipe kept.
+    files = (DEFAULT_VERIFIER.name, "perturbed.onnx")
+    assert [m["file"] for m in members] == [f"{f} (member {k})" for f in files for k in range(3)]
+    assert members[:3] == [
+        {**r, "file": f"{DEFAULT_VERIFIER.name} (member {k})"}
+        for k, r in enumerate(json.loads(src["pedlog.training"])["ensemble"])
+    ]
     for key in ("pedlog.window_h", "pedlog.window_w", "pedlog.feet_order", "pedlog.role", "pedlog.proposal_threshold"):
         assert meta[key] == src[key]
     assert not {k for k in meta if k in DROPPED_KEYS} - {"pedlog.name", "pedlog.training"}
@@ -123,3 +128,43 @@ def test_members_that_disagree_on_the_window_are_refused_with_the_key(tmp_path: 
     )
     assert r.returncode != 0 and "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1
     assert "junk.onnx" in r.stderr
+
+
+def _networks_of(path: Path, tmp_path: Path) -> list[Path]:
+    """The single networks an ensemble file holds, each saved on its own (pedlog.training.ensemble takes them apart)."""
+    from pedlog.training.ensemble import _meta, _networks
+
+    model = onnx.load(str(path))
+    out = []
+    for k, (net, _) in enumerate(_networks(path, model, _meta(model))):
+        f = tmp_path / f"net{k}.onnx"
+        onnx.save(net, str(f))
+        out.append(f)
+    return out
+
+
+def test_an_ensemble_taken_apart_and_merged_again_is_the_same_model_to_the_bit(tmp_path: Path) -> None:
+    nets = _networks_of(DEFAULT_VERIFIER, tmp_path)
+    assert len(nets) == 3  # the shipped verifier is v12: three networks
+    x = _windows()
+    outs = [_run(n, x) for n in nets]
+    assert min(np.abs(outs[0][0] - o[0]).max() for o in outs[1:]) > 1e-3  # three different networks, not one thrice
+    again = merge(nets, "again")
+    shipped, merged = _run(DEFAULT_VERIFIER, x), _run(again, x)
+    assert np.array_equal(shipped[0], merged[0]) and np.array_equal(shipped[1], merged[1])
+    names = [r["name"] for r in json.loads({p.key: p.value for p in again.metadata_props}["pedlog.training"])["ensemble"]]
+    assert names == ["pedlog-verifier-v10", "pedlog-verifier-s2", "pedlog-verifier-p2"]
+
+
+def test_a_network_added_to_an_ensemble_weighs_as_much_as_each_of_its_members(tmp_path: Path) -> None:
+    other = _perturbed(tmp_path)  # the shipped ensemble with its last member's heads moved
+    (tmp_path / "other").mkdir()
+    extra = _networks_of(other, tmp_path / "other")[2]
+    x = _windows()
+    singles = [_run(n, x) for n in [*_networks_of(DEFAULT_VERIFIER, tmp_path), extra]]
+    e = _run(merge([DEFAULT_VERIFIER, extra], "four"), x)
+    z = np.mean([_logit(np.clip(s[0].astype(np.float64), 1e-7, 1 - 1e-7)) for s in singles], axis=0)
+    np.testing.assert_allclose(e[0], 1 / (1 + np.exp(-z)), atol=2e-6)  # a quarter each, not half for the new one
+    np.testing.assert_allclose(e[1], np.mean([s[1] for s in singles], axis=0), atol=1e-5)
+    record = json.loads({p.key: p.value for p in merge([DEFAULT_VERIFIER, extra], "four").metadata_props}["pedlog.training"])
+    assert [r["file"] for r in record["ensemble"]][:3] == [f"{DEFAULT_VERIFIER.name} (member {k})" for k in range(3)]

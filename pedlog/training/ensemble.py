@@ -11,6 +11,11 @@ the feet order). Each member's score keeps its own softmax temperature inside it
 logits is the ensemble's raw score. The members' head and feet calibrations and score calibrations do not carry
 over: the merged model has none until `calibrate_parts` and `calibrate_scores` fit them on the ensemble itself
 (until then the detector reports its raw score, with threshold 0.5, and uncalibrated head and feet).
+
+A member that is itself an ensemble (the shipped verifier, say) is taken apart into its networks first, so that
+every network weighs the same: `ensemble pedlog/models/pedlog-verifier.onnx new.onnx` averages four networks, not
+the shipped three's mean with the new one. Each network's branch is cut back out of the merged graph, from the
+ensemble's input to that member's score and parts, exactly as it was merged.
 """
 
 from __future__ import annotations
@@ -123,13 +128,89 @@ def _load(path: Path) -> onnx.ModelProto:
         raise EnsembleError(f"{path}: not an ONNX model ({e})") from None
 
 
+def _ensemble_records(meta: dict[str, str]) -> list[dict[str, object]] | None:
+    """The member records of a model merged by this module (its pedlog.training), None for a single network."""
+    try:
+        training = json.loads(meta.get("pedlog.training", "null"))
+    except json.JSONDecodeError:
+        return None
+    records = training.get("ensemble") if isinstance(training, dict) else None
+    return records if isinstance(records, list) and records else None
+
+
+def _branch(model: onnx.ModelProto, k: int) -> onnx.GraphProto:
+    """Member k's own graph, cut out of an ensemble: the nodes from its input to its score and parts, unprefixed."""
+    prefix = f"m{k}_"
+    producer = {out: node for node in model.graph.node for out in node.output}
+    outputs = [o for o in model.graph.output if prefix + o.name in producer]  # score, and parts where merged
+    if [o.name for o in outputs][:1] != ["score"]:
+        raise EnsembleError(f"member {k} of the ensemble has no score of its own: not a graph this module merged")
+    want = {prefix + o.name for o in outputs}
+    needed: list[onnx.NodeProto] = []
+    seen: set[int] = set()
+    stack = sorted(want)
+    while stack:
+        node = producer.get(stack.pop())
+        if node is None or id(node) in seen or node.name == prefix + "input":
+            continue  # a graph input or initializer, a node already taken, or the shared input's Identity
+        seen.add(id(node))
+        needed.append(node)
+        stack.extend(node.input)
+    order = {id(n): i for i, n in enumerate(model.graph.node)}
+    needed.sort(key=lambda n: order[id(n)])  # the ensemble's order is a topological one
+
+    def strip(name: str) -> str:
+        return name[len(prefix) :] if name.startswith(prefix) else name
+
+    nodes = []
+    for node in needed:
+        copy = onnx.NodeProto()
+        copy.CopyFrom(node)
+        for i, v in enumerate(copy.input):
+            copy.input[i] = strip(v)
+        for i, v in enumerate(copy.output):
+            copy.output[i] = strip(v)
+        copy.name = strip(copy.name)
+        nodes.append(copy)
+    used = {v for n in needed for v in n.input}
+    inits = []
+    for init in model.graph.initializer:
+        if init.name in used:
+            copy = onnx.TensorProto()
+            copy.CopyFrom(init)
+            copy.name = strip(init.name)
+            inits.append(copy)
+    return helper.make_graph(nodes, f"member{k}", list(model.graph.input), outputs, initializer=inits)
+
+
+def _networks(path: Path, model: onnx.ModelProto, meta: dict[str, str]) -> list[tuple[onnx.ModelProto, dict[str, object]]]:
+    """The single networks a member holds, each with its record: itself, or an ensemble's members taken apart."""
+    records = _ensemble_records(meta)
+    if records is None:
+        return [(model, _member_record(path, meta))]
+    out = []
+    shared = {k: v for k, v in meta.items() if k not in DROPPED_KEYS}
+    for k, record in enumerate(records):
+        single = helper.make_model(_branch(model, k), opset_imports=list(model.opset_import),
+                                   producer_name="pedlog.training.ensemble")
+        single.ir_version = model.ir_version
+        for key, value in {**shared, "pedlog.name": str(record.get("name", f"{path.stem}-m{k}"))}.items():
+            single.metadata_props.add(key=key, value=value)
+        out.append((single, {**record, "file": f"{path.name} (member {k})"}))
+    return out
+
+
 def merge(paths: list[Path], name: str) -> onnx.ModelProto:
-    """The ensemble of the verifiers at `paths` (two or more), as one model with their shared input and outputs."""
+    """The ensemble of the verifiers at `paths` (two or more networks), as one model with their shared input and
+    outputs; a path that holds an ensemble contributes each of its networks."""
     if len(paths) < 2:
         raise EnsembleError("an ensemble needs at least two member models")
-    models = [_load(p) for p in paths]
-    metas = [_meta(m) for m in models]
-    _check_members(paths, models, metas)
+    loaded = [_load(p) for p in paths]
+    metas = [_meta(m) for m in loaded]
+    _check_members(paths, loaded, metas)
+    networks = [net for p, m, meta in zip(paths, loaded, metas, strict=True) for net in _networks(p, m, meta)]
+    models = [m for m, _ in networks]
+    records = [r for _, r in networks]
     # Parts are averaged when every member has them (always, when pedlog.parts is 1: _check_members).
     has_parts = all(_has_parts_output(m) for m in models)
     opset = max(o.version for m in models for o in m.opset_import if o.domain in ("", "ai.onnx"))
@@ -178,7 +259,7 @@ def merge(paths: list[Path], name: str) -> onnx.ModelProto:
     merged.ir_version = models[0].ir_version
     meta = {k: v for k, v in metas[0].items() if k not in DROPPED_KEYS}
     meta["pedlog.name"] = name
-    meta["pedlog.training"] = json.dumps({"ensemble": [_member_record(p, m) for p, m in zip(paths, metas, strict=True)]})
+    meta["pedlog.training"] = json.dumps({"ensemble": records})
     for key, value in meta.items():
         merged.metadata_props.add(key=key, value=value)
     onnx.checker.check_model(merged)
@@ -187,7 +268,7 @@ def merge(paths: list[Path], name: str) -> onnx.ModelProto:
 
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("members", nargs="+", type=Path, help="verifier ONNX models (two or more)")
+    ap.add_argument("members", nargs="+", type=Path, help="verifier ONNX models, two or more (an ensemble: its networks)")
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("--name", help="model name recorded in the metadata (default: the output's stem)")
     args = ap.parse_args(argv)
@@ -196,7 +277,8 @@ def main(argv: list[str] | None = None) -> None:
         onnx.save(merged, str(args.out))
     except (EnsembleError, ModelError, OSError, onnx.checker.ValidationError) as e:
         raise SystemExit(f"pedlog.training.ensemble: {e}") from None
-    print(f"wrote {args.out}: {len(args.members)} members, {len(merged.graph.node)} nodes")
+    members = len(json.loads(_meta(merged)["pedlog.training"])["ensemble"])
+    print(f"wrote {args.out}: {members} networks from {len(args.members)} files, {len(merged.graph.node)} nodes")
 
 
 if __name__ == "__main__":
