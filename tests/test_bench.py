@@ -35,6 +35,13 @@ def test_quick_bench_reports_ratios_to_the_floor_first_frame_stage_shares_and_rr
             # The loop and the first frame lie inside the whole process.
             assert r["loop_runs"][i] < r["whole_runs"][i] and r["first_frame_runs"][i] < r["whole_runs"][i]
         assert r["whole_over_floor"] == pytest.approx(sum(r["whole_over_floor_runs"]) / 2)  # the median of two
+        # What 3x the floor leaves the loop a frame, once the time outside the loop is taken from it.
+        for i in range(2):
+            outside = r["whole_runs"][i] - r["loop_runs"][i]
+            want = 1000 * (3.0 * r["decode_floor_runs"][i] - outside) / r["frames"]
+            assert r["target_loop_ms_per_frame_runs"][i] == pytest.approx(want)
+        assert r["target_loop_ms_per_frame"] == pytest.approx(sum(r["target_loop_ms_per_frame_runs"]) / 2)
+        assert r["loop_ms_per_frame"] == pytest.approx(1000 * sum(r["loop_runs"]) / 2 / r["frames"])
         assert r["whole_over_floor"] > r["loop_over_floor"] > 1.0
         # detect is the workers' own time: with two of them it can pass 100% of the loop.
         assert r["stage_share_pct"]["detect"] > 0 and {"read", "decode", "write"} <= set(r["stage_share_pct"])
@@ -53,6 +60,7 @@ def test_quick_bench_reports_ratios_to_the_floor_first_frame_stage_shares_and_rr
     assert v["decode_floor_ms_per_frame"] > 0
     for line in ("whole run against the decode floor", "6x1280x720, each round: whole / floor", "saving an .rrd as well",
                  "stage shares:", "can add up to more than 100%", "issue 19's targets: whole_over_floor",
+                 "1242x375: 3x the floor leaves the loop",
                  "1242x375 as H.264 video", "s once +",
                  "copying 100,000 small JSON messages"):
         assert line in text, line

@@ -11,10 +11,11 @@ turn, the floors, the plain run and the run that also saves an .rrd, so that eac
 seconds apart; the report gives the medians of the rounds and each round's figure.
 
 From the plain run's summary (--summary-json) come the message loop's wall time (RunSummary.loop_seconds) and the time
-to first frame, from the process's start to the first frame done (RunSummary.first_frame_seconds). The share of each
-stage comes from one more run per log, in a child process timed by this module's StageClock (RunConfig.clock): each
-stage's wall time as a part of the loop's. Read and decode run ahead on their own thread, and stages run by parallel
-workers overlap, so the shares can add up to more than 100%.
+to first frame, from the process's start to the first frame done (RunSummary.first_frame_seconds). The loop and the
+whole run give what the 3x target leaves the loop a frame once the time outside it (start-up, exit) is taken off. The
+share of each stage comes from one more run per log, in a child process timed by this module's StageClock
+(RunConfig.clock): each stage's wall time as a part of the loop's. Read and decode run ahead on their own thread,
+and stages run by parallel workers overlap, so the shares can add up to more than 100%.
 
 The logs: one camera at 1242x375 (KITTI's colour camera) and at 1280x720, and a six-camera 1280x720 rig like
 nuScenes' (each camera its JPEG channel, its CameraInfo and its mounting on /tf_static), written with
@@ -358,6 +359,15 @@ class LogBench:
         }
         r["fps"] = r["frames"] / r["whole_s"]
         r["decode_floor_fps"] = r["frames"] / r["decode_floor_s"]
+        # What the whole-run target leaves the loop a frame, once the process's time outside the loop (start-up and
+        # exit) is taken from it, round by round: the gap a speed change has to close, in the loop's own units.
+        n = max(r["frames"], 1)
+        budget = [
+            1000 * (TARGETS["whole_over_floor"] * f - (p["wall"] - p["loop"])) / n for p, f in zip(plain, floors, strict=True)
+        ]
+        r["target_loop_ms_per_frame"] = _median(budget)
+        r["target_loop_ms_per_frame_runs"] = budget
+        r["loop_ms_per_frame"] = _median([1000 * p["loop"] / n for p in plain])
         if self.with_rrd:
             wall = [q["wall"] / p["wall"] - 1.0 for p, q in zip(plain, self.with_rrd, strict=True)]
             cpu = [q["cpu"] / p["cpu"] - 1.0 for p, q in zip(plain, self.with_rrd, strict=True)]
@@ -557,6 +567,17 @@ def format_report(results: list[dict], machine: str, load: tuple[list[float], li
             f"{_runs(r['loop_over_floor_runs'])}; whole s {_runs(r['whole_runs'], '{:.1f}')}; loop s "
             f"{_runs(r['loop_runs'], '{:.1f}')}; first frame s {_runs(r['first_frame_runs'])}; floor s "
             f"{_runs(r['decode_floor_runs'])}; imdecode floor s {_runs(r['imdecode_floor_runs'])}"
+        )
+    lines.append("")
+    for r in results:
+        budget = r["target_loop_ms_per_frame"]
+        left = (
+            f"{budget:.1f} ms a frame once start-up and exit are taken from it" if budget > 0
+            else "nothing: start-up and exit alone take longer"
+        )
+        lines.append(
+            f"{r['name']}: {TARGETS['whole_over_floor']:g}x the floor leaves the loop {left}; the loop takes "
+            f"{r['loop_ms_per_frame']:.1f} ms a frame"
         )
     lines.append("")
     for r in results:
