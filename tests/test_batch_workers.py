@@ -63,3 +63,69 @@ def test_ray_workers_load_their_models_once_across_tasks(local_ray, tmp_path: Pa
     # and none loaded its models more than once.
     assert len(set(pids)) < len(pids) and os.getpid() not in pids, pids
     assert all(r.models_loaded == 1 for r in results), [(r.worker_pid, r.models_loaded) for r in results]
+
+
+class _Queue:
+    """The parent's side of the workers' count queue, as `_Counts.drain` reads it."""
+
+    def __init__(self) -> None:
+        self.items: list[tuple[int, int, int | None]] = []
+
+    def empty(self) -> bool:
+        return not self.items
+
+    def get(self) -> tuple[int, int, int | None]:
+        return self.items.pop(0)
+
+
+def _lines(events: list) -> list[str]:
+    from pedlog.batch.results import LogEnded, LogFrames, LogStarted
+
+    def one(e: object) -> str:
+        if isinstance(e, LogStarted):
+            return f"start {e.index}"
+        if isinstance(e, LogFrames):
+            return f"frames {e.index} {e.done}"
+        assert isinstance(e, LogEnded)
+        return f"end {e.index}"
+
+    return [one(e) for e in events]
+
+
+def test_a_workers_next_log_is_shown_starting_after_its_last_one_ends() -> None:
+    # One worker: it sends log 0's last count and its result, then starts log 1 at once. The parent can read log 1's
+    # first count before it has read log 0's result; log 1 is still shown starting after log 0 ends.
+    from pedlog.batch.engines import _Counts
+    from pedlog.batch.results import LogEnded
+
+    events: list = []
+    counts = _Counts(["a.mcap", "b.mcap"], events.append)
+    counts.slots = 1
+    q = _Queue()
+    q.items = [(0, 30, 60)]
+    counts.drain(q)
+    q.items = [(0, 60, 60), (1, 1, 60)]
+    counts.drain(q)  # log 0's result not read yet
+    assert _lines(events) == ["start 0", "frames 0 30", "frames 0 60"]
+    counts.end(0, LogEnded(0, "[1/2] a.mcap done"))
+    counts.drain(q)
+    assert _lines(events) == ["start 0", "frames 0 30", "frames 0 60", "end 0", "start 1", "frames 1 1"]
+
+
+def test_with_free_workers_counts_are_told_as_they_come_and_a_held_start_precedes_its_end() -> None:
+    from pedlog.batch.engines import _Counts
+    from pedlog.batch.results import LogEnded
+
+    events: list = []
+    counts = _Counts(["a", "b", "c"], events.append)
+    counts.slots = 2
+    q = _Queue()
+    q.items = [(0, 1, 9), (1, 1, 9), (2, 1, 9)]  # two workers busy: log 2's first count waits
+    counts.drain(q)
+    assert _lines(events) == ["start 0", "frames 0 1", "start 1", "frames 1 1"]
+    # Log 2 ends before any other: its start is told before its end all the same.
+    counts.end(2, LogEnded(2, "[1/3] c done"))
+    assert _lines(events)[4:] == ["start 2", "frames 2 1", "end 2"]
+    q.items = [(2, 9, 9)]  # a late count of an ended log is dropped
+    counts.drain(q)
+    assert len(events) == 7

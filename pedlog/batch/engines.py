@@ -102,10 +102,9 @@ def run_batch(
 
     def finished(i: int, res: LogResult) -> None:
         results[i] = res
-        counts.ended.add(i)
         line = progress_line(len(results), total, shown[i], res)
         say(line)
-        tell(LogEnded(i, line))
+        counts.end(i, LogEnded(i, line))
 
     if todo:
         if engine == Engine.LOCAL:
@@ -120,13 +119,21 @@ POLL_S = 0.2
 
 
 class _Counts:
-    """The workers' frame counts, as events: a log's first count is its start; counts after its end are dropped."""
+    """The workers' frame counts, as events: a log's first count is its start; counts after its end are dropped.
+
+    With `slots` set (the local engine: its number of workers), a log's first count waits while that many logs are
+    shown running. A worker starts its next log as soon as it has sent the last one's result, so the next log's first
+    count can reach the parent before the parent has read that result; told in arrival order, one worker's next log
+    would be shown starting before its last one ends.
+    """
 
     def __init__(self, names: list[str], tell: Callable[[LogEvent], None]) -> None:
         self.names = names
         self.tell = tell
         self.started: set[int] = set()
         self.ended: set[int] = set()
+        self.slots: int | None = None
+        self._held: list[tuple[int, int, int | None]] = []  # counts of logs not shown started yet, in arrival order
 
     def start(self, i: int, frames: int | None = None) -> None:
         """Tell that log i started (once)."""
@@ -134,19 +141,39 @@ class _Counts:
             self.started.add(i)
             self.tell(LogStarted(i, self.names[i], frames))
 
+    def end(self, i: int, event: LogEnded) -> None:
+        """Tell that log i ended, after any count of it still held (so its start line comes first)."""
+        for item in [h for h in self._held if h[0] == i]:
+            self._count(*item)
+        self._held = [h for h in self._held if h[0] != i]
+        self.ended.add(i)
+        self.tell(event)
+
+    def _count(self, i: int, done: int, total: int | None) -> None:
+        self.start(i, total)
+        self.tell(LogFrames(i, self.names[i], done, total))
+
+    def _running(self) -> int:
+        return len(self.started - self.ended)
+
     def drain(self, source: Any) -> None:
-        """Tell every count waiting in the workers' queue (a multiprocessing.SimpleQueue), without waiting for more."""
+        """Tell every count waiting in the workers' queue (a multiprocessing.SimpleQueue), without waiting for more,
+        and the held ones whose log may now be shown starting."""
+        queued, self._held = self._held, []
         while True:
             try:
                 if source.empty():
-                    return
-                i, done, total = source.get()
+                    break
+                queued.append(source.get())
             except (OSError, EOFError, ValueError):  # the queue is closed
-                return
+                break
+        for i, done, total in queued:
             if i in self.ended:  # a late count of a log that has ended
                 continue
-            self.start(i, total)
-            self.tell(LogFrames(i, self.names[i], done, total))
+            if i not in self.started and self.slots is not None and self._running() >= self.slots:
+                self._held.append((i, done, total))  # every worker is still shown busy: its end comes first
+                continue
+            self._count(i, done, total)
 
 
 def _run_local(
@@ -158,6 +185,7 @@ def _run_local(
 
     jobs = min(jobs or default_jobs(threads), len(todo))
     threads = threads or max(1, available_cores() // jobs)
+    counts.slots = jobs
     # spawn: a fresh interpreter per worker, never a fork of a parent holding threads or onnxruntime sessions.
     ctx = multiprocessing.get_context("spawn")
     # The workers' frame counts (pedlog.batch.worker.FrameReporter). A SimpleQueue writes each count to the pipe as it
@@ -187,6 +215,8 @@ def _run_local(
                     # A worker died (segfault, out-of-memory kill) and took the pool with it; which log did it is
                     # unknown, so every log it held is rerun below, each in a process of its own.
                     broken.append((i, cfg))
+            if done:
+                counts.drain(frames)  # the next logs' starts that waited for these ends
     except KeyboardInterrupt:
         _stop_workers()
         # Their results are not needed, but their clean-up is: wait until every worker has removed its outputs.
@@ -231,6 +261,8 @@ def _run_isolated(
                 counts.drain(frames)
                 for fut in done:
                     finished(futures[fut], fut.result())
+                if done:
+                    counts.drain(frames)
         except KeyboardInterrupt:
             for fut in pending:
                 fut.cancel()
