@@ -1,12 +1,15 @@
-"""Knowledge distillation: train one verifier to reproduce an exported verifier's (an ensemble's) outputs.
+"""Knowledge distillation: train one network to reproduce an exported model's outputs (a verifier's, an ensemble's).
 
     python -m pedlog.training.train ... the verifier's recipe ... --distill pedlog/models/pedlog-verifier.onnx
+    python -m pedlog.training.train --arch patchify --distill pedlog/models/pedlog-mtnet.onnx   # a first stage's
 
 Why: pedlog-verifier-v12 averages three networks, which removes part of each training run's luck (MODEL_CARD,
 "pedlog-verifier-v12") but costs 2.1 times one network per window. A student trained on the ensemble's soft scores
 and its head and feet (Hinton et al. 2015, "Distilling the knowledge in a neural network") can keep much of that at
 one network's cost. The teacher runs through onnxruntime on exactly the augmented windows the student sees, so any
-exported verifier (one network or a merged ensemble) can teach, and the recipe reproduces from the shipped file.
+exported model of the window contract (a verifier, a merged ensemble, a first stage) can teach, and the recipe
+reproduces from the shipped file. Session 17 taught a patchify first stage by the shipped one this way (MODEL_CARD,
+"A patchify first stage taught by the shipped one").
 """
 
 from __future__ import annotations

@@ -203,8 +203,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ap.add_argument("--no-calibrate-parts", action="store_true",
                     help="skip the head and feet calibration at the end (run pedlog.training.calibrate_parts later)")
     ap.add_argument("--distill", type=Path, default=None,
-                    help="train a student of this exported verifier (an ensemble too): its scores and parts on the "
-                         "same augmented windows are targets beside the labels (pedlog.training.distill)")
+                    help="train a student of this exported model (a verifier, an ensemble, or a first stage): its "
+                         "scores and parts on the same augmented windows are targets beside the labels "
+                         "(pedlog.training.distill)")
     ap.add_argument("--distill-weight", type=float, default=0.5,
                     help="the teacher's share of the classification loss (the labels' is 1 minus it)")
     ap.add_argument("--distill-temperature", type=float, default=2.0,
