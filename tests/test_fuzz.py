@@ -293,7 +293,11 @@ def test_raw_image_decodes_exactly_when_data_is_height_times_step(mode: str) -> 
             assert image is None, f"decoded despite a wrong data length: {fuzz._short(obj)}"
 
     run_seeded(check, mode)
-    assert seen[True] >= 5 and seen[False] >= 5, seen  # both sides of the rule were exercised
+    # Both sides of the rule were exercised. Under the fixed seed the draws are the same on every run, so five of each
+    # is a fixed fact; a random seed's 60 draws can be skewed (one seed in about 300 drew only 4 right lengths, which
+    # failed a fresh-clone CI run in session 17), so there one of each is asked.
+    need = 5 if mode == "fixed" else 1
+    assert seen[True] >= need and seen[False] >= need, seen
 
 
 def test_decode_image_refuses_a_frame_from_a_wrong_data_length(monkeypatch: pytest.MonkeyPatch) -> None:
