@@ -36,6 +36,7 @@ import numpy as np
 
 from pedlog.errors import ModelError
 from pedlog.perception import geometry
+from pedlog.perception.contract import DEFAULT_VERIFIER_NAME, default_model_path
 from pedlog.perception.detector import Detector, FeetRows
 from pedlog.tools.bench import SIZES, fit_frame, machine_description, sample_frames
 from pedlog.types import Mounting
@@ -64,9 +65,7 @@ def parse_spec(text: str) -> Spec:
 
 def shipped_spec() -> Spec:
     """The shipped cascade: what a plain `pedlog run` detects with."""
-    d = Detector(threads=1)
-    assert d.verifier is not None  # the package ships its verifier beside the first stage
-    return Spec("shipped", d.path, d.verifier.path)
+    return Spec("shipped", default_model_path(), default_model_path(DEFAULT_VERIFIER_NAME))
 
 
 def frames_for(size: str, n: int, source: list[np.ndarray]) -> list[np.ndarray]:
