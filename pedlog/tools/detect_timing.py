@@ -75,7 +75,7 @@ def frames_for(size: str, n: int, source: list[np.ndarray]) -> list[np.ndarray]:
 
 
 class Timed:
-    """One detector, loaded once: its cascade, and its first stage alone with the threshold the cascade proposes at."""
+    """One detector, loaded once, and the threshold its first stage proposes at (what `first` times it with)."""
 
     def __init__(self, spec: Spec) -> None:
         self.spec = spec
