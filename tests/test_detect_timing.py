@@ -10,12 +10,13 @@ import functools
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from pedlog.perception import geometry
 from pedlog.perception.detector import Detector
 from pedlog.tools import detect_timing
-from pedlog.tools.bench import SIZES, sample_frames
+from pedlog.tools.bench import SIZES, fit_frame, sample_frames
 from pedlog.types import Mounting
 
 pytestmark = pytest.mark.usefixtures("shipped_model")
@@ -50,11 +51,14 @@ def test_two_detectors_alternate_and_each_ratio_is_taken_within_its_round(tmp_pa
     assert alone["proposals"] < cascade["proposals"]
 
 
-def test_frames_cycle_through_the_sample_when_more_are_asked_for() -> None:
+def test_frames_are_the_bench_logs_frames_cycling_when_more_are_asked_for() -> None:
     source = sample_frames()[:3]
     frames = detect_timing.frames_for("1280x720", 7, source)
     assert len(frames) == 7 and all(f.shape == (720, 1280, 3) for f in frames)
-    assert (frames[0] == frames[3]).all() and (frames[1] == frames[4]).all()
+    # The bench's cycle of three frames is 0, 1, 2, 1 (forward and back, so that a long log has no jump).
+    fitted = [fit_frame(f, 1280, 720) for f in source]
+    for got, k in zip(frames, [0, 1, 2, 1, 0, 1, 2], strict=True):
+        assert np.array_equal(got, fitted[k])
 
 
 @pytest.mark.parametrize(

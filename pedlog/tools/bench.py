@@ -126,7 +126,7 @@ def fit_frame(img: np.ndarray, w: int, h: int) -> np.ndarray:
     return big[y0 : y0 + h, x0 : x0 + w]
 
 
-def _cycle(frames: list[np.ndarray], camera: CameraModel) -> list[np.ndarray]:
+def fitted_cycle(frames: list[np.ndarray], camera: CameraModel) -> list[np.ndarray]:
     """Return the frames fitted to the camera, forward and back (so that a long log has no jump)."""
     fitted = [fit_frame(f, camera.width, camera.height) for f in frames]
     return fitted + fitted[-2:0:-1]
@@ -135,7 +135,7 @@ def _cycle(frames: list[np.ndarray], camera: CameraModel) -> list[np.ndarray]:
 def build_log(path: Path, size: str, n: int, frames: list[np.ndarray]) -> None:
     """Write a JPEG camera log of n frames of one benchmark size (frames cycle forward and back)."""
     camera, height = SIZES[size]
-    cycle = _cycle(frames, camera)
+    cycle = fitted_cycle(frames, camera)
     tf = Transform("base_footprint", "cam", (0.0, 0.0, height), LEVEL_OPTICAL, static=True)
     write_ros2(path, (cycle[i % len(cycle)] for i in range(n)), camera, topic="/cam/image_raw/compressed",
                camera_info_topic="/cam/camera_info", encoding="jpeg", fps=10.0, frame_id="cam", tf_static=tf,
@@ -164,7 +164,7 @@ def rig_cameras() -> list[RigCamera]:
 def build_rig_log(path: Path, n: int, frames: list[np.ndarray], *, compression: str = "none") -> None:
     """Write the six-camera rig's log: n frames a camera, each camera at its own place in the sample's cycle."""
     cams = rig_cameras()
-    cycle = _cycle(frames, cams[0].camera)
+    cycle = fitted_cycle(frames, cams[0].camera)
     offsets = [k * len(cycle) // len(cams) for k in range(len(cams))]
     shots = ([cycle[(i + o) % len(cycle)] for o in offsets] for i in range(n))
     write_ros2_rig(path, cams, shots, jpeg_quality=90, compression=compression)
@@ -173,7 +173,7 @@ def build_rig_log(path: Path, n: int, frames: list[np.ndarray], *, compression: 
 def build_video_log(path: Path, size: str, n: int, frames: list[np.ndarray]) -> None:
     """Write the same frames as build_log's as one H.264 foxglove.CompressedVideo stream (x264's defaults, 10 fps)."""
     camera, height = SIZES[size]
-    cycle = _cycle(frames, camera)
+    cycle = fitted_cycle(frames, camera)
     tf = Transform("base_footprint", "cam", (0.0, 0.0, height), LEVEL_OPTICAL, static=True)
     write_video_protobuf(path, (cycle[i % len(cycle)] for i in range(n)), camera, frame_id="cam", tf_static=tf,
                          fps=10.0)

@@ -38,7 +38,7 @@ from pedlog.errors import ModelError
 from pedlog.perception import geometry
 from pedlog.perception.contract import DEFAULT_VERIFIER_NAME, default_model_path
 from pedlog.perception.detector import Detector, FeetRows
-from pedlog.tools.bench import SIZES, fit_frame, machine_description, sample_frames
+from pedlog.tools.bench import SIZES, fitted_cycle, machine_description, sample_frames
 from pedlog.types import Mounting
 
 FIGURES = ("first", "detect", "proposals")
@@ -69,9 +69,10 @@ def shipped_spec() -> Spec:
 
 
 def frames_for(size: str, n: int, source: list[np.ndarray]) -> list[np.ndarray]:
-    """The first n of the sample's frames fitted to a bench size (cycling through them when n is larger)."""
+    """The first n frames of a bench log of this size: the sample's frames fitted to it, forward and back."""
     camera, _ = SIZES[size]
-    return [fit_frame(source[i % len(source)], camera.width, camera.height) for i in range(n)]
+    cycle = fitted_cycle(source, camera)
+    return [cycle[i % len(cycle)] for i in range(n)]
 
 
 class Timed:
