@@ -47,6 +47,13 @@ def test_quick_bench_reports_ratios_to_the_floor_first_frame_stage_shares_and_rr
         assert r["stage_share_pct"]["detect"] > 0 and {"read", "decode", "write"} <= set(r["stage_share_pct"])
         assert r["ms_per_frame"]["detect"] > 0 and r["clocked_loop_s"] > 0
         assert 50 < r["peak_rss_mb"] < 1024
+    # The networks' own time on the one-camera log, and the lowest ratio a pipeline around them could reach.
+    assert len(one["network_s_runs"]) == 2 and all(s > 0 for s in one["network_s_runs"]) and one["cores"] >= 1
+    for i in range(2):
+        want = (one["decode_floor_runs"][i] + one["network_s_runs"][i]) / (one["cores"] * one["decode_floor_runs"][i])
+        assert one["network_bound_over_floor_runs"][i] == pytest.approx(want)
+    assert one["network_ms_per_frame"] == pytest.approx(1000 * sum(one["network_s_runs"]) / 2 / one["frames"])
+    assert "network_s_runs" not in rig  # the bound is taken for the one-camera logs, whose sizes the targets name
     assert len(one["rrd_extra_cost_runs"]) == len(one["rrd_extra_cpu_runs"]) == 2 and "rrd_extra_cost" not in rig
     assert one["rrd_extra_cost"] == pytest.approx(sum(one["rrd_extra_cost_runs"]) / 2)
     # --long-factor 2: the long log's memory and .rrd cost, and copying against reading.
@@ -60,7 +67,7 @@ def test_quick_bench_reports_ratios_to_the_floor_first_frame_stage_shares_and_rr
     assert v["decode_floor_ms_per_frame"] > 0
     for line in ("whole run against the decode floor", "6x1280x720, each round: whole / floor", "saving an .rrd as well",
                  "stage shares:", "can add up to more than 100%", "issue 19's targets: whole_over_floor",
-                 "1242x375: 3x the floor leaves the loop",
+                 "1242x375: 3x the floor leaves the loop", "1242x375: the shipped networks alone take",
                  "1242x375 as H.264 video", "s once +",
                  "copying 100,000 small JSON messages"):
         assert line in text, line
@@ -88,3 +95,12 @@ def test_rrd_cost_split_recovers_a_fixed_and_a_per_frame_cost() -> None:
 
     fixed, per_frame = rrd_cost_split([pair(200, 4.0), pair(200, 4.2)], [pair(2000, 38.0)])
     assert fixed == pytest.approx(0.6) and per_frame == pytest.approx(0.001)
+
+
+def test_network_bound_is_the_decode_and_the_networks_spread_over_the_cores() -> None:
+    from pedlog.tools.bench import network_bound
+
+    # 1 s of decoding and 5 s of networks on 2 cores take at least 3 s: three times the floor.
+    assert network_bound(1.0, 5.0, 2) == pytest.approx(3.0)
+    assert network_bound(0.5, 0.0, 1) == pytest.approx(1.0)  # nothing but the decode, on one core: the floor itself
+    assert network_bound(1.0, 1.0, 0) == pytest.approx(2.0)  # no core reported: counted as one

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import functools
+import time
 from pathlib import Path
 
 import numpy as np
@@ -373,6 +374,21 @@ def test_verifier_rescores_the_proposals_and_its_parts_replace_the_first_stage(t
     assert cand.windows is not None and cand.windows.shape[1:] == (WIN_H, WIN_W, 3)
     s, _ = two.verifier.score_windows(cand.windows)
     np.testing.assert_allclose(s, cand.score, atol=1e-6)  # same toy network: the windows are the ones scored
+
+
+def test_network_seconds_count_both_stages_onnxruntime_calls_and_only_those(tmp_path: Path, model: Path) -> None:
+    meta = dict(META, **{"pedlog.role": "verifier", "pedlog.proposal_threshold": "0.3", "pedlog.name": "toy-v"})
+    two = Detector(model, threshold=0.5, threads=1, verifier=build_test_model(tmp_path / "v.onnx", meta=meta))
+    assert two.verifier is not None
+    img = scene([(150, 60, 130)])
+    first0, verifier0 = two.network_seconds - two.verifier.network_seconds, two.verifier.network_seconds
+    assert len(two.detect(img)) >= 1
+    first, verifier = two.network_seconds - two.verifier.network_seconds, two.verifier.network_seconds
+    assert first > first0 and verifier > verifier0  # both stages ran their networks, and each counted its own
+    t0 = time.perf_counter()
+    two.detect(img)
+    wall = time.perf_counter() - t0
+    assert 0 < two.network_seconds - first - verifier <= wall  # inside detect's own time: never more than it
 
 
 def test_a_first_stage_model_is_refused_as_verifier(model: Path) -> None:

@@ -39,6 +39,7 @@ from __future__ import annotations
 import functools
 import hashlib
 import os
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -254,6 +255,7 @@ class Detector:
         self.score_calibration = bool(score_calibration)
         self.coarse_threshold = None if coarse_threshold is None else float(coarse_threshold)
         self._session = self._open(self.path, threads)
+        self._network_s = 0.0  # seconds inside onnxruntime's run (network_seconds)
         self._contract = read_contract(self.path, self._session.get_modelmeta().custom_metadata_map)
         self._check_shapes()
         self._sha256: str | None = None
@@ -366,8 +368,20 @@ class Detector:
             raise ModelError(msg)
 
     def _run(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        t0 = time.perf_counter()
         s, p = self._session.run(["score", "parts"], {"image": x})
+        self._network_s += time.perf_counter() - t0
         return s, p
+
+    @property
+    def network_seconds(self) -> float:
+        """Seconds spent inside onnxruntime by this detector and its verifier since they were loaded.
+
+        Why: it is the part of detection that no change around the networks can cut, so `pedlog bench` measures with
+        it the lowest ratio to the decode floor that a pipeline running these networks on every frame can reach.
+        Two clock reads a network call (a few a frame) cost well under a microsecond.
+        """
+        return self._network_s + (self.verifier.network_seconds if self.verifier is not None else 0.0)
 
     # -- properties ----------------------------------------------------------------------------------------------
 

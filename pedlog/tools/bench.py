@@ -17,6 +17,11 @@ share of each stage comes from one more run per log, in a child process timed by
 (RunConfig.clock): each stage's wall time as a part of the loop's. Read and decode run ahead on their own thread,
 and stages run by parallel workers overlap, so the shares can add up to more than 100%.
 
+Each round also times the shipped networks alone on every frame of each one-camera log (network_seconds: only the
+time inside onnxruntime, one thread, as a pipeline worker runs them). With the floor they give the lowest ratio that
+any pipeline running these networks on every frame could reach here, spread perfectly over the machine's cores with
+no start-up (network_bound): where that lies above the 3x target, only cheaper networks can meet it.
+
 The logs: one camera at 1242x375 (KITTI's colour camera) and at 1280x720, and a six-camera 1280x720 rig like
 nuScenes' (each camera its JPEG channel, its CameraInfo and its mounting on /tf_static), written with
 pedlog.testing.logwriters (mcap_ros2). The frames come from the bundled sample log (real pedestrians), resized to each
@@ -30,6 +35,7 @@ alone, rerun in the pipeline's own process, and the same frames stored as H.264 
 from __future__ import annotations
 
 import contextlib
+import functools
 import json
 import math
 import os
@@ -44,16 +50,19 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from pedlog.cores import available_cores
 from pedlog.io import decode
 from pedlog.io.images import camera_images
 from pedlog.io.source import LogSource
 from pedlog.io.video import VideoDecoder
+from pedlog.perception import geometry
+from pedlog.perception.detector import Detector
 from pedlog.pipeline.clock import NoClock
 from pedlog.sample import SAMPLE_LOG
 from pedlog.testing.logwriters import RigCamera, write_ros2, write_ros2_rig
 from pedlog.testing.processes import run_measured
 from pedlog.testing.videologs import write_video_protobuf
-from pedlog.types import CameraModel, Transform
+from pedlog.types import CameraModel, Mounting, Transform
 
 # Level cameras like a car's: KITTI's colour camera, and a 1280x720 camera with a 90 degree field of view.
 SIZES = {
@@ -233,6 +242,37 @@ def video_decode_floor(path: Path) -> float:
     return time.perf_counter() - t0
 
 
+def network_seconds(path: Path, size: str) -> float:
+    """Return the seconds the shipped networks spend inside onnxruntime detecting every frame of a one-camera log.
+
+    The shipped cascade (first stage and verifier) on one onnxruntime thread, as each of the pipeline's workers runs
+    it, with the bench mounting's level ground plane; the first frame is run once before counting (onnxruntime's
+    first-run set-up). Only the networks' own calls count (Detector.network_seconds): not the decode, the pyramid's
+    resizing or anything around them.
+    """
+    camera, height = SIZES[size]
+    feet_rows = functools.partial(geometry.feet_rows, camera, Mounting(height))
+    detector = Detector(threads=1)
+    counted = 0.0
+    for i, jpeg in enumerate(jpeg_payloads(path)):
+        rgb = cv2.cvtColor(cv2.imdecode(np.frombuffer(jpeg, dtype=np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+        if i == 0:
+            detector.detect(rgb, feet_rows)
+            counted = detector.network_seconds
+        detector.detect(rgb, feet_rows)
+    return detector.network_seconds - counted
+
+
+def network_bound(floor_s: float, network_s: float, cores: int) -> float:
+    """The lowest whole-run / floor ratio that a pipeline running these networks on every frame can reach here.
+
+    Such a run at least decodes every frame (the floor) and runs the networks (network_s of one core's time); spread
+    perfectly over `cores` cores, with no start-up, no pyramid and nothing else, that takes (floor + network) / cores.
+    Above the 3x target, no change around the networks meets it on this machine: only cheaper networks can.
+    """
+    return (floor_s + network_s) / (max(cores, 1) * floor_s)
+
+
 # -- the runs -------------------------------------------------------------------------------------------------------
 
 
@@ -326,6 +366,7 @@ class LogBench:
         self.name, self.log, self.height, self.tmp, self.rrd = name, log, height, tmp, rrd
         self.floors: list[float] = []
         self.imdecode: list[float] = []
+        self.networks: list[float] = []  # network_seconds, one-camera logs only
         self.plain: list[dict] = []
         self.with_rrd: list[dict] = []
 
@@ -333,6 +374,8 @@ class LogBench:
         """Measure the floors, then run pedlog plain and (when asked) saving an .rrd."""
         self.floors.append(decode_floor(self.log))
         self.imdecode.append(imdecode_floor(self.log))
+        if self.name in SIZES:
+            self.networks.append(network_seconds(self.log, self.name))
         self.plain.append(run_pedlog(self.log, self.tmp / f"{self.name}.out.mcap", self.height))
         if self.rrd:
             self.with_rrd.append(run_pedlog(self.log, self.tmp / f"{self.name}.rrd.mcap", self.height, rrd=True))
@@ -368,6 +411,14 @@ class LogBench:
         r["target_loop_ms_per_frame"] = _median(budget)
         r["target_loop_ms_per_frame_runs"] = budget
         r["loop_ms_per_frame"] = _median([1000 * p["loop"] / n for p in plain])
+        if self.networks:
+            cores = available_cores()
+            bound = [network_bound(f, s, cores) for f, s in zip(floors, self.networks, strict=True)]
+            r.update({
+                "network_s": _median(self.networks), "network_s_runs": self.networks,
+                "network_ms_per_frame": _median([1000 * s / n for s in self.networks]), "cores": cores,
+                "network_bound_over_floor": _median(bound), "network_bound_over_floor_runs": bound,
+            })
         if self.with_rrd:
             wall = [q["wall"] / p["wall"] - 1.0 for p, q in zip(plain, self.with_rrd, strict=True)]
             cpu = [q["cpu"] / p["cpu"] - 1.0 for p, q in zip(plain, self.with_rrd, strict=True)]
@@ -579,6 +630,21 @@ def format_report(results: list[dict], machine: str, load: tuple[list[float], li
             f"{r['name']}: {TARGETS['whole_over_floor']:g}x the floor leaves the loop {left}; the loop takes "
             f"{r['loop_ms_per_frame']:.1f} ms a frame"
         )
+    bounded = [r for r in results if "network_bound_over_floor" in r]
+    if bounded:
+        lines.append("")
+        for r in bounded:
+            verdict = (
+                "out of reach with these networks on this machine" if r["network_bound_over_floor"] > TARGETS["whole_over_floor"]
+                else "within reach of a pipeline around these networks"
+            )
+            lines.append(
+                f"{r['name']}: the shipped networks alone take {r['network_ms_per_frame']:.1f} ms of one core a frame "
+                f"(each round {_runs(r['network_s_runs'])} s); with the decode floor, spread perfectly over "
+                f"{r['cores']} cores, with no start-up and nothing else, a run takes at least "
+                f"{r['network_bound_over_floor']:.2f}x the floor (each round {_runs(r['network_bound_over_floor_runs'])}): "
+                f"{TARGETS['whole_over_floor']:g}x is {verdict}"
+            )
     lines.append("")
     for r in results:
         lines.append(f"{r['name']}, issue 19's targets: " + "; ".join(
