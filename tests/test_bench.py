@@ -52,6 +52,11 @@ def test_quick_bench_reports_ratios_to_the_floor_first_frame_stage_shares_and_rr
     for i in range(2):
         want = (one["decode_floor_runs"][i] + one["network_s_runs"][i]) / (one["cores"] * one["decode_floor_runs"][i])
         assert one["network_bound_over_floor_runs"][i] == pytest.approx(want)
+        # The start-up floor runs before any frame, on one core's clock, and adds its share of the floor.
+        start = one["startup_floor_runs"][i] / one["decode_floor_runs"][i]
+        assert one["network_startup_bound_over_floor_runs"][i] == pytest.approx(want + start)
+    # A process that only imports the libraries and opens both sessions still takes a measurable time.
+    assert all(0.05 < s < 30 for s in one["startup_floor_runs"])
     assert one["network_ms_per_frame"] == pytest.approx(1000 * sum(one["network_s_runs"]) / 2 / one["frames"])
     assert "network_s_runs" not in rig  # the bound is taken for the one-camera logs, whose sizes the targets name
     assert len(one["rrd_extra_cost_runs"]) == len(one["rrd_extra_cpu_runs"]) == 2 and "rrd_extra_cost" not in rig
@@ -104,3 +109,15 @@ def test_network_bound_is_the_decode_and_the_networks_spread_over_the_cores() ->
     assert network_bound(1.0, 5.0, 2) == pytest.approx(3.0)
     assert network_bound(0.5, 0.0, 1) == pytest.approx(1.0)  # nothing but the decode, on one core: the floor itself
     assert network_bound(1.0, 1.0, 0) == pytest.approx(2.0)  # no core reported: counted as one
+    # Start-up comes before the first frame, so it is not spread: 0.5 s of it on a 1 s floor adds 0.5x.
+    assert network_bound(1.0, 5.0, 2, 0.5) == pytest.approx(3.5)
+
+
+def test_startup_floor_imports_and_opens_the_shipped_sessions(monkeypatch: pytest.MonkeyPatch) -> None:
+    from pedlog.tools import bench
+
+    assert 0.05 < bench.startup_floor() < 30
+    # A floor whose process fails (a model that does not open, say) is an error, not a small number.
+    monkeypatch.setattr(bench, "_STARTUP_FLOOR_CODE", "import onnxruntime as ort; ort.InferenceSession(b'not a model')")
+    with pytest.raises(RuntimeError, match="start-up floor failed"):
+        bench.startup_floor()

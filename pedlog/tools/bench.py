@@ -20,7 +20,9 @@ and stages run by parallel workers overlap, so the shares can add up to more tha
 Each round also times the shipped networks alone on every frame of each one-camera log (network_seconds: only the
 time inside onnxruntime, one thread, as a pipeline worker runs them). With the floor they give the lowest ratio that
 any pipeline running these networks on every frame could reach here, spread perfectly over the machine's cores with
-no start-up (network_bound): where that lies above the 3x target, only cheaper networks can meet it.
+no start-up (network_bound), and the same after the start-up floor (startup_floor: a process that only imports
+OpenCV, numpy, mcap and onnxruntime and opens the two sessions, timed from launch to exit): where that lies above
+the 3x target, only cheaper networks can meet it.
 
 The logs: one camera at 1242x375 (KITTI's colour camera) and at 1280x720, and a six-camera 1280x720 rig like
 nuScenes' (each camera its JPEG channel, its CameraInfo and its mounting on /tf_static), written with
@@ -263,14 +265,43 @@ def network_seconds(path: Path, size: str) -> float:
     return detector.network_seconds - counted
 
 
-def network_bound(floor_s: float, network_s: float, cores: int) -> float:
+# What any process that runs the shipped networks on JPEGs from an MCAP must do before its first frame: import its
+# libraries and open the two onnxruntime sessions (pedlog's own imports, the log's index and the writer come on top).
+_STARTUP_FLOOR_CODE = (
+    "import cv2, numpy, mcap.reader, onnxruntime as ort;"
+    "from pedlog.perception.contract import DEFAULT_VERIFIER_NAME, default_model_path;"
+    "o = ort.SessionOptions(); o.intra_op_num_threads = 1;"
+    "[ort.InferenceSession(default_model_path(n).read_bytes(), sess_options=o, providers=['CPUExecutionProvider'])"
+    " for n in (default_model_path().name, DEFAULT_VERIFIER_NAME)]"
+)
+
+
+def startup_floor() -> float:
+    """Return the wall seconds, launch to exit, of a Python process that only imports and opens the shipped networks.
+
+    It imports OpenCV, numpy, mcap's reader and onnxruntime and opens the first stage's and the verifier's sessions:
+    what no run of these networks can skip, whatever its own code does. (pedlog.perception.contract is imported for
+    the models' paths; it imports nothing heavy.)
+    """
+    t0 = time.perf_counter()
+    res = subprocess.run([sys.executable, "-c", _STARTUP_FLOOR_CODE], capture_output=True, text=True, check=False)
+    wall = time.perf_counter() - t0
+    if res.returncode != 0:
+        lines = res.stderr.strip().splitlines()
+        msg = f"start-up floor failed: {lines[-1] if lines else res.returncode}"
+        raise RuntimeError(msg)
+    return wall
+
+
+def network_bound(floor_s: float, network_s: float, cores: int, startup_s: float = 0.0) -> float:
     """The lowest whole-run / floor ratio that a pipeline running these networks on every frame can reach here.
 
     Such a run at least decodes every frame (the floor) and runs the networks (network_s of one core's time); spread
-    perfectly over `cores` cores, with no start-up, no pyramid and nothing else, that takes (floor + network) / cores.
+    perfectly over `cores` cores, with no pyramid and nothing else, that takes (floor + network) / cores, after its
+    start-up (startup_s: 0, or the start-up floor, which runs before any frame and so on one core's clock).
     Above the 3x target, no change around the networks meets it on this machine: only cheaper networks can.
     """
-    return (floor_s + network_s) / (max(cores, 1) * floor_s)
+    return (startup_s + (floor_s + network_s) / max(cores, 1)) / floor_s
 
 
 # -- the runs -------------------------------------------------------------------------------------------------------
@@ -367,6 +398,7 @@ class LogBench:
         self.floors: list[float] = []
         self.imdecode: list[float] = []
         self.networks: list[float] = []  # network_seconds, one-camera logs only
+        self.startups: list[float] = []  # startup_floor, beside each network_seconds
         self.plain: list[dict] = []
         self.with_rrd: list[dict] = []
 
@@ -376,6 +408,7 @@ class LogBench:
         self.imdecode.append(imdecode_floor(self.log))
         if self.name in SIZES:
             self.networks.append(network_seconds(self.log, self.name))
+            self.startups.append(startup_floor())
         self.plain.append(run_pedlog(self.log, self.tmp / f"{self.name}.out.mcap", self.height))
         if self.rrd:
             self.with_rrd.append(run_pedlog(self.log, self.tmp / f"{self.name}.rrd.mcap", self.height, rrd=True))
@@ -414,10 +447,16 @@ class LogBench:
         if self.networks:
             cores = available_cores()
             bound = [network_bound(f, s, cores) for f, s in zip(floors, self.networks, strict=True)]
+            with_start = [
+                network_bound(f, s, cores, u) for f, s, u in zip(floors, self.networks, self.startups, strict=True)
+            ]
             r.update({
                 "network_s": _median(self.networks), "network_s_runs": self.networks,
                 "network_ms_per_frame": _median([1000 * s / n for s in self.networks]), "cores": cores,
                 "network_bound_over_floor": _median(bound), "network_bound_over_floor_runs": bound,
+                "startup_floor_s": _median(self.startups), "startup_floor_runs": self.startups,
+                "network_startup_bound_over_floor": _median(with_start),
+                "network_startup_bound_over_floor_runs": with_start,
             })
         if self.with_rrd:
             wall = [q["wall"] / p["wall"] - 1.0 for p, q in zip(plain, self.with_rrd, strict=True)]
@@ -635,15 +674,18 @@ def format_report(results: list[dict], machine: str, load: tuple[list[float], li
         lines.append("")
         for r in bounded:
             verdict = (
-                "out of reach with these networks on this machine" if r["network_bound_over_floor"] > TARGETS["whole_over_floor"]
+                "out of reach with these networks on this machine"
+                if r["network_startup_bound_over_floor"] > TARGETS["whole_over_floor"]
                 else "within reach of a pipeline around these networks"
             )
             lines.append(
                 f"{r['name']}: the shipped networks alone take {r['network_ms_per_frame']:.1f} ms of one core a frame "
                 f"(each round {_runs(r['network_s_runs'])} s); with the decode floor, spread perfectly over "
                 f"{r['cores']} cores, with no start-up and nothing else, a run takes at least "
-                f"{r['network_bound_over_floor']:.2f}x the floor (each round {_runs(r['network_bound_over_floor_runs'])}): "
-                f"{TARGETS['whole_over_floor']:g}x is {verdict}"
+                f"{r['network_bound_over_floor']:.2f}x the floor (each round {_runs(r['network_bound_over_floor_runs'])}); "
+                f"after the start-up floor (imports and the two sessions: {r['startup_floor_s']:.2f} s, each round "
+                f"{_runs(r['startup_floor_runs'])}), {r['network_startup_bound_over_floor']:.2f}x (each round "
+                f"{_runs(r['network_startup_bound_over_floor_runs'])}): {TARGETS['whole_over_floor']:g}x is {verdict}"
             )
     lines.append("")
     for r in results:
