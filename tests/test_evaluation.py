@@ -242,7 +242,9 @@ def test_part_errors() -> None:
 # -- the frames command end to end -------------------------------------------------------------------------------
 
 
-def test_frames_command_on_a_generated_kitti_folder(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+def test_frames_command_on_a_generated_kitti_folder(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
     root = tmp_path / "kitti"
     for sub in ("image_2", "label_2", "calib"):
         (root / sub).mkdir(parents=True)
@@ -263,6 +265,16 @@ def test_frames_command_on_a_generated_kitti_folder(tmp_path: Path, capsys: pyte
     for r in rows.values():
         assert r["images"] == 2 and r["pedestrians"] == 2
         assert r["mr_at_1"] == 0.0
+    # --time-only: the same detectors on the same frames, timed, and not one detection matched against a label.
+    def no_look(*_a: object, **_k: object) -> None:
+        raise AssertionError("--time-only matched detections against the labels")
+
+    monkeypatch.setattr(frames, "match_frame", no_look)
+    assert frames.main(["--kitti", str(root), "--model", str(model), "--threshold", "0.5", "--time-only"]) == 0
+    out = capsys.readouterr().out
+    assert "LAMR" not in out and "labels not scored" in out
+    timed = {line.split()[1] + (" +ground" if "+ground" in line else ""): line.split() for line in out.splitlines()[1:3]}
+    assert set(timed) == {"toy", "toy +ground"} and all(v[0] == "kitti" and float(v[-1]) > 0 for v in timed.values())
 
 
 def test_frames_command_scores_ablations_behind_the_same_first_stage(

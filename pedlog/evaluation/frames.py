@@ -6,6 +6,10 @@ KITTI-format folders (image_2/, label_2/, calib/) count pedestrians >= 50 px tal
 cyclists, sitting people, the other pedestrians and DontCare regions are ignore regions. With calib/ the detector also
 runs with the ground-plane constraint of a level camera 1.65 m above flat ground (--camera-height). Penn-Fudan folders
 (images/, annotations/) count every box >= 50 px tall. --hog adds OpenCV's HOG people detector as a classical baseline.
+
+--time-only runs the same detectors on the same frames and prints only their ms / frame: the labels are read (for the
+frames' calibration) but no detection is matched against them, so a test set's detect time can be measured again on
+another day without looking at its accuracy again (the protocol allows one look per shipped model).
 """
 
 from __future__ import annotations
@@ -137,8 +141,14 @@ def evaluate(
     dataset: str,
     min_height: float = 50.0,
     bootstrap: int = 0,
+    *,
+    score: bool = True,
 ) -> Result:
-    """Run `detect` on every frame and summarise its miss rate against FPPI (with a bootstrap interval if asked)."""
+    """Run `detect` on every frame and summarise its miss rate against FPPI (with a bootstrap interval if asked).
+
+    With score=False only the time is kept: no detection is matched against the labels, and every accuracy field of
+    the result is NaN (pedestrians 0).
+    """
     matches: list[FrameMatch] = []
     spent = 0.0
     for fr in frames:
@@ -146,7 +156,12 @@ def evaluate(
         t0 = time.perf_counter()
         boxes, scores = detect(img, fr)
         spent += time.perf_counter() - t0
-        matches.append(match_frame(boxes, scores, fr.boxes, fr.ignore, min_height=min_height))
+        if score:
+            matches.append(match_frame(boxes, scores, fr.boxes, fr.ignore, min_height=min_height))
+    ms = 1000 * spent / max(len(frames), 1)
+    if not score:
+        nan = float("nan")
+        return Result(dataset, name, len(frames), 0, nan, nan, nan, nan, ms)
     c = curve(matches)
     lo, hi = bootstrap_lamr(matches, bootstrap) if bootstrap > 0 else (float("nan"), float("nan"))
     return Result(
@@ -158,7 +173,7 @@ def evaluate(
         c.miss_at(0.1),
         c.miss_at(1.0),
         c.threshold_at(0.1),
-        1000 * spent / max(len(frames), 1),
+        ms,
         lo,
         hi,
     )
@@ -186,6 +201,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--threads", type=int, default=None)
     ap.add_argument("--limit", type=int, default=None, help="evaluate only the first N images of each set")
     ap.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    ap.add_argument("--time-only", action="store_true",
+                    help="print only each detector's ms / frame; no detection is matched against the labels")
     add_verifier_options(ap, evaluation=True)
     ap.add_argument("--ablation", type=Path, nargs="+", default=[], metavar="ONNX",
                     help="more verifiers, each scored behind the same first stage in the same run (for example the "
@@ -200,6 +217,12 @@ def main(argv: list[str] | None = None) -> int:
         return err.exit_code
     if args.json:
         print(json.dumps([r.__dict__ for r in results], indent=2))
+    elif args.time_only:
+        wide = max([len("detector"), *(len(r.detector) for r in results)])
+        print(f"{'dataset':<10} {'detector':<{wide}} {'images':>6} {'ms/frame':>9}")
+        for r in results:
+            print(f"{r.dataset:<10} {r.detector:<{wide}} {r.images:>6} {r.ms_per_frame:>9.1f}")
+        print("ms/frame: detect alone (the image already decoded); labels not scored (--time-only)")
     else:
         print(HEADER)
         for r in results:
@@ -237,7 +260,8 @@ def run(args: argparse.Namespace) -> list[Result]:
     if args.camvid is not None:
         sets.append(("camvid-val", load_camvid(args.camvid, tuple(args.camvid_sequences), 2.0, args.min_height)))
     h = args.camera_height
-    nb = args.bootstrap
+    nb = 0 if args.time_only else args.bootstrap
+    score = not args.time_only
 
     def with_detector(d: Detector, ground: bool) -> Callable[[np.ndarray, FrameTruth], tuple[np.ndarray, np.ndarray]]:
         def run_one(img: np.ndarray, fr: FrameTruth) -> tuple[np.ndarray, np.ndarray]:
@@ -265,16 +289,18 @@ def run(args: argparse.Namespace) -> list[Result]:
         frames = all_frames[: args.limit] if args.limit else all_frames
         has_geometry = any(fr.calib is not None for fr in frames)
         for d in detectors:
-            out.append(evaluate(d.name, frames, with_detector(d, ground=False), dataset, args.min_height, nb))
+            out.append(evaluate(d.name, frames, with_detector(d, ground=False), dataset, args.min_height, nb, score=score))
             if has_geometry:
-                out.append(
-                    evaluate(d.name + " +ground", frames, with_detector(d, ground=True), dataset, args.min_height, nb)
-                )
+                out.append(evaluate(
+                    d.name + " +ground", frames, with_detector(d, ground=True), dataset, args.min_height, nb, score=score
+                ))
         if hog is not None:
-            out.append(evaluate("opencv-hog", frames, hog_plain, dataset, args.min_height, nb))
+            out.append(evaluate("opencv-hog", frames, hog_plain, dataset, args.min_height, nb, score=score))
             if has_geometry:
                 # (its ms/frame is the filter's only: HOG ran once per frame, above)
-                out.append(evaluate("opencv-hog +ground filter", frames, hog_ground, dataset, args.min_height, nb))
+                out.append(evaluate(
+                    "opencv-hog +ground filter", frames, hog_ground, dataset, args.min_height, nb, score=score
+                ))
     return out
 
 
