@@ -25,7 +25,10 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
                     "1280x720 rig like nuScenes'), run `pedlog run` on them as a user does, and report the whole "
                     "process's and the loop's time over the decode floor (reading and decoding the same JPEGs once "
                     "with OpenCV), the time to first frame, the share of each stage, the extra cost of saving an .rrd "
-                    "and peak memory. Rounds alternate the logs; medians are reported with each round's figure.",
+                    "and peak memory. For each one-camera log it also times the shipped networks alone and a "
+                    "start-up floor (imports and the two onnxruntime sessions), and reports the lowest ratio any run "
+                    "of these networks could reach on this machine's cores. Rounds alternate the logs; medians are "
+                    "reported with each round's figure.",
         epilog=examples("pedlog bench", "pedlog bench --sizes 1242x375 --repeat 5 --json bench.json",
                         "pedlog bench --quick"),
     )
