@@ -300,6 +300,12 @@ def test_frames_command_scores_ablations_behind_the_same_first_stage(
     rows = {r["detector"]: r for r in json.loads(capsys.readouterr().out)}
     assert set(rows) == {"toy", "toy+toy-v", "toy+toy-d"}
     assert all(r["images"] == 1 and r["pedestrians"] == 1 for r in rows.values())
+    # Every other row is paired with the cascade's on the same images; the cascade's own row is not.
+    assert rows["toy+toy-v"]["paired_with"] == "" and "matches" not in rows["toy+toy-v"]
+    for name in ("toy", "toy+toy-d"):
+        r = rows[name]
+        assert r["paired_with"] == "toy+toy-v"
+        assert r["delta_lamr"] == pytest.approx(r["lamr"] - rows["toy+toy-v"]["lamr"])
     # Two models of one name would give rows that cannot be told apart: refused in one line.
     assert frames.main([*argv, "--ablation", str(v)]) == 1
     err = capsys.readouterr().err

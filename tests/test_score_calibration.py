@@ -17,7 +17,7 @@ from pedlog.datasets import driving
 from pedlog.datasets.window import WIN_H, WIN_W
 from pedlog.datasets.windowsets import Jitter
 from pedlog.errors import ModelError
-from pedlog.evaluation.common import FrameMatch, bootstrap_lamr, curve, load_camvid
+from pedlog.evaluation.common import FrameMatch, bootstrap_lamr, bootstrap_lamr_difference, curve, load_camvid
 from pedlog.perception import detector
 from pedlog.perception.detector import Detector
 from pedlog.training import calibrate_scores as cs
@@ -364,3 +364,29 @@ def test_bootstrap_interval_contains_the_estimate_and_narrows_with_more_images()
     assert lo <= est <= hi
     lo2, hi2 = bootstrap_lamr(many, 300)
     assert hi2 - lo2 < (hi - lo) / 2
+
+
+def test_paired_bootstrap_scores_both_detectors_on_each_draw() -> None:
+    rng = np.random.default_rng(11)
+    n = 60
+    # Each image has one person; detector A finds it in 60% of the images, B in the same ones and in a fifth of the rest,
+    # each with one false positive below its hit.
+    hit_a = rng.random(n) < 0.6
+    hit_b = hit_a | (rng.random(n) < 0.2)
+
+    def frames(hits: np.ndarray) -> list[FrameMatch]:
+        return [FrameMatch(np.array([0.9, 0.2 + 0.1 * rng.random()]), np.array([int(h), 0], np.int8), 1) for h in hits]
+
+    a, b = frames(hit_a), frames(hit_b)
+    same, lo0, hi0 = bootstrap_lamr_difference(a, a, 200)
+    assert (same, lo0, hi0) == (0.0, 0.0, 0.0)  # a detector against itself: no difference on any draw
+    diff, lo, hi = bootstrap_lamr_difference(a, b, 300)
+    assert diff == pytest.approx(curve(b).log_average_miss_rate() - curve(a).log_average_miss_rate())
+    assert lo <= diff <= hi < 0  # B finds a superset of A's people: better on every draw
+    # What the pairing is for: the two LAMRs' own intervals overlap, so they cannot tell the detectors apart, while
+    # the difference, both scored on each draw, lies below zero on nearly every draw.
+    (alo, ahi), (blo, bhi) = bootstrap_lamr(a, 300), bootstrap_lamr(b, 300)
+    assert blo < ahi and alo < bhi
+    with pytest.raises(ValueError, match="same ones"):
+        bootstrap_lamr_difference(a, b[:-1])
+    assert np.isnan(bootstrap_lamr_difference(a, b, 0)[1])  # no rounds: the difference alone

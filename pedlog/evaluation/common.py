@@ -325,6 +325,35 @@ def bootstrap_lamr(
     return float(lo), float(hi)
 
 
+def bootstrap_lamr_difference(
+    reference: list[FrameMatch], other: list[FrameMatch], rounds: int = 1000, level: float = 0.90, seed: int = 0
+) -> tuple[float, float, float]:
+    """Return LAMR(other) - LAMR(reference) and its paired bootstrap `level` interval: (difference, lo, hi).
+
+    Both lists hold the same images in the same order (two detectors on one set); each round resamples images and
+    scores both detectors on the same draw. The two LAMRs' own intervals overlap far more than their difference
+    varies, since most of an image's difficulty is shared: this is the interval that says whether one is better.
+    """
+    if len(reference) != len(other):
+        msg = f"paired bootstrap: {len(reference)} and {len(other)} images; both detectors must run on the same ones"
+        raise ValueError(msg)
+    nan = float("nan")
+    if not reference:
+        return nan, nan, nan
+    diff = curve(other).log_average_miss_rate() - curve(reference).log_average_miss_rate()
+    rng = np.random.default_rng(seed)
+    vals = []
+    for _ in range(rounds):
+        pick = rng.integers(len(reference), size=len(reference))
+        a, b = curve([reference[i] for i in pick]), curve([other[i] for i in pick])
+        if a.n_truth:
+            vals.append(b.log_average_miss_rate() - a.log_average_miss_rate())
+    if not vals:
+        return diff, nan, nan
+    lo, hi = np.percentile(vals, [50 * (1 - level), 50 * (1 + level)])
+    return diff, float(lo), float(hi)
+
+
 def curve(matches: list[FrameMatch]) -> Curve:
     """Accumulate frame matches into a miss-rate / FPPI curve."""
     n_img = len(matches)

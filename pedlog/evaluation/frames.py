@@ -7,6 +7,10 @@ cyclists, sitting people, the other pedestrians and DontCare regions are ignore 
 runs with the ground-plane constraint of a level camera 1.65 m above flat ground (--camera-height). Penn-Fudan folders
 (images/, annotations/) count every box >= 50 px tall. --hog adds OpenCV's HOG people detector as a classical baseline.
 
+Every row but the cascade's own also gets its LAMR minus the cascade's on the same images (the same ground setting),
+with a paired bootstrap 90% interval: each draw of images scores both, so the images' shared difficulty cancels
+and the interval says whether the two differ (their own intervals overlap far more).
+
 --time-only runs the same detectors on the same frames and prints only their ms / frame: the labels are read (for the
 frames' calibration) but no detection is matched against them, so a test set's detect time can be measured again on
 another day without looking at its accuracy again (the protocol allows one look per shipped model).
@@ -19,7 +23,7 @@ import json
 import sys
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import cv2
@@ -31,6 +35,7 @@ from pedlog.evaluation.common import (
     FrameMatch,
     FrameTruth,
     bootstrap_lamr,
+    bootstrap_lamr_difference,
     curve,
     level_camera_feet_rows,
     load_camvid,
@@ -57,6 +62,17 @@ class Result:
     ms_per_frame: float
     lamr_lo: float = float("nan")  # bootstrap 90% interval, resampling images (--bootstrap)
     lamr_hi: float = float("nan")
+    # LAMR minus that of `paired_with` (the cascade's row with the same ground setting) on the same images, and its
+    # paired bootstrap 90% interval (both scored on each draw): whether this row is better or worse than the cascade.
+    paired_with: str = ""
+    delta_lamr: float = float("nan")
+    delta_lo: float = float("nan")
+    delta_hi: float = float("nan")
+    matches: list[FrameMatch] = field(default_factory=list, repr=False)  # per image; not in the JSON
+
+    def figures(self) -> dict[str, object]:
+        """The row's figures (for --json): every field but the per-image matches."""
+        return {k: v for k, v in self.__dict__.items() if k != "matches"}
 
     def row(self) -> str:
         """Format as a table row."""
@@ -176,7 +192,26 @@ def evaluate(
         ms,
         lo,
         hi,
+        matches=matches,
     )
+
+
+def pair_with_reference(rows: list[Result], reference: str, bootstrap: int) -> None:
+    """Fill each row's paired difference to the reference detector's row of the same dataset and ground setting.
+
+    A row named "X +ground" or "X +ground filter" pairs with "reference +ground"; any other with "reference". The
+    reference rows themselves, and rows with nothing to pair with, are left as they are.
+    """
+    def grounded(name: str) -> bool:
+        return name.endswith((" +ground", " +ground filter"))
+
+    refs = {(r.dataset, grounded(r.detector)): r for r in rows if r.detector in (reference, reference + " +ground")}
+    for r in rows:
+        ref = refs.get((r.dataset, grounded(r.detector)))
+        if ref is None or ref is r or not r.matches or len(r.matches) != len(ref.matches):
+            continue
+        r.paired_with = ref.detector
+        r.delta_lamr, r.delta_lo, r.delta_hi = bootstrap_lamr_difference(ref.matches, r.matches, bootstrap)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -216,7 +251,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"pedlog.evaluation.frames: {err}", file=sys.stderr)
         return err.exit_code
     if args.json:
-        print(json.dumps([r.__dict__ for r in results], indent=2))
+        print(json.dumps([r.figures() for r in results], indent=2))
     elif args.time_only:
         wide = max([len("detector"), *(len(r.detector) for r in results)])
         print(f"{'dataset':<10} {'detector':<{wide}} {'images':>6} {'ms/frame':>9}")
@@ -227,6 +262,14 @@ def main(argv: list[str] | None = None) -> int:
         print(HEADER)
         for r in results:
             print(r.row())
+        paired = [r for r in results if r.paired_with]
+        if paired:
+            print()
+            print("paired with the cascade on the same images (LAMR of the row minus the cascade's; "
+                  "90% interval: both rescored on each bootstrap draw):")
+            for r in paired:
+                ci = f" (90% {r.delta_lo:+.3f} to {r.delta_hi:+.3f})" if r.delta_lo == r.delta_lo else ""
+                print(f"  {r.dataset}: {r.detector} - {r.paired_with}: {r.delta_lamr:+.3f}{ci}")
         print(
             "LAMR: log-average miss rate over 9 FPPI points in 1e-2..1; MR@x: miss rate at x false positives/image; "
             "thr@0.1fp: the score threshold that gives 0.1 false positives/image"
@@ -301,6 +344,9 @@ def run(args: argparse.Namespace) -> list[Result]:
                 out.append(evaluate(
                     "opencv-hog +ground filter", frames, hog_ground, dataset, args.min_height, nb, score=score
                 ))
+    if score:
+        # Every other row against the cascade's (the detector the command is about) on the same images.
+        pair_with_reference(out, det.name, nb)
     return out
 
 
