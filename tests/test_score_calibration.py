@@ -382,7 +382,7 @@ def test_paired_bootstrap_scores_both_detectors_on_each_draw() -> None:
     assert (same, lo0, hi0) == (0.0, 0.0, 0.0)  # a detector against itself: no difference on any draw
     diff, lo, hi = bootstrap_lamr_difference(a, b, 300)
     assert diff == pytest.approx(curve(b).log_average_miss_rate() - curve(a).log_average_miss_rate())
-    assert lo <= diff <= hi < 0  # B finds a superset of A's people: better on every draw
+    assert lo <= diff <= hi < 0  # B finds a superset of A's people: never worse on a draw, better on most
     # What the pairing is for: the two LAMRs' own intervals overlap, so they cannot tell the detectors apart, while
     # the difference, both scored on each draw, lies below zero on nearly every draw.
     (alo, ahi), (blo, bhi) = bootstrap_lamr(a, 300), bootstrap_lamr(b, 300)

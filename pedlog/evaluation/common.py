@@ -331,8 +331,8 @@ def bootstrap_lamr_difference(
     """Return LAMR(other) - LAMR(reference) and its paired bootstrap `level` interval: (difference, lo, hi).
 
     Both lists hold the same images in the same order (two detectors on one set); each round resamples images and
-    scores both detectors on the same draw. The two LAMRs' own intervals overlap far more than their difference
-    varies, since most of an image's difficulty is shared: this is the interval that says whether one is better.
+    scores both detectors on the same draw. Where two detectors find and miss mostly the same people, their own
+    intervals overlap while this one can lie on one side of 0: it is the interval that says whether one is better.
     """
     if len(reference) != len(other):
         msg = f"paired bootstrap: {len(reference)} and {len(other)} images; both detectors must run on the same ones"

@@ -8,8 +8,8 @@ runs with the ground-plane constraint of a level camera 1.65 m above flat ground
 (images/, annotations/) count every box >= 50 px tall. --hog adds OpenCV's HOG people detector as a classical baseline.
 
 Every row but the cascade's own also gets its LAMR minus the cascade's on the same images (the same ground setting),
-with a paired bootstrap 90% interval: each draw of images scores both, so the images' shared difficulty cancels
-and the interval says whether the two differ (their own intervals overlap far more).
+with a paired bootstrap 90% interval: each draw of images scores both, so what the images share (a hard frame is
+hard for both) cancels, and the interval says whether the two differ where their own intervals overlap.
 
 --time-only runs the same detectors on the same frames and prints only their ms / frame: the labels are read (for the
 frames' calibration) but no detection is matched against them, so a test set's detect time can be measured again on
