@@ -281,16 +281,14 @@ def startup_floor() -> float:
 
     It imports OpenCV, numpy, mcap's reader and onnxruntime and opens the first stage's and the verifier's sessions:
     what no run of these networks can skip, whatever its own code does. (pedlog.perception.contract is imported for
-    the models' paths; it imports nothing heavy.)
+    the models' paths; it imports nothing heavy.) Timed by run_measured, as the whole runs it is set against are.
     """
-    t0 = time.perf_counter()
-    res = subprocess.run([sys.executable, "-c", _STARTUP_FLOOR_CODE], capture_output=True, text=True, check=False)
-    wall = time.perf_counter() - t0
-    if res.returncode != 0:
-        lines = res.stderr.strip().splitlines()
-        msg = f"start-up floor failed: {lines[-1] if lines else res.returncode}"
+    m = run_measured([sys.executable, "-c", _STARTUP_FLOOR_CODE])
+    if m.returncode != 0:
+        lines = m.stderr.strip().splitlines()
+        msg = f"start-up floor failed: {lines[-1] if lines else m.returncode}"
         raise RuntimeError(msg)
-    return wall
+    return m.wall_s
 
 
 def network_bound(floor_s: float, network_s: float, cores: int, startup_s: float = 0.0) -> float:
